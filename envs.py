@@ -435,13 +435,14 @@ for _name, _cls in SCENARIO_CLASSES.items():
 
 
 def make_env(name: str, actions: str = "nine", max_vehicles: int | None = None, seed: int | None = None,
-             render_mode: str | None = None, config: dict | None = None, accelerate: bool = True) -> gym.Env:
+             render_mode: str | None = None, config: dict | None = None, accelerate: bool | None = None) -> gym.Env:
     """Build one scenario env.
 
     name: one of SCENARIOS. actions: "nine" (paper's A_new) or "five" (highway-env's standard set).
     max_vehicles: rows of obs["others"] (default per scenario). seed: seeds the first reset and the
     action space. config: merged over the scenario's highway-env config, e.g. {"vehicles_count": 0}.
     accelerate: use fastsim's accelerated road (identical trajectories); False gives stock highway-env.
+    None (the default): config["accelerate"] where config sets it (train.py's --env-config), else True.
     """
     _check_choice("scenario", name, SCENARIOS)
     _check_choice("action set", actions, ACTION_SETS)
@@ -450,6 +451,10 @@ def make_env(name: str, actions: str = "nine", max_vehicles: int | None = None, 
     if isinstance(max_vehicles, bool) or not isinstance(max_vehicles, (int, np.integer)) or max_vehicles < 1:
         raise ValueError(f"max_vehicles must be an integer >= 1, got {max_vehicles!r}")
     full_config = dict(config or {})
+    if accelerate is None:
+        accelerate = full_config.get("accelerate", True)
+    elif "accelerate" in full_config and bool(full_config["accelerate"]) != bool(accelerate):
+        raise ValueError(f"accelerate={accelerate!r} contradicts config['accelerate']={full_config['accelerate']!r}")
     full_config.update({"action_set": actions, "max_vehicles": int(max_vehicles), "accelerate": bool(accelerate)})
     env = gym.make(env_id(name), config=full_config, render_mode=render_mode)
     if seed is not None:

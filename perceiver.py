@@ -23,6 +23,7 @@ from dataclasses import dataclass
 
 import torch
 import torch.nn as nn
+import torch.nn.functional as F
 
 
 # -----------------------------------------------------------------------------
@@ -126,6 +127,22 @@ class LatentCrossAttention(nn.Module):
     """N learned latent queries attend over the M agent tokens: softmax(Q K^T / sqrt(d)) V, per head,
     d = D / h the head width (paper §II-B, eq. of Vaswani et al.), heads concatenated, then W_o.
 
+    The parameters are those of one nn.MultiheadAttention (paper §III-A: 4 heads, 128x128 projections
+    W_q, W_k, W_v, W_o with biases); forward computes exactly its attention, in a cheaper order.
+    With X the tokens (M, D), L the latents (N, D), and per head h the rows W_h of each projection:
+
+        Q_h K_h^T = Q_h (X W_k,h^T + b_k,h)^T = (Q_h W_k,h) X^T + (Q_h b_k,h) 1^T
+
+    The last term is the same for every agent, so the softmax over agents cancels it: the scores are
+    the tokens against N·h "folded queries" Q_h W_k,h (each of width D), which depend on the
+    parameters only. And since each row of the softmax weights A_h sums to 1,
+
+        A_h V_h = A_h (X W_v,h^T + 1 b_v,h^T) = (A_h X) W_v,h^T + b_v,h
+
+    so the tokens are pooled first and projected after: N·h vectors instead of M. Per sample this
+    costs O(M·D·N·h) instead of the O(M·D²) of projecting every agent to keys and values, and it is
+    still linear in M. test_all.py checks it against nn.MultiheadAttention's own forward.
+
     Absent agents are masked out of the softmax. A sample with no agent present (or M = 0) would
     leave a softmax over an empty set, which is 0/0 = NaN in the forward and in the backward pass.
     Choice made here: such a sample gets an exact zero attention output (the empty weighted sum,
@@ -141,26 +158,49 @@ class LatentCrossAttention(nn.Module):
         super().__init__()
         # paper §III-A: latents of size (N, D) = (4, 128) initialised from U[0, 1]
         self.latents = nn.Parameter(torch.rand(config.n_latents, config.latent_dim))
-        # one multi-head attention with 4 heads and (D, D) projections for Q, K, V and the output
+        # one multi-head attention with 4 heads and (D, D) projections for Q, K, V and the output;
+        # it holds the parameters (in_proj_weight = [W_q; W_k; W_v], in_proj_bias, out_proj)
         self.attn = nn.MultiheadAttention(config.latent_dim, config.n_heads, batch_first=True)
 
     def forward(self, tokens: torch.Tensor, present: torch.Tensor, need_weights: bool = False):
-        B, M, D = tokens.shape
-        if M == 0:  # an empty set behaves exactly like one absent slot
+        B, n_agents, D = tokens.shape
+        if n_agents == 0:  # an empty set behaves exactly like one absent slot
             tokens = tokens.new_zeros(B, 1, D)          # (B, 1, D)
             present = present.new_zeros(B, 1)           # (B, 1)
-        # paper §III-A: "tiling operation over the latent tokens" to match the batch
-        queries = self.latents.unsqueeze(0).expand(B, -1, -1)  # (N, D) -> (B, N, D)
-        any_present = present.any(dim=1)                       # (B,)
-        # key_padding_mask: True = ignore this key. Samples with nobody present ignore nothing.
-        ignore = ~present & any_present.unsqueeze(1)           # (B, M) & (B, 1) -> (B, M)
-        out, weights = self.attn(queries, tokens, tokens, key_padding_mask=ignore,
-                                 need_weights=need_weights, average_attn_weights=True)
-        keep = any_present.to(out.dtype).view(B, 1, 1)        # (B,) -> (B, 1, 1)
-        out = out * keep                                       # (B, N, D), zero where nobody is present
-        if weights is not None:
-            weights = (weights * keep)[:, :, :M]               # (B, N, M), averaged over heads
-        return out, weights
+        M = tokens.shape[1]
+        N, h = self.latents.shape[0], self.attn.num_heads
+        d = D // h
+        w_q, w_k, w_v = self.attn.in_proj_weight.chunk(3)  # each (D, D); rows h*d:(h+1)*d belong to head h
+        b_q, _, b_v = self.attn.in_proj_bias.chunk(3)      # b_k cancels in the softmax (see above)
+
+        # folded queries, in the batch-free parameter space
+        queries = F.linear(self.latents, w_q, b_q)                   # (N, D)
+        queries = queries.view(N, h, d).transpose(0, 1)               # (h, N, d)
+        folded = torch.bmm(queries, w_k.view(h, d, D))                # (h, N, d) @ (h, d, D) -> (h, N, D): Q_h W_k,h
+        folded = folded.transpose(0, 1).reshape(N * h, D) / math.sqrt(d)  # (N*h, D), latent-major
+
+        # scores of every agent for every (latent, head), softmax over the agents
+        scores = tokens @ folded.t()                                  # (B, M, D) @ (D, N*h) -> (B, M, N*h)
+        any_present = present.any(dim=1)                              # (B,)
+        ignore = ~present & any_present.unsqueeze(1)                  # (B, M); nobody present: ignore nothing
+        scores = scores.masked_fill(ignore.unsqueeze(-1), float("-inf"))  # mask (B, M, 1)
+        weights = scores.softmax(dim=1)                               # (B, M, N*h), sums to 1 over M
+
+        # pool the tokens, then project them per head with W_v,h
+        pooled = weights.transpose(1, 2) @ tokens                     # (B, N*h, M) @ (B, M, D) -> (B, N*h, D)
+        pooled = pooled.view(B, N, h, D).permute(2, 0, 1, 3)          # (h, B, N, D), a view
+        pooled = pooled.reshape(h, B * N, D)                          # (h, B*N, D), still a view
+        heads = pooled @ w_v.view(h, d, D).transpose(1, 2)            # (h, B*N, D) @ (h, D, d) -> (h, B*N, d)
+        heads = heads.view(h, B, N, d).permute(1, 2, 0, 3)            # (B, N, h, d)
+        heads = heads.reshape(B, N, D) + b_v                          # heads concatenated: (B, N, D)
+        out = self.attn.out_proj(heads)                               # (B, N, D)
+
+        keep = any_present.to(out.dtype).view(B, 1, 1)                # (B,) -> (B, 1, 1)
+        out = out * keep                                              # zero where nobody is present
+        if not need_weights:
+            return out, None
+        weights = weights.view(B, M, N, h).mean(dim=-1).transpose(1, 2)  # (B, M, N, h) -> (B, N, M), head mean
+        return out, (weights * keep)[:, :, :n_agents]                 # exactly 0 on absent agents
 
 
 class DecisionPerceiver(nn.Module):

@@ -13,7 +13,7 @@ The model is any of the project's networks: model(ego (B,6), others (B,M,6), mas
 
 Contents, top-down:
   1. rollout storage, shaped (num_steps, num_envs, ...) over the Dict observation
-  2. acting and collecting a rollout (truncation bootstraps from V(final_obs))
+  2. acting and collecting a rollout (truncation bootstraps from V(final_obs); optional double buffering)
   3. compute_gae
   4. the three losses as small functions
   5. the update: epochs of shuffled minibatches, gradient clipping, target-KL stop
@@ -115,12 +115,62 @@ class EpisodeTracker:
         self.lengths[:] = state["lengths"]
 
 
+class EnvGroups:
+    """The training envs as consecutive groups of sub-envs, each group its own gymnasium vector env,
+    so that collect_rollout can step one group while the policy acts for another.
+
+    One group is the usual synchronous vector step: the policy acts for all envs, then every worker
+    simulates, then the slowest one is waited for. Two groups are double buffering (as in Sample
+    Factory): the policy acts for group 0 while group 1's workers simulate, and the other way round,
+    so the main process's forward passes and the workers' uneven step times overlap instead of
+    adding up. Either way env i is seeded seed + i, and everything is in a fixed order (act for
+    group 0, send, act for group 1, send, ...), so a run is as deterministic as with one group.
+    The two differ only in how the sampling draws from the torch RNG are batched.
+    """
+
+    def __init__(self, vector_envs) -> None:
+        self.envs = list(vector_envs)
+        starts = np.cumsum([0] + [env.num_envs for env in self.envs])
+        self.slices = [slice(int(a), int(b)) for a, b in zip(starts[:-1], starts[1:])]  # env indices per group
+        self.num_envs = int(starts[-1])
+        self.single_observation_space = self.envs[0].single_observation_space
+        self._pending = {}  # actions sent to a synchronous vector env, stepped on receive
+
+    def reset(self, seed: int | None = None) -> tuple[dict, dict]:
+        """Reset every env (env i with seed + i); returns the observation of all envs and an empty info."""
+        parts = [env.reset(seed=None if seed is None else seed + s.start)[0] for env, s in zip(self.envs, self.slices)]
+        return concatenate_obs(parts), {}
+
+    def send(self, group: int, actions: np.ndarray) -> None:
+        """Start stepping group `group` with these actions (an AsyncVectorEnv starts at once)."""
+        env = self.envs[group]
+        if hasattr(env, "step_async"):
+            env.step_async(actions)
+        else:
+            self._pending[group] = actions
+
+    def receive(self, group: int):
+        """The group's (obs, reward, terminated, truncated, info) of the step last sent."""
+        env = self.envs[group]
+        if hasattr(env, "step_wait"):
+            return env.step_wait()
+        return env.step(self._pending.pop(group))
+
+
+def concatenate_obs(parts: list[dict]) -> dict:
+    return {k: np.concatenate([part[k] for part in parts]) for k in OBS_KEYS}
+
+
 def collect_rollout(envs, model: nn.Module, buffer: RolloutBuffer, next_obs: dict,
                     tracker: EpisodeTracker, device="cpu") -> tuple[dict, list[dict]]:
-    """Fill `buffer` with num_steps steps of `envs` (a gymnasium VectorEnv in SAME_STEP autoreset mode).
+    """Fill `buffer` with num_steps steps of `envs`: an EnvGroups, or a single gymnasium VectorEnv
+    (one group). Vector envs must autoreset in SAME_STEP mode.
 
-    Starts from `next_obs` (the vector env's current observation) and returns the observation after
-    the last step, plus one dict per finished episode: return, length, early_termination, crashed.
+    Starts from `next_obs` (the envs' current observation) and returns the observation after the
+    last step, plus one dict per finished episode: return, length, early_termination, crashed.
+
+    Per step t and group g, in this order: receive the group's results of step t - 1, store its
+    observation, act, send the actions. The results of the last step are received after the loop.
 
     With SAME_STEP autoreset, when an episode ends at step t the vector env has already reset it:
     obs_{t+1} is the next episode's first observation and info["final_obs"][i] (masked by
@@ -129,45 +179,58 @@ def collect_rollout(envs, model: nn.Module, buffer: RolloutBuffer, next_obs: dic
     where it terminated (no future), and V(obs_{t+1}) otherwise; the last step's V(obs_T) comes
     from one extra forward pass after the loop.
     """
+    groups = envs if isinstance(envs, EnvGroups) else EnvGroups([envs])
     store = buffer.numpy  # numpy views of the buffer's tensors
-    obs_t = {k: buffer.obs[k] for k in OBS_KEYS}
     final_values = torch.zeros_like(buffer.next_values)  # V(final_obs) where truncated
     truncated_mask = torch.zeros_like(buffer.next_values, dtype=torch.bool)
     episodes = []
-    for t in range(buffer.num_steps):
-        for k in OBS_KEYS:
-            store[k][t] = next_obs[k]
-        action, logprob, value = act(model, *(obs_t[k][t].to(device) for k in OBS_KEYS))
-        action = action.cpu().numpy()
-        next_obs, reward, terminated, truncated, info = envs.step(action)
 
-        store["actions"][t] = action
-        store["logprobs"][t] = logprob.cpu().numpy()
-        store["values"][t] = value.cpu().numpy()
-        store["rewards"][t] = reward
-        store["terminations"][t] = terminated
+    def receive(t: int, g: int) -> dict:
+        """Book group g's results of step t; returns its observation for step t + 1."""
+        obs, reward, terminated, truncated, info = groups.receive(g)
+        envs_g = groups.slices[g]  # the group's env indices
+        store["rewards"][t, envs_g] = reward
+        store["terminations"][t, envs_g] = terminated
         ended = terminated | truncated
-        store["episode_ends"][t] = ended
-
-        tracker.returns += reward
-        tracker.lengths += 1
+        store["episode_ends"][t, envs_g] = ended
+        returns, lengths = tracker.returns[envs_g], tracker.lengths[envs_g]  # views
+        returns += reward
+        lengths += 1
         if ended.any():
             cut = truncated & ~terminated  # a crash at the time limit is a termination: no bootstrap
             if cut.any():
                 idx = np.flatnonzero(cut)
                 final = {k: np.stack([info["final_obs"][i][k] for i in idx]) for k in OBS_KEYS}
-                final_values[t, idx] = value_of(model, final, device).cpu()
-                truncated_mask[t, idx] = True
+                final_values[t, envs_g.start + idx] = value_of(model, final, device).cpu()
+                truncated_mask[t, envs_g.start + idx] = True
             final_info = info.get("final_info", {})
             for i in np.flatnonzero(ended):
                 episodes.append({
-                    "return": float(tracker.returns[i]),
-                    "length": int(tracker.lengths[i]),
+                    "return": float(returns[i]),
+                    "length": int(lengths[i]),
                     "early_termination": bool(_info_item(final_info, "early_termination", i, terminated[i])),
                     "crashed": bool(_info_item(final_info, "crashed", i, False)),
                 })
-            tracker.returns[ended] = 0.0
-            tracker.lengths[ended] = 0
+            returns[ended] = 0.0
+            lengths[ended] = 0
+        return obs
+
+    obs_of_group = [{k: next_obs[k][envs_g] for k in OBS_KEYS} for envs_g in groups.slices]
+    for t in range(buffer.num_steps):
+        for g, envs_g in enumerate(groups.slices):
+            if t > 0:
+                obs_of_group[g] = receive(t - 1, g)
+            for k in OBS_KEYS:
+                store[k][t, envs_g] = obs_of_group[g][k]
+            action, logprob, value = act(model, *(buffer.obs[k][t, envs_g].to(device) for k in OBS_KEYS))
+            action = action.cpu().numpy()
+            store["actions"][t, envs_g] = action
+            store["logprobs"][t, envs_g] = logprob.cpu().numpy()
+            store["values"][t, envs_g] = value.cpu().numpy()
+            groups.send(g, action)
+    for g in range(len(groups.slices)):
+        obs_of_group[g] = receive(buffer.num_steps - 1, g)
+    next_obs = concatenate_obs(obs_of_group)
 
     # next_values[t] = V(s_{t+1}): the next step's value, V(obs_T) after the last step, V(final_obs) at
     # truncations; terminations are zeroed (compute_gae ignores them anyway).

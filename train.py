@@ -42,7 +42,6 @@ import typing
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
-import gymnasium as gym
 import numpy as np
 import torch
 
@@ -58,7 +57,7 @@ EVAL_FIELDS = ("global_step", "episodes", "velocity_mean", "velocity_std", "retu
 MODEL_SIZE_FIELDS = ("n_latents", "latent_dim", "n_heads", "hidden", "embed_dim")
 # Settings a resumed run may change; every other one must stay what the run was started with.
 RESUMABLE_CHANGES = ("total_timesteps", "eval_every", "eval_episodes", "eval_envs", "device", "async_envs",
-                     "torch_threads", "progress")
+                     "double_buffer", "torch_threads", "update_threads", "progress")
 
 
 def flag(default, help: str, **argparse_kwargs):
@@ -92,6 +91,8 @@ class Args:
     num_steps: int = flag(64, "steps per environment per rollout")
     total_timesteps: int | None = flag(None, "environment steps in total (default 1e6; 3e6 on roundabout)")
     async_envs: bool = flag(True, "environments in worker processes (--no-async-envs: in this process)")
+    double_buffer: bool = flag(False, "with worker processes and >= 2 envs: act for one half of the envs while "
+                                      "the other half steps (default: one synchronous vector step)")
     # evaluation
     eval_every: int = flag(100_000, "environment steps between evaluations (and checkpoints)")
     eval_episodes: int = flag(200, "greedy episodes per evaluation (0: checkpoints only, no evaluation)")
@@ -145,7 +146,7 @@ def train(args: Args) -> str:
     num_updates = math.ceil(args.total_timesteps / batch_size)
 
     # ---- seeding: everything random in this process follows from args.seed ----
-    # (env i is seeded with seed + i by make_vec_env; evaluation uses seed + 10_000 onwards; a resumed
+    # (env i is seeded with seed + i by make_train_envs; evaluation uses seed + 10_000 onwards; a resumed
     # run overwrites all of this with the states saved in its checkpoint)
     random.seed(args.seed)
     np.random.seed(args.seed)
@@ -158,20 +159,20 @@ def train(args: Args) -> str:
     eval_csv = run_dir / "eval.csv"
 
     # ---- environments, network, optimizer, rollout storage ----
-    vec_env = make_train_envs(args)
+    train_envs = make_train_envs(args)
     failed, writer, bar = True, None, None
     try:
         model = build_model(asdict(args)).to(device)
         optimizer = torch.optim.Adam(model.parameters(), lr=args.learning_rate, eps=1e-5,  # eps: SB3's
                                      fused=device.type in ("cpu", "cuda"))  # one kernel for all parameters
-        buffer = ppo.RolloutBuffer(args.num_steps, args.n_envs, vec_env.single_observation_space)
+        buffer = ppo.RolloutBuffer(args.num_steps, args.n_envs, train_envs.single_observation_space)
         tracker = ppo.EpisodeTracker(args.n_envs)
-        next_obs, _ = vec_env.reset(seed=args.seed)
+        next_obs, _ = train_envs.reset(seed=args.seed)
         counters = {"global_step": 0, "update": 0, "last_checkpoint_step": 0, "wall_time_s": 0.0}
         if checkpoint is not None:
             model.load_state_dict(checkpoint["model"])
             optimizer.load_state_dict(checkpoint["optimizer"])
-            restore_env_states(vec_env, checkpoint["env_states"])
+            restore_env_states(train_envs, checkpoint["env_states"])
             next_obs = {k: v.numpy().copy() for k, v in checkpoint["next_obs"].items()}
             tracker.load_state_dict({k: v.numpy() for k, v in checkpoint["episode_tracker"].items()})
             counters.update({k: checkpoint[k] for k in ("global_step", "update")},
@@ -201,7 +202,7 @@ def train(args: Args) -> str:
             timing["loop_s"] = t - session_start - timing["eval_s"] - timing["checkpoint_s"]
             timing["process_cpu_s"] = time.process_time() - session_cpu_start  # this process only
             wall = counters["wall_time_s"] + t - session_start
-            write_checkpoint(run_dir / "checkpoint.pt", model, optimizer, args, counters, vec_env, next_obs,
+            write_checkpoint(run_dir / "checkpoint.pt", model, optimizer, args, counters, train_envs, next_obs,
                              tracker, wall, timing)
             counters["last_checkpoint_step"] = counters["global_step"]
             timing["checkpoint_s"] += time.perf_counter() - t
@@ -214,7 +215,11 @@ def train(args: Args) -> str:
             t0 = time.perf_counter()
             model.train()
             try:
-                next_obs, episodes = ppo.collect_rollout(vec_env, model, buffer, next_obs, tracker, device)
+                next_obs, episodes = ppo.collect_rollout(train_envs, model, buffer, next_obs, tracker, device)
+            except (EOFError, BrokenPipeError, ConnectionResetError):
+                # a worker died (killed, out of memory): we hold the only other end of its pipe, so
+                # its death shows as a closed pipe, never as a hang
+                raise TrainingError(describe_dead_workers(train_envs)) from None
             except RuntimeError as error:
                 if "probability tensor" not in str(error):
                     raise
@@ -279,7 +284,7 @@ def train(args: Args) -> str:
         for closable in (bar, writer):
             if closable is not None:
                 closable.close()
-        close_envs(vec_env, failed)
+        close_envs(train_envs, failed)
     return str(run_dir)
 
 
@@ -313,41 +318,45 @@ def build_model(args_dict: dict) -> torch.nn.Module:
 
 # ---- environments ----
 
-class WorkerWatch(gym.vector.VectorWrapper):
-    """Turns a vector env worker that died (killed, out of memory) into a TrainingError instead of a
-    bare EOFError from its pipe. The parent holds the only other end of each pipe, so a dead worker
-    always shows up as a closed pipe: no hang."""
+def make_train_envs(args: Args) -> ppo.EnvGroups:
+    """args.n_envs copies of the scenario, env i seeded with seed + i, SAME_STEP autoreset: one group,
+    or two groups of worker processes with --double-buffer (see ppo.EnvGroups; needs async envs and
+    at least 2 of them)."""
+    n_groups = 2 if args.double_buffer and args.async_envs and args.n_envs >= 2 else 1
+    bounds = np.linspace(0, args.n_envs, n_groups + 1).round().astype(int)  # group g: envs bounds[g]..bounds[g+1]-1
+    groups = []
+    try:
+        for start, stop in zip(bounds[:-1], bounds[1:]):
+            groups.append(envs.make_vec_env(args.env, int(stop - start), seed=args.seed + int(start),
+                                            asynchronous=args.async_envs, actions=args.actions,
+                                            max_vehicles=args.max_vehicles, config=args.env_config))
+    except BaseException:
+        for group in groups:
+            group.close()
+        raise
+    return ppo.EnvGroups(groups)
 
-    def step(self, actions):
-        try:
-            return self.env.step(actions)
-        except (EOFError, BrokenPipeError, ConnectionResetError):
-            raise TrainingError(describe_dead_workers(self.env)) from None
+
+def worker_processes(train_envs: ppo.EnvGroups) -> list:
+    """The worker processes, env i's at index i (none for in-process envs)."""
+    return [p for group in train_envs.envs for p in getattr(group, "processes", [])]
 
 
-def describe_dead_workers(vec_env) -> str:
-    processes = getattr(vec_env, "processes", [])
-    dead = [(i, p.exitcode) for i, p in enumerate(processes) if p.exitcode is not None]
+def describe_dead_workers(train_envs: ppo.EnvGroups) -> str:
+    dead = [(i, p.exitcode) for i, p in enumerate(worker_processes(train_envs)) if p.exitcode is not None]
     detail = ", ".join(f"worker {i} (exit code {code})" for i, code in dead) or "a worker"
     return (f"an environment worker process died: {detail}. Nothing was saved since the last checkpoint; "
             f"--resume continues from it")
 
 
-def make_train_envs(args: Args):
-    """args.n_envs copies of the scenario, env i seeded with seed + i, SAME_STEP autoreset."""
-    vec_env = envs.make_vec_env(args.env, args.n_envs, seed=args.seed, asynchronous=args.async_envs,
-                                actions=args.actions, max_vehicles=args.max_vehicles, config=args.env_config)
-    return WorkerWatch(vec_env)
-
-
-def close_envs(vec_env, failed: bool = False) -> None:
+def close_envs(train_envs: ppo.EnvGroups, failed: bool = False) -> None:
     """Close the envs; after a failure (or with a dead worker) kill the workers instead of asking them,
     since a polite close would wait for answers from a process that is gone."""
-    inner = vec_env.unwrapped
-    processes = getattr(inner, "processes", [])
+    processes = worker_processes(train_envs)
     if not failed and all(p.exitcode is None for p in processes):
         try:
-            vec_env.close()
+            for group in train_envs.envs:
+                group.close()
             return
         except (EOFError, OSError):
             pass
@@ -356,25 +365,27 @@ def close_envs(vec_env, failed: bool = False) -> None:
             process.kill()
     for process in processes:
         process.join(timeout=10)
-    for pipe in getattr(inner, "parent_pipes", []):
-        if pipe is not None:
-            pipe.close()
-    inner.closed = True
+    for group in train_envs.envs:
+        for pipe in getattr(group, "parent_pipes", []):
+            if pipe is not None:
+                pipe.close()
+        group.closed = True
 
 
-def env_states(vec_env) -> list[bytes]:
+def env_states(train_envs: ppo.EnvGroups) -> list[bytes]:
     """Each sub-env's full simulator state, pickled: road, vehicles, RNG, step counter, wrappers.
 
     `call("env")` returns what the outermost wrapper (gym.make's OrderEnforcing, whose only state is
     "has been reset") wraps, i.e. every inner wrapper and the highway-env env with its np_random.
     A pickled copy continues exactly like the original (trajectories, resets and all)."""
-    return [pickle.dumps(state) for state in vec_env.unwrapped.call("env")]
+    return [pickle.dumps(state) for group in train_envs.envs for state in group.call("env")]
 
 
-def restore_env_states(vec_env, states: list[bytes]) -> None:
-    if len(states) != vec_env.num_envs:
-        raise UsageError(f"the checkpoint holds {len(states)} environment states for {vec_env.num_envs} envs")
-    vec_env.unwrapped.set_attr("env", [pickle.loads(state) for state in states])
+def restore_env_states(train_envs: ppo.EnvGroups, states: list[bytes]) -> None:
+    if len(states) != train_envs.num_envs:
+        raise UsageError(f"the checkpoint holds {len(states)} environment states for {train_envs.num_envs} envs")
+    for group, envs_g in zip(train_envs.envs, train_envs.slices):
+        group.set_attr("env", [pickle.loads(state) for state in states[envs_g]])
 
 
 # ---- checkpoints ----
@@ -385,7 +396,7 @@ def write_atomic(path: Path, text: str) -> None:
     os.replace(temporary, path)
 
 
-def write_checkpoint(path: Path, model, optimizer, args: Args, counters: dict, vec_env, next_obs: dict,
+def write_checkpoint(path: Path, model, optimizer, args: Args, counters: dict, train_envs, next_obs: dict,
                      tracker: ppo.EpisodeTracker, wall_time_s: float, timing: dict) -> None:
     """checkpoint.pt, written to a temporary file in the same directory and renamed over the old one,
     so an interruption leaves the previous checkpoint intact."""
@@ -398,7 +409,7 @@ def write_checkpoint(path: Path, model, optimizer, args: Args, counters: dict, v
         "update": counters["update"],
         "rng": get_rng_state(),
         # what an exact resume needs besides the above
-        "env_states": env_states(vec_env),
+        "env_states": env_states(train_envs),
         "next_obs": {k: torch.from_numpy(np.array(v)) for k, v in next_obs.items()},
         "episode_tracker": {k: torch.from_numpy(v) for k, v in tracker.state_dict().items()},
         "wall_time_s": wall_time_s,

@@ -25,8 +25,10 @@ What is measured, per model and M (inputs: ego, others ~ N(0, 1), every agent pr
   memory instead of the allocator's cache); the kernel's peak-RSS counter (VmHWM) is reset through
   /proc/self/clear_refs right before the pass. Linux only.
 - references: a full self-attention encoder over the agents (class FullSelfAttention), once through
-  the same attention kernel as DecisionPerceiver and once through PyTorch's default inference fast
-  path; the speed-up target is judged against the first.
+  nn.MultiheadAttention's general path (scaled_dot_product_attention, the CPU flash kernel) and once
+  through PyTorch's default inference fast path; the speed-up target is judged against the first.
+  Self-attention cannot fold W_k and W_v as DecisionPerceiver's latent attention does (its queries
+  are the agents, not parameters), so both references project every agent to Q, K and V.
 
 Writes bench/results/models.json and bench/results/models.png (log-log; --stem renames them) and
 prints Markdown tables.
@@ -57,7 +59,7 @@ from perceiver import (ActorCriticHeads, AgentEncoder, PerceiverConfig, init_ort
 
 N_ACTIONS = 9
 DEFAULT_MS = (5, 10, 20, 50, 100, 200, 500, 1000)
-REFERENCE = "full_self_attention"            # like-for-like: same attention kernel as DecisionPerceiver
+REFERENCE = "full_self_attention"            # nn.MultiheadAttention's general path: the flash kernel
 FASTPATH = "full_self_attention_fastpath"    # PyTorch's default self-attention inference path
 REFERENCES = (REFERENCE, FASTPATH)
 
@@ -69,9 +71,9 @@ class FullSelfAttention(nn.Module):
     masked mean over the agents to get a fixed size, then the same heads. The only difference from
     DecisionPerceiver is who asks the queries: M agents instead of N = 4 latents.
 
-    fastpath=False: the attention runs through the same code as DecisionPerceiver's cross-attention
-    (F.multi_head_attention_forward -> scaled_dot_product_attention, flash kernel on CPU, scores
-    never materialised): the like-for-like reference. fastpath=True: PyTorch's default inference
+    fastpath=False: the attention runs through F.multi_head_attention_forward ->
+    scaled_dot_product_attention (flash kernel on CPU, scores never materialised): self-attention as
+    cheap as nn.MultiheadAttention makes it, the reference for the target. fastpath=True: PyTorch's default inference
     fast path for self-attention (torch._native_multi_head_attention), which materialises the
     (B*h, M, M) scores and a masked softmax over them; that is what a plain nn.MultiheadAttention
     self-attention does under torch.no_grad() in eval mode."""
@@ -264,7 +266,7 @@ def report(payload):
         ratio = summary["decision_perceiver_linearity_ratio"]
         print(f"\nDecisionPerceiver linearity ratio time(1000)/time(100)/10 = {ratio:.2f} "
               f"(target <= 1.3: {'met' if ratio <= 1.3 else 'NOT met'})")
-        for ref, what in ((REFERENCE, "same SDPA kernel"), (FASTPATH, "PyTorch MHA fast path")):
+        for ref, what in ((REFERENCE, "nn.MultiheadAttention, SDPA flash kernel"), (FASTPATH, "PyTorch MHA fast path")):
             if f"speedup_vs_{ref}_at_1000" in summary:
                 speedup = summary[f"speedup_vs_{ref}_at_1000"]
                 target = f" (target >= 10: {'met' if speedup >= 10 else 'NOT met'})" if ref == REFERENCE else ""

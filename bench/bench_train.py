@@ -1,8 +1,9 @@
-"""Environment steps per second of train.py's PPO loop, against the same vector env stepped with random
+"""Environment steps per second of train.py's PPO loop, against the same envs stepped with random
 actions and against Stable-Baselines3 PPO with the same settings, measured in one run.
 
-    python bench/bench_train.py                          # roundabout and highway-fast, 2 envs (a few minutes)
-    python bench/bench_train.py --steps 2048 --rounds 3  # longer, steadier
+    python bench/bench_train.py                          # roundabout and highway-fast, 2 envs (~5 min a round)
+    python bench/bench_train.py --steps 2560 --rounds 3  # longer, steadier
+    python bench/bench_train.py --stock                  # stock highway-env instead of fastsim's road
     python bench/bench_train.py --no-sb3                 # without Stable-Baselines3
 
 Stable-Baselines3 is a benchmark-only dependency (pip install -r bench/requirements.txt).
@@ -12,23 +13,33 @@ envs.make_env (env i seeded with seed + i), and the learners run the paper's PPO
 env per rollout, minibatch 128, 10 epochs, γ 0.95, λ 0.95, c1 0.25, c2 0, ε 0.2, lr 3e-4, grad norm
 0.5). Methods:
 
-  random         AsyncVectorEnv from envs.make_vec_env, actions from action_space.sample(): the ceiling
-  train          train.py's loop (train.train), the paper's DecisionPerceiver; time = the loop's rollouts,
-                 updates and logging (the checkpoint's timing record: no start-up, env creation, evaluation)
-  train_small    the same loop with a DecisionPerceiver of SB3's default MLP's size (16,602 parameters)
+  random         one AsyncVectorEnv from envs.make_vec_env, actions from action_space.sample(), one
+                 synchronous vector step after the other: raw stepping, as any PPO loop steps
+  random_db      the same envs as train.py --double-buffer steps them (train.make_train_envs: two groups
+                 of worker processes, stepped in turn, see ppo.EnvGroups), random actions
+  train          train.py's loop (train.train) with --double-buffer, the paper's DecisionPerceiver; time
+                 = the loop's rollouts, updates and logging (the checkpoint's timing record: no start-up,
+                 env creation or evaluation)
+  replay         the actions `train` took, replayed on a fresh AsyncVectorEnv (same seeds), one synchronous
+                 vector step after the other: the very trajectories of `train`, so the same simulator
+                 work, without the learner (the policy changes what the simulator does: e.g. 30.8 against
+                 36.7 ms of worker CPU per step for train and random on the stock roundabout)
+  replay_db      the same actions replayed through train.py's two env groups, in its order
+  train_sync     train.py's defaults: the same loop with one synchronous vector step, like `random`
+  train_small    train's loop (--double-buffer) with a DecisionPerceiver of SB3's default MLP's size
+                 (16,602 parameters)
   sb3_mlp        SB3 PPO, MultiInputPolicy (its default: 64x64 tanh MLPs on the flattened Dict, 18,826
                  parameters), SubprocVecEnv
   sb3_same_net   SB3 PPO with the DecisionPerceiver's encoder as features extractor and the same 128x128
-                 ReLU policy/value heads: the same network as `train`, so only the PPO code differs
+                 ReLU heads: the same network as `train`, so only the PPO code differs
 
-The methods of one round run back to back, and rounds repeat the whole sequence; ratios are taken
-within a round, then the median over rounds is reported. On a machine shared with other jobs, wall
-time swings by ±20% between consecutive runs, so the report adds CPU times, which other jobs barely
-move: this process's (inference, updates, bookkeeping) and the env workers' per environment step.
-With one core per worker, a vector step of n envs takes the workers' step time, then this process's
-serial work, so the "model" columns give n / (w + n · main) with one common w per scenario and round
-(the random run's): a projection for an idle machine in which only the learners' own costs differ.
-Results: bench/results/train.json.
+Every learner runs with one torch thread in this process (train.py's default; SB3 gets the same, as
+more threads would compete with the env workers for the cores while it collects). The methods of one
+round run back to back, and rounds repeat the whole sequence; ratios are taken within a round, then
+the median over rounds is reported. The machine's load average is recorded with each measurement:
+only an otherwise idle machine gives steady numbers. CPU seconds per env step are reported too: this
+process's (inference, updates, bookkeeping) and the env workers'. Results: bench/results/train.json
+(bench/results/train_stock.json with --stock).
 """
 
 from __future__ import annotations
@@ -51,7 +62,10 @@ sys.path.insert(0, str(ROOT))
 
 import torch  # noqa: E402
 
+import numpy as np  # noqa: E402
+
 import envs  # noqa: E402
+import ppo  # noqa: E402
 import train  # noqa: E402
 
 SMALL_NET = {"n_latents": 2, "latent_dim": 16, "n_heads": 2, "hidden": 64}
@@ -65,9 +79,9 @@ def children_cpu_s() -> float:
     return usage.ru_utime + usage.ru_stime
 
 
-def bench_random(env: str, n_envs: int, steps: int, seed: int) -> dict:
+def bench_random(env: str, n_envs: int, steps: int, seed: int, env_config: dict | None) -> dict:
     workers_start = children_cpu_s()
-    vec = envs.make_vec_env(env, n_envs, seed=seed)
+    vec = envs.make_vec_env(env, n_envs, seed=seed, config=env_config)
     try:
         vec.reset(seed=seed)
         vec.action_space.seed(seed)
@@ -84,22 +98,95 @@ def bench_random(env: str, n_envs: int, steps: int, seed: int) -> dict:
             "workers_cpu_s": children_cpu_s() - workers_start}
 
 
-def bench_train(env: str, n_envs: int, steps: int, seed: int, sizes: dict | None = None) -> dict:
+def bench_random_db(env: str, n_envs: int, steps: int, seed: int, env_config: dict | None) -> dict:
+    """Random actions through train.py's env groups, in ppo.collect_rollout's order: for each group,
+    receive its last step's results, then send it its next actions."""
+    workers_start = children_cpu_s()
+    groups = train.make_train_envs(train.Args(env=env, n_envs=n_envs, seed=seed, env_config=env_config,
+                                              double_buffer=True))
+    try:
+        groups.reset(seed=seed)
+        spaces = [group.action_space for group in groups.envs]
+        for g, space in enumerate(spaces):
+            space.seed(seed + g)
+            groups.send(g, space.sample())
+
+        def step():
+            for g, space in enumerate(spaces):
+                groups.receive(g)
+                groups.send(g, space.sample())
+
+        for _ in range(5):  # warm-up
+            step()
+        n = steps // n_envs
+        start, cpu_start = time.perf_counter(), time.process_time()
+        for _ in range(n):
+            step()
+        seconds, cpu = time.perf_counter() - start, time.process_time() - cpu_start
+        for g in range(len(spaces)):
+            groups.receive(g)
+    finally:
+        train.close_envs(groups)
+    return {"steps": n * n_envs, "seconds": seconds, "main_cpu_s": cpu,
+            "workers_cpu_s": children_cpu_s() - workers_start}
+
+
+def bench_train(env: str, n_envs: int, steps: int, seed: int, env_config: dict | None, sizes: dict | None = None,
+                record: list | None = None, **flags) -> dict:
+    """train.train on a temporary run directory; `record` (a list) receives every (group, actions) sent."""
     run_dir = Path(tempfile.mkdtemp(prefix="bench_train_"))
     workers_start = children_cpu_s()
+    send = ppo.EnvGroups.send
+    if record is not None:
+        def recording_send(groups, group, actions):
+            record.append((group, np.array(actions)))
+            send(groups, group, actions)
+        ppo.EnvGroups.send = recording_send
     try:
         args = train.Args(env=env, n_envs=n_envs, total_timesteps=steps, eval_every=steps, eval_episodes=0,
-                          seed=seed, run_dir=str(run_dir / "run"), progress=False, **PPO_SETTINGS,
-                          **(sizes or {}))
+                          seed=seed, run_dir=str(run_dir / "run"), progress=False, env_config=env_config,
+                          **PPO_SETTINGS, **(sizes or {}), **flags)
         start = time.perf_counter()
         train.train(args)
         total = time.perf_counter() - start
         timing = train.load_checkpoint(run_dir / "run" / "checkpoint.pt")["timing"]
     finally:
+        ppo.EnvGroups.send = send
         shutil.rmtree(run_dir, ignore_errors=True)
     return {"steps": timing["env_steps"], "seconds": timing["loop_s"], "rollout_s": timing["rollout_s"],
             "update_s": timing["update_s"], "whole_call_s": total,
             "main_cpu_s": timing["process_cpu_s"],  # the loop's, plus the final checkpoint's few ms
+            "workers_cpu_s": children_cpu_s() - workers_start}
+
+
+def bench_replay(env: str, n_envs: int, steps: int, seed: int, env_config: dict | None, record: list,
+                 double_buffer: bool) -> dict:
+    """Replay the (group, actions) sends of a train.py run, from the same seeds: the same trajectories."""
+    workers_start = children_cpu_s()
+    n_groups = 1 + max(g for g, _ in record)  # as many as the recorded run had
+    if double_buffer:
+        groups = train.make_train_envs(train.Args(env=env, n_envs=n_envs, seed=seed, env_config=env_config,
+                                                  double_buffer=True))
+    else:  # one vector env; a step's actions are the n_groups consecutive sends
+        groups = ppo.EnvGroups([envs.make_vec_env(env, n_envs, seed=seed, config=env_config)])
+    try:
+        groups.reset(seed=seed)
+        start, cpu_start = time.perf_counter(), time.process_time()
+        if double_buffer:
+            for i, (g, actions) in enumerate(record):
+                if i >= n_groups:  # group g's previous step, before its next one (collect_rollout's order)
+                    groups.receive(g)
+                groups.send(g, actions)
+            for g in range(n_groups):
+                groups.receive(g)
+        else:
+            for i in range(0, len(record), n_groups):
+                groups.send(0, np.concatenate([actions for _, actions in record[i:i + n_groups]]))
+                groups.receive(0)
+        seconds, cpu = time.perf_counter() - start, time.process_time() - cpu_start
+    finally:
+        train.close_envs(groups)
+    return {"steps": len(record) * n_envs // n_groups, "seconds": seconds, "main_cpu_s": cpu,
             "workers_cpu_s": children_cpu_s() - workers_start}
 
 
@@ -125,14 +212,15 @@ def _sb3_perceiver_extractor():
     return PerceiverExtractor
 
 
-def bench_sb3(env: str, n_envs: int, steps: int, seed: int, same_net: bool) -> dict:
+def bench_sb3(env: str, n_envs: int, steps: int, seed: int, env_config: dict | None, same_net: bool) -> dict:
     from stable_baselines3 import PPO
     from stable_baselines3.common.vec_env import SubprocVecEnv
 
     workers_start = children_cpu_s()
     # fork, as gymnasium's AsyncVectorEnv uses here (SB3 would pick forkserver), so that the workers are
     # children of this process and their CPU time can be counted
-    vec = SubprocVecEnv([partial(envs.make_env, env, seed=seed + i) for i in range(n_envs)], start_method="fork")
+    vec = SubprocVecEnv([partial(envs.make_env, env, seed=seed + i, config=env_config) for i in range(n_envs)],
+                        start_method="fork")
     policy_kwargs = None
     if same_net:
         policy_kwargs = dict(features_extractor_class=_sb3_perceiver_extractor(),
@@ -160,19 +248,34 @@ def main() -> int:
     parser.add_argument("--steps", type=int, default=1280, help="environment steps per measurement")
     parser.add_argument("--rounds", type=int, default=1)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--stock", action="store_true", help="stock highway-env (no fastsim) for every method")
     parser.add_argument("--no-sb3", action="store_true")
-    parser.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "train.json")
+    parser.add_argument("--out", type=Path, default=None, help="default bench/results/train.json "
+                                                                "(train_stock.json with --stock)")
     args = parser.parse_args()
+    out = args.out or ROOT / "bench" / "results" / ("train_stock.json" if args.stock else "train.json")
     torch.set_num_threads(1)  # every learner alike; the env workers use one thread each
+    env_config = {"accelerate": False} if args.stock else None
+    common = (args.n_envs, args.steps, args.seed, env_config)
+
+    record = []  # the actions of the last `train` run, for the replays right after it
+
+    def train_recording(e):
+        record.clear()
+        return bench_train(e, *common, record=record, double_buffer=True)
 
     methods = {
-        "random": lambda e: bench_random(e, args.n_envs, args.steps, args.seed),
-        "train": lambda e: bench_train(e, args.n_envs, args.steps, args.seed),
-        "train_small": lambda e: bench_train(e, args.n_envs, args.steps, args.seed, SMALL_NET),
+        "random": lambda e: bench_random(e, *common),
+        "random_db": lambda e: bench_random_db(e, *common),
+        "train": train_recording,
+        "replay": lambda e: bench_replay(e, *common, record, double_buffer=False),
+        "replay_db": lambda e: bench_replay(e, *common, record, double_buffer=True),
+        "train_sync": lambda e: bench_train(e, *common, double_buffer=False),
+        "train_small": lambda e: bench_train(e, *common, SMALL_NET, double_buffer=True),
     }
     if not args.no_sb3:
-        methods["sb3_mlp"] = lambda e: bench_sb3(e, args.n_envs, args.steps, args.seed, same_net=False)
-        methods["sb3_same_net"] = lambda e: bench_sb3(e, args.n_envs, args.steps, args.seed, same_net=True)
+        methods["sb3_mlp"] = lambda e: bench_sb3(e, *common, same_net=False)
+        methods["sb3_same_net"] = lambda e: bench_sb3(e, *common, same_net=True)
 
     measurements = []
     for round_index in range(args.rounds):
@@ -189,60 +292,51 @@ def main() -> int:
                       f"step: main {m['main_ms_per_step']:.2f} ms, workers {m['workers_ms_per_step']:.2f} ms",
                       flush=True)
 
-    # CPU-time model of an idle machine with a core per worker: the workers step in parallel, then this
-    # process works alone (inference, updates), so a vector step of n envs takes w + n * main_ms_per_step.
-    # w is the same for every method, the random run's worker CPU per step in that round (trajectories,
-    # and so the simulator's work, differ between policies): only the main process's costs differ.
-    by = {(m["env"], m["method"], m["round"]): m for m in measurements}
-    for m in measurements:
-        w = by[m["env"], "random", m["round"]]["workers_ms_per_step"]
-        m["model_steps_per_s"] = 1e3 * args.n_envs / (w + args.n_envs * m["main_ms_per_step"])
-
     # per scenario and method: medians over rounds, ratios taken within a round
+    by = {(m["env"], m["method"], m["round"]): m for m in measurements}
     rounds = range(args.rounds)
-    references = ["random"] + ([] if args.no_sb3 else ["sb3_mlp", "sb3_same_net"])
+    references = ["random", "random_db", "replay", "replay_db"] + ([] if args.no_sb3 else ["sb3_mlp", "sb3_same_net"])
     summary = {}
     for env in args.envs:
         summary[env] = {}
         for name in methods:
             row = {key: statistics.median(by[env, name, r][key] for r in rounds)
-                   for key in ("steps_per_s", "main_ms_per_step", "workers_ms_per_step", "model_steps_per_s")}
+                   for key in ("steps_per_s", "main_ms_per_step", "workers_ms_per_step")}
             for reference in references:
-                for key, label in (("steps_per_s", "wall"), ("model_steps_per_s", "model")):
-                    row[f"{label}_vs_{reference}"] = statistics.median(
-                        by[env, name, r][key] / by[env, reference, r][key] for r in rounds)
+                row[f"vs_{reference}"] = statistics.median(
+                    by[env, name, r]["steps_per_s"] / by[env, reference, r]["steps_per_s"] for r in rounds)
             if name.startswith("train"):
                 row["update_share"] = statistics.median(by[env, name, r]["update_s"] / by[env, name, r]["seconds"]
                                                         for r in rounds)
             summary[env][name] = row
 
-    print(f"\nmedians over {args.rounds} round(s); {args.n_envs} envs, {args.steps} steps per measurement")
-    print("wall: measured steps/s and ratios; model: from CPU times, for an idle machine (see the code)")
-    columns = [("random", "÷ random")] + [(r, f"÷ {r}") for r in references[1:]]
-    header = f"{'scenario':>12} {'method':>13} {'wall st/s':>9} {'main ms':>7} {'work ms':>7}"
-    header += "".join(f" {t + ' wall':>17} {t + ' model':>18}" for _, t in columns)
+    print(f"\nmedians over {args.rounds} round(s); {args.n_envs} envs, {args.steps} steps per measurement"
+          f"{', stock highway-env' if args.stock else ''}")
+    header = f"{'scenario':>12} {'method':>13} {'steps/s':>8} {'main ms':>7} {'work ms':>7} {'update':>6}"
+    header += "".join(f" {'÷ ' + r:>14}" for r in references)
     print(header)
     for env, rows in summary.items():
         for name, row in rows.items():
-            line = (f"{env:>12} {name:>13} {row['steps_per_s']:9.1f} {row['main_ms_per_step']:7.2f} "
-                    f"{row['workers_ms_per_step']:7.2f}")
-            line += "".join(f" {row[f'wall_vs_{r}']:17.3f} {row[f'model_vs_{r}']:18.3f}" for r, _ in columns)
+            share = f"{row['update_share']:6.1%}" if "update_share" in row else " " * 6
+            line = (f"{env:>12} {name:>13} {row['steps_per_s']:8.1f} {row['main_ms_per_step']:7.2f} "
+                    f"{row['workers_ms_per_step']:7.2f} {share}")
+            line += "".join(f" {row[f'vs_{r}']:14.3f}" for r in references)
             print(line)
 
-    args.out.parent.mkdir(parents=True, exist_ok=True)
+    out.parent.mkdir(parents=True, exist_ok=True)
     record = {
         "command": "python bench/bench_train.py " + " ".join(sys.argv[1:]),
         "machine": {"cpus": os.cpu_count(), "processor": platform.processor() or platform.machine(),
                     "python": platform.python_version(), "torch": torch.__version__},
         "settings": {"n_envs": args.n_envs, "steps": args.steps, "rounds": args.rounds, "seed": args.seed,
-                     "ppo": PPO_SETTINGS, "small_net": SMALL_NET},
+                     "stock_highway_env": args.stock, "ppo": PPO_SETTINGS, "small_net": SMALL_NET},
         "summary": summary,
         "measurements": measurements,
     }
-    temporary = args.out.with_name(args.out.name + ".tmp")
+    temporary = out.with_name(out.name + ".tmp")
     temporary.write_text(json.dumps(record, indent=2) + "\n")
-    os.replace(temporary, args.out)
-    print(f"\nsaved {args.out}")
+    os.replace(temporary, out)
+    print(f"\nsaved {out}")
     return 0
 
 
