@@ -22,8 +22,9 @@ env per rollout, minibatch 128, 10 epochs, γ 0.95, λ 0.95, c1 0.25, c2 0, ε 0
                  env creation or evaluation)
   replay         the actions `train` took, replayed on a fresh AsyncVectorEnv (same seeds), one synchronous
                  vector step after the other: the very trajectories of `train`, so the same simulator
-                 work, without the learner (the policy changes what the simulator does: e.g. 30.8 against
-                 36.7 ms of worker CPU per step for train and random on the stock roundabout)
+                 work, without the learner (the policy changes what the simulator does: e.g. 20.9 against
+                 23.3 ms of worker CPU per step for train_sync and random on highway-fast,
+                 bench/results/train.json)
   replay_db      the same actions replayed through train.py's two env groups, in its order
   train_sync     train.py's defaults: the same loop with one synchronous vector step, like `random`
   train_small    train's loop (--double-buffer) with a DecisionPerceiver of SB3's default MLP's size
