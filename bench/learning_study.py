@@ -97,13 +97,13 @@ def collect(plan: str) -> Path:
 
 
 def main(argv=None) -> int:
+    global RESULTS
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--plan", required=True, choices=tuple(PLANS))
     parser.add_argument("--list", action="store_true", help="show the plan's runs and their state")
     parser.add_argument("--collect", action="store_true", help="write results.csv from the finished runs")
     parser.add_argument("--results", type=Path, default=RESULTS, help="folder of the plans' run directories")
     args = parser.parse_args(argv)
-    global RESULTS
     RESULTS = args.results.resolve()
     runs = PLANS[args.plan][5]
     if args.list:
