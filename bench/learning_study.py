@@ -34,6 +34,8 @@ VARIANTS = {
     "lr1e-4": ["--learning-rate", "1e-4"],
     "anneal_lr": ["--anneal-lr"],
     "vf0.5": ["--vf-coef", "0.5"],
+    # not train.py: Stable-Baselines3 PPO with the same network and settings (bench/sb3_train.py)
+    "sb3": None,
 }
 
 # plan -> (env, steps, eval_every, eval_episodes, test_episodes, [(variant, seed), ...]) in run order:
@@ -43,6 +45,8 @@ PLANS = {
                           [(v, s) for s in (0, 1) for v in ("gamma0.8", "paper", "ent0.01")]),
     "highway-fast-screen": ("highway-fast", 100_000, 25_000, 50, 200,
                             [(v, s) for s in (0, 1) for v in ("gamma0.8", "paper", "ent0.01")]),
+    "roundabout-sb3": ("roundabout", 100_000, 25_000, 50, 200, [("sb3", 0), ("sb3", 1)]),
+    "highway-fast-sb3": ("highway-fast", 100_000, 25_000, 50, 200, [("sb3", 0), ("sb3", 1)]),
 }
 
 
@@ -62,6 +66,13 @@ def run_one(plan: str, variant: str, seed: int) -> None:
     env, steps, eval_every, eval_episodes, test_episodes, _ = PLANS[plan]
     directory = run_dir(plan, variant, seed)
     common = ["--total-timesteps", str(steps), "--no-progress"]
+    if VARIANTS[variant] is None:  # SB3 cannot resume exactly: a cut-short run starts again
+        command = ["bench/sb3_train.py", "--env", env, "--seed", str(seed), "--run-dir", str(directory),
+                   "--total-timesteps", str(steps), "--eval-every", str(eval_every),
+                   "--eval-episodes", str(eval_episodes), "--test-episodes", str(test_episodes)]
+        print("$ python", " ".join(command), flush=True)
+        subprocess.run([sys.executable, *command], cwd=ROOT, check=True)
+        return
     if status(directory) == "started":
         command = ["train.py", "--resume", str(directory), *common]
     else:

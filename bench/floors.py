@@ -1,0 +1,99 @@
+"""Floors: what fixed, untrained policies score on the project's own envs with the nine actions.
+
+    python bench/floors.py                                   # all four scenarios, 200 episodes each
+    python bench/floors.py --envs roundabout --episodes 50
+
+A trained policy is only worth reporting next to these. Each floor is played by evaluate.py's own
+`evaluate_policy` on the same test seeds (20_000 onwards) as a trained run's test, so the numbers are
+directly comparable with evaluate.py's table:
+
+  keep lane       always KEEP (lane and speed)
+  always faster   always FASTER_LARGE (up the speed grid as fast as the action set allows)
+  stop and wait   always SLOWER_LARGE (down to the lowest target speed: 0 m/s on roundabout and
+                  intersection, 20 m/s on the highways)
+  random          uniform over the scenario's actions (sampled, one generator per episode)
+
+Writes bench/results/floors.json (and .csv): one row per scenario and policy.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import sys
+import time
+from pathlib import Path
+
+import torch
+from torch import nn
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+import envs  # noqa: E402
+import evaluate  # noqa: E402
+
+TEST_SEED = 20_000  # evaluate.py's test seeds for a run of seed 0
+POLICIES = {"keep lane": "KEEP", "always faster": "FASTER_LARGE", "stop and wait": "SLOWER_LARGE",
+            "random": None}
+
+
+class FixedPolicy(nn.Module):
+    """model(ego, others, mask) -> (logits, value) that always prefers one action (or none: uniform)."""
+
+    def __init__(self, n_actions: int, action: int | None):
+        super().__init__()
+        logits = torch.zeros(n_actions)
+        if action is not None:
+            logits[action] = 1.0
+        self.register_buffer("logits", logits)
+
+    def forward(self, ego, others, mask):
+        batch = ego.shape[0]
+        return self.logits.expand(batch, -1), torch.zeros(batch)
+
+
+def measure(env_name: str, policy: str, episodes: int, n_envs: int) -> dict:
+    names = envs.action_names(env_name, "nine")
+    action = POLICIES[policy]
+    model = FixedPolicy(len(names), None if action is None else names.index(action))
+    start = time.perf_counter()
+    per_episode = evaluate.evaluate_policy(model, env_name, episodes=episodes, seed=TEST_SEED, n_envs=n_envs,
+                                           greedy=action is not None)
+    return {"env": env_name, "policy": policy, "episodes": episodes, "test_seeds": [TEST_SEED, TEST_SEED + episodes - 1],
+            **evaluate.summarize(per_episode), "wall_time_s": round(time.perf_counter() - start, 1)}
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--envs", nargs="+", default=list(envs.SCENARIOS), choices=envs.SCENARIOS)
+    parser.add_argument("--episodes", type=int, default=200, help="test episodes per scenario and policy")
+    parser.add_argument("--n-envs", type=int, default=2, help="worker processes")
+    parser.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "floors.json")
+    args = parser.parse_args(argv)
+
+    rows = json.loads(args.out.read_text())["rows"] if args.out.exists() else []
+    for env_name in args.envs:
+        for policy in POLICIES:
+            row = measure(env_name, policy, args.episodes, args.n_envs)
+            row["command"] = "python bench/floors.py " + " ".join(sys.argv[1:] if argv is None else argv)
+            rows = [r for r in rows if (r["env"], r["policy"]) != (env_name, policy)] + [row]
+            print(f"{env_name:13s} {policy:14s} {row['velocity_mean']:6.2f} ± {row['velocity_std']:5.2f} m/s  "
+                  f"return {row['return_mean']:6.2f}  early termination {100 * row['early_termination_rate']:5.1f} %"
+                  f"  ({row['wall_time_s']} s)", flush=True)
+            record = {"rows": rows}
+            temporary = args.out.with_name(args.out.name + ".tmp")
+            temporary.write_text(json.dumps(record, indent=2) + "\n")
+            temporary.replace(args.out)
+    fields = ("env", "policy", "episodes", "velocity_mean", "velocity_std", "return_mean", "return_std",
+              "early_termination_rate", "crash_rate", "length_mean")
+    with open(args.out.with_suffix(".csv"), "w", newline="") as handle:
+        writer = csv.DictWriter(handle, fieldnames=fields, extrasaction="ignore")
+        writer.writeheader()
+        writer.writerows(rows)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
