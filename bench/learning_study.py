@@ -1,6 +1,7 @@
 """The learning study: train.py on the paper's tasks, one change from the paper's settings at a time.
 
     python bench/learning_study.py --plan roundabout-screen           # run (or continue) every run of a plan
+    python bench/learning_study.py --plan roundabout-screen --seeds 0 # only its seed-0 runs
     python bench/learning_study.py --plan roundabout-screen --list    # what it holds and what is done
     python bench/learning_study.py --plan roundabout-screen --collect # results.csv from finished runs
 
@@ -21,6 +22,8 @@ import json
 import subprocess
 import sys
 from pathlib import Path
+
+import numpy as np
 
 ROOT = Path(__file__).resolve().parent.parent
 RESULTS = ROOT / "bench" / "results" / "study"  # --results moves it (e.g. when running a frozen copy of the code)
@@ -87,36 +90,126 @@ def run_one(plan: str, variant: str, seed: int) -> None:
     subprocess.run([sys.executable, *evaluate], cwd=ROOT, check=True)
 
 
+PAPER_FINAL = {  # the paper's DecisionPerceiver, 500 test episodes: (velocity m/s, early termination %)
+    "highway": (29.25, 0.0), "intersection": (8.24, 43.2), "roundabout": (9.95, 0.0),
+}
+SEED_STYLES = ("-", "--", ":")
+FLOOR_STYLES = {"keep lane": ":", "stop and wait": "--", "always faster": "-."}
+
+
+def read_eval_csv(directory: Path) -> dict[str, np.ndarray] | None:
+    path = directory / "eval.csv"
+    if not path.is_file():
+        return None
+    with open(path, newline="") as handle:
+        rows = list(csv.DictReader(handle))
+    return {key: np.array([float(row[key]) for row in rows]) for key in rows[0]} if rows else None
+
+
+def read_floors(env: str) -> dict[str, dict]:
+    path = RESULTS.parent / "floors.json"
+    if not path.is_file():
+        return {}
+    return {row["policy"]: row for row in json.loads(path.read_text())["rows"] if row["env"] == env}
+
+
 def collect(plan: str) -> Path:
-    """results.csv: one row per finished run (the test summary and the last periodic evaluation)."""
+    """results.csv (one row per finished run), results.md (one row per variant, mean over its seeds)
+    and curves.png (periodic evaluations of every run, with the floors and the paper's final value)."""
+    env, steps, *_ , runs = PLANS[plan]
     rows = []
-    for variant, seed in PLANS[plan][5]:
+    for variant, seed in runs:
         directory = run_dir(plan, variant, seed)
         if status(directory) != "done":
             continue
         test = json.loads((directory / "test.json").read_text())
+        curve = read_eval_csv(directory)
         rows.append({"variant": variant, "seed": seed,
-                     **{k: v for k, v in test.items() if not isinstance(v, (list, dict))}})
+                     **{k: v for k, v in test.items() if not isinstance(v, (list, dict))},
+                     "wall_time_s": None if curve is None else float(curve["wall_time_s"][-1])})
     out = RESULTS / plan / "results.csv"
-    if rows:
-        fields = list(dict.fromkeys(k for row in rows for k in row))
-        with open(out, "w", newline="") as handle:
-            writer = csv.DictWriter(handle, fieldnames=fields)
-            writer.writeheader()
-            writer.writerows(rows)
+    if not rows:
+        return out
+    fields = list(dict.fromkeys(k for row in rows for k in row))
+    with open(out, "w", newline="") as handle:
+        writer = csv.DictWriter(handle, fieldnames=fields)
+        writer.writeheader()
+        writer.writerows(rows)
+
+    lines = [f"# {plan}: {env}, {steps:.0e} steps per run, test on {rows[0]['episodes']} greedy episodes",
+             "", "| variant | seeds | velocity m/s (per seed) | early termination % (per seed) | return | wall min |",
+             "|---|---|---|---|---:|---:|"]
+    for variant in dict.fromkeys(v for v, _ in runs):
+        done = [row for row in rows if row["variant"] == variant]
+        if not done:
+            continue
+        velocity = [row["velocity_mean"] for row in done]
+        early = [100 * row["early_termination_rate"] for row in done]
+        walls = [row["wall_time_s"] for row in done if row["wall_time_s"] is not None]
+        lines.append(f"| {variant} | {', '.join(str(row['seed']) for row in done)} "
+                     f"| **{np.mean(velocity):.2f}** ({', '.join(f'{v:.2f}' for v in velocity)}) "
+                     f"| **{np.mean(early):.1f}** ({', '.join(f'{e:.1f}' for e in early)}) "
+                     f"| {np.mean([row['return_mean'] for row in done]):.2f} "
+                     f"| {np.mean(walls) / 60 if walls else float('nan'):.0f} |")
+    floors = read_floors(env)
+    if floors:
+        lines += ["", "Floors (bench/floors.py, same test seeds): " + "; ".join(
+            f"{name} {row['velocity_mean']:.2f} m/s, {100 * row['early_termination_rate']:.1f} %"
+            for name, row in floors.items())]
+    (RESULTS / plan / "results.md").write_text("\n".join(lines) + "\n")
+    plot_curves(plan, env, floors)
     return out
+
+
+def plot_curves(plan: str, env: str, floors: dict) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.ticker import EngFormatter
+
+    figure, (speed_axis, early_axis) = plt.subplots(1, 2, figsize=(11, 4))
+    colours = dict(zip(VARIANTS, plt.rcParams["axes.prop_cycle"].by_key()["color"] * 2))
+    for variant, seed in PLANS[plan][5]:
+        curve = read_eval_csv(run_dir(plan, variant, seed))
+        if curve is None:
+            continue
+        label = variant if seed == min(s for v, s in PLANS[plan][5] if v == variant) else None
+        style = dict(color=colours[variant], marker="o", markersize=3, linestyle=SEED_STYLES[seed % len(SEED_STYLES)])
+        speed_axis.plot(curve["global_step"], curve["velocity_mean"], label=label, **style)
+        early_axis.plot(curve["global_step"], 100 * curve["early_termination_rate"], **style)
+    for name, row in floors.items():
+        if name in FLOOR_STYLES:
+            speed_axis.axhline(row["velocity_mean"], color="grey", linestyle=FLOOR_STYLES[name], linewidth=1,
+                               label=f"floor: {name}")
+            early_axis.axhline(100 * row["early_termination_rate"], color="grey", linestyle=FLOOR_STYLES[name],
+                               linewidth=1)
+    if env in PAPER_FINAL:
+        speed_axis.axhline(PAPER_FINAL[env][0], color="black", linewidth=1.5, label="paper, final test")
+        early_axis.axhline(PAPER_FINAL[env][1], color="black", linewidth=1.5)
+    for axis, label in ((speed_axis, "average velocity [m/s]"), (early_axis, "early termination [%]")):
+        axis.set_xlabel("training steps")
+        axis.set_ylabel(label)
+        axis.xaxis.set_major_formatter(EngFormatter(sep=""))  # 25k, 50k, not 2500050000
+        axis.grid(alpha=0.3)
+    speed_axis.legend(fontsize=7)
+    figure.suptitle(f"{plan}: greedy evaluations during training (seed 0 solid, 1 dashed, 2 dotted)")
+    figure.tight_layout()
+    figure.savefig(RESULTS / plan / "curves.png", dpi=110)
+    plt.close(figure)
 
 
 def main(argv=None) -> int:
     global RESULTS
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--plan", required=True, choices=tuple(PLANS))
+    parser.add_argument("--seeds", type=int, nargs="+", help="only the plan's runs of these seeds")
     parser.add_argument("--list", action="store_true", help="show the plan's runs and their state")
     parser.add_argument("--collect", action="store_true", help="write results.csv from the finished runs")
     parser.add_argument("--results", type=Path, default=RESULTS, help="folder of the plans' run directories")
     args = parser.parse_args(argv)
     RESULTS = args.results.resolve()
-    runs = PLANS[args.plan][5]
+    runs = [(v, s) for v, s in PLANS[args.plan][5] if args.seeds is None or s in args.seeds]
     if args.list:
         for variant, seed in runs:
             print(f"{status(run_dir(args.plan, variant, seed)):8s} {variant} seed {seed}")
