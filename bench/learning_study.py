@@ -45,7 +45,7 @@ VARIANTS = {
 # every variant's first seed before any second seed, so a cut-short plan still screens every variant.
 PLANS = {
     "roundabout-screen": ("roundabout", 100_000, 25_000, 50, 200,
-                          [(v, s) for s in (0, 1) for v in ("gamma0.8", "paper", "ent0.01")]),
+                          [(v, s) for s in (0, 1) for v in ("gamma0.8", "paper", "ent0.01")] + [("gamma0.8", 2)]),
     "highway-fast-screen": ("highway-fast", 100_000, 25_000, 50, 200,
                             [(v, s) for s in (0, 1) for v in ("gamma0.8", "paper", "ent0.01")]),
     "roundabout-sb3": ("roundabout", 100_000, 25_000, 50, 200, [("sb3", 0), ("sb3", 1)]),
@@ -57,9 +57,13 @@ def run_dir(plan: str, variant: str, seed: int) -> Path:
     return RESULTS / plan / f"{variant}__s{seed}"
 
 
-def status(directory: Path) -> str:
+def status(directory: Path, steps: int | None = None) -> str:
+    """done (tested), trained (its budget reached, not tested yet), started (a checkpoint to resume) or todo."""
     if (directory / "test.json").exists():
         return "done"
+    curve = read_eval_csv(directory)
+    if steps is not None and curve is not None and curve["global_step"][-1] >= steps:
+        return "trained"
     if (directory / "checkpoint.pt").exists():
         return "started"
     return "todo"
@@ -76,14 +80,18 @@ def run_one(plan: str, variant: str, seed: int) -> None:
         print("$ python", " ".join(command), flush=True)
         subprocess.run([sys.executable, *command], cwd=ROOT, check=True)
         return
-    if status(directory) == "started":
+    state = status(directory, steps)
+    if state == "trained":
+        command = None
+    elif state == "started":
         command = ["train.py", "--resume", str(directory), *common]
     else:
         command = ["train.py", "--env", env, "--seed", str(seed), "--run-dir", str(directory),
                    "--eval-every", str(eval_every), "--eval-episodes", str(eval_episodes),
                    *VARIANTS[variant], *common]
-    print("$ python", " ".join(command), flush=True)
-    subprocess.run([sys.executable, *command], cwd=ROOT, check=True)
+    if command is not None:
+        print("$ python", " ".join(command), flush=True)
+        subprocess.run([sys.executable, *command], cwd=ROOT, check=True)
     evaluate = ["evaluate.py", str(directory), "--episodes", str(test_episodes),
                 "--out", str(RESULTS / plan / "_report")]
     print("$ python", " ".join(evaluate), flush=True)
@@ -204,15 +212,17 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--plan", required=True, choices=tuple(PLANS))
     parser.add_argument("--seeds", type=int, nargs="+", help="only the plan's runs of these seeds")
+    parser.add_argument("--variants", nargs="+", help="only the plan's runs of these variants")
     parser.add_argument("--list", action="store_true", help="show the plan's runs and their state")
     parser.add_argument("--collect", action="store_true", help="write results.csv from the finished runs")
     parser.add_argument("--results", type=Path, default=RESULTS, help="folder of the plans' run directories")
     args = parser.parse_args(argv)
     RESULTS = args.results.resolve()
-    runs = [(v, s) for v, s in PLANS[args.plan][5] if args.seeds is None or s in args.seeds]
+    runs = [(v, s) for v, s in PLANS[args.plan][5]
+            if (args.seeds is None or s in args.seeds) and (args.variants is None or v in args.variants)]
     if args.list:
         for variant, seed in runs:
-            print(f"{status(run_dir(args.plan, variant, seed)):8s} {variant} seed {seed}")
+            print(f"{status(run_dir(args.plan, variant, seed), PLANS[args.plan][1]):8s} {variant} seed {seed}")
         return 0
     if not args.collect:
         for variant, seed in runs:
