@@ -1,5 +1,6 @@
 """
-The three baselines of the paper (§III-A), each behind DecisionPerceiver's interface:
+The three baselines of the paper (§III-A), each behind DecisionPerceiver's interface, and the registry
+of all four networks:
 
     model(ego (B, ego_dim), others (B, M, agent_dim), mask (B, M) bool or float {0, 1})
         -> logits (B, n_actions), value (B,)
@@ -10,9 +11,13 @@ The three baselines of the paper (§III-A), each behind DecisionPerceiver's inte
   layer sin(pi (W x + b)).
 - EgoAttention (Leurent & Mercat 2019): the ego alone queries [ego; others] with 2 heads.
 
-Layer sizes are the public configurations collected in shared/SPEC.md §2. All models end in the
-same ActorCriticHeads and use the same initialisation, imported from perceiver.py, so a
-comparison isolates the encoder. Shape names: B batch, M vehicles, F features per vehicle.
+    model = build_model("deepset", n_actions=9)              # any of MODELS, the paper's sizes
+    model = build_model("decision_perceiver", 9, hidden=64)  # sizes a model takes (MODEL_SIZES)
+
+Layer sizes are the baselines' public configurations (the LFF-DS authors' code for DeepSet and
+LFFDS, Leurent & Mercat's for Ego-attention). All models end in the same ActorCriticHeads and use
+the same initialisation, imported from perceiver.py, so a comparison isolates the encoder.
+Shape names: B batch, M vehicles, F features per vehicle.
 """
 
 import math
@@ -128,8 +133,9 @@ class EgoAttention(nn.Module):
 
     def __init__(self, n_actions, ego_dim=6, agent_dim=6, embed_dim=64, n_heads=2, hidden=128):
         super().__init__()
-        self.config = config = EgoAttentionConfig(n_actions, ego_dim, agent_dim, embed_dim, n_heads, hidden)
-        assert embed_dim % n_heads == 0
+        self.config = EgoAttentionConfig(n_actions, ego_dim, agent_dim, embed_dim, n_heads, hidden)
+        if embed_dim % n_heads:
+            raise ValueError(f"embed_dim must be a multiple of n_heads, got {embed_dim} and {n_heads}")
         self.ego_encoder = mlp((ego_dim, embed_dim, embed_dim))
         self.others_encoder = mlp((agent_dim, embed_dim, embed_dim))
         self.query = nn.Linear(embed_dim, embed_dim, bias=False)
@@ -171,11 +177,33 @@ class EgoAttention(nn.Module):
 
 
 # -----------------------------------------------------------------------------
-# registry: name -> constructor; each runs with only n_actions given
+# registry: name -> constructor, in the paper's table order; each runs with only n_actions given
 
 MODELS = {
-    "decision_perceiver": DecisionPerceiver,
     "deepset": DeepSet,
     "lffds": LFFDS,
     "ego_attention": EgoAttention,
+    "decision_perceiver": DecisionPerceiver,
 }
+
+# The size arguments each model takes (train.py's size flags); any left out keep the paper's value.
+MODEL_SIZES = {
+    "deepset": ("hidden",),
+    "lffds": ("hidden",),
+    "ego_attention": ("embed_dim", "n_heads", "hidden"),
+    "decision_perceiver": ("n_latents", "latent_dim", "n_heads", "hidden"),
+}
+SIZE_NAMES = ("n_latents", "latent_dim", "n_heads", "hidden", "embed_dim")  # every size of any model
+
+
+def build_model(name: str, n_actions: int, **sizes) -> nn.Module:
+    """The network `name` with n_actions policy outputs. `sizes` are size arguments (SIZE_NAMES); one
+    given as None keeps the model's own default. ValueError (one line) for an unknown name or a size
+    the model does not take."""
+    if name not in MODELS:
+        raise ValueError(f"unknown model {name!r}; choose one of: {', '.join(MODELS)}")
+    sizes = {k: v for k, v in sizes.items() if v is not None}
+    unknown = [k for k in sizes if k not in MODEL_SIZES[name]]
+    if unknown:
+        raise ValueError(f"{', '.join(unknown)} does not apply to {name} (its sizes: {', '.join(MODEL_SIZES[name])})")
+    return MODELS[name](n_actions, **sizes)

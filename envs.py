@@ -6,7 +6,8 @@
     obs["others"]  # (M, 6) [Δx, Δy, Δvx, Δvy, cos Δθ, sin Δθ] / OTHERS_SCALE, relative to the ego
     obs["mask"]    # (M,)   1.0 where a vehicle is present, 0.0 for padding rows (which are all zero)
 
-    vec = make_vec_env("roundabout", n_envs=24, seed=0)   # AsyncVectorEnv, SAME_STEP autoreset
+    vec = make_vec_env("roundabout", n_envs=24, seed=0)   # worker processes, SAME_STEP autoreset
+    with closing(vec): ...                                # closed at the end, workers killed after an error
 
 Contents, top-down:
   1. scenarios, action sets, observation scales (the public constants)
@@ -14,19 +15,23 @@ Contents, top-down:
   3. the action type that drives it (paper §II-C, A_new)
   4. the ego/others observation (paper §II-D)
   5. the scenario envs: highway-env's own envs plus the pieces above, registered with gymnasium
-  6. make_env / make_vec_env
+  6. make_env / make_vec_env, and the vector env's worker processes: a dead one reported by name, closing
 
-highway-env facts that shape this file (SPEC §3): only the first simulation frame of a policy step
+highway-env 1.12.1 facts that shape this file: only the first simulation frame of a policy step
 receives the action, so the lateral offset lives on the vehicle; `action_factory` is a closed chain of
 names, so the scenario classes build their action type themselves in `define_spaces`.
 """
 
 from __future__ import annotations
 
+import contextlib
 import functools
+import signal
+import time
 
 import gymnasium as gym
 import numpy as np
+import torch
 from gymnasium import spaces
 from highway_env import utils
 from highway_env.envs.common.action import DiscreteMetaAction
@@ -36,6 +41,8 @@ from highway_env.envs.intersection_env import IntersectionEnv
 from highway_env.envs.roundabout_env import RoundaboutEnv
 from highway_env.vehicle.controller import ControlledVehicle, MDPVehicle
 from highway_env.vehicle.kinematics import Vehicle
+
+import fastsim
 
 # --------------------------------------------------------------------------------------------------
 # 1. Public constants
@@ -70,7 +77,7 @@ LATERAL_SHIFT = {"LEFT_HALF": -0.5, "LEFT_FULL": -1.0, "RIGHT_HALF": 0.5, "RIGHT
 SPEED_SHIFT = {"FASTER_SMALL": 1, "FASTER_LARGE": 2, "SLOWER_SMALL": -1, "SLOWER_LARGE": -2}
 LATERAL_ACTIONS = frozenset(LATERAL_SHIFT) | {"LANE_LEFT", "LANE_RIGHT"}
 
-# Target speeds of the stock five-action set per scenario (SPEC §3); the nine-action grid is twice as fine.
+# Target speeds of highway-env's five-action set per scenario; the nine-action grid is twice as fine.
 DEFAULT_TARGET_SPEEDS = {
     "highway": (20.0, 25.0, 30.0),
     "highway-fast": (20.0, 25.0, 30.0),
@@ -338,9 +345,7 @@ class ScenarioMixin:
         self.action_space = self.action_type.space()
 
     def _accelerate_road(self) -> None:
-        if self.config["accelerate"]:
-            import fastsim  # imported here: stock highway-env must not depend on it
-
+        if self.config["accelerate"]:  # False: stock highway-env, untouched
             fastsim.accelerate_road(self.road)
 
     def _info(self, obs, action=None) -> dict:
@@ -464,13 +469,13 @@ def make_env(name: str, actions: str = "nine", max_vehicles: int | None = None, 
 
 
 def _worker_env(name: str, seed: int | None, kwargs: dict) -> gym.Env:
-    """Runs inside a vector-env worker process: one torch thread, env built by its registered id."""
-    try:
-        import torch
-
-        torch.set_num_threads(1)  # 2 cores: threads in every worker would oversubscribe them
-    except ImportError:
-        pass
+    """Runs inside a vector-env worker process, before its env is built."""
+    # Ctrl-C reaches every process of the terminal's process group and Slurm's SIGTERM every process of
+    # the job. The main process handles both (train.py first writes a checkpoint, which needs the workers
+    # alive and answering), then closes its workers; so a worker ignores them.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    torch.set_num_threads(1)  # 2 cores: torch threads in every worker would oversubscribe them
     return make_env(name, seed=seed, **kwargs)
 
 
@@ -478,6 +483,7 @@ def make_vec_env(name: str, n_envs: int, seed: int | None = None, asynchronous: 
                  **make_env_kwargs) -> gym.vector.VectorEnv:
     """n_envs copies of a scenario, env i seeded with seed + i, autoreset in SAME_STEP mode.
 
+    asynchronous: each env in its own worker process (WorkerProcessVectorEnv), else all in this process.
     SAME_STEP: when an episode ends, the returned observation is already the next episode's first one
     and info["final_obs"] (masked by info["_final_obs"]) holds the last one, for bootstrapping at truncation.
     """
@@ -485,11 +491,81 @@ def make_vec_env(name: str, n_envs: int, seed: int | None = None, asynchronous: 
     if isinstance(n_envs, bool) or not isinstance(n_envs, (int, np.integer)) or n_envs < 1:
         raise ValueError(f"n_envs must be an integer >= 1, got {n_envs!r}")
     make_env_kwargs.pop("seed", None)
-    env_fns = [
-        functools.partial(_worker_env, name, None if seed is None else seed + i, make_env_kwargs)
-        for i in range(n_envs)
-    ]
+    seeds = [None if seed is None else seed + i for i in range(n_envs)]
     mode = gym.vector.AutoresetMode.SAME_STEP
     if asynchronous:
-        return gym.vector.AsyncVectorEnv(env_fns, autoreset_mode=mode)
+        env_fns = [functools.partial(_worker_env, name, env_seed, make_env_kwargs) for env_seed in seeds]
+        return WorkerProcessVectorEnv(env_fns, autoreset_mode=mode)
+    env_fns = [functools.partial(make_env, name, seed=env_seed, **make_env_kwargs) for env_seed in seeds]
     return gym.vector.SyncVectorEnv(env_fns, autoreset_mode=mode)
+
+
+class WorkerDiedError(RuntimeError):
+    """An environment worker process died (killed, out of memory); the message names it and its exit code."""
+
+
+# A dead worker, seen from this process: we hold the only other end of its pipe, so its death shows as
+# a closed pipe (end of file on receive, a broken pipe on send), never as a hang.
+_DEAD_PIPE_ERRORS = (EOFError, BrokenPipeError, ConnectionResetError)
+
+
+class WorkerProcessVectorEnv(gym.vector.AsyncVectorEnv):
+    """gymnasium's AsyncVectorEnv, plus what a long run needs: a worker that dies is a WorkerDiedError
+    naming it (not a pipe error), and close() kills the workers where asking them would wait forever."""
+
+    def reset(self, **kwargs):
+        with self._reporting_dead_workers():
+            return super().reset(**kwargs)
+
+    def step(self, actions):
+        with self._reporting_dead_workers():
+            return super().step(actions)
+
+    def call(self, name, *args, **kwargs):
+        with self._reporting_dead_workers():
+            return super().call(name, *args, **kwargs)
+
+    def set_attr(self, name, values):
+        with self._reporting_dead_workers():
+            return super().set_attr(name, values)
+
+    @contextlib.contextmanager
+    def _reporting_dead_workers(self):
+        try:
+            yield
+        except _DEAD_PIPE_ERRORS:
+            raise WorkerDiedError(self.dead_workers_message()) from None
+
+    def dead_workers_message(self) -> str:
+        deadline = time.monotonic() + 1.0  # its pipe may close a moment before its exit code is known
+        while not any(p.exitcode is not None for p in self.processes) and time.monotonic() < deadline:
+            time.sleep(0.01)
+        dead = [f"worker {i} (exit code {p.exitcode})" for i, p in enumerate(self.processes) if p.exitcode is not None]
+        return f"an environment worker process died: {', '.join(dead) or 'a worker'}"
+
+    def close_extras(self, timeout=None, terminate: bool = False) -> None:
+        """terminate (after an error), or a dead worker: kill the workers instead of asking them to close.
+        SIGKILL, since they ignore SIGTERM (see _worker_env)."""
+        if not terminate and all(p.exitcode is None for p in self.processes):
+            super().close_extras(timeout=timeout)
+            return
+        for process in self.processes:
+            if process.is_alive():
+                process.kill()
+        for pipe in self.parent_pipes:
+            if pipe is not None:
+                pipe.close()
+        for process in self.processes:
+            process.join()
+
+
+@contextlib.contextmanager
+def closing(vec_env: gym.vector.VectorEnv):
+    """`with closing(vec_env):` closes it when the block ends. After an exception the workers are killed
+    rather than asked: one may be dead, or half-way through a step whose answers were never read."""
+    try:
+        yield vec_env
+    except BaseException:
+        vec_env.close(terminate=True)
+        raise
+    vec_env.close()

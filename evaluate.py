@@ -5,7 +5,7 @@
     python evaluate.py RUN_DIR ... --plots-only --out report/  # curves and tables from files, no episodes
 
 Each run is rebuilt from its `checkpoint.pt` alone (the network and the env settings are in the
-checkpoint's args). Test episodes use the seeds `seed + 20_000` onwards: training uses `seed ..
+checkpoint's args; checkpoint.py reads it). Test episodes use the seeds `seed + 20_000` onwards: training uses `seed ..
 seed + n_envs - 1` and train.py's periodic evaluation `seed + 10_000` onwards, so the test set is
 disjoint from both.
 
@@ -31,6 +31,7 @@ Contents, top-down:
 from __future__ import annotations
 
 import argparse
+import contextlib
 import csv
 import json
 import math
@@ -43,7 +44,10 @@ from typing import Callable
 import numpy as np
 import torch
 
+import baselines
+import checkpoint
 import envs
+from perceiver import model_inputs
 
 # Seed offsets: training envs use seed + i, periodic evaluation seed + 10_000 + k,
 # the final test here seed + 20_000 + k. 10_000 apart, so no test episode repeats an earlier one.
@@ -52,14 +56,6 @@ TEST_SEED_OFFSET = 20_000
 # --------------------------------------------------------------------------------------------------
 # 1. Evaluating a policy
 # --------------------------------------------------------------------------------------------------
-
-
-def _to_model_inputs(obs: dict, device) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Batched Dict observation -> the models' (ego, others, mask) tensors."""
-    ego = torch.as_tensor(obs["ego"], dtype=torch.float32, device=device)
-    others = torch.as_tensor(obs["others"], dtype=torch.float32, device=device)
-    mask = torch.as_tensor(obs["mask"] > 0.5, device=device)
-    return ego, others, mask
 
 
 def _per_env_info(info: dict, i: int, ended: bool) -> dict:
@@ -93,9 +89,6 @@ def evaluate_policy(model, env_name, actions="nine", max_vehicles=None, episodes
     n_envs = max(1, min(int(n_envs), int(episodes)))  # more workers than episodes would idle
     vec_env = envs.make_vec_env(env_name, n_envs, seed=seed, asynchronous=n_envs > 1,
                                 actions=actions, max_vehicles=max_vehicles, config=env_config)
-    was_training = model.training
-    model.eval()
-
     speed_sum = np.zeros(episodes)
     returns = np.zeros(episodes)
     lengths = np.zeros(episodes, dtype=np.int64)
@@ -112,11 +105,10 @@ def evaluate_policy(model, env_name, actions="nine", max_vehicles=None, episodes
     generators = [sampler(k) for k in range(n_envs)]
     next_episode = n_envs
     finished = 0
-    bar = _progress_bar(episodes, env_name, enabled=progress)
-    try:
+    with envs.closing(vec_env), _eval_mode(model), _progress_bar(episodes, env_name, progress) as bar:
         obs, _ = vec_env.reset(seed=[seed + k for k in range(n_envs)])
         while finished < episodes:
-            logits, _value = model(*_to_model_inputs(obs, device))
+            logits, _value = model(*model_inputs(obs, device))
             if greedy:
                 action = logits.argmax(dim=-1)
             else:
@@ -153,10 +145,6 @@ def evaluate_policy(model, env_name, actions="nine", max_vehicles=None, episodes
             if reseed.any():
                 # The autoreset already started an unseeded episode: replace it by the seeded one.
                 obs, _ = vec_env.reset(seed=reset_seeds, options={"reset_mask": reseed})
-    finally:
-        bar.close()
-        vec_env.close()
-        model.train(was_training)
 
     return {
         "velocity": speed_sum / lengths,
@@ -184,6 +172,17 @@ def summarize(episodes_dict: dict) -> dict:
         "length_mean": mean("length"), "length_std": std("length"),
         "arrival_rate": mean("arrived"),
     }
+
+
+@contextlib.contextmanager
+def _eval_mode(model):
+    """model.eval() for the block, then back to the mode it was in."""
+    was_training = model.training
+    model.eval()
+    try:
+        yield
+    finally:
+        model.train(was_training)
 
 
 def _progress_bar(total: int, description: str, enabled: bool):
@@ -252,19 +251,17 @@ def load_run(directory, with_model: bool = True) -> Run:
     else:
         if not checkpoint_path.is_file():
             raise RunError(f"{directory}: no checkpoint.pt (is this a training run directory?)")
-        import train  # late: train.py imports this module for its periodic evaluation
-
         try:
-            checkpoint = train.load_checkpoint(checkpoint_path)
+            saved = checkpoint.load_checkpoint(checkpoint_path)
         except ValueError as error:
             raise RunError(f"{checkpoint_path}: {error}") from None
-        args = checkpoint["args"]
+        args = saved["args"]
         _check_run_args(args, checkpoint_path, with_model)
-        run = Run(directory, args, global_step=checkpoint.get("global_step"))
+        run = Run(directory, args, global_step=saved.get("global_step"))
         if with_model:
             try:
-                model = train.build_model(args)
-                model.load_state_dict(checkpoint["model"])
+                model = checkpoint.model_from_args(args)
+                model.load_state_dict(saved["model"])
             except (KeyError, ValueError, TypeError, RuntimeError) as error:
                 first_line = str(error).strip().splitlines()[0] if str(error).strip() else type(error).__name__
                 raise RunError(f"{checkpoint_path}: does not match the network its args describe ({first_line})") from None
@@ -287,11 +284,8 @@ def _check_run_args(args, where, with_model: bool = False) -> None:
         raise RunError(f"{where}: unknown scenario {args.get('env')!r} in its args")
     if args.get("actions", "nine") not in envs.ACTION_SETS:
         raise RunError(f"{where}: unknown action set {args.get('actions')!r} in its args")
-    if with_model:
-        import baselines
-
-        if args.get("model") not in baselines.MODELS:
-            raise RunError(f"{where}: unknown model {args.get('model')!r} in its args")
+    if with_model and args.get("model") not in baselines.MODELS:
+        raise RunError(f"{where}: unknown model {args.get('model')!r} in its args")
 
 
 def run_test_episodes(run: Run, episodes: int, n_envs: int, greedy: bool = True, device="cpu", progress=True) -> dict:
@@ -326,19 +320,13 @@ SUMMARY_FIELDS = ("env", "model", "actions", "max_vehicles", "train_seed", "glob
 
 def save_test(run: Run) -> None:
     """test.json (everything), test.csv (the summary row), test_episodes.csv (one row per episode)."""
-    _write_atomic(run.directory / "test.json", json.dumps(run.test, indent=2) + "\n")
+    checkpoint.write_atomic(run.directory / "test.json", json.dumps(run.test, indent=2) + "\n")
     _write_csv(run.directory / "test.csv", [{k: run.test.get(k) for k in SUMMARY_FIELDS}], SUMMARY_FIELDS)
     per_episode = run.test["per_episode"]
     first_seed = run.test["test_seeds"][0]
     rows = [{"episode": k, "seed": first_seed + k, **{key: values[k] for key, values in per_episode.items()}}
             for k in range(run.test["episodes"])]
     _write_csv(run.directory / "test_episodes.csv", rows, ["episode", "seed", *per_episode])
-
-
-def _write_atomic(path: Path, text: str) -> None:
-    temporary = path.with_name(path.name + ".tmp")
-    temporary.write_text(text)
-    os.replace(temporary, path)
 
 
 def _write_csv(path: Path, rows: list[dict], fieldnames) -> None:
@@ -474,11 +462,7 @@ def save_combined(runs: list[Run], out_dir: Path, table: str) -> None:
 
 def read_eval_csv(run: Run) -> dict[str, np.ndarray] | None:
     """A run's periodic evaluations (train.py's eval.csv) as columns, or None when it has none."""
-    path = run.directory / "eval.csv"
-    if not path.is_file():
-        return None
-    with open(path, newline="") as handle:
-        rows = list(csv.DictReader(handle))
+    rows = checkpoint.read_eval_rows(run.directory / "eval.csv")
     if not rows:
         return None
     return {key: np.array([float(row[key]) for row in rows]) for key in rows[0] if key}
@@ -600,7 +584,7 @@ def attention_to_others(model, obs: dict) -> np.ndarray | None:
     if not hasattr(model, "attention_weights"):
         return None
     batch = {key: np.asarray(value)[None] for key, value in obs.items()}
-    weights = model.attention_weights(*_to_model_inputs(batch, next(model.parameters()).device))
+    weights = model.attention_weights(*model_inputs(batch, next(model.parameters()).device))
     if weights.dim() == 3:
         weights = weights.mean(dim=1)
     weights = weights[0].float().cpu().numpy()
@@ -654,7 +638,7 @@ def record_episode(model, env, seed: int, greedy: bool = True, draw: bool = True
     while max_steps is None or steps < max_steps:
         batch = {key: np.asarray(value)[None] for key, value in obs.items()}
         with torch.no_grad():
-            logits, _ = model(*_to_model_inputs(batch, device))
+            logits, _ = model(*model_inputs(batch, device))
         if greedy:
             action = int(logits[0].argmax())
         else:
@@ -668,7 +652,7 @@ def record_episode(model, env, seed: int, greedy: bool = True, draw: bool = True
 
 
 def _use_offscreen_rendering() -> None:
-    # SDL's offscreen driver renders without a display; "dummy" would give black frames (SPEC §3).
+    # SDL's offscreen driver renders without a display; "dummy" would give black frames.
     os.environ.setdefault("SDL_VIDEODRIVER", "offscreen")
     if os.environ["SDL_VIDEODRIVER"] == "dummy":
         print("evaluate.py: warning: SDL_VIDEODRIVER=dummy renders black frames; use offscreen", file=sys.stderr)

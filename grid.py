@@ -43,10 +43,12 @@ from pathlib import Path
 
 import numpy as np
 
+import baselines
+import checkpoint
+import envs
+
 PROJECT_DIR = Path(__file__).resolve().parent
-MODELS = ("deepset", "lffds", "ego_attention", "decision_perceiver")  # baselines.MODELS, in table order
-SCENARIOS = ("highway", "highway-fast", "intersection", "roundabout")  # envs.SCENARIOS
-ACTION_SETS = ("nine", "five")
+MODELS = tuple(baselines.MODELS)  # in the paper's table order
 
 
 # --------------------------------------------------------------------------------------------------
@@ -81,7 +83,7 @@ BUDGETS = {
     # Sized for this project's 2-core machine: 12 runs; the 8 main runs took 52 min there, two at a
     # time (README), so the whole small grid is about 80-120 min depending on load. highway-v0 costs
     # several times a highway-fast step, so the ablations run on highway-fast; the paper's PPO settings
-    # otherwise, with 2 envs (as the SPEC's Stable-Baselines3 reference).
+    # otherwise, with 2 envs.
     "small": Budget("small", scenarios=("roundabout", "highway-fast"), ablation_scenario="highway-fast",
                     steps={"highway": 5_000, "highway-fast": 20_000, "intersection": 20_000, "roundabout": 20_000},
                     n_envs=2, eval_every=5_000, eval_episodes=10, test_episodes=100,
@@ -106,17 +108,12 @@ class RunSpec:
         return f"{self.env}__{self.model}__{self.actions}__{vehicles}__s{self.seed}"
 
 
-def build_grid(budget: Budget, seeds=(0,), scenarios=None, models=MODELS, ablations: bool = True,
-               default_max_vehicles: dict | None = None) -> list[RunSpec]:
+def build_grid(budget: Budget, seeds=(0,), scenarios=None, models=MODELS, ablations: bool = True) -> list[RunSpec]:
     """The grid's runs, each once: a run that two groups share carries both group names."""
-    if default_max_vehicles is None:
-        import envs  # late: listing a grid needs no simulator otherwise
-
-        default_max_vehicles = envs.DEFAULT_MAX_VEHICLES
     runs: dict[tuple, RunSpec] = {}
 
     def add(group, env, model, actions="nine", max_vehicles=None, seed=0):
-        if max_vehicles == default_max_vehicles[env]:
+        if max_vehicles == envs.DEFAULT_MAX_VEHICLES[env]:
             max_vehicles = None  # the same run as the default one
         key = (env, model, actions, max_vehicles, seed)
         previous = runs.get(key)
@@ -128,7 +125,7 @@ def build_grid(budget: Budget, seeds=(0,), scenarios=None, models=MODELS, ablati
             for model in models:
                 add("main", env, model, seed=seed)
         if ablations:
-            for actions in ACTION_SETS:
+            for actions in envs.ACTION_SETS:
                 add("actions", budget.ablation_scenario, "decision_perceiver", actions=actions, seed=seed)
             for max_vehicles in budget.max_vehicles_grid:
                 add("scalability", budget.ablation_scenario, "decision_perceiver", max_vehicles=max_vehicles, seed=seed)
@@ -166,8 +163,8 @@ def test_command(spec: RunSpec, budget: Budget, run_dir: Path, n_envs: int) -> l
 def run_state(spec: RunSpec, budget: Budget, run_dir: Path) -> str:
     """"done" (trained to budget and tested), "untested", "interrupted" (a checkpoint short of the
     budget) or "new"."""
-    checkpoint = run_dir / "checkpoint.pt"
-    if not checkpoint.is_file():
+    checkpoint_path = run_dir / "checkpoint.pt"
+    if not checkpoint_path.is_file():
         return "new"
     test_path = run_dir / "test.json"
     steps = budget.steps[spec.env]
@@ -178,9 +175,10 @@ def run_state(spec: RunSpec, budget: Budget, run_dir: Path) -> str:
                 return "done"
         except ValueError:
             pass  # a broken test file: test again
-    import torch  # late: only needed to read a checkpoint's step counter
-
-    step = torch.load(checkpoint, map_location="cpu", weights_only=False).get("global_step", 0)
+    try:
+        step = checkpoint.load_checkpoint(checkpoint_path)["global_step"]
+    except ValueError:
+        return "interrupted"  # unreadable: train.py --resume will say why
     return "untested" if step >= steps else "interrupted"
 
 
@@ -404,7 +402,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description="Run the paper's experiment grid (train, test, tables, figures).")
     parser.add_argument("--budget", choices=tuple(BUDGETS), default="small", help="steps and episodes per run")
     parser.add_argument("--seeds", type=int, nargs="+", default=[0], help="training seeds")
-    parser.add_argument("--scenarios", nargs="+", choices=SCENARIOS, default=None,
+    parser.add_argument("--scenarios", nargs="+", choices=envs.SCENARIOS, default=None,
                         help="scenarios of the main comparison (default: the budget's)")
     parser.add_argument("--models", nargs="+", choices=MODELS, default=list(MODELS), help="networks to compare")
     parser.add_argument("--no-ablations", dest="ablations", action="store_false",

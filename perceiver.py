@@ -2,8 +2,7 @@
 DecisionPerceiver: a Perceiver-style actor-critic network for high-level driving decisions.
 
 Paper: "Learning High-Level Decision Making with an Interaction-Aware Attention-Based Network in
-Autonomous Driving" (shared/paper/decision_perceiver.tex). Section numbers below refer to it:
-§II-B is the network, §III-A gives its sizes.
+Autonomous Driving". Section numbers below refer to it: §II-B is the network, §III-A gives its sizes.
 
     others (B, M, F) --AgentEncoder--> tokens (B, M, D)          keys and values
     latents (N, D), tiled over the batch                         queries
@@ -14,8 +13,8 @@ Shape names used in the comments: B batch, M agents (vehicles other than the ego
 F agent features, N latents, D latent width, h heads, d = D / h head width.
 
 This file also holds the pieces every model of the project shares (baselines.py imports them):
-`presence` (mask handling), `ActorCriticHeads` (one policy MLP and one value MLP) and
-`init_orthogonal` (the PPO initialisation).
+`model_inputs` (the env's observation as the models' three tensors), `presence` (mask handling),
+`ActorCriticHeads` (one policy MLP and one value MLP) and `init_orthogonal` (the PPO initialisation).
 """
 
 import math
@@ -27,7 +26,15 @@ import torch.nn.functional as F
 
 
 # -----------------------------------------------------------------------------
-# shared pieces: mask handling, actor-critic heads, initialisation
+# shared pieces: inputs, mask handling, actor-critic heads, initialisation
+
+OBS_KEYS = ("ego", "others", "mask")  # the env's Dict observation, in the order every model takes it
+
+
+def model_inputs(obs: dict, device="cpu") -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """A batch of observations {"ego" (B, 6), "others" (B, M, 6), "mask" (B, M)} (numpy or torch)
+    -> the models' (ego, others, mask) float32 tensors on `device`."""
+    return tuple(torch.as_tensor(obs[k], dtype=torch.float32, device=device) for k in OBS_KEYS)
 
 
 def presence(mask: torch.Tensor) -> torch.Tensor:
@@ -124,24 +131,17 @@ class AgentEncoder(nn.Module):
 
 
 class LatentCrossAttention(nn.Module):
-    """N learned latent queries attend over the M agent tokens: softmax(Q K^T / sqrt(d)) V, per head,
-    d = D / h the head width (paper §II-B, eq. of Vaswani et al.), heads concatenated, then W_o.
+    """N learned latent queries attend over the M agent tokens (paper §II-B, Vaswani et al.'s attention):
 
-    The parameters are those of one nn.MultiheadAttention (paper §III-A: 4 heads, 128x128 projections
-    W_q, W_k, W_v, W_o with biases); forward computes exactly its attention, in a cheaper order.
-    With X the tokens (M, D), L the latents (N, D), and per head h the rows W_h of each projection:
+        per head h:  A_h = softmax(Q_h K_h^T / sqrt(d)),   head_h = A_h V_h
+        Q_h = L W_q,h^T + b_q,h (the latents L, (N, D)),  K_h = X W_k,h^T + b_k,h,  V_h = X W_v,h^T + b_v,h
+        output = concat_h(head_h) W_o^T + b_o                                (B, N, D), cost O(N * M)
 
-        Q_h K_h^T = Q_h (X W_k,h^T + b_k,h)^T = (Q_h W_k,h) X^T + (Q_h b_k,h) 1^T
-
-    The last term is the same for every agent, so the softmax over agents cancels it: the scores are
-    the tokens against N·h "folded queries" Q_h W_k,h (each of width D), which depend on the
-    parameters only. And since each row of the softmax weights A_h sums to 1,
-
-        A_h V_h = A_h (X W_v,h^T + 1 b_v,h^T) = (A_h X) W_v,h^T + b_v,h
-
-    so the tokens are pooled first and projected after: N·h vectors instead of M. Per sample this
-    costs O(M·D·N·h) instead of the O(M·D²) of projecting every agent to keys and values, and it is
-    still linear in M. test_all.py checks it against nn.MultiheadAttention's own forward.
+    with d = D / h the head width and X the tokens (M, D). The parameters are those of one
+    nn.MultiheadAttention (paper §III-A: 4 heads, 128x128 projections W_q, W_k, W_v, W_o with biases).
+    `plain` computes the formula as written; `folded` (forward's default) computes the same numbers in
+    a cheaper order, derived in its docstring. test_all.py checks both against each other and
+    against nn.MultiheadAttention's own forward.
 
     Absent agents are masked out of the softmax. A sample with no agent present (or M = 0) would
     leave a softmax over an empty set, which is 0/0 = NaN in the forward and in the backward pass.
@@ -154,6 +154,8 @@ class LatentCrossAttention(nn.Module):
     leave every output unchanged.
     """
 
+    use_folded = True  # False: forward computes the textbook order (`plain`); same result, slower
+
     def __init__(self, config: PerceiverConfig):
         super().__init__()
         # paper §III-A: latents of size (N, D) = (4, 128) initialised from U[0, 1]
@@ -163,11 +165,55 @@ class LatentCrossAttention(nn.Module):
         self.attn = nn.MultiheadAttention(config.latent_dim, config.n_heads, batch_first=True)
 
     def forward(self, tokens: torch.Tensor, present: torch.Tensor, need_weights: bool = False):
+        """tokens (B, M, D), present (B, M) bool -> (B, N, D) and, with need_weights, each latent's
+        weights over the agents averaged over heads, (B, N, M); else None."""
         B, n_agents, D = tokens.shape
         if n_agents == 0:  # an empty set behaves exactly like one absent slot
             tokens = tokens.new_zeros(B, 1, D)          # (B, 1, D)
             present = present.new_zeros(B, 1)           # (B, 1)
-        M = tokens.shape[1]
+        any_present = present.any(dim=1)                # (B,)
+        ignore = ~present & any_present.unsqueeze(1)    # (B, M); nobody present: ignore nobody, zero below
+        attention = self.folded if self.use_folded else self.plain
+        out, weights = attention(tokens, ignore, need_weights)
+        keep = any_present.to(out.dtype).view(B, 1, 1)  # (B,) -> (B, 1, 1)
+        out = out * keep                                # zero where nobody is present
+        if not need_weights:
+            return out, None
+        return out, (weights * keep)[:, :, :n_agents]   # exactly 0 on absent agents
+
+    def plain(self, tokens: torch.Tensor, ignore: torch.Tensor, need_weights: bool):
+        """softmax(Q K^T / sqrt(d)) V per head, as the formula reads: every agent projected to a key and a value."""
+        B, M, D = tokens.shape
+        N, h = self.latents.shape[0], self.attn.num_heads
+        d = D // h
+        w_q, w_k, w_v = self.attn.in_proj_weight.chunk(3)  # each (D, D); rows h*d:(h+1)*d belong to head h
+        b_q, b_k, b_v = self.attn.in_proj_bias.chunk(3)
+        queries = F.linear(self.latents, w_q, b_q).view(N, h, d).transpose(0, 1)  # (N, D) -> (h, N, d)
+        keys = F.linear(tokens, w_k, b_k).view(B, M, h, d).transpose(1, 2)        # (B, M, D) -> (B, h, M, d)
+        values = F.linear(tokens, w_v, b_v).view(B, M, h, d).transpose(1, 2)      # (B, M, D) -> (B, h, M, d)
+        scores = queries @ keys.transpose(-2, -1) / math.sqrt(d)    # (h, N, d) @ (B, h, d, M) -> (B, h, N, M)
+        scores = scores.masked_fill(ignore.view(B, 1, 1, M), float("-inf"))  # mask (B, 1, 1, M)
+        weights = scores.softmax(dim=-1)                            # (B, h, N, M), sums to 1 over M
+        heads = weights @ values                                    # (B, h, N, M) @ (B, h, M, d) -> (B, h, N, d)
+        heads = heads.transpose(1, 2).reshape(B, N, D)              # heads concatenated: (B, N, D)
+        out = self.attn.out_proj(heads)                             # (B, N, D)
+        return out, (weights.mean(dim=1) if need_weights else None)  # (B, h, N, M) -> (B, N, M), head mean
+
+    def folded(self, tokens: torch.Tensor, ignore: torch.Tensor, need_weights: bool):
+        """The same attention as `plain`, in a cheaper order (1.6x per PPO minibatch step, bench/).
+
+        The scores per head: Q_h K_h^T = Q_h (X W_k,h^T + b_k,h)^T = (Q_h W_k,h) X^T + (Q_h b_k,h) 1^T.
+        The last term is the same for every agent, so the softmax over agents cancels it: the scores are
+        the tokens against N·h "folded queries" Q_h W_k,h (each of width D), which depend on the
+        parameters only. And since each row of the softmax weights A_h sums to 1,
+
+            A_h V_h = A_h (X W_v,h^T + 1 b_v,h^T) = (A_h X) W_v,h^T + b_v,h
+
+        so the tokens are pooled first and projected after: N·h vectors instead of M. Per sample this
+        costs O(M·D·N·h) instead of the O(M·D²) of projecting every agent to keys and values, and it is
+        still linear in M. b_k gets no gradient here, which is its true gradient (the softmax cancels it).
+        """
+        B, M, D = tokens.shape
         N, h = self.latents.shape[0], self.attn.num_heads
         d = D // h
         w_q, w_k, w_v = self.attn.in_proj_weight.chunk(3)  # each (D, D); rows h*d:(h+1)*d belong to head h
@@ -181,8 +227,6 @@ class LatentCrossAttention(nn.Module):
 
         # scores of every agent for every (latent, head), softmax over the agents
         scores = tokens @ folded.t()                                  # (B, M, D) @ (D, N*h) -> (B, M, N*h)
-        any_present = present.any(dim=1)                              # (B,)
-        ignore = ~present & any_present.unsqueeze(1)                  # (B, M); nobody present: ignore nothing
         scores = scores.masked_fill(ignore.unsqueeze(-1), float("-inf"))  # mask (B, M, 1)
         weights = scores.softmax(dim=1)                               # (B, M, N*h), sums to 1 over M
 
@@ -194,13 +238,9 @@ class LatentCrossAttention(nn.Module):
         heads = heads.view(h, B, N, d).permute(1, 2, 0, 3)            # (B, N, h, d)
         heads = heads.reshape(B, N, D) + b_v                          # heads concatenated: (B, N, D)
         out = self.attn.out_proj(heads)                               # (B, N, D)
-
-        keep = any_present.to(out.dtype).view(B, 1, 1)                # (B,) -> (B, 1, 1)
-        out = out * keep                                              # zero where nobody is present
         if not need_weights:
             return out, None
-        weights = weights.view(B, M, N, h).mean(dim=-1).transpose(1, 2)  # (B, M, N, h) -> (B, N, M), head mean
-        return out, (weights * keep)[:, :, :n_agents]                 # exactly 0 on absent agents
+        return out, weights.view(B, M, N, h).mean(dim=-1).transpose(1, 2)  # (B, M, N, h) -> (B, N, M), head mean
 
 
 class DecisionPerceiver(nn.Module):
@@ -213,6 +253,8 @@ class DecisionPerceiver(nn.Module):
     def __init__(self, n_actions, ego_dim=6, agent_dim=6, n_latents=4, latent_dim=128, n_heads=4,
                  hidden=128):
         super().__init__()
+        if latent_dim % n_heads:
+            raise ValueError(f"latent_dim must be a multiple of n_heads, got {latent_dim} and {n_heads}")
         self.config = config = PerceiverConfig(n_actions, ego_dim, agent_dim, n_latents, latent_dim,
                                                n_heads, hidden)
         self.encoder = AgentEncoder(config)

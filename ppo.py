@@ -13,7 +13,7 @@ The model is any of the project's networks: model(ego (B,6), others (B,M,6), mas
 
 Contents, top-down:
   1. rollout storage, shaped (num_steps, num_envs, ...) over the Dict observation
-  2. acting and collecting a rollout (truncation bootstraps from V(final_obs); optional double buffering)
+  2. acting and collecting a rollout (truncation bootstraps from V(final_obs))
   3. compute_gae
   4. the three losses as small functions
   5. the update: epochs of shuffled minibatches, gradient clipping, target-KL stop
@@ -25,11 +25,11 @@ import numpy as np
 import torch
 import torch.nn as nn
 
-OBS_KEYS = ("ego", "others", "mask")
+from perceiver import OBS_KEYS, model_inputs
 
 
-class NonFiniteLossError(RuntimeError):
-    """The loss, the gradient norm or a parameter became NaN or infinite during an update."""
+class NonFiniteError(RuntimeError):
+    """The policy's logits, the loss, the gradient norm or a parameter became NaN or infinite."""
 
 
 # --------------------------------------------------------------------------------------------------
@@ -88,6 +88,8 @@ def logprobs_and_entropy(logits: torch.Tensor, actions: torch.Tensor) -> tuple[t
 def act(model: nn.Module, ego, others, mask) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Sample a ~ π(·|s) (global torch RNG): returns (action, log π(a|s), V(s)), each (B,)."""
     logits, value = model(ego, others, mask)
+    if not torch.isfinite(logits).all():
+        raise NonFiniteError("the policy's logits are NaN or infinite")
     log_p = torch.log_softmax(logits, dim=-1)
     action = torch.multinomial(log_p.exp(), 1).squeeze(-1)
     return action, log_p.gather(-1, action.unsqueeze(-1)).squeeze(-1), value
@@ -96,7 +98,7 @@ def act(model: nn.Module, ego, others, mask) -> tuple[torch.Tensor, torch.Tensor
 @torch.inference_mode()
 def value_of(model: nn.Module, obs: dict, device="cpu") -> torch.Tensor:
     """V(s) for a batch of numpy observations {"ego", "others", "mask"}."""
-    _, value = model(*(torch.as_tensor(obs[k], dtype=torch.float32, device=device) for k in OBS_KEYS))
+    _, value = model(*model_inputs(obs, device))
     return value
 
 
@@ -107,6 +109,21 @@ class EpisodeTracker:
         self.returns = np.zeros(num_envs)
         self.lengths = np.zeros(num_envs, dtype=np.int64)
 
+    def step(self, reward: np.ndarray, terminated: np.ndarray, truncated: np.ndarray, info: dict) -> list[dict]:
+        """Count one vector step; returns one dict per episode it ended: return, length,
+        early_termination, crashed (the last two from the episode's final info where the env reports them)."""
+        self.returns += reward
+        self.lengths += 1
+        ended = terminated | truncated
+        final_info = info.get("final_info", {})
+        finished = [{"return": float(self.returns[i]), "length": int(self.lengths[i]),
+                     "early_termination": bool(_info_item(final_info, "early_termination", i, terminated[i])),
+                     "crashed": bool(_info_item(final_info, "crashed", i, False))}
+                    for i in np.flatnonzero(ended)]
+        self.returns[ended] = 0.0
+        self.lengths[ended] = 0
+        return finished
+
     def state_dict(self) -> dict:
         return {"returns": self.returns.copy(), "lengths": self.lengths.copy()}
 
@@ -115,62 +132,20 @@ class EpisodeTracker:
         self.lengths[:] = state["lengths"]
 
 
-class EnvGroups:
-    """The training envs as consecutive groups of sub-envs, each group its own gymnasium vector env,
-    so that collect_rollout can step one group while the policy acts for another.
-
-    One group is the usual synchronous vector step: the policy acts for all envs, then every worker
-    simulates, then the slowest one is waited for. Two groups are double buffering (as in Sample
-    Factory): the policy acts for group 0 while group 1's workers simulate, and the other way round,
-    so the main process's forward passes and the workers' uneven step times overlap instead of
-    adding up. Either way env i is seeded seed + i, and everything is in a fixed order (act for
-    group 0, send, act for group 1, send, ...), so a run is as deterministic as with one group.
-    The two differ only in how the sampling draws from the torch RNG are batched.
-    """
-
-    def __init__(self, vector_envs) -> None:
-        self.envs = list(vector_envs)
-        starts = np.cumsum([0] + [env.num_envs for env in self.envs])
-        self.slices = [slice(int(a), int(b)) for a, b in zip(starts[:-1], starts[1:])]  # env indices per group
-        self.num_envs = int(starts[-1])
-        self.single_observation_space = self.envs[0].single_observation_space
-        self._pending = {}  # actions sent to a synchronous vector env, stepped on receive
-
-    def reset(self, seed: int | None = None) -> tuple[dict, dict]:
-        """Reset every env (env i with seed + i); returns the observation of all envs and an empty info."""
-        parts = [env.reset(seed=None if seed is None else seed + s.start)[0] for env, s in zip(self.envs, self.slices)]
-        return concatenate_obs(parts), {}
-
-    def send(self, group: int, actions: np.ndarray) -> None:
-        """Start stepping group `group` with these actions (an AsyncVectorEnv starts at once)."""
-        env = self.envs[group]
-        if hasattr(env, "step_async"):
-            env.step_async(actions)
-        else:
-            self._pending[group] = actions
-
-    def receive(self, group: int):
-        """The group's (obs, reward, terminated, truncated, info) of the step last sent."""
-        env = self.envs[group]
-        if hasattr(env, "step_wait"):
-            return env.step_wait()
-        return env.step(self._pending.pop(group))
-
-
-def concatenate_obs(parts: list[dict]) -> dict:
-    return {k: np.concatenate([part[k] for part in parts]) for k in OBS_KEYS}
+def _info_item(info: dict, key: str, i: int, default):
+    """info[key][i] from a batched vector-env info dict, or default where env i did not report it."""
+    if key in info and info.get(f"_{key}", np.ones(len(info[key]), dtype=bool))[i]:
+        return info[key][i]
+    return default
 
 
 def collect_rollout(envs, model: nn.Module, buffer: RolloutBuffer, next_obs: dict,
                     tracker: EpisodeTracker, device="cpu") -> tuple[dict, list[dict]]:
-    """Fill `buffer` with num_steps steps of `envs`: an EnvGroups, or a single gymnasium VectorEnv
-    (one group). Vector envs must autoreset in SAME_STEP mode.
+    """Fill `buffer` with num_steps steps of a gymnasium vector env that autoresets in SAME_STEP mode.
 
     Starts from `next_obs` (the envs' current observation) and returns the observation after the
-    last step, plus one dict per finished episode: return, length, early_termination, crashed.
-
-    Per step t and group g, in this order: receive the group's results of step t - 1, store its
-    observation, act, send the actions. The results of the last step are received after the loop.
+    last step, plus one dict per finished episode (EpisodeTracker.step). Per step t: store the
+    observation, act, step the envs, record what they returned.
 
     With SAME_STEP autoreset, when an episode ends at step t the vector env has already reset it:
     obs_{t+1} is the next episode's first observation and info["final_obs"][i] (masked by
@@ -179,73 +154,36 @@ def collect_rollout(envs, model: nn.Module, buffer: RolloutBuffer, next_obs: dic
     where it terminated (no future), and V(obs_{t+1}) otherwise; the last step's V(obs_T) comes
     from one extra forward pass after the loop.
     """
-    groups = envs if isinstance(envs, EnvGroups) else EnvGroups([envs])
     store = buffer.numpy  # numpy views of the buffer's tensors
     final_values = torch.zeros_like(buffer.next_values)  # V(final_obs) where truncated
-    truncated_mask = torch.zeros_like(buffer.next_values, dtype=torch.bool)
+    truncated_at = torch.zeros_like(buffer.next_values, dtype=torch.bool)
     episodes = []
-
-    def receive(t: int, g: int) -> dict:
-        """Book group g's results of step t; returns its observation for step t + 1."""
-        obs, reward, terminated, truncated, info = groups.receive(g)
-        envs_g = groups.slices[g]  # the group's env indices
-        store["rewards"][t, envs_g] = reward
-        store["terminations"][t, envs_g] = terminated
-        ended = terminated | truncated
-        store["episode_ends"][t, envs_g] = ended
-        returns, lengths = tracker.returns[envs_g], tracker.lengths[envs_g]  # views
-        returns += reward
-        lengths += 1
-        if ended.any():
-            cut = truncated & ~terminated  # a crash at the time limit is a termination: no bootstrap
-            if cut.any():
-                idx = np.flatnonzero(cut)
-                final = {k: np.stack([info["final_obs"][i][k] for i in idx]) for k in OBS_KEYS}
-                final_values[t, envs_g.start + idx] = value_of(model, final, device).cpu()
-                truncated_mask[t, envs_g.start + idx] = True
-            final_info = info.get("final_info", {})
-            for i in np.flatnonzero(ended):
-                episodes.append({
-                    "return": float(returns[i]),
-                    "length": int(lengths[i]),
-                    "early_termination": bool(_info_item(final_info, "early_termination", i, terminated[i])),
-                    "crashed": bool(_info_item(final_info, "crashed", i, False)),
-                })
-            returns[ended] = 0.0
-            lengths[ended] = 0
-        return obs
-
-    obs_of_group = [{k: next_obs[k][envs_g] for k in OBS_KEYS} for envs_g in groups.slices]
     for t in range(buffer.num_steps):
-        for g, envs_g in enumerate(groups.slices):
-            if t > 0:
-                obs_of_group[g] = receive(t - 1, g)
-            for k in OBS_KEYS:
-                store[k][t, envs_g] = obs_of_group[g][k]
-            action, logprob, value = act(model, *(buffer.obs[k][t, envs_g].to(device) for k in OBS_KEYS))
-            action = action.cpu().numpy()
-            store["actions"][t, envs_g] = action
-            store["logprobs"][t, envs_g] = logprob.cpu().numpy()
-            store["values"][t, envs_g] = value.cpu().numpy()
-            groups.send(g, action)
-    for g in range(len(groups.slices)):
-        obs_of_group[g] = receive(buffer.num_steps - 1, g)
-    next_obs = concatenate_obs(obs_of_group)
+        for k in OBS_KEYS:
+            store[k][t] = next_obs[k]
+        action, logprob, value = act(model, *(buffer.obs[k][t].to(device) for k in OBS_KEYS))
+        action = action.cpu().numpy()
+        store["actions"][t], store["logprobs"][t], store["values"][t] = action, logprob.cpu().numpy(), value.cpu().numpy()
+
+        next_obs, reward, terminated, truncated, info = envs.step(action)
+
+        store["rewards"][t], store["terminations"][t] = reward, terminated
+        store["episode_ends"][t] = terminated | truncated
+        cut = truncated & ~terminated  # a crash at the time limit is a termination: no bootstrap
+        if cut.any():
+            idx = np.flatnonzero(cut)
+            final_obs = {k: np.stack([info["final_obs"][i][k] for i in idx]) for k in OBS_KEYS}
+            final_values[t, idx] = value_of(model, final_obs, device).cpu()
+            truncated_at[t, idx] = True
+        episodes += tracker.step(reward, terminated, truncated, info)
 
     # next_values[t] = V(s_{t+1}): the next step's value, V(obs_T) after the last step, V(final_obs) at
     # truncations; terminations are zeroed (compute_gae ignores them anyway).
     buffer.next_values[:-1] = buffer.values[1:]
     buffer.next_values[-1] = value_of(model, next_obs, device).cpu()
-    buffer.next_values[truncated_mask] = final_values[truncated_mask]
+    buffer.next_values[truncated_at] = final_values[truncated_at]
     buffer.next_values[buffer.terminations.bool()] = 0.0
     return next_obs, episodes
-
-
-def _info_item(info: dict, key: str, i: int, default):
-    """info[key][i] from a batched vector-env info dict, or default where env i did not report it."""
-    if key in info and info.get(f"_{key}", np.ones(len(info[key]), dtype=bool))[i]:
-        return info[key][i]
-    return default
 
 
 # --------------------------------------------------------------------------------------------------
@@ -341,7 +279,7 @@ def update(model: nn.Module, optimizer: torch.optim.Optimizer, batch: dict, *, u
     minibatch: advantages normalised to zero mean, unit std (norm_adv); loss = policy_loss +
     vf_coef · value_loss − ent_coef · entropy; gradient clipped to a global norm of max_grad_norm;
     one Adam step. target_kl: stop the whole update, before stepping, at the first minibatch whose
-    approximate KL exceeds it. Raises NonFiniteLossError on a NaN/inf loss, gradient norm or
+    approximate KL exceeds it. Raises NonFiniteError on a NaN/inf loss, gradient norm or
     parameter (the optimizer step is skipped where the loss or gradient is bad).
     Returns the means over the minibatches stepped, plus explained_variance of the rollout's values.
     """
@@ -370,13 +308,13 @@ def update(model: nn.Module, optimizer: torch.optim.Optimizer, batch: dict, *, u
                 stopped_early = True
                 break
             if not torch.isfinite(loss):
-                raise NonFiniteLossError(f"the PPO loss is {loss.item()} (policy {pg_loss.item()}, "
+                raise NonFiniteError(f"the PPO loss is {loss.item()} (policy {pg_loss.item()}, "
                                          f"value {v_loss.item()}, entropy {ent.item()})")
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             grad_norm = nn.utils.clip_grad_norm_(params, max_grad_norm)
             if not torch.isfinite(grad_norm):
-                raise NonFiniteLossError(f"the gradient norm is {grad_norm.item()}")
+                raise NonFiniteError(f"the gradient norm is {grad_norm.item()}")
             optimizer.step()
 
             steps += 1
@@ -386,7 +324,7 @@ def update(model: nn.Module, optimizer: torch.optim.Optimizer, batch: dict, *, u
         if stopped_early:
             break
     if not all(torch.isfinite(p).all() for p in params):
-        raise NonFiniteLossError("a network parameter became NaN or infinite")
+        raise NonFiniteError("a network parameter became NaN or infinite")
 
     stats = {k: v / max(steps, 1) for k, v in totals.items()}
     stats["explained_variance"] = explained_variance(batch["b_values"], batch["b_returns"])

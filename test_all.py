@@ -33,6 +33,7 @@ from highway_env.vehicle.behavior import IDMVehicle
 from highway_env.vehicle.kinematics import Vehicle
 from highway_env.vehicle.objects import Obstacle, RoadObject
 
+import checkpoint
 import envs
 import evaluate
 import fastsim
@@ -859,11 +860,13 @@ def test_perceiver_attention_is_explicit_softmax_qk_v():
         torch.testing.assert_close(value_m, value, rtol=1e-5, atol=1e-5)
 
 
-def test_perceiver_attention_matches_nn_multiheadattention_forward_and_gradients():
-    """The folded computation (W_k into the queries, W_v after pooling) against the module's own forward."""
+@pytest.mark.parametrize("folded", [True, False], ids=["folded", "plain"])
+def test_perceiver_attention_matches_nn_multiheadattention_forward_and_gradients(folded):
+    """Both computations (plain; folded: W_k into the queries, W_v after pooling) against the module's own forward."""
     torch.manual_seed(1)
     model = DecisionPerceiver(N_ACTIONS)
     cross = model.cross_attn
+    cross.use_folded = folded
     with torch.no_grad():
         cross.attn.in_proj_bias.normal_()
         cross.attn.out_proj.bias.normal_()
@@ -887,7 +890,36 @@ def test_perceiver_attention_matches_nn_multiheadattention_forward_and_gradients
         # b_k (in_proj_bias[D:2D]) cancels in the softmax: its true gradient is 0, as both give
         torch.testing.assert_close(g_mine, g_ref, rtol=1e-4, atol=1e-5, msg=name)
         if name == "in_proj_bias":
-            assert g_ref[D:2 * D].abs().max() < 1e-5 and g_mine[D:2 * D].abs().max() == 0
+            assert g_ref[D:2 * D].abs().max() < 1e-5 and g_mine[D:2 * D].abs().max() < 1e-5
+            if folded:  # the folded form never uses b_k: exactly 0
+                assert g_mine[D:2 * D].abs().max() == 0
+
+
+@pytest.mark.parametrize("M", [0, 1, 7])
+def test_folded_attention_equals_the_plain_formula(M):
+    """The fast path and softmax(QK^T/sqrt(d))V as written, on the whole network: outputs, weights and
+    gradients, with a sample where nobody is present (M = 0 included)."""
+    torch.manual_seed(2)
+    folded = DecisionPerceiver(N_ACTIONS)
+    with torch.no_grad():
+        folded.cross_attn.attn.in_proj_bias.normal_()
+        folded.cross_attn.attn.out_proj.bias.normal_()
+    plain = copy.deepcopy(folded)
+    plain.cross_attn.use_folded = False
+    ego, others, mask = make_batch(B=6, M=M)
+    outputs = []
+    for model in (folded, plain):
+        logits, value = model(ego, others, mask)
+        (logits.square().sum() + value.sum()).backward()
+        grads = {name: p.grad for name, p in model.named_parameters()}  # None where unused (M = 0: the encoder)
+        outputs.append((logits.detach(), value.detach(), model.attention_weights(ego, others, mask).detach(), grads))
+    for a, b in zip(outputs[0][:3], outputs[1][:3]):
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-5)
+    for name, grad in outputs[0][3].items():
+        if grad is None:
+            assert outputs[1][3][name] is None, name
+        else:  # in_proj_bias too: b_k's gradient is exactly 0 folded, float-rounding small plain
+            torch.testing.assert_close(grad, outputs[1][3][name], rtol=1e-4, atol=1e-5, msg=name)
 
 
 def test_initialisation_keeps_latents_and_fourier_layer():
@@ -1139,7 +1171,8 @@ def test_rollout_bootstraps_truncation_from_final_obs_and_not_terminations():
 
 class _ObsDeterminedPolicy(torch.nn.Module):
     """Acts on the one-hot target, but wrongly where others[0, 0] > 1 (so episodes end both ways); the
-    logits are so large that sampling is certain, so the actions do not depend on how the RNG is batched."""
+    logits are so large that sampling is certain, so two rollouts that draw from the RNG one after the
+    other act alike."""
 
     def forward(self, ego, others, mask):
         target = ego[:, :MatchTask.N_ACTIONS]
@@ -1155,34 +1188,28 @@ def _match_async_vec_env(n_envs, seed):
     return vec, obs
 
 
-@pytest.mark.parametrize("asynchronous", [False, True])
-def test_double_buffered_rollout_equals_one_vector_step(asynchronous):
-    """Two groups of 2 envs stepped in turn fill the buffer exactly as one vector env of 4 does."""
-    make = _match_async_vec_env if asynchronous else _match_vec_env
+def test_rollout_in_worker_processes_equals_the_rollout_in_this_process():
+    """The same 4 envs, stepped in worker processes or in this process, fill the buffer identically."""
     policy = _ObsDeterminedPolicy()
     single, obs_single = _match_vec_env(4, seed=5)
-    group_a, obs_a = make(2, seed=5)
-    group_b, obs_b = make(2, seed=7)
-    groups = ppo.EnvGroups([group_a, group_b])
-    assert groups.num_envs == 4 and groups.slices == [slice(0, 2), slice(2, 4)]
-    obs_groups = ppo.concatenate_obs([obs_a, obs_b])
+    workers, obs_workers = _match_async_vec_env(4, seed=5)
     try:
         buffers = [ppo.RolloutBuffer(12, 4, single.single_observation_space) for _ in range(2)]
         trackers = [ppo.EpisodeTracker(4) for _ in range(2)]
         for _ in range(3):  # episodes run across rollouts
             obs_single, episodes_single = ppo.collect_rollout(single, policy, buffers[0], obs_single, trackers[0])
-            obs_groups, episodes_groups = ppo.collect_rollout(groups, policy, buffers[1], obs_groups, trackers[1])
+            obs_workers, episodes_workers = ppo.collect_rollout(workers, policy, buffers[1], obs_workers, trackers[1])
             for name in ("actions", "logprobs", "rewards", "values", "next_values", "terminations", "episode_ends"):
                 assert torch.equal(getattr(buffers[0], name), getattr(buffers[1], name)), name
             for k in ppo.OBS_KEYS:
                 assert torch.equal(buffers[0].obs[k], buffers[1].obs[k])
-                assert np.array_equal(obs_single[k], obs_groups[k])
+                assert np.array_equal(obs_single[k], obs_workers[k])
             key = lambda e: (e["length"], e["return"], e["early_termination"])
-            assert sorted(episodes_single, key=key) == sorted(episodes_groups, key=key)
+            assert sorted(episodes_single, key=key) == sorted(episodes_workers, key=key)
         assert buffers[0].terminations.any() and (buffers[0].episode_ends > buffers[0].terminations).any()
         assert np.array_equal(trackers[0].returns, trackers[1].returns)
     finally:
-        for vec in (single, group_a, group_b):
+        for vec in (single, workers):
             vec.close()
 
 
@@ -1193,7 +1220,7 @@ def test_double_buffered_rollout_equals_one_vector_step(asynchronous):
 
 def _args(tmp_path, **overrides):
     settings = dict(env="highway-fast", n_envs=2, num_steps=16, total_timesteps=64, eval_every=32,
-                    eval_episodes=0, async_envs=False, progress=False, torch_threads=1, update_threads=1,
+                    eval_episodes=0, async_envs=False, progress=False, torch_threads=1,
                     minibatch_size=16, update_epochs=2, run_dir=str(tmp_path / "run"), **TINY)
     settings.update(overrides)
     return train.Args(**settings)
@@ -1237,15 +1264,15 @@ def test_cli_smoke_run_writes_checkpoint_and_eval_csv(tmp_path):
                       "--eval-every", "128", "--eval-episodes", "2", "--run-dir", str(run_dir), "--no-progress",
                       "--minibatch-size", "32", "--update-epochs", "2", *TINY_FLAGS)
     assert result.returncode == 0, result.stderr
-    checkpoint = train.load_checkpoint(run_dir / "checkpoint.pt")
-    assert checkpoint["format"] == "decision-perceiver/1"
-    assert (checkpoint["global_step"], checkpoint["update"]) == (128, 2)
-    assert checkpoint["args"]["env"] == "highway-fast" and checkpoint["args"]["n_latents"] == 2
-    assert set(checkpoint["rng"]) == {"python", "numpy", "torch"}
-    model = train.build_model(checkpoint["args"])
-    model.load_state_dict(checkpoint["model"])
-    rows = train.read_eval_rows(run_dir / "eval.csv")
-    assert list(rows[0]) == list(train.EVAL_FIELDS)
+    saved = checkpoint.load_checkpoint(run_dir / "checkpoint.pt")
+    assert saved["format"] == "decision-perceiver/1"
+    assert (saved["global_step"], saved["update"]) == (128, 2)
+    assert saved["args"]["env"] == "highway-fast" and saved["args"]["n_latents"] == 2
+    assert set(saved["rng"]) == {"python", "numpy", "torch"}
+    model = checkpoint.model_from_args(saved["args"])
+    model.load_state_dict(saved["model"])
+    rows = checkpoint.read_eval_rows(run_dir / "eval.csv")
+    assert list(rows[0]) == list(checkpoint.EVAL_FIELDS)
     assert [int(r["global_step"]) for r in rows] == [128] and int(rows[0]["episodes"]) == 2
     assert 0 < float(rows[0]["velocity_mean"]) < 40
     assert json.loads((run_dir / "args.json").read_text())["total_timesteps"] == 128
@@ -1253,25 +1280,24 @@ def test_cli_smoke_run_writes_checkpoint_and_eval_csv(tmp_path):
     assert not list(run_dir.glob("*.tmp"))
 
 
-@pytest.mark.parametrize("async_envs", [False, True])  # True: worker processes, double-buffered
+@pytest.mark.parametrize("async_envs", [False, True])  # True: worker processes
 def test_resume_is_exact(tmp_path, async_envs):
     torch.set_num_threads(1)
-    common = dict(total_timesteps=128, eval_every=64, eval_episodes=1, seed=3, async_envs=async_envs,
-                  double_buffer=async_envs)
+    common = dict(total_timesteps=128, eval_every=64, eval_episodes=1, seed=3, async_envs=async_envs)
     straight = train.train(_args(tmp_path / "a", **common))
     half = train.train(_args(tmp_path / "b", **{**common, "total_timesteps": 64}))
     resumed = train.train(train.Args(resume=half, total_timesteps=128, progress=False))
     assert resumed == half
-    a = train.load_checkpoint(Path(straight) / "checkpoint.pt")
-    b = train.load_checkpoint(Path(resumed) / "checkpoint.pt")
+    a = checkpoint.load_checkpoint(Path(straight) / "checkpoint.pt")
+    b = checkpoint.load_checkpoint(Path(resumed) / "checkpoint.pt")
     assert b["global_step"] == a["global_step"] == 128 and b["update"] == a["update"] == 4
     for key, tensor in a["model"].items():
         assert torch.equal(tensor, b["model"][key]), key
     for k in ("ego", "others", "mask"):
         assert torch.equal(a["next_obs"][k], b["next_obs"][k])
     # the same CSV, extended; its evaluations equal the straight run's
-    rows = train.read_eval_rows(Path(resumed) / "eval.csv")
-    straight_rows = train.read_eval_rows(Path(straight) / "eval.csv")
+    rows = checkpoint.read_eval_rows(Path(resumed) / "eval.csv")
+    straight_rows = checkpoint.read_eval_rows(Path(straight) / "eval.csv")
     assert [int(r["global_step"]) for r in rows] == [64, 128]
     for row, straight_row in zip(rows, straight_rows):
         assert {k: v for k, v in row.items() if k != "wall_time_s"} == \
@@ -1292,15 +1318,16 @@ def test_resume_with_a_different_env_or_model_is_a_clear_error(tmp_path, capsys)
     (tmp_path / "junk").mkdir()
     (tmp_path / "junk" / "checkpoint.pt").write_bytes(b"not a checkpoint")
     with pytest.raises(ValueError, match="not a readable checkpoint"):
-        train.load_checkpoint(tmp_path / "junk" / "checkpoint.pt")
+        checkpoint.load_checkpoint(tmp_path / "junk" / "checkpoint.pt")
     torch.save({"something": 1}, tmp_path / "foreign.pt")
     with pytest.raises(ValueError, match="not a train.py checkpoint"):
-        train.load_checkpoint(tmp_path / "foreign.pt")
+        checkpoint.load_checkpoint(tmp_path / "foreign.pt")
 
 
 @pytest.mark.parametrize("argv, message", [
     (["--env", "motorway"], "invalid choice: 'motorway' (choose from 'highway', 'highway-fast', 'intersection', 'roundabout')"),
-    (["--env", "roundabout", "--model", "mlp"], "invalid choice: 'mlp' (choose from 'decision_perceiver', 'deepset'"),
+    (["--env", "roundabout", "--model", "mlp"], "invalid choice: 'mlp' (choose from 'deepset', 'lffds', "
+                                                "'ego_attention', 'decision_perceiver')"),
     (["--env", "roundabout", "--actions", "seven"], "invalid choice: 'seven' (choose from 'nine', 'five')"),
     (["--env", "roundabout", "--total-timesteps", "0"], "--total-timesteps must be a positive integer"),
     (["--env", "roundabout", "--n-envs", "-2"], "--n-envs must be a positive integer"),
@@ -1335,16 +1362,16 @@ def test_nan_loss_stops_with_a_clear_error_and_keeps_the_last_good_checkpoint(tm
     args = _args(tmp_path, total_timesteps=128, eval_every=32, num_steps=16, minibatch_size=16, update_epochs=1)
     with pytest.raises(train.TrainingError, match=r"the PPO loss is nan.*last good checkpoint \(64 steps\)"):
         train.train(args)
-    checkpoint = train.load_checkpoint(Path(args.run_dir) / "checkpoint.pt")
-    assert checkpoint["global_step"] == 64
-    assert all(torch.isfinite(t).all() for t in checkpoint["model"].values())
+    saved = checkpoint.load_checkpoint(Path(args.run_dir) / "checkpoint.pt")
+    assert saved["global_step"] == 64
+    assert all(torch.isfinite(t).all() for t in saved["model"].values())
 
 
 def test_dead_worker_is_a_clear_error_not_a_hang(tmp_path, monkeypatch):
     real_collect = ppo.collect_rollout
 
     def collect_after_killing_a_worker(train_envs, *args, **kwargs):
-        worker = train.worker_processes(train_envs)[1]
+        worker = train_envs.processes[1]
         worker.kill()  # as the out-of-memory killer would
         worker.join(timeout=10)
         return real_collect(train_envs, *args, **kwargs)
@@ -1404,12 +1431,11 @@ def make_run_dir(tmp_path, name, args: dict, seed=0) -> Path:
     run_dir = tmp_path / name
     run_dir.mkdir()
     torch.manual_seed(seed)
-    model = train.build_model(args)
+    model = checkpoint.model_from_args(args)
     optimizer = torch.optim.Adam(model.parameters())
-    checkpoint = {"format": train.CHECKPOINT_FORMAT, "model": model.state_dict(),
-                  "optimizer": optimizer.state_dict(), "args": args, "global_step": 0, "update": 0,
-                  "rng": train.get_rng_state()}
-    torch.save(checkpoint, run_dir / "checkpoint.pt")
+    saved = {"format": checkpoint.FORMAT, "model": model.state_dict(), "optimizer": optimizer.state_dict(),
+             "args": args, "global_step": 0, "update": 0, "rng": checkpoint.get_rng_state()}
+    torch.save(saved, run_dir / "checkpoint.pt")
     (run_dir / "args.json").write_text(json.dumps(args))
     return run_dir
 
@@ -1418,7 +1444,7 @@ def write_eval_csv(run_dir: Path, velocity_level: float) -> None:
     """A plausible eval.csv: three periodic evaluations whose velocity rises from `velocity_level`."""
     with open(run_dir / "eval.csv", "w", newline="") as handle:
         writer = csv.writer(handle)
-        writer.writerow(train.EVAL_FIELDS)
+        writer.writerow(checkpoint.EVAL_FIELDS)
         for k in range(3):
             writer.writerow([(k + 1) * 1000, 5, velocity_level + k, 1.0, 10.0 + 2 * k, 3.0, 0.5, 0.5, 12.0, 3.0 * k])
 
@@ -1667,9 +1693,9 @@ def bad_checkpoint_dirs(tmp_path):
     foreign.mkdir()
     torch.save({"state_dict": {"w": torch.zeros(2)}, "epoch": 3}, foreign / "checkpoint.pt")
     mismatched = make_run_dir(tmp_path, "mismatched", tiny_args("deepset"))
-    checkpoint = torch.load(mismatched / "checkpoint.pt", weights_only=False)
-    checkpoint["args"]["model"] = "ego_attention"  # the weights no longer fit the network it names
-    torch.save(checkpoint, mismatched / "checkpoint.pt")
+    saved = torch.load(mismatched / "checkpoint.pt", weights_only=False)
+    saved["args"]["model"] = "ego_attention"  # the weights no longer fit the network it names
+    torch.save(saved, mismatched / "checkpoint.pt")
     empty = tmp_path / "empty"
     empty.mkdir()
     return {"corrupt": corrupt, "foreign": foreign, "mismatched": mismatched, "empty": empty}

@@ -13,22 +13,17 @@ envs.make_env (env i seeded with seed + i), and the learners run the paper's PPO
 env per rollout, minibatch 128, 10 epochs, γ 0.95, λ 0.95, c1 0.25, c2 0, ε 0.2, lr 3e-4, grad norm
 0.5). Methods:
 
-  random         one AsyncVectorEnv from envs.make_vec_env, actions from action_space.sample(), one
-                 synchronous vector step after the other: raw stepping, as any PPO loop steps
-  random_db      the same envs as train.py --double-buffer steps them (train.make_train_envs: two groups
-                 of worker processes, stepped in turn, see ppo.EnvGroups), random actions
-  train          train.py's loop (train.train) with --double-buffer, the paper's DecisionPerceiver; time
-                 = the loop's rollouts, updates and logging (the checkpoint's timing record: no start-up,
-                 env creation or evaluation)
-  replay         the actions `train` took, replayed on a fresh AsyncVectorEnv (same seeds), one synchronous
-                 vector step after the other: the very trajectories of `train`, so the same simulator
-                 work, without the learner (the policy changes what the simulator does: e.g. 20.9 against
-                 23.3 ms of worker CPU per step for train_sync and random on highway-fast,
-                 bench/results/train.json)
-  replay_db      the same actions replayed through train.py's two env groups, in its order
-  train_sync     train.py's defaults: the same loop with one synchronous vector step, like `random`
-  train_small    train's loop (--double-buffer) with a DecisionPerceiver of SB3's default MLP's size
-                 (16,602 parameters)
+  random         one vector env of worker processes from envs.make_vec_env, actions from
+                 action_space.sample(), one synchronous vector step after the other: raw stepping
+  train          the loop train.train runs, timed from outside: ppo.collect_rollout, ppo.compute_gae and
+                 ppo.update with the paper's settings and DecisionPerceiver on envs.make_vec_env's envs;
+                 time = the rollouts and the updates (no start-up, env creation, logging, evaluation or
+                 checkpoint)
+  replay         the actions `train` took, replayed on a fresh vector env (same seeds): the very
+                 trajectories of `train`, so the same simulator work, without the learner (the policy
+                 changes what the simulator does: e.g. 20.9 against 23.3 ms of worker CPU per step for
+                 train and random on highway-fast, bench/results/train.json)
+  train_small    train's loop with a DecisionPerceiver of SB3's default MLP's size (16,602 parameters)
   sb3_mlp        SB3 PPO, MultiInputPolicy (its default: 64x64 tanh MLPs on the flattened Dict, 18,826
                  parameters), SubprocVecEnv
   sb3_same_net   SB3 PPO with the DecisionPerceiver's encoder as features extractor and the same 128x128
@@ -50,10 +45,8 @@ import json
 import os
 import platform
 import resource
-import shutil
 import statistics
 import sys
-import tempfile
 import time
 from functools import partial
 from pathlib import Path
@@ -65,9 +58,9 @@ import torch  # noqa: E402
 
 import numpy as np  # noqa: E402
 
+import checkpoint  # noqa: E402
 import envs  # noqa: E402
 import ppo  # noqa: E402
-import train  # noqa: E402
 
 SMALL_NET = {"n_latents": 2, "latent_dim": 16, "n_heads": 2, "hidden": 64}
 PPO_SETTINGS = dict(num_steps=64, minibatch_size=128, update_epochs=10, gamma=0.95, gae_lambda=0.95,
@@ -99,95 +92,64 @@ def bench_random(env: str, n_envs: int, steps: int, seed: int, env_config: dict 
             "workers_cpu_s": children_cpu_s() - workers_start}
 
 
-def bench_random_db(env: str, n_envs: int, steps: int, seed: int, env_config: dict | None) -> dict:
-    """Random actions through train.py's env groups, in ppo.collect_rollout's order: for each group,
-    receive its last step's results, then send it its next actions."""
-    workers_start = children_cpu_s()
-    groups = train.make_train_envs(train.Args(env=env, n_envs=n_envs, seed=seed, env_config=env_config,
-                                              double_buffer=True))
-    try:
-        groups.reset(seed=seed)
-        spaces = [group.action_space for group in groups.envs]
-        for g, space in enumerate(spaces):
-            space.seed(seed + g)
-            groups.send(g, space.sample())
+class RecordingEnvs:
+    """Steps a vector env and keeps every batch of actions it was given (for the replay)."""
 
-        def step():
-            for g, space in enumerate(spaces):
-                groups.receive(g)
-                groups.send(g, space.sample())
+    def __init__(self, vec_env, record: list) -> None:
+        self.vec_env, self.record = vec_env, record
 
-        for _ in range(5):  # warm-up
-            step()
-        n = steps // n_envs
-        start, cpu_start = time.perf_counter(), time.process_time()
-        for _ in range(n):
-            step()
-        seconds, cpu = time.perf_counter() - start, time.process_time() - cpu_start
-        for g in range(len(spaces)):
-            groups.receive(g)
-    finally:
-        train.close_envs(groups)
-    return {"steps": n * n_envs, "seconds": seconds, "main_cpu_s": cpu,
-            "workers_cpu_s": children_cpu_s() - workers_start}
+    def step(self, actions):
+        self.record.append(np.array(actions))
+        return self.vec_env.step(actions)
 
 
 def bench_train(env: str, n_envs: int, steps: int, seed: int, env_config: dict | None, sizes: dict | None = None,
-                record: list | None = None, **flags) -> dict:
-    """train.train on a temporary run directory; `record` (a list) receives every (group, actions) sent."""
-    run_dir = Path(tempfile.mkdtemp(prefix="bench_train_"))
+                record: list | None = None) -> dict:
+    """train.train's loop with the paper's PPO settings, its rollouts and updates timed from outside.
+    `record` (a list) receives every batch of actions the envs were stepped with."""
+    s = PPO_SETTINGS
     workers_start = children_cpu_s()
-    send = ppo.EnvGroups.send
-    if record is not None:
-        def recording_send(groups, group, actions):
-            record.append((group, np.array(actions)))
-            send(groups, group, actions)
-        ppo.EnvGroups.send = recording_send
-    try:
-        args = train.Args(env=env, n_envs=n_envs, total_timesteps=steps, eval_every=steps, eval_episodes=0,
-                          seed=seed, run_dir=str(run_dir / "run"), progress=False, env_config=env_config,
-                          **PPO_SETTINGS, **(sizes or {}), **flags)
-        start = time.perf_counter()
-        train.train(args)
-        total = time.perf_counter() - start
-        timing = train.load_checkpoint(run_dir / "run" / "checkpoint.pt")["timing"]
-    finally:
-        ppo.EnvGroups.send = send
-        shutil.rmtree(run_dir, ignore_errors=True)
-    return {"steps": timing["env_steps"], "seconds": timing["loop_s"], "rollout_s": timing["rollout_s"],
-            "update_s": timing["update_s"], "whole_call_s": total,
-            "main_cpu_s": timing["process_cpu_s"],  # the loop's, plus the final checkpoint's few ms
-            "workers_cpu_s": children_cpu_s() - workers_start}
+    torch.manual_seed(seed)
+    model = checkpoint.model_from_args({"env": env, "model": "decision_perceiver", **(sizes or {})})
+    optimizer = torch.optim.Adam(model.parameters(), lr=s["learning_rate"], eps=1e-5, fused=True)
+    vec = envs.make_vec_env(env, n_envs, seed=seed, config=env_config)
+    stepped = vec if record is None else RecordingEnvs(vec, record)
+    rollout_s = update_s = 0.0
+    with envs.closing(vec):
+        next_obs, _ = vec.reset(seed=seed)
+        buffer = ppo.RolloutBuffer(s["num_steps"], n_envs, vec.single_observation_space)
+        tracker = ppo.EpisodeTracker(n_envs)
+        done, cpu_start = 0, time.process_time()
+        while done < steps:
+            start = time.perf_counter()
+            next_obs, _ = ppo.collect_rollout(stepped, model, buffer, next_obs, tracker)
+            middle = time.perf_counter()
+            advantages, returns = ppo.compute_gae(buffer.rewards, buffer.values, buffer.next_values,
+                                                  buffer.terminations, buffer.episode_ends, s["gamma"],
+                                                  s["gae_lambda"])
+            ppo.update(model, optimizer, buffer.flatten(advantages, returns), update_epochs=s["update_epochs"],
+                       minibatch_size=s["minibatch_size"], clip_coef=s["clip_coef"], clip_vloss=False,
+                       norm_adv=True, ent_coef=s["ent_coef"], vf_coef=s["vf_coef"],
+                       max_grad_norm=s["max_grad_norm"])
+            rollout_s += middle - start
+            update_s += time.perf_counter() - middle
+            done += n_envs * s["num_steps"]
+        cpu = time.process_time() - cpu_start
+    return {"steps": done, "seconds": rollout_s + update_s, "rollout_s": rollout_s, "update_s": update_s,
+            "main_cpu_s": cpu, "workers_cpu_s": children_cpu_s() - workers_start}
 
 
-def bench_replay(env: str, n_envs: int, steps: int, seed: int, env_config: dict | None, record: list,
-                 double_buffer: bool) -> dict:
-    """Replay the (group, actions) sends of a train.py run, from the same seeds: the same trajectories."""
+def bench_replay(env: str, n_envs: int, steps: int, seed: int, env_config: dict | None, record: list) -> dict:
+    """Replay the action batches of a `train` measurement from the same seeds: the same trajectories."""
     workers_start = children_cpu_s()
-    n_groups = 1 + max(g for g, _ in record)  # as many as the recorded run had
-    if double_buffer:
-        groups = train.make_train_envs(train.Args(env=env, n_envs=n_envs, seed=seed, env_config=env_config,
-                                                  double_buffer=True))
-    else:  # one vector env; a step's actions are the n_groups consecutive sends
-        groups = ppo.EnvGroups([envs.make_vec_env(env, n_envs, seed=seed, config=env_config)])
-    try:
-        groups.reset(seed=seed)
+    vec = envs.make_vec_env(env, n_envs, seed=seed, config=env_config)
+    with envs.closing(vec):
+        vec.reset(seed=seed)
         start, cpu_start = time.perf_counter(), time.process_time()
-        if double_buffer:
-            for i, (g, actions) in enumerate(record):
-                if i >= n_groups:  # group g's previous step, before its next one (collect_rollout's order)
-                    groups.receive(g)
-                groups.send(g, actions)
-            for g in range(n_groups):
-                groups.receive(g)
-        else:
-            for i in range(0, len(record), n_groups):
-                groups.send(0, np.concatenate([actions for _, actions in record[i:i + n_groups]]))
-                groups.receive(0)
+        for actions in record:
+            vec.step(actions)
         seconds, cpu = time.perf_counter() - start, time.process_time() - cpu_start
-    finally:
-        train.close_envs(groups)
-    return {"steps": len(record) * n_envs // n_groups, "seconds": seconds, "main_cpu_s": cpu,
+    return {"steps": len(record) * n_envs, "seconds": seconds, "main_cpu_s": cpu,
             "workers_cpu_s": children_cpu_s() - workers_start}
 
 
@@ -259,20 +221,17 @@ def main() -> int:
     env_config = {"accelerate": False} if args.stock else None
     common = (args.n_envs, args.steps, args.seed, env_config)
 
-    record = []  # the actions of the last `train` run, for the replays right after it
+    record = []  # the actions of the last `train` measurement, for the replay right after it
 
     def train_recording(e):
         record.clear()
-        return bench_train(e, *common, record=record, double_buffer=True)
+        return bench_train(e, *common, record=record)
 
     methods = {
         "random": lambda e: bench_random(e, *common),
-        "random_db": lambda e: bench_random_db(e, *common),
         "train": train_recording,
-        "replay": lambda e: bench_replay(e, *common, record, double_buffer=False),
-        "replay_db": lambda e: bench_replay(e, *common, record, double_buffer=True),
-        "train_sync": lambda e: bench_train(e, *common, double_buffer=False),
-        "train_small": lambda e: bench_train(e, *common, SMALL_NET, double_buffer=True),
+        "replay": lambda e: bench_replay(e, *common, record),
+        "train_small": lambda e: bench_train(e, *common, SMALL_NET),
     }
     if not args.no_sb3:
         methods["sb3_mlp"] = lambda e: bench_sb3(e, *common, same_net=False)
@@ -296,7 +255,7 @@ def main() -> int:
     # per scenario and method: medians over rounds, ratios taken within a round
     by = {(m["env"], m["method"], m["round"]): m for m in measurements}
     rounds = range(args.rounds)
-    references = ["random", "random_db", "replay", "replay_db"] + ([] if args.no_sb3 else ["sb3_mlp", "sb3_same_net"])
+    references = ["random", "replay"] + ([] if args.no_sb3 else ["sb3_mlp", "sb3_same_net"])
     summary = {}
     for env in args.envs:
         summary[env] = {}

@@ -1,0 +1,210 @@
+"""What a training run keeps on disk, and how it comes back: checkpoints for an exact resume, eval.csv.
+
+    checkpoint.save_checkpoint(run_dir / "checkpoint.pt", args, model, optimizer, counters,
+                               train_envs, next_obs, tracker)      # between two updates
+    saved = checkpoint.load_checkpoint(run_dir / "checkpoint.pt")  # ValueError (one line) if it is not one
+    model = checkpoint.model_from_args(saved["args"])              # the network, rebuilt without flags
+    next_obs, counters = checkpoint.restore(saved, model, optimizer, train_envs, tracker)
+
+A resume is exact: N steps, then a resume to 2N, gives the network that 2N steps in one go give. That
+needs, besides the network and the optimizer, every RNG state, the envs' current observation, each
+episode's running return and length, and every environment's full simulator state.
+
+Contents, top-down:
+  1. atomic writes: a crash mid-write leaves the previous file
+  2. RNG states (python, numpy, torch), and a block that leaves them as they were
+  3. environment snapshots: each worker's simulator state, pickled
+  4. checkpoint.pt: save, load, restore; the network from a run's args
+  5. eval.csv: one row per periodic evaluation
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import os
+import pickle
+import random
+from pathlib import Path
+
+import numpy as np
+import torch
+
+import baselines
+import envs
+
+FORMAT = "decision-perceiver/1"
+REQUIRED = ("model", "optimizer", "args", "global_step", "update", "rng")  # what every checkpoint holds
+
+# --------------------------------------------------------------------------------------------------
+# 1. Atomic writes
+# --------------------------------------------------------------------------------------------------
+
+
+def write_atomic(path: Path, data: str | bytes) -> None:
+    """Write to a temporary file in the same directory, flush it to disk, then rename it over `path`:
+    a crash at any point leaves either the old file or the new one, never half of one."""
+    path = Path(path)
+    temporary = path.with_name(path.name + ".tmp")
+    with open(temporary, "wb") as handle:
+        handle.write(data.encode() if isinstance(data, str) else data)
+        handle.flush()
+        os.fsync(handle.fileno())
+    os.replace(temporary, path)
+
+
+# --------------------------------------------------------------------------------------------------
+# 2. RNG states
+# --------------------------------------------------------------------------------------------------
+
+
+def get_rng_state() -> dict:
+    """The python, numpy and torch global RNG states, as tensors and plain types (weights_only loads them)."""
+    name, keys, pos, has_gauss, cached = np.random.get_state()
+    return {"python": random.getstate(), "torch": torch.get_rng_state(),
+            "numpy": {"name": name, "keys": torch.from_numpy(keys.astype(np.int64)), "pos": int(pos),
+                      "has_gauss": int(has_gauss), "cached_gaussian": float(cached)}}
+
+
+def set_rng_state(state: dict) -> None:
+    version, internal, gauss = state["python"]
+    random.setstate((version, tuple(internal), gauss))
+    torch.set_rng_state(state["torch"])
+    n = state["numpy"]
+    np.random.set_state((n["name"], n["keys"].numpy().astype(np.uint32), n["pos"], n["has_gauss"],
+                         n["cached_gaussian"]))
+
+
+class preserved_rng:
+    """`with preserved_rng():` leaves the python, numpy and torch RNGs as they were (evaluation must
+    not shift training)."""
+
+    def __enter__(self):
+        self.state = get_rng_state()
+
+    def __exit__(self, *exc):
+        set_rng_state(self.state)
+
+
+# --------------------------------------------------------------------------------------------------
+# 3. Environment snapshots
+# --------------------------------------------------------------------------------------------------
+
+
+def env_states(vec_env) -> list[bytes]:
+    """Each sub-env's full simulator state, pickled: road, vehicles, RNG, step counter, wrappers.
+
+    `call("env")` returns what the outermost wrapper (gym.make's OrderEnforcing, whose only state is
+    "has been reset") wraps, i.e. every inner wrapper and the highway-env env with its np_random.
+    A pickled copy continues exactly like the original (trajectories, resets and all)."""
+    return [pickle.dumps(state) for state in vec_env.call("env")]
+
+
+def restore_env_states(vec_env, states: list[bytes]) -> None:
+    if len(states) != vec_env.num_envs:
+        raise ValueError(f"the checkpoint holds {len(states)} environment states for {vec_env.num_envs} envs")
+    vec_env.set_attr("env", [pickle.loads(state) for state in states])
+
+
+# --------------------------------------------------------------------------------------------------
+# 4. checkpoint.pt
+# --------------------------------------------------------------------------------------------------
+
+
+def save_checkpoint(path: Path, args: dict, model, optimizer, counters: dict, train_envs, next_obs: dict,
+                    tracker) -> None:
+    """checkpoint.pt, written atomically. counters: global_step, update, wall_time_s (all sessions)."""
+    state = {
+        "format": FORMAT,
+        "model": model.state_dict(),
+        "optimizer": optimizer.state_dict(),
+        "args": dict(args),
+        "global_step": counters["global_step"],
+        "update": counters["update"],
+        "wall_time_s": counters["wall_time_s"],
+        "rng": get_rng_state(),
+        # what an exact resume needs besides the above
+        "env_states": env_states(train_envs),
+        "next_obs": {k: torch.from_numpy(np.array(v)) for k, v in next_obs.items()},
+        "episode_tracker": {k: torch.from_numpy(v) for k, v in tracker.state_dict().items()},
+    }
+    buffer = io.BytesIO()
+    torch.save(state, buffer)
+    write_atomic(path, buffer.getvalue())
+
+
+def load_checkpoint(path) -> dict:
+    """Read a checkpoint.pt written by train.py (torch.load with weights_only=True: tensors and plain
+    types only, no code runs); ValueError with a one-line reason for anything else."""
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except FileNotFoundError:
+        raise ValueError(f"no such file: {path}") from None
+    except Exception as error:  # torch raises many types for truncated or foreign files
+        reason = str(error).strip().splitlines()[0] if str(error).strip() else type(error).__name__
+        raise ValueError(f"not a readable checkpoint ({reason[:200]})") from None
+    if not isinstance(state, dict) or state.get("format") != FORMAT:
+        raise ValueError(f"not a train.py checkpoint (expected format {FORMAT!r})")
+    missing = [k for k in REQUIRED if k not in state]
+    if missing:
+        raise ValueError(f"incomplete checkpoint: no {', '.join(missing)}")
+    return state
+
+
+def restore(saved: dict, model, optimizer, train_envs, tracker) -> tuple[dict, dict]:
+    """Put a run back where `saved` left it: network, optimizer, every env's simulator, the episode
+    tracker and the RNGs. Returns the envs' observation (the next step's input) and the counters."""
+    model.load_state_dict(saved["model"])
+    optimizer.load_state_dict(saved["optimizer"])
+    restore_env_states(train_envs, saved["env_states"])
+    tracker.load_state_dict({k: v.numpy() for k, v in saved["episode_tracker"].items()})
+    set_rng_state(saved["rng"])  # last: building the network and the envs drew from the RNGs
+    next_obs = {k: v.numpy().copy() for k, v in saved["next_obs"].items()}
+    counters = {"global_step": saved["global_step"], "update": saved["update"],
+                "wall_time_s": saved.get("wall_time_s", 0.0)}
+    return next_obs, counters
+
+
+def model_from_args(args: dict) -> torch.nn.Module:
+    """The network a run's args describe: model name, scenario and action set (the number of actions),
+    size settings. ValueError (one line) where they do not make a network."""
+    n_actions = envs.n_actions(args["env"], args.get("actions", "nine"))
+    sizes = {name: args.get(name) for name in baselines.SIZE_NAMES}
+    return baselines.build_model(args["model"], n_actions, **sizes)
+
+
+# --------------------------------------------------------------------------------------------------
+# 5. eval.csv
+# --------------------------------------------------------------------------------------------------
+
+EVAL_FIELDS = ("global_step", "episodes", "velocity_mean", "velocity_std", "return_mean", "return_std",
+               "early_termination_rate", "crash_rate", "length_mean", "wall_time_s")
+
+
+def append_eval_row(path: Path, row: dict) -> None:
+    new = not Path(path).exists()
+    with open(path, "a", newline="") as handle:
+        writer = csv.DictWriter(handle, fieldnames=EVAL_FIELDS)
+        if new:
+            writer.writeheader()
+        writer.writerow(row)
+
+
+def read_eval_rows(path: Path) -> list[dict]:
+    """eval.csv's rows as dicts of strings; [] when there is none."""
+    if not Path(path).is_file():
+        return []
+    with open(path, newline="") as handle:
+        return list(csv.DictReader(handle))
+
+
+def keep_eval_rows_up_to(path: Path, global_step: int) -> None:
+    """On resume: drop rows written after the checkpoint (an evaluation whose checkpoint never landed)."""
+    rows = read_eval_rows(path)
+    kept = [row for row in rows if int(float(row["global_step"])) <= global_step]
+    if len(kept) != len(rows):
+        text = io.StringIO()
+        writer = csv.DictWriter(text, fieldnames=EVAL_FIELDS)
+        writer.writeheader()
+        writer.writerows(kept)
+        write_atomic(path, text.getvalue())
