@@ -32,6 +32,7 @@ RESULTS = ROOT / "bench" / "results" / "study"  # --results moves it (e.g. when 
 VARIANTS = {
     "paper": [],
     "gamma0.8": ["--gamma", "0.8"],
+    "gamma0.9": ["--gamma", "0.9"],
     "ent0.01": ["--ent-coef", "0.01"],
     "envs2": ["--n-envs", "2"],
     "lr1e-4": ["--learning-rate", "1e-4"],
@@ -47,7 +48,7 @@ PLANS = {
     "roundabout-screen": ("roundabout", 100_000, 25_000, 50, 200,
                           [(v, s) for s in (0, 1) for v in ("gamma0.8", "paper", "ent0.01")] + [("gamma0.8", 2)]),
     "highway-fast-screen": ("highway-fast", 100_000, 25_000, 50, 200,
-                            [(v, s) for s in (0, 1) for v in ("gamma0.8", "paper", "ent0.01")]),
+                            [(v, s) for s in (0, 1) for v in ("gamma0.8", "paper", "ent0.01", "gamma0.9")]),
     "roundabout-sb3": ("roundabout", 100_000, 25_000, 50, 200, [("sb3", 0), ("sb3", 1)]),
     "highway-fast-sb3": ("highway-fast", 100_000, 25_000, 50, 200, [("sb3", 0), ("sb3", 1)]),
 }
