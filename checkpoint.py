@@ -1,27 +1,32 @@
-"""What a training run keeps on disk, and how it comes back: checkpoints for an exact resume, eval.csv.
+"""What a training run keeps on disk, and how it comes back: the policy, checkpoints for an exact resume, eval.csv.
+
+    model, policy = checkpoint.load_policy("runs/RUN/policy.pt")   # the trained network, ready to use
 
     checkpoint.save_checkpoint(run_dir / "checkpoint.pt", args, model, optimizer, counters,
                                train_envs, next_obs, tracker)      # between two updates
     saved = checkpoint.load_checkpoint(run_dir / "checkpoint.pt")  # ValueError (one line) if it is not one
-    model = checkpoint.model_from_args(saved["args"])              # the network, rebuilt without flags
     next_obs, counters = checkpoint.restore(saved, model, optimizer, train_envs, tracker)
 
-A resume is exact: N steps, then a resume to 2N, gives the network that 2N steps in one go give. That
-needs, besides the network and the optimizer, every RNG state, the envs' current observation, each
-episode's running return and length, and every environment's full simulator state.
+policy.pt is small (the network's weights and the settings that rebuild it) and holds only tensors and
+plain types, so it loads with weights_only=True and can be shared. checkpoint.pt is what an exact
+resume needs: N steps, then a resume to 2N, gives the network that 2N steps in one go give. That takes,
+besides the network and the optimizer, every RNG state, the envs' current observation, each episode's
+running return and length, and every environment's full simulator state (pickled, lzma-compressed).
 
 Contents, top-down:
-  1. atomic writes: a crash mid-write leaves the previous file
+  1. atomic writes (a crash mid-write leaves the previous file) and reads that run no code
   2. RNG states (python, numpy, torch), and a block that leaves them as they were
-  3. environment snapshots: each worker's simulator state, pickled
-  4. checkpoint.pt: save, load, restore; the network from a run's args
-  5. eval.csv: one row per periodic evaluation
+  3. environment snapshots: every worker's simulator state, pickled and compressed
+  4. policy.pt: the network alone; model_from_args rebuilds a network from a run's settings
+  5. checkpoint.pt: save, load, restore
+  6. eval.csv: one row per periodic evaluation
 """
 
 from __future__ import annotations
 
 import csv
 import io
+import lzma
 import os
 import pickle
 import random
@@ -34,10 +39,11 @@ import baselines
 import envs
 
 FORMAT = "decision-perceiver/1"
+POLICY_FORMAT = "decision-perceiver-policy/1"
 REQUIRED = ("model", "optimizer", "args", "global_step", "update", "rng")  # what every checkpoint holds
 
 # --------------------------------------------------------------------------------------------------
-# 1. Atomic writes
+# 1. Atomic writes, safe reads
 # --------------------------------------------------------------------------------------------------
 
 
@@ -51,6 +57,23 @@ def write_atomic(path: Path, data: str | bytes) -> None:
         handle.flush()
         os.fsync(handle.fileno())
     os.replace(temporary, path)
+
+
+def _load(path, what: str) -> dict:
+    """torch.load with weights_only=True (tensors and plain types only, no code runs), one-line errors."""
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except FileNotFoundError:
+        raise ValueError(f"no such file: {path}") from None
+    except Exception as error:  # torch raises many types for truncated or foreign files
+        raise ValueError(f"not a readable {what} ({_first_line(error)[:200]})") from None
+    if not isinstance(state, dict):
+        raise ValueError(f"not a train.py {what} (it holds no dict)")
+    return state
+
+
+def _first_line(error: Exception) -> str:
+    return str(error).strip().splitlines()[0] if str(error).strip() else type(error).__name__
 
 
 # --------------------------------------------------------------------------------------------------
@@ -91,23 +114,71 @@ class preserved_rng:
 # --------------------------------------------------------------------------------------------------
 
 
-def env_states(vec_env) -> list[bytes]:
-    """Each sub-env's full simulator state, pickled: road, vehicles, RNG, step counter, wrappers.
+def env_snapshot(vec_env) -> bytes:
+    """Every sub-env's full simulator state (road, vehicles, RNG, step counter, wrappers), pickled as
+    one list and lzma-compressed.
 
     `call("env")` returns what the outermost wrapper (gym.make's OrderEnforcing, whose only state is
     "has been reset") wraps, i.e. every inner wrapper and the highway-env env with its np_random.
-    A pickled copy continues exactly like the original (trajectories, resets and all)."""
-    return [pickle.dumps(state) for state in vec_env.call("env")]
+    A pickled copy continues exactly like the original (trajectories, resets and all). Compression is
+    lossless, so the resume stays exact; it pays because most of a state is fastsim's per-road lane
+    table, the same in every env of a run, which lzma's 4 MiB window (preset 3) stores once
+    (24 roundabout envs: 40 MB of pickles, a few hundred kB compressed, about a second).
+    """
+    return lzma.compress(pickle.dumps(vec_env.call("env")), preset=3)
 
 
-def restore_env_states(vec_env, states: list[bytes]) -> None:
+def restore_env_snapshot(vec_env, snapshot: bytes | list) -> None:
+    if isinstance(snapshot, list):  # one uncompressed pickle per env, as checkpoints before compression hold them
+        states = [pickle.loads(state) for state in snapshot]
+    else:
+        states = pickle.loads(lzma.decompress(snapshot))
     if len(states) != vec_env.num_envs:
         raise ValueError(f"the checkpoint holds {len(states)} environment states for {vec_env.num_envs} envs")
-    vec_env.set_attr("env", [pickle.loads(state) for state in states])
+    vec_env.set_attr("env", states)
 
 
 # --------------------------------------------------------------------------------------------------
-# 4. checkpoint.pt
+# 4. policy.pt
+# --------------------------------------------------------------------------------------------------
+
+
+def model_from_args(args: dict) -> torch.nn.Module:
+    """The network a run's args describe: model name, scenario and action set (the number of actions),
+    size settings. ValueError (one line) where they do not make a network."""
+    n_actions = envs.n_actions(args["env"], args.get("actions", "nine"))
+    sizes = {name: args.get(name) for name in baselines.SIZE_NAMES}
+    return baselines.build_model(args["model"], n_actions, **sizes)
+
+
+def save_policy(path: Path, args: dict, model, global_step: int) -> None:
+    """policy.pt: the network's weights, the run's settings (which rebuild it and name its task) and
+    the step it was trained to; written atomically."""
+    buffer = io.BytesIO()
+    torch.save({"format": POLICY_FORMAT, "model": model.state_dict(), "args": dict(args),
+                "global_step": global_step}, buffer)
+    write_atomic(path, buffer.getvalue())
+
+
+def load_policy(path) -> tuple[torch.nn.Module, dict]:
+    """(the network, ready to use, and the file's dict: args, global_step) from policy.pt, or from a
+    checkpoint.pt, which holds the same and more. ValueError with a one-line reason for anything else."""
+    state = _load(path, "policy file")
+    if state.get("format") not in (POLICY_FORMAT, FORMAT) or not {"model", "args"} <= set(state):
+        raise ValueError(f"not a train.py policy or checkpoint (expected format {POLICY_FORMAT!r} or {FORMAT!r})")
+    try:
+        model = model_from_args(state["args"])
+    except (KeyError, ValueError, TypeError) as error:
+        raise ValueError(f"its args describe no network ({_first_line(error)})") from None
+    try:
+        model.load_state_dict(state["model"])
+    except (KeyError, RuntimeError) as error:
+        raise ValueError(f"does not match the network its args describe ({_first_line(error)})") from None
+    return model, state
+
+
+# --------------------------------------------------------------------------------------------------
+# 5. checkpoint.pt
 # --------------------------------------------------------------------------------------------------
 
 
@@ -124,7 +195,7 @@ def save_checkpoint(path: Path, args: dict, model, optimizer, counters: dict, tr
         "wall_time_s": counters["wall_time_s"],
         "rng": get_rng_state(),
         # what an exact resume needs besides the above
-        "env_states": env_states(train_envs),
+        "env_snapshot": env_snapshot(train_envs),
         "next_obs": {k: torch.from_numpy(np.array(v)) for k, v in next_obs.items()},
         "episode_tracker": {k: torch.from_numpy(v) for k, v in tracker.state_dict().items()},
     }
@@ -135,15 +206,10 @@ def save_checkpoint(path: Path, args: dict, model, optimizer, counters: dict, tr
 
 def load_checkpoint(path) -> dict:
     """Read a checkpoint.pt written by train.py (torch.load with weights_only=True: tensors and plain
-    types only, no code runs); ValueError with a one-line reason for anything else."""
-    try:
-        state = torch.load(path, map_location="cpu", weights_only=True)
-    except FileNotFoundError:
-        raise ValueError(f"no such file: {path}") from None
-    except Exception as error:  # torch raises many types for truncated or foreign files
-        reason = str(error).strip().splitlines()[0] if str(error).strip() else type(error).__name__
-        raise ValueError(f"not a readable checkpoint ({reason[:200]})") from None
-    if not isinstance(state, dict) or state.get("format") != FORMAT:
+    types only, no code runs; the env snapshot stays compressed bytes); ValueError with a one-line
+    reason for anything else."""
+    state = _load(path, "checkpoint")
+    if state.get("format") != FORMAT:
         raise ValueError(f"not a train.py checkpoint (expected format {FORMAT!r})")
     missing = [k for k in REQUIRED if k not in state]
     if missing:
@@ -156,7 +222,7 @@ def restore(saved: dict, model, optimizer, train_envs, tracker) -> tuple[dict, d
     tracker and the RNGs. Returns the envs' observation (the next step's input) and the counters."""
     model.load_state_dict(saved["model"])
     optimizer.load_state_dict(saved["optimizer"])
-    restore_env_states(train_envs, saved["env_states"])
+    restore_env_snapshot(train_envs, saved["env_snapshot"] if "env_snapshot" in saved else saved["env_states"])
     tracker.load_state_dict({k: v.numpy() for k, v in saved["episode_tracker"].items()})
     set_rng_state(saved["rng"])  # last: building the network and the envs drew from the RNGs
     next_obs = {k: v.numpy().copy() for k, v in saved["next_obs"].items()}
@@ -165,16 +231,8 @@ def restore(saved: dict, model, optimizer, train_envs, tracker) -> tuple[dict, d
     return next_obs, counters
 
 
-def model_from_args(args: dict) -> torch.nn.Module:
-    """The network a run's args describe: model name, scenario and action set (the number of actions),
-    size settings. ValueError (one line) where they do not make a network."""
-    n_actions = envs.n_actions(args["env"], args.get("actions", "nine"))
-    sizes = {name: args.get(name) for name in baselines.SIZE_NAMES}
-    return baselines.build_model(args["model"], n_actions, **sizes)
-
-
 # --------------------------------------------------------------------------------------------------
-# 5. eval.csv
+# 6. eval.csv
 # --------------------------------------------------------------------------------------------------
 
 EVAL_FIELDS = ("global_step", "episodes", "velocity_mean", "velocity_std", "return_mean", "return_std",

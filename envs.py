@@ -24,8 +24,10 @@ names, so the scenario classes build their action type themselves in `define_spa
 
 from __future__ import annotations
 
+import atexit
 import contextlib
 import functools
+import multiprocessing
 import signal
 import time
 
@@ -39,6 +41,7 @@ from highway_env.envs.common.observation import ObservationType
 from highway_env.envs.highway_env import HighwayEnv, HighwayEnvFast
 from highway_env.envs.intersection_env import IntersectionEnv
 from highway_env.envs.roundabout_env import RoundaboutEnv
+from highway_env.vehicle.behavior import IDMVehicle
 from highway_env.vehicle.controller import ControlledVehicle, MDPVehicle
 from highway_env.vehicle.kinematics import Vehicle
 
@@ -386,10 +389,23 @@ class HighwayFastScenario(HighwayScenario, HighwayEnvFast):
     scenario = "highway-fast"
 
 
+class IntersectionIDMVehicle(IDMVehicle):
+    """The intersection's traffic. highway-env's intersection sets DISTANCE_WANTED and COMFORT_ACC_* on
+    the class of its other vehicles, IDMVehicle itself by default, which changes every later scenario's
+    traffic in the same process (and in worker processes forked from it). On this subclass the change
+    stays with the intersection; its own traffic is the same."""
+
+
 class IntersectionScenario(ScenarioMixin, IntersectionEnv):
     """highway-env's intersection-v0: an unprotected left turn at a four-way crossing, 13 s."""
 
     scenario = "intersection"
+
+    @classmethod
+    def default_config(cls) -> dict:
+        config = super().default_config()
+        config["other_vehicles_type"] = f"{__name__}.IntersectionIDMVehicle"
+        return config
 
     def _make_road(self) -> None:
         super()._make_road()
@@ -469,13 +485,15 @@ def make_env(name: str, actions: str = "nine", max_vehicles: int | None = None, 
 
 
 def _worker_env(name: str, seed: int | None, kwargs: dict) -> gym.Env:
-    """Runs inside a vector-env worker process, before its env is built."""
-    # Ctrl-C reaches every process of the terminal's process group and Slurm's SIGTERM every process of
-    # the job. The main process handles both (train.py first writes a checkpoint, which needs the workers
-    # alive and answering), then closes its workers; so a worker ignores them.
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    signal.signal(signal.SIGTERM, signal.SIG_IGN)
-    torch.set_num_threads(1)  # 2 cores: torch threads in every worker would oversubscribe them
+    """Builds a worker process's env (and, once, an env in the main process: AsyncVectorEnv reads the
+    spaces from it, so the process settings below apply to worker processes only)."""
+    if multiprocessing.parent_process() is not None:
+        # Ctrl-C reaches every process of the terminal's process group and Slurm's SIGTERM every process
+        # of the job. The main process handles both (train.py first writes a checkpoint, which needs the
+        # workers alive and answering), then closes its workers; so a worker ignores them.
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)
+        torch.set_num_threads(1)  # 2 cores: torch threads in every worker would oversubscribe them
     return make_env(name, seed=seed, **kwargs)
 
 
@@ -557,6 +575,16 @@ class WorkerProcessVectorEnv(gym.vector.AsyncVectorEnv):
                 pipe.close()
         for process in self.processes:
             process.join()
+
+
+@atexit.register  # registered after multiprocessing's own exit hook, so it runs before it
+def _kill_unclosed_workers() -> None:
+    """At exit, kill the workers of a vector env that was never closed (an error while it started, a
+    script that did not close it): multiprocessing would end them with SIGTERM, which they ignore, then
+    wait for them forever."""
+    for process in multiprocessing.active_children():
+        if process.name.startswith(f"Worker<{WorkerProcessVectorEnv.__name__}>"):
+            process.kill()
 
 
 @contextlib.contextmanager

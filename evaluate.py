@@ -36,6 +36,7 @@ import csv
 import json
 import math
 import os
+import signal
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -207,6 +208,11 @@ class RunError(Exception):
     """A run directory that cannot be used; the command line prints it as one line, exit code 2."""
 
 
+class NotARunError(RunError):
+    """A directory that holds no trained network (a run stopped before its first checkpoint, a report
+    folder, any other folder): among several directories it is skipped with a note."""
+
+
 @dataclass
 class Run:
     """One training run: where it is, the args it was trained with, and (when loaded) its network."""
@@ -234,39 +240,31 @@ class Run:
 
 
 def load_run(directory, with_model: bool = True) -> Run:
-    """Read a run directory; with_model rebuilds its network from checkpoint.pt (train.py's format).
-
-    Without the model (plots only), args.json is enough. Raises RunError with a one-line reason.
+    """Read a run directory; with_model rebuilds its network from policy.pt (or from checkpoint.pt,
+    which holds the same, for runs without policy.pt). Without the model (plots only), args.json is
+    enough. Raises RunError with a one-line reason, NotARunError where the directory holds no network.
     """
     directory = Path(directory)
     if not directory.is_dir():
         raise RunError(f"{directory}: no such run directory")
-    checkpoint_path = directory / "checkpoint.pt"
-    if not with_model and (directory / "args.json").is_file():
+    weights = next((directory / name for name in ("policy.pt", "checkpoint.pt") if (directory / name).is_file()), None)
+    has_args = (directory / "args.json").is_file()
+    if with_model or not has_args:
+        if weights is None:
+            raise NotARunError(f"{directory}: {_why_not_a_run(directory, has_args)}")
+        try:
+            model, saved = checkpoint.load_policy(weights)
+        except ValueError as error:
+            raise RunError(f"{weights}: {error}") from None
+        args = saved["args"]
+        run = Run(directory, args, model=model if with_model else None, global_step=saved.get("global_step"))
+    else:
         try:
             args = json.loads((directory / "args.json").read_text())
         except (OSError, ValueError) as error:
             raise RunError(f"{directory / 'args.json'}: unreadable ({error})") from None
         run = Run(directory, args)
-    else:
-        if not checkpoint_path.is_file():
-            raise RunError(f"{directory}: no checkpoint.pt (is this a training run directory?)")
-        try:
-            saved = checkpoint.load_checkpoint(checkpoint_path)
-        except ValueError as error:
-            raise RunError(f"{checkpoint_path}: {error}") from None
-        args = saved["args"]
-        _check_run_args(args, checkpoint_path, with_model)
-        run = Run(directory, args, global_step=saved.get("global_step"))
-        if with_model:
-            try:
-                model = checkpoint.model_from_args(args)
-                model.load_state_dict(saved["model"])
-            except (KeyError, ValueError, TypeError, RuntimeError) as error:
-                first_line = str(error).strip().splitlines()[0] if str(error).strip() else type(error).__name__
-                raise RunError(f"{checkpoint_path}: does not match the network its args describe ({first_line})") from None
-            run.model = model
-    _check_run_args(args, directory)
+    _check_run_args(args, directory, with_model)
     test_path = directory / "test.json"
     if test_path.is_file():
         try:
@@ -274,6 +272,14 @@ def load_run(directory, with_model: bool = True) -> Run:
         except ValueError:
             run.test = None  # a broken earlier result is simply recomputed or left out
     return run
+
+
+def _why_not_a_run(directory: Path, has_args: bool) -> str:
+    if has_args:  # train.py wrote its settings, then stopped
+        return "the run stopped before its first checkpoint (no policy.pt or checkpoint.pt yet)"
+    if any((directory / name).is_file() for name in ("results.md", "velocity_curves.png")):
+        return "a report folder of evaluate.py, not a run"
+    return "not a run directory of train.py (no policy.pt, checkpoint.pt or args.json)"
 
 
 def _check_run_args(args, where, with_model: bool = False) -> None:
@@ -468,6 +474,15 @@ def read_eval_csv(run: Run) -> dict[str, np.ndarray] | None:
     return {key: np.array([float(row[key]) for row in rows]) for key in rows[0] if key}
 
 
+def format_steps(steps: float, _position=None) -> str:
+    """A compact step count for axis labels, which plain integers would run into each other:
+    0, 500, 20k, 1.5M (a matplotlib tick formatter)."""
+    for scale, suffix in ((1e6, "M"), (1e3, "k")):
+        if abs(steps) >= scale:
+            return f"{steps / scale:g}{suffix}"
+    return f"{steps:g}"
+
+
 def _pyplot():
     import matplotlib
 
@@ -487,6 +502,7 @@ def _plot_curves(panels: dict[str, list[tuple[str, dict]]], metric: str, ylabel:
             axis.plot(steps, mean, marker="o", markersize=3, label=label)
             axis.fill_between(steps, mean - std, mean + std, alpha=0.2)
         axis.set_title(scenario)
+        axis.xaxis.set_major_formatter(format_steps)  # matplotlib wraps a function in a FuncFormatter
         axis.set_xlabel("training steps")
         axis.set_ylabel(ylabel)
         axis.grid(alpha=0.3)
@@ -700,10 +716,20 @@ def record_videos(run: Run, n_videos: int, video_format: str = "gif", greedy: bo
 # --------------------------------------------------------------------------------------------------
 
 
+class OneLineErrorParser(argparse.ArgumentParser):
+    """argparse, but a usage error is one line, not the usage text first."""
+
+    def error(self, message: str):
+        self.exit(2, f"{self.prog}: error: {message} (evaluate.py --help lists every option)\n")
+
+
 def parse_args(argv=None) -> argparse.Namespace:
-    parser = argparse.ArgumentParser(
+    parser = OneLineErrorParser(
+        prog="evaluate.py",
         description="Test trained runs (paper's tables), plot their training curves, record videos.")
-    parser.add_argument("runs", nargs="+", metavar="RUN_DIR", help="run directories written by train.py")
+    parser.add_argument("runs", nargs="+", metavar="RUN_DIR",
+                        help="run directories written by train.py; among several, a directory that holds no "
+                             "trained network (e.g. an earlier report folder) is skipped with a note")
     parser.add_argument("--episodes", type=int, default=500,
                         help="test episodes per run (paper: 500; 0 = none, e.g. for videos only)")
     parser.add_argument("--n-envs", type=int, default=os.cpu_count() or 1, help="worker processes")
@@ -733,10 +759,20 @@ def main(argv=None) -> int:
     args = parse_args(argv)
     torch.set_num_threads(1)  # the env workers need the cores; the networks are small
     need_model = not args.plots_only and (args.episodes > 0 or args.video > 0)
-    try:
-        runs = [load_run(directory, with_model=need_model) for directory in args.runs]  # all checked first
-    except RunError as error:
-        print(f"evaluate.py: error: {error}", file=sys.stderr)
+    runs = []
+    for directory in args.runs:  # all checked before any episode runs
+        try:
+            runs.append(load_run(directory, with_model=need_model))
+        except NotARunError as error:
+            if len(args.runs) == 1:
+                print(f"evaluate.py: error: {error}", file=sys.stderr)
+                return 2
+            print(f"evaluate.py: skipped {error}", file=sys.stderr)
+        except RunError as error:
+            print(f"evaluate.py: error: {error}", file=sys.stderr)
+            return 2
+    if not runs:
+        print("evaluate.py: error: none of the directories given holds a trained network", file=sys.stderr)
         return 2
     label_runs(runs)
     runs = sort_runs(runs)
@@ -767,8 +803,16 @@ def main(argv=None) -> int:
     return 0
 
 
+def _stop(signum, frame):
+    raise KeyboardInterrupt(signum)
+
+
 if __name__ == "__main__":
+    signal.signal(signal.SIGTERM, _stop)  # as Ctrl-C: the workers are closed, one line, no traceback
     try:
         sys.exit(main())
-    except KeyboardInterrupt:
-        sys.exit(130)
+    except KeyboardInterrupt as interrupt:
+        signum = interrupt.args[0] if interrupt.args else signal.SIGINT
+        print(f"evaluate.py: stopped by {signal.Signals(signum).name}; the runs tested so far have their "
+              f"test.json", file=sys.stderr)
+        sys.exit(128 + signum)

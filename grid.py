@@ -13,10 +13,12 @@ A run shared by two groups (e.g. nine actions with the default M) is trained onc
 
 Every run is an ordinary train.py run directory under OUT/runs/<name>/, so it is independent and
 resumable: a finished and tested run is skipped, an interrupted one continues from its last checkpoint
-through `train.py --resume`, and `evaluate.py` reads any of them. Locally, runs go in parallel up to the
-machine's cores (each run asks for as many cores as it has environments, at most all of them). With
---ray each run is a Ray task asking for those CPUs; the project folder travels to the cluster as the
-job's working_dir and each finished run directory comes back to OUT, so no shared filesystem is needed.
+through `train.py --resume`, and `evaluate.py` reads any of them. Ctrl-C or SIGTERM is passed on to the
+running train.py (which writes a checkpoint and exits); grid.py then stops with one line, status
+130/143. Locally, runs go in parallel up to the machine's cores (each run asks for as many cores as it
+has environments, at most all of them). With --ray each run is a Ray task asking for those CPUs; the
+project folder travels to the cluster as the job's working_dir and each finished run directory comes
+back to OUT, so no shared filesystem is needed.
 
 What it writes under OUT (default grid/<budget>):
   runs/<name>/        train.py's files plus test.json (evaluate.py, the budget's test episodes)
@@ -33,6 +35,7 @@ import io
 import json
 import os
 import shlex
+import signal
 import subprocess
 import sys
 import tarfile
@@ -189,6 +192,8 @@ def execute_run(spec: RunSpec, budget: Budget, run_dir: Path, log_path: Path, co
     result = {"name": spec.name, "before": state, "status": "skipped" if state == "done" else "ran"}
     if state == "done":
         return result
+    if _stop_signal is not None:  # the grid is stopping: start nothing new
+        return {**result, "status": "stopped"}
     run_dir.parent.mkdir(parents=True, exist_ok=True)
     log_path.parent.mkdir(parents=True, exist_ok=True)
     commands = []
@@ -200,13 +205,46 @@ def execute_run(spec: RunSpec, budget: Budget, run_dir: Path, log_path: Path, co
         for command in commands:
             log.write(f"$ {shlex.join(command)}\n")
             log.flush()
-            finished = subprocess.run(command, cwd=PROJECT_DIR, stdout=log, stderr=subprocess.STDOUT)
-            if finished.returncode != 0:
-                result.update(status="failed", error=f"{Path(command[1]).name} exited with {finished.returncode}; "
+            returncode = run_command(command, log)
+            if _stop_signal is not None:
+                result["status"] = "stopped"
+                break
+            if returncode != 0:
+                result.update(status="failed", error=f"{Path(command[1]).name} exited with {returncode}; "
                                                      f"see {log_path}")
                 break
     result["wall_time_s"] = round(time.time() - started, 1)
     return result
+
+
+# Stopping: SIGINT (Ctrl-C) or SIGTERM to grid.py is passed on to the train.py and evaluate.py processes
+# running (train.py then writes a checkpoint and exits), and no new command starts. Each command runs in
+# its own session, so a Ctrl-C in the terminal reaches grid.py alone, which passes it on once.
+_stop_signal: int | None = None
+_running: set = set()  # the commands' processes now running
+
+
+def run_command(command: list[str], log) -> int:
+    """Run one command in the project folder, its output to `log`; returns its exit code."""
+    process = subprocess.Popen(command, cwd=PROJECT_DIR, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
+    _running.add(process)
+    try:
+        if _stop_signal is not None:  # the stop came while it started
+            process.send_signal(_stop_signal)
+        return process.wait()
+    except BaseException:  # this task itself was cancelled (Ray): the command must not outlive it
+        process.send_signal(signal.SIGTERM)
+        process.wait()
+        raise
+    finally:
+        _running.discard(process)
+
+
+def _pass_stop_on(signum, frame) -> None:
+    global _stop_signal
+    _stop_signal = signum  # a second one is passed on again: train.py then stops at once
+    for process in list(_running):
+        process.send_signal(signum)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -230,7 +268,8 @@ def run_local(specs, budget: Budget, out_dir: Path, jobs: int | None, extra_trai
                    for spec in specs}
         for future in _as_completed(futures, len(specs), progress):
             results.append(future.result())
-            _report(results[-1])
+            if results[-1]["status"] != "stopped":
+                _report(results[-1])
     return results
 
 
@@ -319,7 +358,13 @@ def run_ray(specs, budget: Budget, out_dir: Path, address: str, extra_train_args
 
             bar = tqdm(total=len(specs), desc="grid runs (ray)", unit="run")
         while pending:
-            ready, _ = ray.wait(list(pending), num_returns=1)
+            ready, _ = ray.wait(list(pending), num_returns=1, timeout=1.0)
+            if _stop_signal is not None:  # what the unfinished tasks did since they started is lost
+                for ref in pending:
+                    ray.cancel(ref)
+                break
+            if not ready:
+                continue
             spec = pending.pop(ready[0])
             result = ray.get(ready[0])
             if result.get("run") is not None:  # gather the run where the user asked
@@ -450,7 +495,18 @@ def budget_from_args(args) -> Budget:
 
 
 def main(argv=None) -> int:
+    global _stop_signal
     args = parse_args(argv)
+    _stop_signal = None
+    previous = {signum: signal.signal(signum, _pass_stop_on) for signum in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        return run_grid(args)
+    finally:
+        for signum, handler in previous.items():
+            signal.signal(signum, handler)
+
+
+def run_grid(args) -> int:
     budget = budget_from_args(args)
     out_dir = (args.out or Path("grid") / budget.name).resolve()
     specs = build_grid(budget, seeds=args.seeds, scenarios=args.scenarios, models=args.models, ablations=args.ablations)
@@ -469,6 +525,10 @@ def main(argv=None) -> int:
         results = run_ray(specs, budget, out_dir, args.address, extra, args.progress)
     else:
         results = run_local(specs, budget, out_dir, args.jobs, extra, args.progress)
+    if _stop_signal is not None:
+        print(f"grid.py: stopped by {signal.Signals(_stop_signal).name}; the runs keep their last checkpoints, "
+              f"and the same command continues the grid", file=sys.stderr)
+        return 128 + _stop_signal
     summary = write_reports(specs, out_dir)
     failed = [r for r in results if r["status"] == "failed"]
     print(f"summary: {summary}", file=sys.stderr)

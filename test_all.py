@@ -13,12 +13,15 @@ import copy
 import csv
 import dataclasses
 import json
+import lzma
 import math
 import os
 import pickle
 import re
+import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import gymnasium as gym
@@ -250,6 +253,17 @@ def test_others_are_the_true_relative_states():
         )
     headings = {round(v.heading, 3) for v in core.road.vehicles}
     assert len(headings) > 1, "the check is only meaningful where headings differ"
+
+
+def test_the_intersection_leaves_the_other_scenarios_traffic_alone():
+    # highway-env's intersection tunes its traffic's class; that class must not be every scenario's IDMVehicle
+    env = envs.make_env("intersection", seed=0)
+    env.step(0)
+    traffic = {type(v) for v in env.unwrapped.road.vehicles if v is not env.unwrapped.vehicle}
+    env.close()
+    assert traffic == {envs.IntersectionIDMVehicle} and envs.IntersectionIDMVehicle.COMFORT_ACC_MAX == 6
+    assert (IDMVehicle.COMFORT_ACC_MAX, IDMVehicle.COMFORT_ACC_MIN) == (3.0, -5.0)
+    assert IDMVehicle.DISTANCE_WANTED == 5.0 + Vehicle.LENGTH
 
 
 def test_vector_env_returns_final_obs_when_an_episode_ends():
@@ -1240,6 +1254,47 @@ def _run_cli(*argv, timeout=240):
                           timeout=timeout, env=env)
 
 
+def _children(pid: int) -> list[int]:
+    """The processes whose parent is `pid` (from /proc)."""
+    children = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()  # after "pid (name)": state, ppid, ...
+        except OSError:
+            continue
+        if int(fields[1]) == pid:
+            children.append(int(stat.parent.name))
+    return children
+
+
+def _alive(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return False
+    return state != "Z"
+
+
+def _start_and_signal(script: str, argv: list, ready, signum, timeout=240):
+    """Start `python script argv`, wait until ready(process) holds, send `signum`; returns
+    (exit code, stderr, the process's children when the signal was sent)."""
+    process = subprocess.Popen([sys.executable, script, *argv], cwd=REPO, stdout=subprocess.PIPE,
+                               stderr=subprocess.PIPE, text=True, env=dict(os.environ, OMP_NUM_THREADS="1"))
+    try:
+        deadline = time.monotonic() + timeout
+        while not ready(process):
+            assert process.poll() is None, process.communicate()
+            assert time.monotonic() < deadline, f"{script} never got ready"
+            time.sleep(0.2)
+        children = _children(process.pid)
+        process.send_signal(signum)
+        _, stderr = process.communicate(timeout=timeout)
+    finally:
+        if process.poll() is None:
+            process.kill()
+    return process.returncode, stderr, children
+
+
 def test_paper_defaults():
     args = train.Args(env="roundabout")
     assert (args.model, args.actions, args.n_envs, args.num_steps, args.minibatch_size, args.update_epochs) == \
@@ -1254,8 +1309,20 @@ def test_paper_defaults():
                  "--eval-every", "--eval-episodes", "--seed", "--run-dir", "--device", "--resume", "--learning-rate",
                  "--anneal-lr", "--gamma", "--gae-lambda", "--minibatch-size", "--update-epochs", "--norm-adv",
                  "--clip-coef", "--clip-vloss", "--ent-coef", "--vf-coef", "--max-grad-norm", "--target-kl",
-                 "--n-latents"):
+                 "--n-latents", "--checkpoint-minutes"):
         assert name in flags
+
+
+def test_help_is_grouped_with_examples_and_each_default_once():
+    text = train.build_parser().format_help()
+    headings = [line for line in text.splitlines() if line and not line.startswith(" ") and line.endswith(":")]
+    assert headings[-6:] == ["task:", "network size:", "PPO:", "evaluation:", "run control:", "examples:"], headings
+    assert text.count("Stable-Baselines3") == 1 and "[gamma]" in text  # the bracket convention, said once
+    examples = text.split("examples:")[1]
+    assert examples.count("python train.py") == 2 and "--resume" in examples
+    entries = re.split(r"\n  (?=--)", text)  # one entry per flag, its help wrapped over several lines
+    assert all(entry.count("(default") <= 1 for entry in entries), [e for e in entries if e.count("(default") > 1]
+    assert "(default: 5.0)" in text and "(default: 1e6; 3e6 on roundabout)" in " ".join(text.split())
 
 
 def test_cli_smoke_run_writes_checkpoint_and_eval_csv(tmp_path):
@@ -1278,6 +1345,76 @@ def test_cli_smoke_run_writes_checkpoint_and_eval_csv(tmp_path):
     assert json.loads((run_dir / "args.json").read_text())["total_timesteps"] == 128
     assert any(p.name.startswith("events.out.tfevents") for p in run_dir.iterdir())
     assert not list(run_dir.glob("*.tmp"))
+    # policy.pt: the same network, rebuilt from the file alone, a small fraction of the checkpoint
+    policy, info = checkpoint.load_policy(run_dir / "policy.pt")
+    assert info["format"] == checkpoint.POLICY_FORMAT and info["global_step"] == 128
+    assert info["args"] == saved["args"] and set(info) == {"format", "model", "args", "global_step"}
+    for key, tensor in saved["model"].items():
+        assert torch.equal(policy.state_dict()[key], tensor), key
+    assert (run_dir / "policy.pt").stat().st_size < (run_dir / "checkpoint.pt").stat().st_size / 4
+
+
+def test_checkpoints_follow_the_wall_clock_too(tmp_path, monkeypatch):
+    """--checkpoint-minutes: a run whose first evaluation is far away still keeps checkpoints."""
+    real_update, calls = ppo.update, {"n": 0}
+
+    def update_failing_third(*args, **kwargs):
+        calls["n"] += 1
+        if calls["n"] == 3:
+            raise ppo.NonFiniteError("the PPO loss is nan")
+        return real_update(*args, **kwargs)
+
+    monkeypatch.setattr(ppo, "update", update_failing_third)
+    args = _args(tmp_path, total_timesteps=320, eval_every=1_000_000, checkpoint_minutes=1e-9)
+    with pytest.raises(train.TrainingError, match=r"last good checkpoint \(64 steps\)"):
+        train.train(args)
+    assert checkpoint.load_checkpoint(Path(args.run_dir) / "checkpoint.pt")["global_step"] == 64
+    assert checkpoint.load_policy(Path(args.run_dir) / "policy.pt")[1]["global_step"] == 64
+
+
+def test_run_interrupted_before_its_first_evaluation_resumes_exactly(tmp_path):
+    """Ctrl-C long before the first evaluation (and the wall-clock checkpoint): a checkpoint at the next
+    update boundary, one line naming the run directory, exit 130; --resume continues exactly."""
+    run_dir = tmp_path / "interrupted"
+    flags = ["--env", "highway-fast", "--n-envs", "2", "--num-steps", "16", "--minibatch-size", "16",
+             "--update-epochs", "2", "--seed", "5", "--eval-every", "1e6", "--eval-episodes", "1",
+             "--total-timesteps", "1e6", "--no-progress", *TINY_FLAGS]
+    code, stderr, _ = _start_and_signal("train.py", [*flags, "--run-dir", str(run_dir)],
+                                        lambda process: (run_dir / "args.json").exists(), signal.SIGINT)
+    assert code == 130, stderr
+    saved = checkpoint.load_checkpoint(run_dir / "checkpoint.pt")
+    step = saved["global_step"]
+    assert step >= 32 and step % 32 == 0 and not (run_dir / "eval.csv").exists()
+    assert stderr.count("\n") == 1 and "Traceback" not in stderr, stderr
+    assert f"stopped by SIGINT after {step:,} steps" in stderr and f"--resume {run_dir}" in stderr, stderr
+
+    resumed = train.train(train.Args(resume=str(run_dir), total_timesteps=step + 32, progress=False))
+    straight = train.train(_args(tmp_path / "straight", seed=5, total_timesteps=step + 32, eval_every=1_000_000,
+                                 eval_episodes=1, async_envs=True, minibatch_size=16, update_epochs=2))
+    a = checkpoint.load_checkpoint(Path(straight) / "checkpoint.pt")
+    b = checkpoint.load_checkpoint(Path(resumed) / "checkpoint.pt")
+    assert a["global_step"] == b["global_step"] == step + 32
+    for key, tensor in a["model"].items():
+        assert torch.equal(tensor, b["model"][key]), key
+    assert [int(r["global_step"]) for r in checkpoint.read_eval_rows(run_dir / "eval.csv")] == [step + 32]
+
+
+def test_sigterm_leaves_one_line_a_checkpoint_and_no_worker(tmp_path):
+    """kill, Slurm's time limit, a cancelled task: like Ctrl-C, exit code 143, every worker gone."""
+    run_dir = tmp_path / "terminated"
+    flags = ["--env", "highway-fast", "--n-envs", "3", "--num-steps", "16", "--minibatch-size", "16",
+             "--update-epochs", "1", "--total-timesteps", "1e6", "--no-progress", *TINY_FLAGS]
+    code, stderr, workers = _start_and_signal("train.py", [*flags, "--run-dir", str(run_dir)],
+                                              lambda process: (run_dir / "args.json").exists(), signal.SIGTERM)
+    assert code == 143, stderr
+    assert stderr.count("\n") == 1 and "Traceback" not in stderr, stderr
+    assert "stopped by SIGTERM" in stderr and str(run_dir) in stderr, stderr
+    assert checkpoint.load_checkpoint(run_dir / "checkpoint.pt")["global_step"] >= 48
+    assert len(workers) >= 3
+    deadline = time.monotonic() + 10
+    while any(_alive(pid) for pid in workers) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert not any(_alive(pid) for pid in workers), "a worker process outlived train.py"
 
 
 @pytest.mark.parametrize("async_envs", [False, True])  # True: worker processes
@@ -1304,6 +1441,21 @@ def test_resume_is_exact(tmp_path, async_envs):
             {k: v for k, v in straight_row.items() if k != "wall_time_s"}
 
 
+def test_env_snapshot_is_compressed_and_old_uncompressed_checkpoints_still_resume_exactly(tmp_path):
+    run = train.train(_args(tmp_path / "run", total_timesteps=32))
+    path = Path(run) / "checkpoint.pt"
+    saved = torch.load(path, weights_only=True)
+    states = pickle.loads(lzma.decompress(saved.pop("env_snapshot")))
+    saved["env_states"] = [pickle.dumps(state) for state in states]  # how checkpoints held them before
+    assert sum(map(len, saved["env_states"])) > 3 * len(lzma.compress(pickle.dumps(states), preset=3))
+    torch.save(saved, path)
+    resumed = train.train(train.Args(resume=run, total_timesteps=64, progress=False))
+    straight = train.train(_args(tmp_path / "straight", total_timesteps=64))
+    a = checkpoint.load_checkpoint(Path(straight) / "checkpoint.pt")["model"]
+    b = checkpoint.load_checkpoint(Path(resumed) / "checkpoint.pt")["model"]
+    assert all(torch.equal(a[key], b[key]) for key in a)
+
+
 def test_resume_with_a_different_env_or_model_is_a_clear_error(tmp_path, capsys):
     run = train.train(_args(tmp_path, total_timesteps=32, num_steps=16))
     for flags, message in ((["--env", "roundabout"], "--env roundabout does not match the run being resumed "
@@ -1314,7 +1466,14 @@ def test_resume_with_a_different_env_or_model_is_a_clear_error(tmp_path, capsys)
     with pytest.raises(train.UsageError, match="does not match"):
         train.train(train.Args(resume=run, model="deepset", total_timesteps=64))
     assert _usage_error(capsys, "--resume", str(tmp_path / "nothing-here"))
-    assert "no checkpoint.pt" in capsys.readouterr().err
+    assert f"--resume {tmp_path / 'nothing-here'}: no such run directory" in capsys.readouterr().err
+    (tmp_path / "stopped").mkdir()  # train.py wrote its settings, then stopped before a checkpoint
+    (tmp_path / "stopped" / "args.json").write_text("{}")
+    assert _usage_error(capsys, "--resume", str(tmp_path / "stopped"))
+    assert f"{tmp_path / 'stopped'}: the run stopped before its first checkpoint" in capsys.readouterr().err
+    (tmp_path / "other").mkdir()
+    assert _usage_error(capsys, "--resume", str(tmp_path / "other"))
+    assert f"{tmp_path / 'other'}: not a run directory of train.py" in capsys.readouterr().err
     (tmp_path / "junk").mkdir()
     (tmp_path / "junk" / "checkpoint.pt").write_bytes(b"not a checkpoint")
     with pytest.raises(ValueError, match="not a readable checkpoint"):
@@ -1340,14 +1499,21 @@ def test_resume_with_a_different_env_or_model_is_a_clear_error(tmp_path, capsys)
 def test_bad_input_is_a_usage_error_without_traceback(argv, message, capsys):
     assert _usage_error(capsys, *argv, "--run-dir", "/nonexistent/never-created")
     err = capsys.readouterr().err
-    assert message in err and err.startswith("usage: train.py"), err
+    assert message in err and err.startswith("train.py: error: "), err
+    assert err.count("\n") == 1 and err.rstrip().endswith("(train.py --help lists every flag)"), err
 
 
-def test_bad_input_through_the_real_command_line():
+def test_a_usage_error_prints_one_line_through_the_real_command_line():
     result = _run_cli("--env", "roundabout", "--total-timesteps", "-5")
     assert result.returncode == 2
-    assert "train.py: error: --total-timesteps must be a positive integer, got -5" in result.stderr
-    assert "Traceback" not in result.stderr
+    assert result.stderr == ("train.py: error: --total-timesteps must be a positive integer, got -5 "
+                             "(train.py --help lists every flag)\n")
+
+
+def test_progress_bar_total_is_the_step_the_last_update_reaches():
+    assert train.final_step(100, 32, 0) == 128      # 4 updates of 32 overshoot 100
+    assert train.final_step(200, 32, 96) == 224     # resumed at 96
+    assert train.final_step(64, 32, 64) == 64
 
 
 def test_nan_loss_stops_with_a_clear_error_and_keeps_the_last_good_checkpoint(tmp_path, monkeypatch):
@@ -1548,10 +1714,53 @@ def test_a_real_training_run_is_tested_and_plotted(tmp_path):
                                         "total_timesteps": 32, "eval_every": 16, "eval_episodes": 2,
                                         "progress": False, "run_dir": str(tmp_path / "run")}))
     out = tmp_path / "report"
+    (Path(run_dir) / "checkpoint.pt").unlink()  # the small policy.pt is all evaluate.py needs
     assert evaluate.main([run_dir, "--episodes", "2", "--n-envs", "2", "--out", str(out)]) == 0
     test = json.loads((Path(run_dir) / "test.json").read_text())
     assert test["global_step"] == 32 and test["model"] == "deepset" and test["episodes"] == 2
     assert (out / "velocity_curves.png").stat().st_size > 0
+
+
+def test_step_axis_labels_are_compact():
+    labels = [evaluate.format_steps(x) for x in (0, 500, 20_000, 25_000, 12_500, 1_500_000, 3e6)]
+    assert labels == ["0", "500", "20k", "25k", "12.5k", "1.5M", "3M"]
+
+
+def test_evaluate_runs_star_after_an_earlier_report(tmp_path, capsys):
+    """The default report folder sits among the runs; a later `evaluate.py runs/*/` skips it with a
+    note, as any directory that holds no network (a run stopped before its first checkpoint)."""
+    runs = tmp_path / "runs"
+    runs.mkdir()
+    first = [make_run_dir(runs, "a", tiny_args("deepset")), make_run_dir(runs, "b", tiny_args())]
+    assert evaluate.main([str(r) for r in first] + ["--episodes", "1", "--n-envs", "1"]) == 0
+    assert (runs / "report" / "results.md").is_file()
+    stopped = runs / "stopped"
+    stopped.mkdir()
+    (stopped / "args.json").write_text(json.dumps(tiny_args()))
+    capsys.readouterr()
+    every = [f"{directory}/" for directory in sorted(runs.iterdir())]  # what runs/*/ expands to
+    assert evaluate.main(every + ["--episodes", "1", "--n-envs", "1"]) == 0
+    err = capsys.readouterr().err
+    assert f"skipped {runs / 'report'}: a report folder of evaluate.py, not a run" in err, err
+    assert f"skipped {stopped}: the run stopped before its first checkpoint" in err, err
+    assert len(parse_markdown_table((runs / "report" / "results.md").read_text())) == 3
+    assert evaluate.main([str(stopped), "--episodes", "1"]) == 2  # alone, it is an error
+    assert "the run stopped before its first checkpoint" in capsys.readouterr().err
+
+
+def test_evaluate_stops_on_sigterm_with_one_line_and_no_worker(tmp_path):
+    run_dir = make_run_dir(tmp_path, "dp", tiny_args())
+    code, stderr, workers = _start_and_signal(
+        "evaluate.py", [str(run_dir), "--episodes", "1000", "--n-envs", "2"],
+        lambda process: len(_children(process.pid)) >= 2, signal.SIGTERM)
+    assert code == 143, stderr
+    # stderr also holds the announcement of the test and its progress bar; from the stop, one line
+    assert "Traceback" not in stderr and stderr.count("stopped by") == 1, stderr
+    assert stderr.rstrip("\n").splitlines()[-1].startswith("evaluate.py: stopped by SIGTERM"), stderr
+    deadline = time.monotonic() + 10
+    while any(_alive(pid) for pid in workers) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert workers and not any(_alive(pid) for pid in workers), "a worker process outlived evaluate.py"
 
 
 def test_best_is_bold_and_second_underlined_in_the_right_direction():
@@ -1761,6 +1970,23 @@ def test_tiny_grid_on_a_local_ray_cluster_then_skips_finished_runs(tmp_path, cap
     assert f"{names[0]}: ran (untested" in capsys.readouterr().err
     assert (out / "runs" / names[0] / "test.json").is_file()
     assert (out / "runs" / names[0] / "checkpoint.pt").stat().st_mtime_ns == before[names[0]]
+
+
+def test_grid_passes_sigterm_on_and_its_run_keeps_a_checkpoint(tmp_path):
+    out = tmp_path / "grid"
+    argv = [a for a in TINY_GRID if a not in ("decision_perceiver",)]
+    argv[argv.index("--total-timesteps") + 1] = "1000000"  # a run that would go on for long
+    run_dir = out / "runs" / "roundabout__deepset__nine__mdefault__s0"
+    code, stderr, _ = _start_and_signal("grid.py", argv + ["--out", str(out), "--jobs", "1"],
+                                        lambda process: (run_dir / "args.json").exists(), signal.SIGTERM)
+    assert code == 143, stderr
+    assert "Traceback" not in stderr and stderr.count("stopped by") == 1, stderr
+    assert stderr.rstrip("\n").splitlines()[-1].startswith("grid.py: stopped by SIGTERM"), stderr
+    assert checkpoint.load_checkpoint(run_dir / "checkpoint.pt")["global_step"] >= 32
+    log = (out / "logs" / f"{run_dir.name}.log").read_text()
+    assert "train.py: stopped by SIGTERM after" in log and "Traceback" not in log, log
+    assert grid.run_state(grid.RunSpec("roundabout", "deepset"), grid.budget_from_args(grid.parse_args(argv)),
+                          run_dir) == "interrupted"  # the next call resumes it
 
 
 def test_ray_flag_without_ray_says_how_to_install(monkeypatch, capsys):

@@ -6,8 +6,9 @@
     python train.py --help                                    # every setting, with its default
 
 A run directory runs/{env}__{model}__{seed}__{time}/ receives args.json, eval.csv (one row per
-evaluation), checkpoint.pt (at each evaluation and at the end) and TensorBoard events
-(`tensorboard --logdir runs`).
+evaluation), TensorBoard events (`tensorboard --logdir runs`), and policy.pt (the network alone) with
+checkpoint.pt (everything a resume needs), both at each evaluation, every --checkpoint-minutes, at the
+end, and before stopping on Ctrl-C or SIGTERM (which then exits with one line, status 130 or 143).
 
 Defaults are the paper's (§III-A, Stable-Baselines3 PPO otherwise): DecisionPerceiver, nine actions,
 24 environments x 64 steps, minibatch 128, 10 epochs, γ 0.95, GAE λ 0.95, value coefficient 0.25,
@@ -18,7 +19,7 @@ Resume is exact (checkpoint.py): N steps then --resume to 2N gives the same netw
 
 Contents, top-down:
   1. Args: the paper's settings as defaults, one field per command-line flag
-  2. train(args): seeding, envs, network, the PPO loop
+  2. train(args): seeding, envs, network, the PPO loop; StopSignals, the messages of a stopped run
   3. what the loop calls: evaluation, logging
   4. settings: defaults that depend on others, checks, resume
   5. the command line: argparse generated from Args
@@ -32,7 +33,9 @@ import json
 import math
 import os
 import random
+import signal
 import sys
+import threading
 import time
 import typing
 from dataclasses import asdict, dataclass, field
@@ -51,8 +54,8 @@ import ppo
 
 EVAL_SEED_OFFSET = 10_000  # periodic evaluation uses seed + 10_000 onwards (evaluate.py tests from + 20_000)
 # Settings a resumed run may change; every other one must stay what the run was started with.
-RESUMABLE_CHANGES = ("total_timesteps", "eval_every", "eval_episodes", "eval_envs", "device", "async_envs",
-                     "torch_threads", "progress")
+RESUMABLE_CHANGES = ("total_timesteps", "eval_every", "eval_episodes", "eval_envs", "checkpoint_minutes",
+                     "device", "async_envs", "torch_threads", "progress")
 
 # --------------------------------------------------------------------------------------------------
 # 1. Settings
@@ -70,14 +73,15 @@ PAPER_SETTINGS = {
 }
 
 
-def flag(default, help: str, **argparse_kwargs):
-    """A dataclass field that is also a command-line flag: its help text and argparse extras."""
-    return field(default=default, metadata={"help": help, **argparse_kwargs})
+def flag(default, help: str, shown_default=None, **argparse_kwargs):
+    """A dataclass field that is also a command-line flag: its help text, the default --help shows
+    where `default` (None) alone would not say it, and argparse extras."""
+    return field(default=default, metadata={"help": help, "shown_default": shown_default, **argparse_kwargs})
 
 
-def paper(name: str, help: str, **argparse_kwargs):
+def paper(name: str, help: str, **kwargs):
     """A flag whose default is the paper's setting `name`."""
-    return flag(PAPER_SETTINGS[name], help, **argparse_kwargs)
+    return flag(PAPER_SETTINGS[name], help, **kwargs)
 
 
 @dataclass
@@ -87,34 +91,20 @@ class Args:
     model: str = paper("model", "network", choices=tuple(baselines.MODELS))
     actions: str = paper("actions", "action set: the paper's nine meta-actions or highway-env's five",
                          choices=envs.ACTION_SETS)
-    max_vehicles: int | None = flag(None, "observed vehicles M (default: per scenario, see envs.py)")
+    max_vehicles: int | None = flag(None, "observed vehicles M", "10; 15 on intersection")
     env_config: dict | None = flag(None, "JSON merged over the scenario's highway-env config, e.g. "
                                          "'{\"vehicles_count\": 30}'")
-    # network size (None: the model's own default; the paper's sizes)
-    n_latents: int | None = flag(None, "DecisionPerceiver: latent queries N (default 4)")
-    latent_dim: int | None = flag(None, "DecisionPerceiver: latent width D (default 128)")
-    n_heads: int | None = flag(None, "DecisionPerceiver / Ego-attention: attention heads (default 4 / 2)")
-    hidden: int | None = flag(None, "width of the agent MLP and of the policy/value heads (default 128)")
-    embed_dim: int | None = flag(None, "Ego-attention: embedding width (default 64)")
-    # rollouts and budget
+    # the network's size (None: the model's own, the paper's)
+    n_latents: int | None = flag(None, "DecisionPerceiver: latent queries N", "4")
+    latent_dim: int | None = flag(None, "DecisionPerceiver: latent width D", "128")
+    n_heads: int | None = flag(None, "DecisionPerceiver / Ego-attention: attention heads", "4 / 2")
+    hidden: int | None = flag(None, "width of the agent MLP and of the policy/value heads", "128")
+    embed_dim: int | None = flag(None, "Ego-attention: embedding width", "64")
+    # PPO
     n_envs: int = paper("n_envs", "parallel environments (worker processes)")
-    num_steps: int = paper("num_steps", "steps per environment per rollout")
-    total_timesteps: int | None = paper("total_timesteps", "environment steps in total "
-                                                           "(default 1e6; 3e6 on roundabout)")
-    async_envs: bool = flag(True, "environments in worker processes (--no-async-envs: in this process)")
-    # evaluation
-    eval_every: int = paper("eval_every", "environment steps between evaluations (and checkpoints)")
-    eval_episodes: int = paper("eval_episodes", "greedy episodes per evaluation (0: checkpoints only)")
-    eval_envs: int | None = flag(None, "worker processes for evaluation (default: min(n_envs, episodes))")
-    # run bookkeeping
-    seed: int = flag(0, "seed of the network, the sampling, and env i (seed + i)")
-    run_dir: str | None = flag(None, "run directory (default runs/{env}__{model}__{seed}__{time})")
-    resume: str | None = flag(None, "continue the run in this directory from its last checkpoint",
-                              metavar="RUN_DIR")
-    device: str = flag("cpu", "torch device for the network (cpu, cuda, ...)")
-    torch_threads: int = flag(1, "torch threads of this process (the env workers use 1 each)")
-    progress: bool = flag(True, "show a progress bar")
-    # PPO (Stable-Baselines3's names in brackets)
+    num_steps: int = paper("num_steps", "steps per environment per rollout [n_steps]")
+    total_timesteps: int | None = paper("total_timesteps", "environment steps in total [total_timesteps]",
+                                        shown_default="1e6; 3e6 on roundabout")
     learning_rate: float = paper("learning_rate", "Adam learning rate [learning_rate]")
     anneal_lr: bool = paper("anneal_lr", "decay the learning rate linearly to 0 over the budget")
     gamma: float = paper("gamma", "discount factor γ [gamma]")
@@ -128,7 +118,32 @@ class Args:
     vf_coef: float = paper("vf_coef", "value loss coefficient c1 [vf_coef]")
     max_grad_norm: float = paper("max_grad_norm", "global gradient-norm clip [max_grad_norm]")
     target_kl: float | None = paper("target_kl", "stop an update early once approximate KL exceeds this "
-                                                 "[target_kl]")
+                                                 "[target_kl]", shown_default="off")
+    # evaluation
+    eval_every: int = paper("eval_every", "environment steps between evaluations (each followed by a checkpoint)")
+    eval_episodes: int = paper("eval_episodes", "greedy episodes per evaluation (0: checkpoints only)")
+    eval_envs: int | None = flag(None, "worker processes for evaluation", "min(n_envs, episodes)")
+    # run control
+    seed: int = flag(0, "seed of the network, the sampling, and env i (seed + i)")
+    run_dir: str | None = flag(None, "run directory", "runs/{env}__{model}__{seed}__{time}")
+    resume: str | None = flag(None, "continue the run in this directory from its last checkpoint",
+                              metavar="RUN_DIR")
+    checkpoint_minutes: float = flag(5.0, "also write a checkpoint after the first update this many minutes "
+                                          "after the last one (0: only with evaluations)")
+    async_envs: bool = flag(True, "environments in worker processes (--no-async-envs: in this process)")
+    device: str = flag("cpu", "torch device for the network (cpu, cuda, ...)")
+    torch_threads: int = flag(1, "torch threads of this process (the env workers use 1 each)")
+    progress: bool = flag(True, "show a progress bar")
+
+
+# --help shows Args in these groups; each starts at the field named here and runs to the next.
+FLAG_GROUPS = {
+    "env": ("task", None),
+    "n_latents": ("network size", "A size left out is the model's own, the paper's."),
+    "n_envs": ("PPO", "Names in [brackets] are Stable-Baselines3's for the same setting."),
+    "eval_every": ("evaluation", "Greedy episodes on envs seeded seed + 10000 onwards, never trained on."),
+    "seed": ("run control", None),
+}
 
 
 class UsageError(ValueError):
@@ -139,21 +154,28 @@ class TrainingError(RuntimeError):
     """Training cannot go on (NaN loss, dead worker); the command line prints it, no traceback."""
 
 
+class Interrupted(Exception):
+    """Training stopped on SIGINT (Ctrl-C) or SIGTERM; the message says where the run stands."""
+
+    def __init__(self, signum: int, message: str) -> None:
+        super().__init__(message)
+        self.signum = signum
+
+
 # --------------------------------------------------------------------------------------------------
 # 2. Training
 # --------------------------------------------------------------------------------------------------
 
 
 def train(args: Args) -> str:
-    """Train with PPO as `args` says and return the run directory (see the module docstring)."""
+    """Train with PPO as `args` says and return the run directory (see the module docstring).
+    Raises UsageError, TrainingError, or Interrupted after a SIGINT or SIGTERM (see StopSignals)."""
     args, saved = prepare(args)  # checked, defaults filled in; with --resume, the run's checkpoint
     torch.set_num_threads(args.torch_threads)
     device = torch.device(args.device)
     batch_size = args.n_envs * args.num_steps
     num_updates = math.ceil(args.total_timesteps / batch_size)
     run_dir = Path(args.run_dir)
-    run_dir.mkdir(parents=True, exist_ok=True)
-    checkpoint.write_atomic(run_dir / "args.json", json.dumps(asdict(args), indent=2) + "\n")
 
     # ---- seeding: everything random in this process follows from args.seed ----
     # (env i is seeded seed + i, periodic evaluation seed + 10_000 onwards; a resumed run then
@@ -163,9 +185,12 @@ def train(args: Args) -> str:
     torch.manual_seed(args.seed)
 
     # ---- environments, network, optimizer, rollout storage ----
-    train_envs = envs.make_vec_env(args.env, args.n_envs, seed=args.seed, asynchronous=args.async_envs,
-                                   actions=args.actions, max_vehicles=args.max_vehicles, config=args.env_config)
-    with envs.closing(train_envs):
+    # StopSignals first, so that the env workers start with the signals handled
+    with StopSignals() as stop, envs.closing(envs.make_vec_env(
+            args.env, args.n_envs, seed=args.seed, asynchronous=args.async_envs, actions=args.actions,
+            max_vehicles=args.max_vehicles, config=args.env_config)) as train_envs:
+        run_dir.mkdir(parents=True, exist_ok=True)
+        checkpoint.write_atomic(run_dir / "args.json", json.dumps(asdict(args), indent=2) + "\n")
         model = checkpoint.model_from_args(asdict(args)).to(device)
         optimizer = torch.optim.Adam(model.parameters(), lr=args.learning_rate, eps=1e-5,  # eps: SB3's
                                      fused=device.type in ("cpu", "cuda"))  # one kernel for all parameters
@@ -176,8 +201,8 @@ def train(args: Args) -> str:
         if saved is not None:  # exact resume: everything above as the checkpoint left it
             next_obs, counters = checkpoint.restore(saved, model, optimizer, train_envs, tracker)
             checkpoint.keep_eval_rows_up_to(run_dir / "eval.csv", counters["global_step"])
-        last_saved_step = counters["global_step"]
-        log = RunLog(run_dir, args, counters["global_step"])
+        last_saved_step, last_saved_time = counters["global_step"], time.monotonic()
+        log = RunLog(run_dir, args, counters["global_step"], batch_size)
         try:
             # ---- the PPO loop: collect a rollout, compute advantages, optimise, log, evaluate ----
             while counters["global_step"] < args.total_timesteps:
@@ -190,30 +215,71 @@ def train(args: Args) -> str:
                                                       args.gae_lambda)
                 stats = ppo.update(model, optimizer, buffer.flatten(advantages, returns, device),
                                    update_epochs=args.update_epochs, minibatch_size=args.minibatch_size,
-                                   clip_coef=args.clip_coef, clip_vloss=args.clip_vloss, norm_adv=args.norm_adv,
-                                   ent_coef=args.ent_coef, vf_coef=args.vf_coef,
+                                   clip_coef=args.clip_coef, clip_vloss=args.clip_vloss,
+                                   norm_adv=args.norm_adv, ent_coef=args.ent_coef, vf_coef=args.vf_coef,
                                    max_grad_norm=args.max_grad_norm, target_kl=args.target_kl)
                 counters["global_step"] += batch_size
                 counters["update"] += 1
                 step = counters["global_step"]
                 log.update(step, stats, episodes, optimizer.param_groups[0]["lr"])
 
-                # ---- an evaluation and a checkpoint after each update that crosses a multiple of
-                # eval_every, and after the last one ----
-                crossed = step // args.eval_every > (step - batch_size) // args.eval_every
-                if crossed or step >= args.total_timesteps:
+                # ---- an evaluation after each update that crosses a multiple of eval_every, and after
+                # the last; a checkpoint with each, every checkpoint_minutes, and before stopping ----
+                evaluate_now = step // args.eval_every > (step - batch_size) // args.eval_every
+                evaluate_now |= step >= args.total_timesteps
+                minutes = (time.monotonic() - last_saved_time) / 60
+                if evaluate_now and args.eval_episodes > 0:
+                    log.evaluation(step, args.eval_episodes, run_evaluation(model, args, device),
+                                   counters["wall_time_s"] + log.session_seconds(peek=True))
+                if evaluate_now or stop.received or 0 < args.checkpoint_minutes <= minutes:
                     counters["wall_time_s"] += log.session_seconds()
-                    if args.eval_episodes > 0:
-                        log.evaluation(step, args.eval_episodes, run_evaluation(model, args, device),
-                                       counters["wall_time_s"])
+                    checkpoint.save_policy(run_dir / "policy.pt", asdict(args), model, step)
                     checkpoint.save_checkpoint(run_dir / "checkpoint.pt", asdict(args), model, optimizer,
                                                counters, train_envs, next_obs, tracker)
-                    last_saved_step = step
+                    last_saved_step, last_saved_time = step, time.monotonic()
+                if stop.received and step < args.total_timesteps:
+                    raise Interrupted(stop.received, f"stopped by {signal.Signals(stop.received).name} "
+                                      f"after {step:,} steps; {resume_hint(args, last_saved_step)}")
         except (ppo.NonFiniteError, envs.WorkerDiedError) as error:
             raise TrainingError(stopped_message(args, counters, last_saved_step, error)) from None
+        except KeyboardInterrupt as error:  # a second signal: stopped at once, mid-update
+            signum = signal.Signals(error.args[0] if error.args else signal.SIGINT)
+            raise Interrupted(signum, f"stopped by {signum.name} at once, after {counters['global_step']:,} "
+                              f"steps; {resume_hint(args, last_saved_step)}") from None
         finally:
             log.close()
     return str(run_dir)
+
+
+class StopSignals:
+    """`with StopSignals() as stop:` SIGINT (Ctrl-C) and SIGTERM (kill, Slurm's time limit, a cancelled
+    Ray task) set stop.received, so that the loop stops after the current update, with a checkpoint.
+    A second one stops at once: KeyboardInterrupt(signum). Outside the main thread,
+    where Python installs no signal handler, it leaves the signals as they are."""
+
+    def __enter__(self):
+        self.received, self.previous = None, {}
+        if threading.current_thread() is threading.main_thread():
+            for signum in (signal.SIGINT, signal.SIGTERM):
+                if signal.getsignal(signum) is not signal.SIG_IGN:  # ignored on purpose, e.g. a `cmd &` job's SIGINT
+                    self.previous[signum] = signal.signal(signum, self._handle)
+        return self
+
+    def _handle(self, signum, frame) -> None:
+        if self.received is not None:
+            raise KeyboardInterrupt(signum)
+        self.received = signum
+
+    def __exit__(self, *exc) -> None:
+        for signum, handler in self.previous.items():
+            signal.signal(signum, handler)
+
+
+def resume_hint(args: Args, last_saved_step: int) -> str:
+    if last_saved_step == 0:
+        return f"it stopped before its first checkpoint, so {args.run_dir} holds nothing to resume"
+    return (f"checkpoint of {last_saved_step:,} steps in {Path(args.run_dir) / 'checkpoint.pt'}; "
+            f"python train.py --resume {args.run_dir} continues the run")
 
 
 def stopped_message(args: Args, counters: dict, last_saved_step: int, error: Exception) -> str:
@@ -221,7 +287,7 @@ def stopped_message(args: Args, counters: dict, last_saved_step: int, error: Exc
     kept = (f"the last good checkpoint ({last_saved_step:,} steps) is kept in "
             f"{Path(args.run_dir) / 'checkpoint.pt'}" if last_saved_step > 0
             else "no checkpoint had been written yet")
-    advice = ("--resume continues from it" if isinstance(error, envs.WorkerDiedError)
+    advice = (f"--resume {args.run_dir} continues from it" if isinstance(error, envs.WorkerDiedError)
               else "a smaller --learning-rate or --max-grad-norm usually avoids this")
     return f"training stopped at {where}: {error}; {kept}. {advice[0].upper() + advice[1:]}"
 
@@ -245,22 +311,26 @@ def run_evaluation(model, args: Args, device) -> dict:
 class RunLog:
     """What a run reports while it trains: TensorBoard scalars, eval.csv rows, the progress bar."""
 
-    def __init__(self, run_dir: Path, args: Args, global_step: int) -> None:
+    def __init__(self, run_dir: Path, args: Args, global_step: int, batch_size: int) -> None:
         self.eval_csv = run_dir / "eval.csv"
         self.writer = SummaryWriter(str(run_dir), purge_step=global_step or None)  # drop events past a resume
-        self.bar = tqdm(total=args.total_timesteps, initial=global_step, unit="step", unit_scale=True,
-                        dynamic_ncols=True, disable=not args.progress, desc=f"{args.env} {args.model}")
+        # the bar's total is the step the last update will reach, so it never runs past it
+        total = final_step(args.total_timesteps, batch_size, global_step)
+        self.bar = tqdm(total=total, initial=global_step, unit="step", unit_scale=True, dynamic_ncols=True,
+                        disable=not args.progress, desc=f"{args.env} {args.model}")
         rows = checkpoint.read_eval_rows(self.eval_csv)
         if rows:
             self.bar.set_postfix_str(format_eval({k: float(v) for k, v in rows[-1].items()}))
         self.step, self.session_start_step = global_step, global_step
         self.session_start = self.last_taken = time.perf_counter()
 
-    def session_seconds(self) -> float:
+    def session_seconds(self, peek: bool = False) -> float:
         """Seconds since the last call (since the session started, the first time): the run's wall time
-        is the sum of these over every session."""
+        is the sum of these over every session. peek: leave the count running."""
         now = time.perf_counter()
-        seconds, self.last_taken = now - self.last_taken, now
+        seconds = now - self.last_taken
+        if not peek:
+            self.last_taken = now
         return seconds
 
     def update(self, step: int, stats: dict, episodes: list[dict], learning_rate: float) -> None:
@@ -288,6 +358,11 @@ class RunLog:
     def close(self) -> None:
         self.bar.close()
         self.writer.close()
+
+
+def final_step(total_timesteps: int, batch_size: int, global_step: int) -> int:
+    """The step count after the last update: updates of batch_size steps run until total_timesteps is reached."""
+    return global_step + max(0, math.ceil((total_timesteps - global_step) / batch_size)) * batch_size
 
 
 def format_eval(row: dict) -> str:
@@ -391,9 +466,14 @@ def resume_dir(resume: str) -> Path:
 def read_resume_checkpoint(resume: str) -> dict:
     path = Path(resume)
     if path.is_dir():
+        if not (path / "checkpoint.pt").exists():
+            if (path / "args.json").exists():  # train.py wrote its settings, then stopped
+                raise UsageError(f"--resume {resume}: the run stopped before its first checkpoint, so there is "
+                                 f"nothing to resume; start it again with the same flags")
+            raise UsageError(f"--resume {resume}: not a run directory of train.py (no checkpoint.pt, no args.json)")
         path = path / "checkpoint.pt"
-    if not path.exists():
-        raise UsageError(f"--resume {resume}: no checkpoint.pt there (is it a run directory of train.py?)")
+    elif not path.exists():
+        raise UsageError(f"--resume {resume}: no such run directory")
     try:
         return checkpoint.load_checkpoint(path)
     except ValueError as error:
@@ -446,30 +526,57 @@ def _json_object(text: str) -> dict:
     return value
 
 
+class OneLineErrorParser(argparse.ArgumentParser):
+    """argparse, but a usage error is one line, not the usage text first."""
+
+    def error(self, message: str):
+        self.exit(2, f"{self.prog}: error: {message} (train.py --help lists every flag)\n")
+
+
+EXAMPLES = """examples:
+  python train.py --env roundabout
+      the paper's roundabout run (24 envs, 3e6 steps) in runs/roundabout__decision_perceiver__0__<time>
+  python train.py --resume runs/roundabout__decision_perceiver__0__1765000000 --total-timesteps 4e6
+      continue that run from its last checkpoint, to 4e6 steps
+"""
+
+
 def build_parser() -> argparse.ArgumentParser:
-    """One flag per Args field (kebab-case); flags not given stay absent from the namespace."""
-    parser = argparse.ArgumentParser(
-        prog="train.py", argument_default=argparse.SUPPRESS,
+    """One flag per Args field (kebab-case), in FLAG_GROUPS; flags not given stay absent from the namespace."""
+    parser = OneLineErrorParser(
+        prog="train.py", argument_default=argparse.SUPPRESS, epilog=EXAMPLES,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
         description="Train a driving-decision network with PPO (defaults: the paper's settings).")
     hints = typing.get_type_hints(Args)
+    group = parser
     for f in dataclasses.fields(Args):
+        if f.name in FLAG_GROUPS:
+            group = parser.add_argument_group(*FLAG_GROUPS[f.name])
         kind = hints[f.name]
         base = next((t for t in typing.get_args(kind) if t is not type(None)), kind)
-        extra = {k: v for k, v in f.metadata.items() if k != "help"}
-        help_text = f.metadata["help"] + ("" if f.default is None else f" (default: {f.default})")
+        extra = {k: v for k, v in f.metadata.items() if k not in ("help", "shown_default")}
+        shown = f.metadata["shown_default"] if f.default is None else f.default
+        help_text = f.metadata["help"] + ("" if shown is None else f" (default: {shown})")
         option = _flag_name(f.name)
         if base is bool:
-            parser.add_argument(option, action=argparse.BooleanOptionalAction, help=help_text)
+            group.add_argument(option, action=argparse.BooleanOptionalAction, help=help_text)
         elif base is dict:
-            parser.add_argument(option, type=_json_object, metavar="JSON", help=help_text)
+            group.add_argument(option, type=_json_object, metavar="JSON", help=help_text)
         elif base in (int, float):
-            parser.add_argument(option, type=_number(base), help=help_text, **extra)
+            group.add_argument(option, type=_number(base), help=help_text, **extra)
         else:
-            parser.add_argument(option, type=base, help=help_text, **extra)
+            group.add_argument(option, type=base, help=help_text, **extra)
     return parser
 
 
+def _stop(signum, frame):
+    raise KeyboardInterrupt(signum)
+
+
 def main(argv=None) -> int:
+    """The command line: one line on stderr for every way it can stop early, no traceback."""
+    if signal.getsignal(signal.SIGTERM) is not signal.SIG_IGN:
+        signal.signal(signal.SIGTERM, _stop)  # as Ctrl-C, until train() handles both
     parser = build_parser()
     given = vars(parser.parse_args(argv))
     try:
@@ -479,9 +586,13 @@ def main(argv=None) -> int:
     except TrainingError as error:
         print(f"train.py: error: {error}", file=sys.stderr)
         return 1
-    except KeyboardInterrupt:
-        print("\ntrain.py: interrupted; --resume RUN_DIR continues from the last checkpoint", file=sys.stderr)
-        return 130
+    except Interrupted as error:
+        print(f"train.py: {error}", file=sys.stderr)
+        return 128 + error.signum
+    except KeyboardInterrupt as error:  # before train() took over the signals
+        signum = signal.Signals(error.args[0] if error.args else signal.SIGINT)
+        print(f"train.py: stopped by {signum.name} before training began", file=sys.stderr)
+        return 128 + signum
     print(f"run directory: {run_dir}")
     return 0
 
