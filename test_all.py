@@ -1313,6 +1313,22 @@ def test_paper_defaults():
         assert name in flags
 
 
+def test_presets_change_exactly_the_settings_they_list_and_given_flags_win():
+    paper_args, _ = train.prepare(train.Args(env="roundabout", run_dir="unused"))
+    assert train.PRESETS["paper"] == {} and set(train.PRESETS) == set(train.PRESET_HELP)
+    for name, changes in train.PRESETS.items():
+        args, _ = train.prepare(train.Args(env="roundabout", preset=name, run_dir="unused"))
+        differs = {k: v for k, v in dataclasses.asdict(args).items() if dataclasses.asdict(paper_args)[k] != v and k != "preset"}
+        assert differs == changes, name
+        assert args.preset == name and name in train.build_parser().format_help()
+        for setting in changes:  # never the task: reward, episode length and observation are env_config's
+            assert setting in train.PAPER_SETTINGS and setting not in ("env", "env_config", "max_vehicles")
+    args, _ = train.prepare(train.Args(env="roundabout", preset="short-horizon", gamma=0.9, run_dir="unused"))
+    assert args.gamma == 0.9  # a flag with another value than the paper's wins over the preset
+    args, _ = train.prepare(train.Args(env="roundabout", preset="short-horizon", run_dir="unused"))
+    assert args.gamma == 0.8
+
+
 def test_help_is_grouped_with_examples_and_each_default_once():
     text = train.build_parser().format_help()
     headings = [line for line in text.splitlines() if line and not line.startswith(" ") and line.endswith(":")]
@@ -1495,6 +1511,9 @@ def test_resume_with_a_different_env_or_model_is_a_clear_error(tmp_path, capsys)
     (["--env", "roundabout", "--total-timesteps", "1.5"], "not an integer"),
     (["--env", "roundabout", "--model", "deepset", "--n-latents", "2"], "--n-latents does not apply to deepset"),
     (["--model", "deepset"], "--env is required"),
+    (["--env", "roundabout", "--preset", "fast"], "invalid choice: 'fast' (choose from 'paper', 'short-horizon')"),
+    (["--env", "roundabout", "--preset", "short-horizon", "--gamma", "0.95"],
+     "--gamma 0.95 is the paper's value, which --preset short-horizon changes to 0.8"),
 ])
 def test_bad_input_is_a_usage_error_without_traceback(argv, message, capsys):
     assert _usage_error(capsys, *argv, "--run-dir", "/nonexistent/never-created")

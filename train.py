@@ -73,6 +73,23 @@ PAPER_SETTINGS = {
 }
 
 
+# Named settings that differ from the paper's (--preset NAME). Each one lists exactly what it changes;
+# everything else stays the paper's. A preset changes PPO only, never the task (reward, episode length,
+# observation), so its results are results on highway-env's task. Measured in bench/learning_study.py.
+PRESETS = {
+    "paper": {},
+    # The roundabout's stock reward pays 0.83 per step for standing still and at most 1.0 for driving,
+    # while a crash forfeits every step left: with γ 0.95 PPO learns to stop at the entrance. A shorter
+    # horizon (highway-env's own PPO example uses γ 0.8) weighs the next steps' speed against the
+    # crash risk a few steps ahead, and the policy learns to yield and then go.
+    "short-horizon": {"gamma": 0.8},
+}
+PRESET_HELP = {
+    "paper": "the paper's settings",
+    "short-horizon": "γ 0.8 instead of 0.95, learns the roundabout (README: Learning results)",
+}
+
+
 def flag(default, help: str, shown_default=None, **argparse_kwargs):
     """A dataclass field that is also a command-line flag: its help text, the default --help shows
     where `default` (None) alone would not say it, and argparse extras."""
@@ -101,6 +118,8 @@ class Args:
     hidden: int | None = flag(None, "width of the agent MLP and of the policy/value heads", "128")
     embed_dim: int | None = flag(None, "Ego-attention: embedding width", "64")
     # PPO
+    preset: str = flag("paper", "named settings: " + "; ".join(f"{name}: {text}" for name, text in PRESET_HELP.items())
+                       + " (a flag given with another value than the paper's wins)", choices=tuple(PRESETS))
     n_envs: int = paper("n_envs", "parallel environments (worker processes)")
     num_steps: int = paper("num_steps", "steps per environment per rollout [n_steps]")
     total_timesteps: int | None = paper("total_timesteps", "environment steps in total [total_timesteps]",
@@ -140,7 +159,7 @@ class Args:
 FLAG_GROUPS = {
     "env": ("task", None),
     "n_latents": ("network size", "A size left out is the model's own, the paper's."),
-    "n_envs": ("PPO", "Names in [brackets] are Stable-Baselines3's for the same setting."),
+    "preset": ("PPO", "Names in [brackets] are Stable-Baselines3's for the same setting."),
     "eval_every": ("evaluation", "Greedy episodes on envs seeded seed + 10000 onwards, never trained on."),
     "seed": ("run control", None),
 }
@@ -392,6 +411,8 @@ def prepare(args: Args) -> tuple[Args, dict | None]:
         given = {f.name: getattr(args, f.name) for f in dataclasses.fields(Args)
                  if getattr(args, f.name) != f.default and f.name not in ("resume", "run_dir")}
         args = resume_args(saved["args"], given, args.resume)
+    else:
+        args = apply_preset(args)
     if args.env is None:
         raise UsageError("--env is required (one of: " + ", ".join(envs.SCENARIOS) + ")")
     if args.total_timesteps is None:
@@ -406,6 +427,15 @@ def prepare(args: Args) -> tuple[Args, dict | None]:
     elif saved is None and (Path(args.run_dir) / "checkpoint.pt").exists():
         raise UsageError(f"{args.run_dir} already holds a run; continue it with --resume {args.run_dir}")
     return args, saved
+
+
+def apply_preset(args: Args) -> Args:
+    """The preset's values for the settings still at the paper's value (a flag that sets another wins)."""
+    if args.preset not in PRESETS:
+        raise UsageError(f"unknown preset {args.preset!r}; choose one of: {', '.join(PRESETS)}")
+    changes = {name: value for name, value in PRESETS[args.preset].items()
+               if getattr(args, name) == PAPER_SETTINGS[name]}
+    return dataclasses.replace(args, **changes)
 
 
 def _flag_name(name: str) -> str:
@@ -580,6 +610,10 @@ def main(argv=None) -> int:
     parser = build_parser()
     given = vars(parser.parse_args(argv))
     try:
+        for name, value in PRESETS[given.get("preset", "paper")].items():
+            if given.get(name) == PAPER_SETTINGS[name]:  # apply_preset could not tell it from the default
+                raise UsageError(f"{_flag_name(name)} {given[name]} is the paper's value, which --preset "
+                                 f"{given['preset']} changes to {value}: use --preset paper with the flags instead")
         run_dir = train(Args(**given))
     except UsageError as error:
         parser.error(str(error))
