@@ -1,16 +1,20 @@
-"""Faster highway-env roads with bit-identical trajectories.
+"""Faster highway-env roads and vehicles with bit-identical trajectories.
 
     fastsim.accelerate_road(env.unwrapped.road)   # right after the scenario creates its road
 
-Stock highway-env spends most of its time in a few scans over all vehicles or all lanes (SPEC §3).
-Each one is kept here, but run on fewer items: a vectorised numpy test first drops the items that
-provably cannot change the result, then highway-env's own code runs on the rest, in the original order.
+Stock highway-env spends its time in two places: scans over all vehicles or all lanes (SPEC §3), and
+per-vehicle control code that does scalar arithmetic through numpy (np.clip on a Python float costs
+3 µs, a numpy scalar operation 20 times a float one). Both are kept here, rearranged so that every
+value the simulation stores is still computed by the same IEEE operations on the same operands.
+
+Road-level scans: a test drops the items that provably cannot change the result, then highway-env's
+own code runs on the rest, in the original order.
 
 * Neighbours (`Road.neighbour_vehicles`: every vehicle, every frame, computes the lane coordinates of
   every other). Positions do not change while `Road.act()` runs (every vehicle decides, then all move
   in `Road.step()`), so inside `act()` one snapshot of positions serves every query. Per lane and per
-  frame, a box test drops the vehicles that cannot be on that lane, and the stock `local_coordinates`
-  and `on_lane` run on the rest once, not once per query. Each query then runs the stock comparisons
+  frame, a box test drops the vehicles that cannot be on that lane, and the lane coordinates and the
+  `on_lane` test run on the rest once, not once per query. Each query then runs the stock comparisons
   over that list, so it picks the same vehicles, ties included.
 * Collisions (`Road.step`: every pair). `_is_colliding` returns "no contact", with no side effects,
   when two objects are further apart than (diagonal_i + diagonal_j) / 2 + speed_i * dt. One distance
@@ -24,29 +28,66 @@ provably cannot change the result, then highway-env's own code runs on the rest,
   Each vehicle's prediction is computed once per call, and the spherical pre-check is vectorised.
 
 Every filter is conservative: it drops an item only when it fails its test by more than _slack()
-metres, far more than the rounding error of a few float operations. Every value the simulation uses
-still comes from highway-env's own code, so the results are equal by construction (re-deriving the
-float formulas differently would drift after a few hundred frames). A road, lane or vehicle class
-this file does not know gets the stock code.
+metres, far more than the rounding error of a few float operations.
 
-Assumptions (all hold in highway-env 1.12.1): Vehicle.act() moves no vehicle; lanes never move; a
-network's lanes change only through RoadNetwork.add_lane.
+Vehicle code (section "Vehicles"): `FastRoad.act()` and `FastRoad.step()` run their own copies of
+`IDMVehicle.act` (with follow_road, change_lane_policy, mobil, steering_control, acceleration,
+desired_gap), `ControlledVehicle.act` / `MDPVehicle.act` without an action, and `Vehicle.step`, for
+the vehicles whose classes they know (below). Each copy keeps the stock statements in their order and
+changes only how a number is computed, in ways that give the same IEEE double:
+* + - * / % and comparisons on Python floats instead of numpy scalars: both are IEEE double
+  operations, exactly rounded; Python's float % and numpy's remainder both take fmod and add the
+  divisor when the signs differ. Operands are converted with float() only when their type is float,
+  int or np.float64 (checked), so numpy's promotion rules cannot change a precision.
+* np.clip(x, lo, hi) on a scalar becomes a comparison when x lies strictly inside or outside the
+  bounds (any clip returns x, lo or hi there); on a bound or for NaN numpy's own np.clip decides,
+  since the sign of a zero result depends on how it orders its min and max.
+* Everything that is not exactly rounded stays numpy's, called on the same float64 value: np.arcsin,
+  np.arctan, np.tan, np.sin, np.cos, np.power (numpy's SIMD versions differ from libm's) and np.dot
+  (OpenBLAS may fuse the multiply-add). Lane coordinates always come from the lane's own
+  `local_coordinates`.
+* Memo of lane coordinates: `local_coordinates` of the stock lanes is a pure function of the lane and
+  the position's two values, and lanes never move, so its results are kept per (lane, x, y) from one
+  `Road.step()` to the next (the closest-lane search after a move computes exactly the coordinates
+  the next frame's controllers need). A coordinate equal to ±0 is keyed with its sign as well
+  (0.0 == -0.0 as a key, but their arithmetic can differ).
+* Per frame, each vehicle's velocity and direction arrays (what `desired_gap` reads) are built once.
+Results keep the stock types: stored headings and actions are np.float64 where stock's are, speeds
+come from the stock expression itself.
+
+Which classes are known: a copy runs only for a vehicle whose class resolves every method that the copy
+replaces to highway-env's own function, whose class and instance override none of them (nor the
+constants the copy reads), whose number attributes have the types above, and whose position is a
+float64 array of shape (2,); the acting copies only for exactly IDMVehicle, ControlledVehicle and
+MDPVehicle. Every frame first checks that the stock functions are still those of import time (so a
+monkeypatched method gets the stock path), and any class outside highway-env must not customise
+attribute access, truth value, equality or hashing, nor define data descriptors. Anything else, and
+any lane or road class this file does not know, gets highway-env's own code.
+
+Assumptions (all hold in highway-env 1.12.1): Vehicle.act() changes no vehicle's position, speed or
+heading; lanes never move; a network's lanes change only through RoadNetwork.add_lane.
 """
 
 from __future__ import annotations
+
+import abc
+import math
+import operator
 
 import numpy as np
 from highway_env import utils
 from highway_env.road.lane import CircularLane, SineLane, StraightLane
 from highway_env.road.regulation import RegulatedRoad
 from highway_env.road.road import Road, RoadNetwork
-from highway_env.vehicle.controller import ControlledVehicle
+from highway_env.vehicle.behavior import IDMVehicle
+from highway_env.vehicle.controller import ControlledVehicle, MDPVehicle
 from highway_env.vehicle.kinematics import Vehicle
-from highway_env.vehicle.objects import Landmark, RoadObject
+from highway_env.vehicle.objects import Landmark, Obstacle, RoadObject
 
 __all__ = ["accelerate_road", "FastRoad", "FastRegulatedRoad", "FastRoadNetwork"]
 
 NEIGHBOUR_MARGIN = 1  # the `margin=1` of Road.neighbour_vehicles' on_lane test [m]
+PI = np.pi  # a Python float: utils.wrap_to_pi's and the controllers' np.pi
 
 
 def _slack(magnitude: float) -> float:
@@ -56,7 +97,327 @@ def _slack(magnitude: float) -> float:
 
 
 # --------------------------------------------------------------------------------------------------
-# Neighbours
+# What fastsim knows: the stock functions it re-implements, checked before each use
+# --------------------------------------------------------------------------------------------------
+
+# Types whose arithmetic is IEEE double in numpy and in Python alike (ints convert exactly).
+_NUMBER = frozenset({float, int, np.float64})
+
+_LANE_METHODS = ("local_coordinates", "heading_at", "width_at", "on_lane", "is_reachable_from",
+                 "after_end", "distance", "distance_with_heading", "local_angle")
+STRAIGHT, SINE, CIRCULAR = 1, 2, 3  # lane kinds; 0: a lane this file does not know
+_LANE_KINDS = {StraightLane: STRAIGHT, SineLane: SINE, CircularLane: CIRCULAR}
+
+_VEHICLE_METHODS = ("act", "step", "clip_actions", "on_state_update", "follow_road", "change_lane_policy",
+                    "steering_control", "speed_control", "acceleration", "desired_gap", "mobil",
+                    "lane_distance_to", "velocity", "direction")
+# Constants the copies read; class values are type-checked once per frame, instances must not override
+# them (IDMVehicle.randomize_behavior sets DELTA per instance: checked per vehicle).
+_IDM_CONSTANTS = ("ACC_MAX", "COMFORT_ACC_MAX", "COMFORT_ACC_MIN", "DISTANCE_WANTED", "TIME_WANTED",
+                  "POLITENESS", "LANE_CHANGE_MIN_ACC_GAIN", "LANE_CHANGE_MAX_BRAKING_IMPOSED",
+                  "LANE_CHANGE_DELAY")
+_CONTROL_CONSTANTS = ("TAU_PURSUIT", "KP_LATERAL", "KP_HEADING", "MAX_STEERING_ANGLE", "LENGTH", "KP_A")
+_OVERRIDABLE = frozenset(_VEHICLE_METHODS + _IDM_CONSTANTS + _CONTROL_CONSTANTS)
+
+
+def _resolved(cls: type, names) -> tuple:
+    return tuple(getattr(cls, name, None) for name in names)
+
+
+# What each stock class resolves these names to, at import: a class (or a monkeypatched stock class)
+# that resolves any of them differently does not get the copy that replaces them.
+_STOCK = {cls: _resolved(cls, _VEHICLE_METHODS) for cls in (Vehicle, ControlledVehicle, MDPVehicle, IDMVehicle)}
+_STOCK_VEHICLE_STEP, _STOCK_IDM_STEP = Vehicle.step, IDMVehicle.step
+_STOCK_VEHICLE_ACT, _STOCK_CONTROLLED_ACT = Vehicle.act, ControlledVehicle.act
+_STEP_METHODS = ("clip_actions", "on_state_update")
+_STOCK_STEP = _resolved(Vehicle, _STEP_METHODS)
+_KINEMATIC_METHODS = ("lane_distance_to", "direction")
+_STOCK_KINEMATIC = _resolved(RoadObject, _KINEMATIC_METHODS)
+_VELOCITIES = (RoadObject.__dict__["velocity"], Vehicle.__dict__["velocity"])
+_LANE_METHOD_NAMES = frozenset(_LANE_METHODS)
+_GET_LANE_METHODS = operator.attrgetter(*_LANE_METHODS)
+_STOCK_LANES = {cls: _GET_LANE_METHODS(cls) for cls in _LANE_KINDS}
+_ALL_LANE_TYPES = frozenset(_LANE_KINDS)
+_GET_UTILS = operator.attrgetter("not_zero", "wrap_to_pi", "do_every")
+_STOCK_UTILS = _GET_UTILS(utils)
+_GET_ROAD = operator.attrgetter("act", "neighbour_vehicles")
+_STOCK_ROAD = _GET_ROAD(Road)
+_STOCK_ACCELERATION = IDMVehicle.acceleration
+_STOCK_DESIRED_GAP = IDMVehicle.desired_gap
+# highway-env's classes whose dictionaries fastsim knows: no data descriptors but the stock properties.
+_TRUSTED_BASES = frozenset((RoadObject, Vehicle, ControlledVehicle, MDPVehicle, IDMVehicle, Obstacle, Landmark,
+                            abc.ABC, object))
+
+# Attribute protocol: a class whose instances behave like plain objects has object's entries here and
+# none of _ABSENT.
+_PROTOCOL = ("__getattribute__", "__setattr__", "__delattr__", "__eq__", "__hash__")
+_STOCK_PROTOCOL = operator.attrgetter(*_PROTOCOL)(object)
+_ABSENT = ("__getattr__", "__bool__", "__len__")
+
+# Monkeypatch detection. Everything a _Kind depends on lives in the dictionaries of the classes of the
+# MRO: the methods the copies replace, the protocol entries, the constants they read. A dictionary is
+# taken as unchanged when its length and the values and types under those names are (an added entry
+# changes the length, a replaced one the value: functions compare by identity). highway-env's classes
+# are checked once per frame, against their methods at import; a class outside highway-env whenever its
+# _Kind is looked up (once per frame).
+_METHOD_NAMES = _VEHICLE_METHODS + _STEP_METHODS + _PROTOCOL + _ABSENT + ("__slots__",)
+_RELEVANT = frozenset(_METHOD_NAMES + _IDM_CONSTANTS + _CONTROL_CONSTANTS)
+_WATCHED = (RoadObject, Vehicle, ControlledVehicle, MDPVehicle, IDMVehicle, Obstacle, Landmark)
+
+
+class _ClassState:
+    """What of a class's own dictionary the copies depend on, to notice a change cheaply."""
+
+    __slots__ = ("cls", "length", "get", "values", "types")
+
+    def __init__(self, cls: type) -> None:
+        d = vars(cls)
+        # Two dummy names make itemgetter return a tuple whatever the number of relevant names.
+        self.cls, self.length = cls, len(d)
+        self.get = operator.itemgetter("__module__", "__module__", *sorted(_RELEVANT.intersection(d)))
+        self.values = self.get(d)
+        self.types = tuple(map(type, self.values))
+
+    def unchanged(self) -> bool:
+        d = vars(self.cls)
+        if len(d) != self.length:
+            return False
+        values = self.get(d)
+        return values == self.values and tuple(map(type, values)) == self.types
+
+
+def _methods_of(cls: type) -> tuple:
+    d = vars(cls)
+    return tuple(d.get(name) for name in _METHOD_NAMES)
+
+
+_STOCK_METHODS = {cls: _methods_of(cls) for cls in _WATCHED}  # as imported
+_STOCK_STATES = [_ClassState(cls) for cls in _WATCHED]
+
+
+def _stock_classes_intact() -> bool:
+    """highway-env's vehicle classes still have their methods of import time and number constants.
+    A change of constants (the intersection sets IDMVehicle's) is accepted after a look; a replaced
+    method is not."""
+    for k, state in enumerate(_STOCK_STATES):
+        if not state.unchanged():
+            cls = state.cls
+            if _methods_of(cls) != _STOCK_METHODS[cls] or not _numbers(cls, _CONSTANT_NAMES.intersection(vars(cls))):
+                return False
+            _STOCK_STATES[k] = _ClassState(cls)
+            _KIND_CACHE.clear()
+    return True
+
+
+_CONSTANT_NAMES = frozenset(_IDM_CONSTANTS + _CONTROL_CONSTANTS)
+_KIND_CACHE: dict = {}  # class -> (_Kind, states of its classes outside highway-env)
+
+
+def _stock_intact() -> bool:
+    """Whether everything the copies rely on in highway-env's vehicle classes, utils and Road is as
+    imported."""
+    return _GET_UTILS(utils) == _STOCK_UTILS and _GET_ROAD(Road) == _STOCK_ROAD and _stock_classes_intact()
+
+
+def _known_lane_types() -> frozenset:
+    """The stock lane classes whose methods are still those of import time."""
+    known = [cls for cls, methods in _STOCK_LANES.items() if _GET_LANE_METHODS(cls) == methods]
+    return _ALL_LANE_TYPES if len(known) == len(_ALL_LANE_TYPES) else frozenset(known)
+
+
+def _plain(cls: type) -> bool:
+    """Attribute access, truth value, equality and hashing are object's, and no class in cls's MRO outside
+    highway-env's known ones defines a data descriptor (property, slot) that could hide an attribute."""
+    if operator.attrgetter(*_PROTOCOL)(cls) != _STOCK_PROTOCOL or any(hasattr(cls, name) for name in _ABSENT):
+        return False
+    for c in cls.__mro__:
+        if c in _TRUSTED_BASES:
+            continue
+        for name, value in vars(c).items():
+            if name in ("__dict__", "__weakref__"):
+                continue
+            kind = type(value)
+            if hasattr(kind, "__set__") or hasattr(kind, "__delete__"):
+                return False
+    return True
+
+
+def _numbers(owner, names) -> bool:
+    return all(type(getattr(owner, name, None)) in _NUMBER for name in names)
+
+
+class _Kind:
+    """What the copies may do for one vehicle class.
+    act: the copy of its act(), or None; step: 0 (stock), 1 (Vehicle.step), 2 (IDMVehicle.step);
+    kinematic: its lane_distance_to, velocity and direction are the stock ones."""
+
+    __slots__ = ("act", "step", "kinematic")
+
+    def __init__(self, cls: type) -> None:
+        self.act, self.step, self.kinematic = None, 0, False
+        if not (isinstance(cls, type) and issubclass(cls, RoadObject) and _plain(cls)):
+            return
+        self.kinematic = (_resolved(cls, _KINEMATIC_METHODS) == _STOCK_KINEMATIC
+                          and getattr(cls, "velocity") in _VELOCITIES)
+        if not issubclass(cls, Vehicle):
+            return
+        if _resolved(cls, _STEP_METHODS) == _STOCK_STEP and _numbers(cls, ("LENGTH",)):
+            if cls.step is _STOCK_VEHICLE_STEP:
+                self.step = 1
+            elif cls.step is _STOCK_IDM_STEP:
+                # IDMVehicle.step calls super().step: nothing between it and Vehicle may override step,
+                # and Vehicle.step must still be the stock one.
+                mro = cls.__mro__
+                between = mro[mro.index(IDMVehicle) + 1: mro.index(Vehicle)]
+                if not any("step" in vars(c) for c in between) and Vehicle.step is _STOCK_VEHICLE_STEP:
+                    self.step = 2
+        # The acting copies: for IDMVehicle, ControlledVehicle, MDPVehicle, and for their subclasses that
+        # only add classes in front of the stock MRO (so every super() in the stock methods goes where
+        # it goes for the stock class) and override none of the replaced methods (envs.py's
+        # IntersectionIDMVehicle, which only carries its own constants).
+        base = _stock_base(cls)
+        stock = _STOCK.get(base)
+        if (not self.kinematic or stock is None or _resolved(cls, _VEHICLE_METHODS) != stock
+                or cls.__mro__[-len(base.__mro__):] != base.__mro__
+                or not _numbers(cls, _CONTROL_CONSTANTS) or Vehicle.act is not _STOCK_VEHICLE_ACT):
+            return
+        # (MDPVehicle.act calls ControlledVehicle.act, which calls Vehicle.act: those must be stock too.)
+        if base is IDMVehicle and _numbers(cls, _IDM_CONSTANTS):
+            self.act = _idm_act
+        elif (base is MDPVehicle or base is ControlledVehicle) and ControlledVehicle.act is _STOCK_CONTROLLED_ACT:
+            self.act = _controlled_act
+
+
+def _stock_base(cls: type):
+    """The first of the stock classes with an acting copy in cls's MRO, or None."""
+    for c in cls.__mro__:
+        if c in _STOCK:
+            return c
+    return None
+
+
+def _kind_of(cls: type) -> _Kind:
+    """cls's _Kind, worked out again when one of its classes outside highway-env changed."""
+    cached = _KIND_CACHE.get(cls)
+    if cached is not None and all(state.unchanged() for state in cached[1]):
+        return cached[0]
+    kind = _Kind(cls)
+    if isinstance(cls, type):
+        if len(_KIND_CACHE) > 1000:
+            _KIND_CACHE.clear()
+        states = tuple(_ClassState(c) for c in cls.__mro__ if c not in _TRUSTED_BASES)
+        _KIND_CACHE[cls] = (kind, states)
+    return kind
+
+
+_NO_KIND = _Kind(object)  # the stock code for everything
+
+
+class _Checks:
+    """The checks one simulation frame shares: made by Road.act(), reused by the Road.step() after it."""
+
+    __slots__ = ("intact", "lane_types", "kinds")
+
+    def __init__(self) -> None:
+        self.intact = _stock_intact()
+        self.lane_types = _known_lane_types() if self.intact else frozenset()
+        self.kinds: dict = {}  # class -> _Kind, this frame
+
+    def kind(self, cls: type) -> _Kind:
+        kind = self.kinds.get(cls)
+        if kind is None:
+            kind = self.kinds[cls] = _kind_of(cls) if self.intact else _NO_KIND
+        return kind
+
+
+def _lane_kind(lane, lane_types: frozenset) -> int:
+    """STRAIGHT, SINE or CIRCULAR for an exact stock lane whose methods are highway-env's own, else 0."""
+    kind = type(lane)
+    if kind not in lane_types or not _LANE_METHOD_NAMES.isdisjoint(vars(lane)):
+        return 0
+    return _LANE_KINDS[kind]
+
+
+def _heading_at(lane, kind: int, longitudinal):
+    """lane.heading_at(longitudinal) for a known lane kind, by its own formula (lane.py)."""
+    if kind == STRAIGHT:
+        return lane.heading  # StraightLane.heading_at
+    if kind == SINE:
+        # SineLane.heading_at: super().heading_at(s) + np.arctan(amplitude * pulsation * np.cos(pulsation * s + phase))
+        return lane.heading + np.arctan(lane.amplitude * lane.pulsation * np.cos(lane.pulsation * longitudinal + lane.phase))
+    # CircularLane.heading_at: phi = direction * s / radius + start_phase; psi = phi + np.pi / 2 * direction
+    phi = lane.direction * longitudinal / lane.radius + lane.start_phase
+    return phi + PI / 2 * lane.direction
+
+
+# np.linalg.norm of a 1-D float64 array is sqrt(x.dot(x)) in the numpy versions whose source was read
+# (numpy/linalg/_linalg.py, norm: "sqnorm = x.dot(x); ret = sqrt(sqnorm)"); other versions get the stock call.
+_NORM_IS_SQRT_DOT = np.__version__.split(".")[:2] in (["2", "3"], ["2", "4"])
+
+
+def _local_coordinates(lane, kind: int, position):
+    """lane.local_coordinates(position) for a known lane. CircularLane's own statements, with its
+    np.linalg.norm(delta) spelled as the sqrt(delta.dot(delta)) it is (not the wrapper's 3 µs)."""
+    if kind != CIRCULAR or not _NORM_IS_SQRT_DOT:
+        return lane.local_coordinates(position)
+    delta = position - lane.center
+    if type(delta) is not np.ndarray or delta.dtype != np.float64 or delta.shape != (2,):
+        return lane.local_coordinates(position)
+    # CircularLane.local_coordinates, verbatim but for the norm
+    phi = np.arctan2(delta[1], delta[0])
+    phi = lane.start_phase + utils.wrap_to_pi(phi - lane.start_phase)
+    r = np.sqrt(delta.dot(delta))  # np.linalg.norm(delta)
+    longitudinal = lane.direction * (phi - lane.start_phase) * lane.radius
+    lateral = lane.direction * (lane.radius - r)
+    return longitudinal, lateral
+
+
+def _ring(lane) -> tuple:
+    """(cx, cy, r0, r1), or None: a CircularLane point with |p - centre| outside [r0, r1] is not on the lane
+    (|lateral| > width / 2 + margin), with room for the rounding of both distances."""
+    if not lane.radius > 0:
+        return None
+    half = lane.width / 2 + NEIGHBOUR_MARGIN
+    cx, cy = float(lane.center[0]), float(lane.center[1])
+    slack = _slack(abs(cx) + abs(cy) + abs(lane.radius) + half)
+    return cx, cy, lane.radius - half - slack, lane.radius + half + slack
+
+
+def _clip(x: float, lo: float, hi: float) -> float:
+    """float(np.clip(x, lo, hi)) for Python floats. Strictly inside or outside the bounds every clip
+    returns x, lo or hi; on a bound (where the sign of a zero depends on numpy's implementation) and for
+    NaN, numpy decides."""
+    if lo < x < hi:
+        return x
+    if lo < hi:
+        if x < lo:
+            return lo
+        if x > hi:
+            return hi
+    return float(np.clip(x, lo, hi))
+
+
+def _memo_key(lane, x: float, y: float) -> tuple:
+    """The memo's key for a lane and a position: the two floats, and their signs where one is zero
+    (0.0 == -0.0 as keys, but not in every formula)."""
+    if x and y:
+        return lane, x, y
+    return lane, x, y, math.copysign(1.0, x), math.copysign(1.0, y)
+
+
+def _memo_of(network) -> dict:
+    """The network's memo of lane coordinates, {(lane, x, y): lane.local_coordinates((x, y))}."""
+    memo = network.__dict__.get("_fastsim_memo")
+    if memo is None:
+        memo = network.__dict__["_fastsim_memo"] = {}
+    return memo
+
+
+_MEMO_LIMIT = 100_000  # entries; the memo is emptied at every Road.step anyway
+
+
+# --------------------------------------------------------------------------------------------------
+# Neighbours, and the frame every vehicle of one Road.act() shares
 # --------------------------------------------------------------------------------------------------
 
 
@@ -78,80 +439,165 @@ def _lane_box(lane) -> tuple[np.ndarray, np.ndarray] | None:
     else:
         return None
     slack = _slack(float(np.max(np.abs(np.concatenate([lo, hi])))))
-    return lo - slack, hi + slack
+    return tuple((lo - slack).tolist()), tuple((hi + slack).tolist())
+
+
+class _Kinematics:
+    """One vehicle's speed and heading as floats, and (built on demand) its stock velocity and direction."""
+
+    __slots__ = ("speed", "heading", "velocity", "direction")
+
+    def __init__(self, speed: float, heading: float) -> None:
+        self.speed, self.heading = speed, heading
+        self.velocity = self.direction = None
 
 
 class _Frame:
-    """What every neighbour query of one `Road.act()` shares: the candidates and their positions, and
-    per lane the (vehicle, longitudinal coordinate) of those on it, in the original iteration order."""
+    """What every vehicle of one `Road.act()` (or `Road.step()`) shares: the stock-code check, the
+    candidates and their positions, per lane the (vehicle, longitudinal coordinate) of those on it in the
+    original iteration order, per class what the copies may do, per vehicle its kinematics."""
 
-    def __init__(self, road: FastRoad) -> None:
+    def __init__(self, road: FastRoad, checks: _Checks, snapshot: bool = True) -> None:
+        self.road = road
+        self.network = network = road.network
+        self.checks = checks
+        self.intact = checks.intact
+        self.lane_types = checks.lane_types
+        self.memo = _memo_of(network) if isinstance(network, FastRoadNetwork) else {}
+        if len(self.memo) > _MEMO_LIMIT or self.lane_types is not _ALL_LANE_TYPES:
+            self.memo.clear()  # too big, or a lane method was replaced since it was filled
+        self.kind = checks.kind  # vehicle class -> _Kind
+        self.lanes: dict = {}  # id(lane) -> (lane, kind)
+        self.kins: dict = {}  # id(vehicle) -> _Kinematics, or False: stock code for it
+        self.free: dict = {}  # (id(idm vehicle), id(ego)) -> (target speed, lane, IDM free-road term)
+        self.xy: dict = {}  # id(candidate) -> (x, y), from the snapshot
+        self.fast_neighbours = (self.intact and type(road).neighbour_vehicles is FastRoad.neighbour_vehicles
+                                and not road.neighbour_vehicles_connected_lanes)
+        self.fast_closest = (self.intact and isinstance(network, FastRoadNetwork)
+                             and type(network).get_closest_lane_index is FastRoadNetwork.get_closest_lane_index)
+        if not snapshot:
+            return
         # The stock scan: `self.vehicles + self.objects`, skipping landmarks.
         self.candidates = [v for v in road.vehicles + road.objects if not isinstance(v, Landmark)]
-        self.positions = np.array([v.position for v in self.candidates], dtype=float).reshape(-1, 2)
+        points = np.array([v.position for v in self.candidates], dtype=float)
+        if points.shape == (len(self.candidates), 2):
+            self.points = points.tolist()
+            for v, p in zip(self.candidates, self.points):
+                if type(v.position) is np.ndarray:
+                    self.xy[id(v)] = (p[0], p[1])
+        else:
+            self.points = None  # positions that are not 2-vectors: the stock scan, no memo
         # Lanes do not move: their boxes live as long as the road.
         self.boxes = road.__dict__.setdefault("_fastsim_boxes", {})
-        self.on_lanes: dict = {}
+        self.on_lanes: dict = {}  # id(lane) -> (lane, list)
 
+    # -- classes and lanes ------------------------------------------------------------------------
+    def lane_kind(self, lane) -> int:
+        entry = self.lanes.get(id(lane))
+        if entry is None:
+            entry = self.lanes[id(lane)] = (lane, _lane_kind(lane, self.lane_types))
+        return entry[1]
+
+    def kin(self, v):
+        """v's _Kinematics, or False where the copies must leave v to the stock code."""
+        k = self.kins.get(id(v))
+        if k is None:
+            k = False
+            if id(v) in self.xy and self.kind(type(v)).kinematic and "lane_distance_to" not in vars(v):
+                speed, heading = v.speed, v.heading
+                if type(speed) in _NUMBER and type(heading) in _NUMBER:
+                    k = _Kinematics(float(speed), float(heading))
+            self.kins[id(v)] = k
+        return k
+
+    def velocity(self, v, k) -> np.ndarray:
+        """v.velocity, built once per frame: Vehicle.velocity is speed * direction (objects.py, kinematics.py)."""
+        if k.velocity is None:
+            k.direction = np.array([np.cos(v.heading), np.sin(v.heading)])  # RoadObject.direction
+            k.velocity = v.speed * k.direction
+        return k.velocity
+
+    def direction(self, v, k) -> np.ndarray:
+        if k.direction is None:
+            self.velocity(v, k)
+        return k.direction
+
+    # -- lane coordinates ------------------------------------------------------------------------
+    def coords(self, lane, v):
+        """lane.local_coordinates(v.position), memoised for the lanes this file knows."""
+        entry = self.lanes.get(id(lane))
+        kind = entry[1] if entry is not None else self.lane_kind(lane)
+        if kind:
+            xy = self.xy.get(id(v))
+            if xy is not None:
+                key = _memo_key(lane, xy[0], xy[1])
+                found = self.memo.get(key)
+                if found is None:
+                    found = self.memo[key] = _local_coordinates(lane, kind, v.position)
+                return found
+            return _local_coordinates(lane, kind, v.position)
+        return lane.local_coordinates(v.position)
+
+    def lane_distance(self, ego, other) -> float:
+        """ego.lane_distance_to(other) (RoadObject.lane_distance_to) for kinematic ego and other:
+        lane.local_coordinates(other.position)[0] - lane.local_coordinates(ego.position)[0], lane = ego.lane."""
+        lane = ego.lane
+        if not lane:
+            return ego.lane_distance_to(other)
+        return self.coords(lane, other)[0] - self.coords(lane, ego)[0]
+
+    # -- neighbours ------------------------------------------------------------------------------
     def on_lane(self, lane) -> list:
-        found = self.on_lanes.get(lane)
-        if found is None:
-            if lane not in self.boxes:
-                self.boxes[lane] = _lane_box(lane)
-            box = self.boxes[lane]
-            if box is None:
-                maybe = range(len(self.candidates))
-            else:
-                # "not outside" rather than "inside", so a NaN position is kept, as the stock scan would.
-                outside = (self.positions < box[0]).any(axis=1) | (self.positions > box[1]).any(axis=1)
-                maybe = np.flatnonzero(~outside)
+        entry = self.on_lanes.get(id(lane))
+        if entry is None:
+            kind = self.lane_kind(lane)
+            box = None
+            if kind and self.points is not None:
+                box = self.boxes.get(lane)
+                if box is None:
+                    box = self.boxes[lane] = _lane_box(lane)
             found = []
-            for i in maybe:
-                v = self.candidates[i]
-                s_v, lat_v = lane.local_coordinates(v.position)
-                if lane.on_lane(v.position, s_v, lat_v, margin=NEIGHBOUR_MARGIN):
-                    found.append((v, s_v))
-            self.on_lanes[lane] = found
-        return found
+            if box is not None:
+                (x0, y0), (x1, y1) = box
+                # width_at is the width for the known lanes; AbstractLane.on_lane with margin=1:
+                # np.abs(lateral) <= width / 2 + margin and -VEHICLE_LENGTH <= s < length + VEHICLE_LENGTH
+                half, rear = lane.width / 2 + NEIGHBOUR_MARGIN, -lane.VEHICLE_LENGTH
+                front = lane.length + lane.VEHICLE_LENGTH
+                ring = _ring(lane) if kind == CIRCULAR else None
+                for v, (x, y) in zip(self.candidates, self.points):
+                    # "not outside" rather than "inside", so a NaN position is kept, as the stock scan would.
+                    if x < x0 or x > x1 or y < y0 or y > y1:
+                        continue
+                    if ring is not None:
+                        # CircularLane: |lateral| = |radius - |p - centre||, so |p - centre| must lie
+                        # within `half` of the radius (a NaN distance passes).
+                        cx, cy, r0, r1 = ring
+                        r = math.hypot(x - cx, y - cy)
+                        if r < r0 or r > r1:
+                            continue
+                    s_v, lat_v = self.coords(lane, v)
+                    if abs(lat_v) <= half and rear <= s_v < front:
+                        found.append((v, s_v))
+            else:
+                for v in self.candidates:
+                    s_v, lat_v = lane.local_coordinates(v.position)
+                    if lane.on_lane(v.position, s_v, lat_v, margin=NEIGHBOUR_MARGIN):
+                        found.append((v, s_v))
+            entry = self.on_lanes[id(lane)] = (lane, found)
+        return entry[1]
 
-
-# --------------------------------------------------------------------------------------------------
-# Collisions
-# --------------------------------------------------------------------------------------------------
-
-
-def _stock_collisions(obj) -> bool:
-    """Whether `obj.handle_collisions` is highway-env's, whose early exit the prefilter reproduces."""
-    kind = type(obj)
-    return (kind.handle_collisions is RoadObject.handle_collisions
-            and kind._is_colliding is RoadObject._is_colliding)
-
-
-class FastRoad(Road):
-    """highway-env's Road with its neighbour and collision scans narrowed to what can matter."""
-
-    _fastsim_frame: _Frame | None = None  # set only while act() runs
-
-    def act(self) -> None:
-        self._fastsim_frame = _Frame(self)  # built now: nothing moves until step()
-        try:
-            super().act()
-        finally:
-            self._fastsim_frame = None  # queries outside act() get the stock scan
-
-    def neighbour_vehicles(self, vehicle, lane_index=None):
-        frame = self._fastsim_frame
-        if frame is None or self.neighbour_vehicles_connected_lanes:
-            return super().neighbour_vehicles(vehicle, lane_index)
-        # From here on, the stock method with the candidates of `frame.on_lane(lane)`.
+    def neighbours(self, vehicle, lane_index=None):
+        """Road.neighbour_vehicles(vehicle, lane_index), candidates from `on_lane`."""
+        if not self.fast_neighbours:
+            return self.road.neighbour_vehicles(vehicle, lane_index)
         lane_index = lane_index or vehicle.lane_index
         if not lane_index:
             return None, None
         lane = self.network.get_lane(lane_index)
-        s = lane.local_coordinates(vehicle.position)[0]
+        s = self.coords(lane, vehicle)[0]
         s_front = s_rear = None
         v_front = v_rear = None
-        for v, s_v in frame.on_lane(lane):
+        for v, s_v in self.on_lane(lane):
             if v is vehicle:
                 continue
             if s <= s_v and (s_front is None or s_v <= s_front):
@@ -162,30 +608,425 @@ class FastRoad(Road):
                 v_rear = v
         return v_front, v_rear
 
+    # -- which copy a vehicle gets ------------------------------------------------------------------
+    def act_of(self, v):
+        """The copy of v.act() to run, or None for the stock one."""
+        act = self.kind(type(v)).act
+        if act is None or v.road is not self.road or not _OVERRIDABLE.isdisjoint(vars(v)):
+            return None
+        if not self.kin(v) or type(v.target_speed) not in _NUMBER:
+            return None
+        if act is _idm_act and (type(v.DELTA) not in _NUMBER or type(v.timer) not in _NUMBER):
+            return None
+        return act
+
+    def step_of(self, v, dt) -> int:
+        """0: stock v.step(dt); 1: the copy of Vehicle.step; 2: of IDMVehicle.step."""
+        how = self.kind(type(v)).step
+        if not how or not _OVERRIDABLE.isdisjoint(vars(v)):
+            return 0
+        position = v.position
+        if type(position) is not np.ndarray or position.dtype != np.float64 or position.shape != (2,):
+            return 0
+        if type(v.speed) not in _NUMBER or type(v.heading) not in _NUMBER or type(dt) not in _NUMBER:
+            return 0
+        if how == 2 and type(v.timer) not in _NUMBER:
+            return 0
+        return how
+
+
+# --------------------------------------------------------------------------------------------------
+# Vehicles: copies of highway-env's controllers and kinematics (vehicle/behavior.py, controller.py,
+# kinematics.py), statement by statement; each cites the stock code it replaces.
+# --------------------------------------------------------------------------------------------------
+
+
+def _follow_road(self, frame: _Frame) -> None:
+    """ControlledVehicle.follow_road: at the end of a lane, switch to the next one.
+    Stock: if network.get_lane(target_lane_index).after_end(position): target_lane_index = network.next_lane(...)"""
+    network = self.road.network
+    lane = network.get_lane(self.target_lane_index)
+    if frame.lane_kind(lane):
+        # AbstractLane.after_end: longitudinal > length - VEHICLE_LENGTH / 2
+        after_end = frame.coords(lane, self)[0] > lane.length - lane.VEHICLE_LENGTH / 2
+    else:
+        after_end = lane.after_end(self.position)
+    if after_end:
+        self.target_lane_index = network.next_lane(
+            self.target_lane_index, route=self.route, position=self.position, np_random=self.road.np_random
+        )
+
+
+def _steering_control(self, frame: _Frame, k: _Kinematics, target_lane_index) -> float:
+    """ControlledVehicle.steering_control, as a Python float (stock: float(np.clip(...)))."""
+    target_lane = self.road.network.get_lane(target_lane_index)
+    lane_coords = frame.coords(target_lane, self)
+    lane_next_coords = lane_coords[0] + k.speed * self.TAU_PURSUIT
+    kind = frame.lane_kind(target_lane)
+    if kind:
+        lane_future_heading = _heading_at(target_lane, kind, lane_next_coords)
+    else:
+        lane_future_heading = target_lane.heading_at(lane_next_coords)
+    # Lateral position control: -KP_LATERAL * lateral
+    lateral_speed_command = -self.KP_LATERAL * lane_coords[1]
+    # Lateral speed to heading: np.arcsin(np.clip(lateral_speed_command / not_zero(speed), -1, 1))
+    speed = utils.not_zero(k.speed)
+    heading_command = float(np.arcsin(_clip(float(lateral_speed_command / speed), -1.0, 1.0)))
+    # heading_ref = lane_future_heading + np.clip(heading_command, -np.pi / 4, np.pi / 4)
+    heading_ref = float(lane_future_heading) + _clip(heading_command, -PI / 4, PI / 4)
+    # Heading control: KP_HEADING * wrap_to_pi(heading_ref - heading)  (on floats: Python arithmetic)
+    heading_rate_command = self.KP_HEADING * utils.wrap_to_pi(heading_ref - k.heading)
+    # Heading rate to steering angle: np.arcsin(np.clip(LENGTH / 2 / not_zero(speed) * rate, -1, 1))
+    slip_angle = np.arcsin(_clip(self.LENGTH / 2 / speed * heading_rate_command, -1.0, 1.0))
+    # np.arctan(2 * np.tan(slip_angle)), clipped to ±MAX_STEERING_ANGLE
+    steering_angle = np.arctan(2 * np.tan(slip_angle))
+    return _clip(float(steering_angle), -self.MAX_STEERING_ANGLE, self.MAX_STEERING_ANGLE)
+
+
+def _desired_gap(self, frame: _Frame, ego, k: _Kinematics, front, kf: _Kinematics) -> float:
+    """IDMVehicle.desired_gap(ego, front), projected:
+    d0 + speed * tau + speed * np.dot(ego.velocity - front.velocity, ego.direction) / (2 * np.sqrt(ab))"""
+    d0 = self.DISTANCE_WANTED
+    tau = self.TIME_WANTED
+    ab = -self.COMFORT_ACC_MAX * self.COMFORT_ACC_MIN
+    dv = float(np.dot(frame.velocity(ego, k) - frame.velocity(front, kf), frame.direction(ego, k)))
+    return d0 + k.speed * tau + k.speed * dv / (2 * float(np.sqrt(ab)))
+
+
+def _acceleration(self, frame: _Frame, ego, front):
+    """IDMVehicle.acceleration(self, ego_vehicle=ego, front_vehicle=front): a float, or 0 as stock."""
+    if ego is None:
+        return 0  # stock: `if not ego_vehicle ...: return 0`
+    k = frame.kin(ego)
+    kf = frame.kin(front) if front is not None else None
+    target = getattr(ego, "target_speed", 0)
+    if not k or kf is False or type(target) not in _NUMBER:
+        return _STOCK_ACCELERATION(self, ego, front)
+    if not isinstance(ego, Vehicle):
+        return 0
+    lane = ego.lane
+    # The free-road term depends on self's constants and ego's target speed, lane and speed only: one
+    # per (self, ego) and frame serves the up to seven calls of an act() (MOBIL), while neither changes.
+    key = (id(self), id(ego))
+    cached = frame.free.get(key)
+    if cached is not None and cached[0] is target and cached[1] is lane:
+        acceleration = cached[2]
+    else:
+        target_f = float(target)
+        if lane and lane.speed_limit is not None:
+            limit = lane.speed_limit
+            if type(limit) not in _NUMBER:
+                return _STOCK_ACCELERATION(self, ego, front)
+            target_f = _clip(target_f, 0.0, float(limit))  # np.clip(ego_target_speed, 0, lane.speed_limit)
+        # COMFORT_ACC_MAX * (1 - np.power(max(speed, 0) / abs(not_zero(target_speed)), DELTA))
+        acceleration = self.COMFORT_ACC_MAX * (
+            1 - float(np.power(max(k.speed, 0) / abs(utils.not_zero(target_f)), self.DELTA))
+        )
+        frame.free[key] = (target, lane, acceleration)
+    if front is not None:
+        # acceleration -= COMFORT_ACC_MAX * np.power(desired_gap(ego, front) / not_zero(d), 2)
+        d = frame.lane_distance(ego, front)
+        gap = _desired_gap(self, frame, ego, k, front, kf)
+        acceleration -= self.COMFORT_ACC_MAX * float(np.power(gap / utils.not_zero(d), 2))
+    return acceleration
+
+
+def _mobil(self, frame: _Frame, k: _Kinematics, lane_index) -> bool:
+    """IDMVehicle.mobil: should the vehicle change to lane_index?"""
+    # Is the maneuver unsafe for the new following vehicle?
+    new_preceding, new_following = frame.neighbours(self, lane_index)
+    new_following_a = _acceleration(self, frame, new_following, new_preceding)
+    new_following_pred_a = _acceleration(self, frame, new_following, self)
+    if new_following_pred_a < -self.LANE_CHANGE_MAX_BRAKING_IMPOSED:
+        return False
+    # Do I have a planned route for a specific lane which is safe for me to access?
+    old_preceding, old_following = frame.neighbours(self)
+    self_pred_a = _acceleration(self, frame, self, new_preceding)
+    if self.route and self.route[0][2] is not None:
+        # Wrong direction
+        if np.sign(lane_index[2] - self.target_lane_index[2]) != np.sign(self.route[0][2] - self.target_lane_index[2]):
+            return False
+        # Unsafe braking required
+        elif self_pred_a < -self.LANE_CHANGE_MAX_BRAKING_IMPOSED:
+            return False
+    # Is there an acceleration advantage for me and/or my followers to change lane?
+    else:
+        self_a = _acceleration(self, frame, self, old_preceding)
+        old_following_a = _acceleration(self, frame, old_following, self)
+        old_following_pred_a = _acceleration(self, frame, old_following, old_preceding)
+        jerk = (self_pred_a - self_a + self.POLITENESS * (
+            new_following_pred_a - new_following_a + old_following_pred_a - old_following_a))
+        if jerk < self.LANE_CHANGE_MIN_ACC_GAIN:
+            return False
+    # All clear, let's go!
+    return True
+
+
+def _change_lane_policy(self, frame: _Frame, k: _Kinematics) -> None:
+    """IDMVehicle.change_lane_policy: abort a lane change another vehicle also makes, or decide one
+    (MOBIL) every LANE_CHANGE_DELAY."""
+    # If a lane change is already ongoing
+    if self.lane_index != self.target_lane_index:
+        # If we are on correct route but bad lane: abort it if someone else is already changing into the same lane
+        if self.lane_index[:2] == self.target_lane_index[:2]:
+            for v in self.road.vehicles:
+                if (v is not self and v.lane_index != self.target_lane_index
+                        and isinstance(v, ControlledVehicle) and v.target_lane_index == self.target_lane_index):
+                    kv = frame.kin(v)
+                    if kv:
+                        d = frame.lane_distance(self, v)
+                        d_star = _desired_gap(self, frame, self, k, v, kv)
+                    else:
+                        d = self.lane_distance_to(v)
+                        d_star = _STOCK_DESIRED_GAP(self, self, v)
+                    if 0 < d < d_star:
+                        self.target_lane_index = self.lane_index
+                        break
+        return
+    # else, at a given frequency (utils.do_every: duration < timer),
+    if not utils.do_every(self.LANE_CHANGE_DELAY, self.timer):
+        return
+    self.timer = 0
+    # decide to make a lane change
+    network = self.road.network
+    for lane_index in network.side_lanes(self.lane_index):
+        # Is the candidate lane close enough?
+        lane = network.get_lane(lane_index)
+        if frame.lane_kind(lane):
+            # AbstractLane.is_reachable_from: not forbidden, np.abs(lateral) <= 2 * width and
+            # 0 <= longitudinal < length + VEHICLE_LENGTH
+            if lane.forbidden:
+                continue
+            longitudinal, lateral = frame.coords(lane, self)
+            if not (abs(lateral) <= 2 * lane.width and 0 <= longitudinal < lane.length + lane.VEHICLE_LENGTH):
+                continue
+        elif not lane.is_reachable_from(self.position):
+            continue
+        # Only change lane when the vehicle is moving (np.abs(speed) < 1)
+        if abs(k.speed) < 1:
+            continue
+        # Does the MOBIL model recommend a lane change?
+        if _mobil(self, frame, k, lane_index):
+            self.target_lane_index = lane_index
+
+
+def _idm_act(self, frame: _Frame) -> None:
+    """IDMVehicle.act(): MOBIL lane changes, steering, IDM acceleration; then Vehicle.act(action)."""
+    if self.crashed:
+        return
+    k = frame.kin(self)
+    action = {}
+    # Lateral: MOBIL
+    _follow_road(self, frame)
+    if self.enable_lane_change:
+        _change_lane_policy(self, frame, k)
+    steering = _steering_control(self, frame, k, self.target_lane_index)
+    # np.clip(action["steering"], -MAX_STEERING_ANGLE, MAX_STEERING_ANGLE): an np.float64, as stock
+    action["steering"] = np.float64(_clip(steering, -self.MAX_STEERING_ANGLE, self.MAX_STEERING_ANGLE))
+    # Longitudinal: IDM
+    front_vehicle, rear_vehicle = frame.neighbours(self, self.lane_index)
+    acceleration = _acceleration(self, frame, self, front_vehicle)
+    # When changing lane, check both current and target lanes
+    if self.lane_index != self.target_lane_index:
+        front_vehicle, rear_vehicle = frame.neighbours(self, self.target_lane_index)
+        target_idm_acceleration = _acceleration(self, frame, self, front_vehicle)
+        acceleration = min(acceleration, target_idm_acceleration)
+    # np.clip(action["acceleration"], -ACC_MAX, ACC_MAX): an np.float64, as stock
+    action["acceleration"] = np.float64(_clip(float(acceleration), -self.ACC_MAX, self.ACC_MAX))
+    self.action = action  # Vehicle.act(self, action): `if action: self.action = action`
+
+
+def _controlled_act(self, frame: _Frame) -> None:
+    """MDPVehicle.act() / ControlledVehicle.act() with no action: follow the road, then both controllers."""
+    k = frame.kin(self)
+    _follow_road(self, frame)
+    action = {
+        "steering": _steering_control(self, frame, k, self.target_lane_index),
+        "acceleration": self.speed_control(self.target_speed),  # the stock method
+    }
+    action["steering"] = np.float64(_clip(action["steering"], -self.MAX_STEERING_ANGLE, self.MAX_STEERING_ANGLE))
+    self.action = action  # Vehicle.act(self, action)
+
+
+def _vehicle_step(self, dt, frame: _Frame, timer: bool) -> None:
+    """IDMVehicle.step (timer += dt, then) Vehicle.step: clip the actions, integrate the bicycle model,
+    then on_state_update (the closest lane)."""
+    if timer:
+        self.timer += dt
+    # Vehicle.clip_actions, verbatim
+    action = self.action
+    if self.crashed:
+        action["steering"] = 0
+        action["acceleration"] = -1.0 * self.speed
+    action["steering"] = float(action["steering"])
+    action["acceleration"] = float(action["acceleration"])
+    if self.speed > self.MAX_SPEED:
+        action["acceleration"] = min(action["acceleration"], 1.0 * (self.MAX_SPEED - self.speed))
+    elif self.speed < self.MIN_SPEED:
+        action["acceleration"] = max(action["acceleration"], 1.0 * (self.MIN_SPEED - self.speed))
+    # beta = np.arctan(1 / 2 * np.tan(delta_f))
+    delta_f = action["steering"]
+    beta = np.arctan(1 / 2 * np.tan(delta_f))
+    # v = speed * np.array([np.cos(heading + beta), np.sin(heading + beta)]); position += v * dt
+    speed, heading, beta_f = float(self.speed), float(self.heading), float(beta)
+    angle = heading + beta_f
+    position = self.position
+    x, y = position.tolist()
+    position[0] = x + speed * float(np.cos(angle)) * dt
+    position[1] = y + speed * float(np.sin(angle)) * dt
+    if self.impact is not None:
+        self.position += self.impact
+        self.crashed = True
+        self.impact = None
+    # heading += speed * np.sin(beta) / (LENGTH / 2) * dt: an np.float64, as stock
+    self.heading = np.float64(heading + speed * float(np.sin(beta)) / (self.LENGTH / 2) * dt)
+    self.speed += action["acceleration"] * dt  # verbatim: the stock type
+    # Vehicle.on_state_update
+    road = self.road
+    if road:
+        network = road.network
+        if network is frame.network and frame.fast_closest:
+            self.lane_index = network._closest_lane_index(self.position, self.heading, frame)
+        else:
+            self.lane_index = network.get_closest_lane_index(self.position, self.heading)
+        self.lane = network.get_lane(self.lane_index)
+        if road.record_history:
+            self.history.appendleft(self.create_from(self))
+
+
+# --------------------------------------------------------------------------------------------------
+# Collisions, and the road that runs the copies
+# --------------------------------------------------------------------------------------------------
+
+
+def _stock_collisions(obj) -> bool:
+    """Whether `obj.handle_collisions` is highway-env's, whose early exit the prefilter reproduces."""
+    kind = type(obj)
+    return (kind.handle_collisions is RoadObject.handle_collisions
+            and kind._is_colliding is RoadObject._is_colliding)
+
+
+_PYTHON_PAIRS = 80  # up to about this many pairs the pre-check runs pair by pair, above it as one matrix
+
+
+def _collisions(vehicles: list, everything: list, dt: float) -> None:
+    """The pair loop of Road.step: vehicles[i].handle_collisions(everything[j], dt) for j > i, in that
+    order, skipping the calls that provably return at once with no side effects (RoadObject's own
+    handle_collisions and _is_colliding, objects.py):
+      `not (self.check_collisions or other.check_collisions)` or `not (self.collidable and other.collidable)`;
+      the spherical pre-check: |p_j - p_i| > (diagonal_i + diagonal_j) / 2 + speed_i * dt (by more than _slack).
+    A vehicle with other collision code gets all its calls."""
+    n, m = len(vehicles), len(everything)
+    stock = [_stock_collisions(v) for v in vehicles]
+    collidable = [bool(o.collidable) for o in everything]
+    checking = [bool(o.check_collisions) for o in everything]
+    active = [j for j in range(m) if checking[j] and collidable[j]]
+    rows_scanned = sum(1 for i in range(n) if not stock[i] or (checking[i] and collidable[i]))
+    if len(active) < m and rows_scanned * m + len(active) <= 4 * _PYTHON_PAIRS:
+        # Few vehicles check collisions (highway-fast: the ego only): list the pairs that can matter.
+        pairs = []
+        for i in range(n):
+            if not stock[i]:
+                pairs += [(i, j, False) for j in range(i + 1, m)]
+            elif not collidable[i]:
+                continue
+            elif checking[i]:
+                pairs += [(i, j, True) for j in range(i + 1, m) if collidable[j]]
+            else:
+                pairs += [(i, j, True) for j in active if j > i]
+    elif n * (m - (n + 1) / 2) <= _PYTHON_PAIRS:
+        pairs = [(i, j, stock[i]) for i in range(n) for j in range(i + 1, m)]
+    else:
+        pairs = None
+    if pairs is not None:
+        if not pairs:
+            return
+        points = np.array([o.position for o in everything], dtype=float).reshape(-1, 2).tolist()
+        halves = [float(o.diagonal) / 2 for o in everything]
+        moves = [float(v.speed) * dt for v in vehicles]
+        # One slack for the frame, from the largest coordinate and reach (as the matrix version).
+        # (NaN is skipped here: a NaN distance never exceeds the reach, so its pair is checked anyway.)
+        size = max((abs(c) for p in points for c in p if c == c), default=0.0)
+        size += 2 * max((h for h in halves if h == h), default=0.0) + max((abs(s) for s in moves if s == s), default=0.0)
+        slack = _slack(size)
+        for i, j, test in pairs:
+            if test:
+                (xi, yi), (xj, yj) = points[i], points[j]
+                if math.hypot(xj - xi, yj - yi) > halves[i] + halves[j] + moves[i] + slack:
+                    continue  # provably apart ("not provably apart" keeps NaN)
+            vehicles[i].handle_collisions(everything[j], dt)
+        return
+    positions = np.array([o.position for o in everything], dtype=float).reshape(-1, 2)
+    diagonals = np.array([o.diagonal for o in everything], dtype=float)
+    speeds = np.array([v.speed for v in vehicles], dtype=float)
+    distances = np.sqrt(((positions[:n, None, :] - positions[None, :, :]) ** 2).sum(axis=-1))
+    # _is_colliding's spherical pre-check, for vehicle i (rows) against object j (columns).
+    reach = (diagonals[:n, None] + diagonals[None, :]) / 2 + speeds[:, None] * dt
+    slack = _slack(float(np.max(np.abs(positions))) + float(np.max(np.abs(reach))))
+    maybe = ~(distances > reach + slack)  # "not provably apart": NaN stays a candidate
+    if len(active) < m:
+        checks, coll = np.array(checking), np.array(collidable)
+        maybe &= (checks[:n, None] | checks[None, :]) & coll[:n, None] & coll[None, :]
+    for i in range(n):
+        if not stock[i]:
+            maybe[i] = True  # unknown collision code: check all its pairs, as the stock loop does
+    # Columns j > i only: the other vehicles after i, then all objects. np.nonzero walks the
+    # matrix row by row, so pairs come in the stock order.
+    for i, j in zip(*np.nonzero(np.triu(maybe, k=1))):
+        vehicles[i].handle_collisions(everything[j], dt)
+
+
+class FastRoad(Road):
+    """highway-env's Road with its neighbour and collision scans narrowed to what can matter, and the
+    vehicles it knows driven by fastsim's copies of their code."""
+
+    _fastsim_frame: _Frame | None = None  # set only while act() runs
+
+    def act(self) -> None:
+        checks = _Checks()
+        frame = self._fastsim_frame = _Frame(self, checks)  # built now: nothing moves until step()
+        try:
+            if not frame.intact:
+                super().act()  # something fastsim relies on was replaced: the stock loop
+                return
+            # Road.act: every vehicle decides, in order.
+            for vehicle in self.vehicles:
+                act = frame.act_of(vehicle)
+                if act is None:
+                    vehicle.act()
+                else:
+                    act(vehicle, frame)
+        finally:
+            self._fastsim_frame = None  # queries outside act() get the stock scan
+        self._fastsim_checks = checks  # for the step() of this frame
+
+    def neighbour_vehicles(self, vehicle, lane_index=None):
+        frame = self._fastsim_frame
+        if frame is None or not frame.fast_neighbours:
+            return super().neighbour_vehicles(vehicle, lane_index)
+        return frame.neighbours(vehicle, lane_index)
+
     def step(self, dt: float) -> None:
         # Road.step: move every vehicle, then check every pair (i, j > i), then every vehicle
         # against every object, in that order.
+        network = self.network
+        if isinstance(network, FastRoadNetwork):
+            _memo_of(network).clear()  # the positions are about to change; step() fills it again
+        checks = self.__dict__.pop("_fastsim_checks", None) or _Checks()
+        frame = _Frame(self, checks, snapshot=False)
         for vehicle in self.vehicles:
-            vehicle.step(dt)
+            how = frame.step_of(vehicle, dt) if frame.intact else 0
+            if how:
+                _vehicle_step(vehicle, dt, frame, how == 2)
+            else:
+                vehicle.step(dt)
         vehicles, everything = self.vehicles, self.vehicles + self.objects
-        n = len(vehicles)
-        if n == 0 or len(everything) < 2:
-            return
-        positions = np.array([o.position for o in everything], dtype=float).reshape(-1, 2)
-        diagonals = np.array([o.diagonal for o in everything], dtype=float)
-        speeds = np.array([v.speed for v in vehicles], dtype=float)
-        distances = np.sqrt(((positions[:n, None, :] - positions[None, :, :]) ** 2).sum(axis=-1))
-        # _is_colliding's spherical pre-check, for vehicle i (rows) against object j (columns).
-        reach = (diagonals[:n, None] + diagonals[None, :]) / 2 + speeds[:, None] * dt
-        slack = _slack(float(np.max(np.abs(positions))) + float(np.max(np.abs(reach))))
-        maybe = ~(distances > reach + slack)  # "not provably apart": NaN stays a candidate
-        for i, v in enumerate(vehicles):
-            if not _stock_collisions(v):
-                maybe[i] = True  # unknown collision code: check all its pairs, as the stock loop does
-        # Columns j > i only: the other vehicles after i, then all objects. np.nonzero walks the
-        # matrix row by row, so pairs come in the stock order.
-        for i, j in zip(*np.nonzero(np.triu(maybe, k=1))):
-            vehicles[i].handle_collisions(everything[j], dt)
+        if vehicles and len(everything) >= 2:
+            _collisions(vehicles, everything, dt)
+
+    def __getstate__(self):
+        # Caches are rebuilt on demand; a pickle (train.py's checkpoints) need not carry them.
+        return {k: v for k, v in self.__dict__.items() if not k.startswith("_fastsim_")}
 
 
 # --------------------------------------------------------------------------------------------------
@@ -267,7 +1108,7 @@ class _LaneTable:
             bounds[:, self.circular] = np.maximum(radial, np.sqrt((outside**2).sum(axis=-1)))
         return bounds
 
-    def cell(self, x: float, y: float) -> tuple[np.ndarray, np.ndarray] | None:
+    def cell(self, x: float, y: float) -> tuple[list, list] | None:
         """(bounds, lane numbers) for the cell holding (x, y), by increasing bound; None if unusable.
         Cells are computed a block of BLOCK x BLOCK at a time: one numpy call instead of 64."""
         (bx, rx), (by, ry) = divmod(int(x // CELL), BLOCK), divmod(int(y // CELL), BLOCK)
@@ -281,7 +1122,7 @@ class _LaneTable:
                 block = None, None
             else:
                 order = np.argsort(bounds, axis=1, kind="stable")
-                block = np.take_along_axis(bounds, order, axis=1), order
+                block = np.take_along_axis(bounds, order, axis=1).tolist(), order.tolist()
             self.blocks[(bx, by)] = block
         bounds, order = block
         if bounds is None:
@@ -311,31 +1152,76 @@ class FastRoadNetwork(RoadNetwork):
                 if len(_TABLES) >= _MAX_TABLES:
                     _TABLES.pop(next(iter(_TABLES)))
                 table = _TABLES[geometries] = _LaneTable(geometries)
-            self._fastsim_lanes = ([index for index, _ in items], [lane for _, lane in items], table)
+            # Per lane, for the distance formula on floats: its class, kind (0 if its instance overrides a
+            # lane method), length and, for a straight lane, heading as floats.
+            facts = []
+            for _, lane in items:
+                kind = _LANE_KINDS.get(type(lane), 0)
+                if kind and not _LANE_METHOD_NAMES.isdisjoint(vars(lane)):
+                    kind = 0
+                length = float(lane.length) if kind and type(lane.length) in _NUMBER else None
+                heading = float(lane.heading) if kind == STRAIGHT and type(lane.heading) in _NUMBER else None
+                facts.append((type(lane), kind if length is not None else 0, length, heading))
+            self._fastsim_lanes = ([index for index, _ in items], [lane for _, lane in items], table, facts)
         return self._fastsim_lanes
 
     def get_closest_lane_index(self, position, heading=None):
-        indexes, lanes, table = self._lane_table()
-        try:
-            x, y = float(position[0]), float(position[1])
-        except (TypeError, IndexError, ValueError):
-            return super().get_closest_lane_index(position, heading)
-        if (not lanes or not (np.isfinite(x) and np.isfinite(y))
-                or (heading is not None and not np.isfinite(heading))):
+        return self._closest_lane_index(position, heading, None)
+
+    def _closest_lane_index(self, position, heading, frame: _Frame | None):
+        """get_closest_lane_index; with a frame (inside FastRoad.step), known lanes' distances are
+        computed here from memoised coordinates, by AbstractLane.distance_with_heading's formula."""
+        indexes, lanes, table, facts = self._lane_table()
+        if type(position) is np.ndarray and position.shape == (2,):
+            x, y = position.tolist()
+        else:
+            try:
+                x, y = float(position[0]), float(position[1])
+            except (TypeError, IndexError, ValueError):
+                return super().get_closest_lane_index(position, heading)
+        numeric_heading = heading is None or type(heading) in _NUMBER
+        finite_heading = heading is None or (math.isfinite(heading) if numeric_heading else np.isfinite(heading))
+        if not lanes or not (math.isfinite(x) and math.isfinite(y)) or not finite_heading:
             return super().get_closest_lane_index(position, heading)  # its errors and NaN rules
         cell = table.cell(x, y)
         if cell is None:
             return super().get_closest_lane_index(position, heading)
+        # The formula below runs on floats: only for a heading whose type keeps it exact.
+        lane_types = frame.lane_types if frame is not None and numeric_heading else None
+        heading_f = None if heading is None or lane_types is None else float(heading)
+        memo = frame.memo if lane_types is not None and type(position) is np.ndarray else None
         best = best_k = None
         for bound, k in zip(*cell):
             if best is not None and bound > best:
                 break  # every lane left is provably further than the best one
-            d = lanes[k].distance_with_heading(position, heading)
+            lane = lanes[k]
+            cls, kind, length, lane_heading = facts[k]
+            if kind and lane_types is not None and cls in lane_types:
+                if memo is not None:
+                    key = (lane, x, y) if x and y else _memo_key(lane, x, y)
+                    coords = memo.get(key)
+                    if coords is None:
+                        coords = memo[key] = _local_coordinates(lane, kind, position)
+                else:
+                    coords = _local_coordinates(lane, kind, position)
+                s, r = float(coords[0]), float(coords[1])
+                # AbstractLane.distance: abs(r) + max(s - length, 0) + max(0 - s, 0);
+                # distance_with_heading adds heading_weight (1.0) * np.abs(wrap_to_pi(heading - heading_at(s)))
+                d = abs(r) + max(s - length, 0) + max(0 - s, 0)
+                if heading is not None:
+                    if lane_heading is None:
+                        lane_heading = float(_heading_at(lane, kind, coords[0]))
+                    d = d + 1.0 * abs(utils.wrap_to_pi(heading_f - lane_heading))
+            else:
+                d = lane.distance_with_heading(position, heading)
             if d != d:  # NaN: np.argmin would pick the first NaN; leave that to the stock code
                 return super().get_closest_lane_index(position, heading)
             if best is None or d < best or (d == best and k < best_k):
                 best, best_k = d, k  # ties go to the first lane in graph order, as np.argmin
         return indexes[best_k]
+
+    def __getstate__(self):
+        return {k: v for k, v in self.__dict__.items() if not k.startswith("_fastsim_")}
 
 
 # --------------------------------------------------------------------------------------------------
@@ -346,19 +1232,85 @@ _PURE_PREDICTIONS = (ControlledVehicle.predict_trajectory_constant_speed,
                      Vehicle.predict_trajectory_constant_speed)
 
 
+_STOCK_PREDICTION = ControlledVehicle.predict_trajectory_constant_speed
+_STOCK_ALONG_ROUTE = RoadNetwork.position_heading_along_route
+_STOCK_GET_LANE = RoadNetwork.get_lane
+
+
+def _predict_constant_speed(vehicle, times, lane_types):
+    """ControlledVehicle.predict_trajectory_constant_speed(times) (controller.py), with
+    RoadNetwork.position_heading_along_route (road.py) and the known lanes' position and heading_at
+    (lane.py) inlined, statement by statement; None where that is not the code the stock call would run."""
+    network = vehicle.road.network if vehicle.road else None
+    if (not lane_types or type(vehicle).predict_trajectory_constant_speed is not _STOCK_PREDICTION
+            or "predict_trajectory_constant_speed" in vars(vehicle) or network is None
+            or type(network).position_heading_along_route is not _STOCK_ALONG_ROUTE
+            or type(network).get_lane is not _STOCK_GET_LANE):
+        return None
+    coordinates = vehicle.lane.local_coordinates(vehicle.position)
+    route = vehicle.route or [vehicle.lane_index]
+    current_lane_index = vehicle.lane_index
+    graph = network.graph
+
+    def route_head(route_):  # position_heading_along_route's _get_route_head_with_id
+        lane_index_ = route_[0]
+        if lane_index_[2] is None:
+            id_ = (current_lane_index[2]
+                   if current_lane_index[2] < len(graph[current_lane_index[0]][current_lane_index[1]]) else 0)
+            lane_index_ = (lane_index_[0], lane_index_[1], id_)
+        return lane_index_
+
+    positions, headings = [], []
+    for t in times:
+        longitudinal, lateral, route_t = coordinates[0] + vehicle.speed * t, 0, route
+        lane_index = route_head(route_t)
+        while len(route_t) > 1 and longitudinal > network.get_lane(lane_index).length:
+            longitudinal -= network.get_lane(lane_index).length
+            route_t = route_t[1:]
+            lane_index = route_head(route_t)
+        lane = network.get_lane(lane_index)
+        kind = _lane_kind(lane, lane_types)
+        if not kind:
+            positions.append(lane.position(longitudinal, lateral))
+            headings.append(lane.heading_at(longitudinal))
+            continue
+        s = float(longitudinal)
+        if kind == CIRCULAR:
+            # CircularLane.position: center + (radius - lateral * direction) * [cos(phi), sin(phi)],
+            # phi = direction * longitudinal / radius + start_phase
+            phi = lane.direction * longitudinal / lane.radius + lane.start_phase
+            radius = lane.radius - lateral * lane.direction
+            x = float(lane.center[0]) + radius * float(np.cos(phi))
+            y = float(lane.center[1]) + radius * float(np.sin(phi))
+        else:
+            if kind == SINE:
+                # SineLane.position: the straight one, at lateral + amplitude * sin(pulsation * s + phase)
+                lateral = lateral + lane.amplitude * float(np.sin(lane.pulsation * longitudinal + lane.phase))
+            # StraightLane.position: start + longitudinal * direction + lateral * direction_lateral
+            (sx, sy), (dx, dy), (lx, ly) = lane.start.tolist(), lane.direction.tolist(), lane.direction_lateral.tolist()
+            x = sx + s * dx + lateral * lx
+            y = sy + s * dy + lateral * ly
+        positions.append(np.array([x, y]))
+        headings.append(_heading_at(lane, kind, longitudinal))
+    return tuple(positions), tuple(headings)  # stock: tuple(zip(*pos_heads))
+
+
 class FastRegulatedRoad(RegulatedRoad, FastRoad):
     """RegulatedRoad (intersection). Its step() applies the road rules, then calls FastRoad.step."""
 
     _fastsim_predictions: dict | None = None  # set only while enforce_road_rules() runs
+    _fastsim_apart: tuple | None = None  # (id(vehicle) -> row, matrix), built by the first pair's query
+    _fastsim_lane_types: frozenset | None = None  # the lane types _predict_constant_speed may copy
 
     def enforce_road_rules(self) -> None:
         # The rules change target speeds and colours only, never what a prediction reads (position,
         # speed, heading, lane, route, steering), so one prediction per vehicle serves every pair.
         self._fastsim_predictions = {}
+        self._fastsim_lane_types = _known_lane_types() if _stock_intact() else frozenset()
         try:
             super().enforce_road_rules()
         finally:
-            self._fastsim_predictions = None
+            self._fastsim_predictions = self._fastsim_apart = self._fastsim_lane_types = None
 
     def _prediction(self, vehicle, horizon, step):
         """vehicle.predict_trajectory_constant_speed(times), and its positions as an array."""
@@ -366,13 +1318,44 @@ class FastRegulatedRoad(RegulatedRoad, FastRoad):
         if cache is None or type(vehicle).predict_trajectory_constant_speed not in _PURE_PREDICTIONS:
             cache = {}  # outside enforce_road_rules, or a prediction this file does not know
         if key not in cache:
-            positions, headings = vehicle.predict_trajectory_constant_speed(np.arange(step, horizon, step))
+            times = np.arange(step, horizon, step)
+            prediction = _predict_constant_speed(vehicle, times, self._fastsim_lane_types)
+            if prediction is None:
+                prediction = vehicle.predict_trajectory_constant_speed(times)
+            positions, headings = prediction
             cache[key] = positions, headings, np.array(positions, dtype=float).reshape(-1, 2)
         return cache[key]
+
+    def _apart(self, horizon, step):
+        """(row of each vehicle, matrix): apart[i, j] when vehicles i and j fail the spherical pre-check
+        of is_conflict_possible at every time step, with room for rounding. enforce_road_rules asks
+        about every pair of self.vehicles, so every vehicle is predicted anyway (predictions are pure:
+        which one comes first does not matter)."""
+        if self._fastsim_apart is None:
+            rows, arrays, lengths = {}, [], []
+            for v in self.vehicles:
+                if type(v).predict_trajectory_constant_speed in _PURE_PREDICTIONS and id(v) not in rows:
+                    rows[id(v)] = len(arrays)
+                    arrays.append(self._prediction(v, horizon, step)[2])
+                    lengths.append(float(v.LENGTH))
+            if len(arrays) < 2 or len({len(a) for a in arrays}) != 1:
+                self._fastsim_apart = ({}, None)
+            else:
+                a = np.stack(arrays)  # (vehicles, times, 2)
+                gaps = np.sqrt(((a[None, :, :, :] - a[:, None, :, :]) ** 2).sum(axis=-1))
+                reach = np.array(lengths)[:, None, None]  # v1.LENGTH, v1 = the row
+                slack = _slack(2 * float(np.abs(a).max(initial=0)) + float(np.abs(reach).max()))
+                self._fastsim_apart = (rows, (gaps > reach + slack).all(axis=-1))
+        return self._fastsim_apart
 
     def is_conflict_possible(self, v1, v2, horizon: int = 3, step: float = 0.25) -> bool:
         # RegulatedRoad.is_conflict_possible (a staticmethod there), on the time steps that can pass its
         # spherical pre-check.
+        if self._fastsim_predictions is not None and horizon == 3 and step == 0.25:
+            rows, apart = self._apart(horizon, step)
+            i, j = rows.get(id(v1)), rows.get(id(v2))
+            if i is not None and j is not None and apart[i, j]:
+                return None  # no time step passes the pre-check: the stock loop ends and returns None
         positions_1, headings_1, array_1 = self._prediction(v1, horizon, step)
         positions_2, headings_2, array_2 = self._prediction(v2, horizon, step)
         n = min(len(positions_1), len(positions_2))  # the stock zip(strict=False)
