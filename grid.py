@@ -1,6 +1,6 @@
 """The paper's experiments as one command: train every run of the grid, test it, write tables and figures.
 
-    python grid.py --budget small                      # sized for 2 cores, about two hours
+    python grid.py --budget small                      # sized for 2 cores: an afternoon (about 3.5 h)
     python grid.py --budget paper --seeds 0 1 2        # the paper's budgets (days on one machine)
     python grid.py --budget paper --ray --address auto # the same grid as Ray tasks on a cluster
     python grid.py --budget small --dry-run            # list the runs and their commands, run nothing
@@ -8,7 +8,11 @@
 The grid (paper §III):
   main         4 models x the budget's scenarios (paper: highway, intersection, roundabout)
   actions      DecisionPerceiver, nine vs five actions on the ablation scenario (paper Fig. 5: highway)
-  scalability  DecisionPerceiver with at most 5, 10, 15, 20 observed vehicles there (paper Table III)
+  scalability  DecisionPerceiver with at most 5, 10, 15, 20 observed vehicles there (paper Table III;
+               the small budget: 5, 10, 20)
+Budgets: paper (the paper's steps, episodes and PPO settings) and small (1e5 steps a run, roundabout
+and highway-fast, with train.py's short-horizon preset, γ 0.8, which learns the roundabout in that
+budget; --preset overrides a budget's preset).
 A run shared by two groups (e.g. nine actions with the default M) is trained once.
 
 Every run is an ordinary train.py run directory under OUT/runs/<name>/, so it is independent and
@@ -49,6 +53,7 @@ import numpy as np
 import baselines
 import checkpoint
 import envs
+import train  # its PRESETS: the grid's runs use train.py's named settings
 
 PROJECT_DIR = Path(__file__).resolve().parent
 MODELS = tuple(baselines.MODELS)  # in the paper's table order
@@ -73,6 +78,8 @@ class Budget:
     test_episodes: int
     scalability_test_episodes: int
     max_vehicles_grid: tuple[int, ...] = (5, 10, 15, 20)
+    preset: str = "paper"               # train.py --preset: the PPO settings
+
 
 
 BUDGETS = {
@@ -83,13 +90,16 @@ BUDGETS = {
                            "roundabout": 3_000_000},
                     n_envs=24, eval_every=100_000, eval_episodes=200, test_episodes=500,
                     scalability_test_episodes=200),
-    # Sized for this project's 2-core machine: 12 runs; the 8 main runs took 52 min there, two at a
-    # time (README), so the whole small grid is about 80-120 min depending on load. highway-v0 costs
-    # several times a highway-fast step, so the ablations run on highway-fast; the paper's PPO settings
-    # otherwise, with 2 envs.
+    # Sized for an afternoon on this project's 2-core machine, one run at a time (each uses both cores
+    # through its 24 env workers): 11 runs of 1e5 steps, ~13 min each on the roundabout and ~20 min on
+    # highway-fast (bench/results/study), about 3.5 h in all. The paper's PPO with γ 0.8 (train.py's
+    # short-horizon preset), the setting that learns the roundabout within this budget; highway-v0
+    # costs several times a highway-fast step, so the ablations run on highway-fast.
     "small": Budget("small", scenarios=("roundabout", "highway-fast"), ablation_scenario="highway-fast",
-                    steps={"highway": 5_000, "highway-fast": 20_000, "intersection": 20_000, "roundabout": 20_000},
-                    n_envs=2, eval_every=5_000, eval_episodes=10, test_episodes=100,
+                    steps={"highway": 100_000, "highway-fast": 100_000, "intersection": 100_000,
+                           "roundabout": 100_000},
+                    n_envs=24, eval_every=25_000, eval_episodes=50, test_episodes=200,
+                    max_vehicles_grid=(5, 20), preset="short-horizon",
                     scalability_test_episodes=100),
 }
 
@@ -147,7 +157,7 @@ def train_command(spec: RunSpec, budget: Budget, run_dir: Path, extra_train_args
     command = [sys.executable, "train.py", "--env", spec.env, "--model", spec.model, "--actions", spec.actions,
                "--seed", str(spec.seed), "--total-timesteps", str(steps), "--n-envs", str(budget.n_envs),
                "--eval-every", str(budget.eval_every), "--eval-episodes", str(budget.eval_episodes),
-               "--run-dir", str(run_dir), "--no-progress"]
+               "--preset", budget.preset, "--run-dir", str(run_dir), "--no-progress"]
     if spec.max_vehicles is not None:
         command += ["--max-vehicles", str(spec.max_vehicles)]
     return command + list(extra_train_args)
@@ -457,6 +467,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--n-envs", type=int, default=None, help="override the budget's environments per run")
     parser.add_argument("--eval-every", type=int, default=None, help="override the budget's evaluation interval")
     parser.add_argument("--eval-episodes", type=int, default=None, help="override the budget's evaluation episodes")
+    parser.add_argument("--preset", choices=tuple(train.PRESETS), default=None,
+                        help="override the budget's train.py preset (paper: paper; small: short-horizon)")
     parser.add_argument("--train-args", default="", help="extra train.py flags for every new run, e.g. '--hidden 64'")
     parser.add_argument("--out", type=Path, default=None, help="output folder (default grid/<budget>)")
     parser.add_argument("--jobs", type=int, default=None, help="local runs at a time (default: cores / cores per run)")
@@ -488,7 +500,7 @@ def budget_from_args(args) -> Budget:
         changes["steps"] = {env: args.total_timesteps for env in budget.steps}
     if args.test_episodes is not None:
         changes["test_episodes"] = changes["scalability_test_episodes"] = args.test_episodes
-    for name in ("n_envs", "eval_every", "eval_episodes"):
+    for name in ("n_envs", "eval_every", "eval_episodes", "preset"):
         if getattr(args, name) is not None:
             changes[name] = getattr(args, name)
     return Budget(**{**asdict(budget), **changes})

@@ -1961,6 +1961,22 @@ def test_grid_lists_the_papers_runs_once_each():
     assert shared.groups == ("main", "actions", "scalability")
 
 
+def test_grid_budgets_train_with_train_pys_presets():
+    for name, preset in (("paper", "paper"), ("small", "short-horizon")):
+        budget = grid.budget_from_args(grid.parse_args(["--budget", name]))
+        assert budget.preset == preset and preset in train.PRESETS
+        command = grid.train_command(grid.RunSpec("roundabout", "deepset"), budget, Path("unused"))
+        assert command[command.index("--preset") + 1] == preset
+        parsed = train.build_parser().parse_args(command[2:])  # what train.py will see
+        assert parsed.preset == preset
+    override = grid.budget_from_args(grid.parse_args(["--budget", "small", "--preset", "paper"]))
+    assert override.preset == "paper" and override.steps == grid.BUDGETS["small"].steps
+    small = grid.build_grid(grid.BUDGETS["small"])
+    assert len(small) == 2 * 4 + 1 + 2  # main; five actions; M = 5, 20 on highway-fast
+    with pytest.raises(SystemExit):
+        grid.parse_args(["--preset", "fastest"])
+
+
 def test_tiny_grid_on_a_local_ray_cluster_then_skips_finished_runs(tmp_path, capsys):
     pytest.importorskip("ray")
     out = tmp_path / "grid"
