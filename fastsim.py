@@ -4,68 +4,80 @@
 
 Stock highway-env spends its time in two places: scans over all vehicles or all lanes (SPEC §3), and
 per-vehicle control code that does scalar arithmetic through numpy (np.clip on a Python float costs
-3 µs, a numpy scalar operation 20 times a float one). Both are kept here, rearranged so that every
+3 µs, a numpy scalar operation several times a float one). Both are kept here, rearranged so that every
 value the simulation stores is still computed by the same IEEE operations on the same operands.
 
-Road-level scans: a test drops the items that provably cannot change the result, then highway-env's
-own code runs on the rest, in the original order.
+1. Road-level scans: a test drops the items that provably cannot change the result, then
+   highway-env's own code (or the copies of section 2) runs on the rest, in the original order.
+   Every filter is conservative: it drops an item only when it fails its test by more than _slack()
+   metres, far more than the rounding error of a few float operations.
 
 * Neighbours (`Road.neighbour_vehicles`: every vehicle, every frame, computes the lane coordinates of
   every other). Positions do not change while `Road.act()` runs (every vehicle decides, then all move
   in `Road.step()`), so inside `act()` one snapshot of positions serves every query. Per lane and per
-  frame, a box test drops the vehicles that cannot be on that lane, and the lane coordinates and the
-  `on_lane` test run on the rest once, not once per query. Each query then runs the stock comparisons
-  over that list, so it picks the same vehicles, ties included.
-* Collisions (`Road.step`: every pair). `_is_colliding` returns "no contact", with no side effects,
-  when two objects are further apart than (diagonal_i + diagonal_j) / 2 + speed_i * dt. One distance
-  matrix drops those pairs; `handle_collisions` runs on the others in the stock pair order (it mutates
-  state, so order matters).
+  frame, a box test (and for a circular lane a ring test) drops the vehicles that cannot be on that
+  lane, and the lane coordinates and the `on_lane` test run on the rest once, not once per query. Each
+  query then runs the stock comparisons over that list, so it picks the same vehicles, ties included.
+* Collisions (`Road.step`: every pair). `handle_collisions` returns at once, with no side effects, when
+  neither object checks collisions or one is not collidable, and `_is_colliding` returns "no contact"
+  when two objects are further apart than (diagonal_i + diagonal_j) / 2 + speed_i * dt. Those pairs are
+  dropped (pair by pair when few, by one distance matrix when many); `handle_collisions` runs on the
+  others in the stock pair order (it mutates state, so order matters).
 * Closest lane (`RoadNetwork.get_closest_lane_index`: every vehicle, every frame, all lanes; 20 lanes
   at the intersection, 32 at the roundabout). Lower bounds of every lane's distance, computed once per
-  2 m grid cell, pick the lanes worth the exact `distance_with_heading`; the first lane of smallest
-  distance wins, as np.argmin does.
+  2 m grid cell, pick the lanes worth the exact distance; the first lane of smallest distance wins, as
+  np.argmin does. Inside `Road.step()` the distance is AbstractLane.distance_with_heading's formula on
+  floats (see 2), from memoised coordinates.
 * Road rules (`RegulatedRoad.enforce_road_rules`, intersection: every pair predicts both trajectories).
-  Each vehicle's prediction is computed once per call, and the spherical pre-check is vectorised.
+  Each vehicle's prediction is computed once per call (by a copy of
+  ControlledVehicle.predict_trajectory_constant_speed, see 2), and one matrix of the spherical
+  pre-check over all pairs and time steps answers the pairs that never come within a car's length.
 
-Every filter is conservative: it drops an item only when it fails its test by more than _slack()
-metres, far more than the rounding error of a few float operations.
-
-Vehicle code (section "Vehicles"): `FastRoad.act()` and `FastRoad.step()` run their own copies of
-`IDMVehicle.act` (with follow_road, change_lane_policy, mobil, steering_control, acceleration,
-desired_gap), `ControlledVehicle.act` / `MDPVehicle.act` without an action, and `Vehicle.step`, for
-the vehicles whose classes they know (below). Each copy keeps the stock statements in their order and
-changes only how a number is computed, in ways that give the same IEEE double:
+2. Vehicle code: `FastRoad.act()` and `FastRoad.step()` run their own copies of `IDMVehicle.act` (with
+   follow_road, change_lane_policy, mobil, steering_control, acceleration, desired_gap),
+   `ControlledVehicle.act` / `MDPVehicle.act` without an action, and `Vehicle.step` (with clip_actions
+   and on_state_update), for the vehicles whose classes they know (3). Each copy keeps the stock
+   statements in their order, cites them, and changes only how a number is computed, in ways that give
+   the same IEEE double:
 * + - * / % and comparisons on Python floats instead of numpy scalars: both are IEEE double
   operations, exactly rounded; Python's float % and numpy's remainder both take fmod and add the
-  divisor when the signs differ. Operands are converted with float() only when their type is float,
-  int or np.float64 (checked), so numpy's promotion rules cannot change a precision.
+  divisor when the signs differ; max(x, 0) is the same builtin. Operands are converted with float()
+  only when their type is float, int or np.float64 (checked), so numpy's promotion rules (a float32
+  operand) cannot change a precision. sqrt is correctly rounded everywhere.
 * np.clip(x, lo, hi) on a scalar becomes a comparison when x lies strictly inside or outside the
   bounds (any clip returns x, lo or hi there); on a bound or for NaN numpy's own np.clip decides,
   since the sign of a zero result depends on how it orders its min and max.
-* Everything that is not exactly rounded stays numpy's, called on the same float64 value: np.arcsin,
-  np.arctan, np.tan, np.sin, np.cos, np.power (numpy's SIMD versions differ from libm's) and np.dot
-  (OpenBLAS may fuse the multiply-add). Lane coordinates always come from the lane's own
-  `local_coordinates`.
-* Memo of lane coordinates: `local_coordinates` of the stock lanes is a pure function of the lane and
-  the position's two values, and lanes never move, so its results are kept per (lane, x, y) from one
-  `Road.step()` to the next (the closest-lane search after a move computes exactly the coordinates
+* Everything that is not exactly rounded stays numpy's, one scalar at a time, on the same float64
+  value: np.arcsin, np.arctan, np.tan, np.sin, np.cos, np.arctan2, np.power (numpy's SIMD versions
+  differ from libm's by an ulp at times, so math.* is never used for them) and np.dot (OpenBLAS fuses
+  the multiply-add of a 2-vector dot product). Nothing transcendental is vectorised. Lane coordinates
+  come from the lane's own `local_coordinates`, except CircularLane's, whose statements are copied
+  with np.linalg.norm(delta) written as the sqrt(delta.dot(delta)) it is (numpy 2.3/2.4's source).
+* A memo of lane coordinates: `local_coordinates` of the stock lanes is a pure function of the lane
+  and the position's two values, and lanes never move, so its results are kept per (lane, x, y) from
+  one `Road.step()` to the next (the closest-lane search after a move computes exactly the coordinates
   the next frame's controllers need). A coordinate equal to ±0 is keyed with its sign as well
   (0.0 == -0.0 as a key, but their arithmetic can differ).
-* Per frame, each vehicle's velocity and direction arrays (what `desired_gap` reads) are built once.
-Results keep the stock types: stored headings and actions are np.float64 where stock's are, speeds
-come from the stock expression itself.
+* Per frame: each vehicle's speed, heading, velocity and direction (what `desired_gap` reads) are read
+  once; IDM's free-road term once per (IDM vehicle, ego), its interaction term once per (class, ego,
+  front), since MOBIL asks for the same pairs as the vehicles' own acts. Positions, speeds, headings,
+  lanes and target speeds do not change while `Road.act()` runs.
+Results keep the stock types: stored headings and action values are np.float64 where stock's are,
+speeds and timers come from the stock expressions themselves.
 
-Which classes are known: a copy runs only for a vehicle whose class resolves every method that the copy
-replaces to highway-env's own function, whose class and instance override none of them (nor the
-constants the copy reads), whose number attributes have the types above, and whose position is a
-float64 array of shape (2,); the acting copies only for exactly IDMVehicle, ControlledVehicle and
-MDPVehicle. Every frame first checks that the stock functions are still those of import time (so a
-monkeypatched method gets the stock path), and any class outside highway-env must not customise
-attribute access, truth value, equality or hashing, nor define data descriptors. Anything else, and
-any lane or road class this file does not know, gets highway-env's own code.
+3. Which classes are known. A copy runs only for a vehicle whose class resolves every method the copy
+replaces to highway-env's own function (a subclass may only add classes in front of the stock MRO, as
+envs.py's IntersectionIDMVehicle, which only carries constants), whose class and instance override
+none of them nor the constants the copy reads from the class, whose numbers have the types above, and
+(for Vehicle.step) whose position is a float64 array of shape (2,). A class outside highway-env must not
+customise attribute access, truth value, equality or hashing, nor define data descriptors (examined
+once per class). Every frame first checks that highway-env's classes, utils and Road still hold the
+functions of import time, and each class outside highway-env that its methods and constants are
+unchanged, so a monkeypatched method gets the stock path from the next frame on. Anything else, and
+any lane, road or network class this file does not know, gets highway-env's own code.
 
-Assumptions (all hold in highway-env 1.12.1): Vehicle.act() changes no vehicle's position, speed or
-heading; lanes never move; a network's lanes change only through RoadNetwork.add_lane.
+Assumptions (all hold in highway-env 1.12.1): Vehicle.act() changes no vehicle's position, speed,
+heading or lane; lanes never move; a network's lanes change only through RoadNetwork.add_lane.
 """
 
 from __future__ import annotations
@@ -102,6 +114,7 @@ def _slack(magnitude: float) -> float:
 
 # Types whose arithmetic is IEEE double in numpy and in Python alike (ints convert exactly).
 _NUMBER = frozenset({float, int, np.float64})
+_FLOAT64 = np.dtype(np.float64)  # the dtype of positions (another instance, e.g. byte-swapped: stock code)
 
 _LANE_METHODS = ("local_coordinates", "heading_at", "width_at", "on_lane", "is_reachable_from",
                  "after_end", "distance", "distance_with_heading", "local_angle")
@@ -160,8 +173,9 @@ _ABSENT = ("__getattr__", "__bool__", "__len__")
 # changes the length, a replaced one the value: functions compare by identity). highway-env's classes
 # are checked once per frame, against their methods at import; a class outside highway-env whenever its
 # _Kind is looked up (once per frame).
-_METHOD_NAMES = _VEHICLE_METHODS + _STEP_METHODS + _PROTOCOL + _ABSENT + ("__slots__",)
+_METHOD_NAMES = _VEHICLE_METHODS + _STEP_METHODS + _PROTOCOL + _ABSENT + ("__slots__", "polygon", "_is_colliding")
 _RELEVANT = frozenset(_METHOD_NAMES + _IDM_CONSTANTS + _CONTROL_CONSTANTS)
+_CONSTANT_NAMES = frozenset(_IDM_CONSTANTS + _CONTROL_CONSTANTS)
 _WATCHED = (RoadObject, Vehicle, ControlledVehicle, MDPVehicle, IDMVehicle, Obstacle, Landmark)
 
 
@@ -176,14 +190,15 @@ class _ClassState:
         self.cls, self.length = cls, len(d)
         self.get = operator.itemgetter("__module__", "__module__", *sorted(_RELEVANT.intersection(d)))
         self.values = self.get(d)
-        self.types = tuple(map(type, self.values))
+        has_constants = not _CONSTANT_NAMES.isdisjoint(d)
+        self.types = tuple(map(type, self.values)) if has_constants else None
 
     def unchanged(self) -> bool:
         d = vars(self.cls)
         if len(d) != self.length:
             return False
         values = self.get(d)
-        return values == self.values and tuple(map(type, values)) == self.types
+        return values == self.values and (self.types is None or tuple(map(type, values)) == self.types)
 
 
 def _methods_of(cls: type) -> tuple:
@@ -208,8 +223,6 @@ def _stock_classes_intact() -> bool:
             _KIND_CACHE.clear()
     return True
 
-
-_CONSTANT_NAMES = frozenset(_IDM_CONSTANTS + _CONTROL_CONSTANTS)
 _KIND_CACHE: dict = {}  # class -> (_Kind, states of its classes outside highway-env)
 
 
@@ -251,14 +264,16 @@ class _Kind:
     act: the copy of its act(), or None; step: 0 (stock), 1 (Vehicle.step), 2 (IDMVehicle.step);
     kinematic: its lane_distance_to, velocity and direction are the stock ones."""
 
-    __slots__ = ("act", "step", "kinematic")
+    __slots__ = ("act", "step", "kinematic", "polygon")
 
     def __init__(self, cls: type) -> None:
-        self.act, self.step, self.kinematic = None, 0, False
+        self.act, self.step, self.kinematic, self.polygon = None, 0, False, False
         if not (isinstance(cls, type) and issubclass(cls, RoadObject) and _plain(cls)):
             return
         self.kinematic = (_resolved(cls, _KINEMATIC_METHODS) == _STOCK_KINEMATIC
                           and getattr(cls, "velocity") in _VELOCITIES)
+        # Its polygon() and velocity are what RoadObject._is_colliding reads of it.
+        self.polygon = self.kinematic and cls.polygon is _STOCK_POLYGON and _numbers(cls, ("LENGTH", "WIDTH"))
         if not issubclass(cls, Vehicle):
             return
         if _resolved(cls, _STEP_METHODS) == _STOCK_STEP and _numbers(cls, ("LENGTH",)):
@@ -443,13 +458,20 @@ def _lane_box(lane) -> tuple[np.ndarray, np.ndarray] | None:
 
 
 class _Kinematics:
-    """One vehicle's speed and heading as floats, and (built on demand) its stock velocity and direction."""
+    """One vehicle's speed and heading as floats, and (built on demand) its velocity as floats and its
+    direction array, as RoadObject.direction and Vehicle.velocity compute them (objects.py, kinematics.py):
+    direction = np.array([np.cos(heading), np.sin(heading)]), velocity = speed * direction."""
 
-    __slots__ = ("speed", "heading", "velocity", "direction")
+    __slots__ = ("speed", "heading", "vx", "vy", "direction")
 
     def __init__(self, speed: float, heading: float) -> None:
         self.speed, self.heading = speed, heading
-        self.velocity = self.direction = None
+        self.vx = self.direction = None
+
+    def build(self, v) -> None:
+        cos, sin = float(np.cos(v.heading)), float(np.sin(v.heading))
+        self.direction = np.array([cos, sin])
+        self.vx, self.vy = self.speed * cos, self.speed * sin  # elementwise, as speed * direction
 
 
 class _Frame:
@@ -470,6 +492,8 @@ class _Frame:
         self.lanes: dict = {}  # id(lane) -> (lane, kind)
         self.kins: dict = {}  # id(vehicle) -> _Kinematics, or False: stock code for it
         self.free: dict = {}  # (id(idm vehicle), id(ego)) -> (target speed, lane, IDM free-road term)
+        self.controlled: dict = {}  # class -> isinstance(an instance, ControlledVehicle)
+        self.pairs: dict = {}  # (class, id(ego), id(front)) -> IDM interaction term
         self.xy: dict = {}  # id(candidate) -> (x, y), from the snapshot
         self.fast_neighbours = (self.intact and type(road).neighbour_vehicles is FastRoad.neighbour_vehicles
                                 and not road.neighbour_vehicles_connected_lanes)
@@ -482,9 +506,8 @@ class _Frame:
         points = np.array([v.position for v in self.candidates], dtype=float)
         if points.shape == (len(self.candidates), 2):
             self.points = points.tolist()
-            for v, p in zip(self.candidates, self.points):
-                if type(v.position) is np.ndarray:
-                    self.xy[id(v)] = (p[0], p[1])
+            self.xy = {id(v): (p[0], p[1]) for v, p in zip(self.candidates, self.points)
+                       if type(v.position) is np.ndarray}
         else:
             self.points = None  # positions that are not 2-vectors: the stock scan, no memo
         # Lanes do not move: their boxes live as long as the road.
@@ -509,18 +532,6 @@ class _Frame:
                     k = _Kinematics(float(speed), float(heading))
             self.kins[id(v)] = k
         return k
-
-    def velocity(self, v, k) -> np.ndarray:
-        """v.velocity, built once per frame: Vehicle.velocity is speed * direction (objects.py, kinematics.py)."""
-        if k.velocity is None:
-            k.direction = np.array([np.cos(v.heading), np.sin(v.heading)])  # RoadObject.direction
-            k.velocity = v.speed * k.direction
-        return k.velocity
-
-    def direction(self, v, k) -> np.ndarray:
-        if k.direction is None:
-            self.velocity(v, k)
-        return k.direction
 
     # -- lane coordinates ------------------------------------------------------------------------
     def coords(self, lane, v):
@@ -588,11 +599,17 @@ class _Frame:
 
     def neighbours(self, vehicle, lane_index=None):
         """Road.neighbour_vehicles(vehicle, lane_index), candidates from `on_lane`."""
+        return self.neighbours_and_gap(vehicle, lane_index)[:2]
+
+    def neighbours_and_gap(self, vehicle, lane_index=None):
+        """(front, rear, gap): Road.neighbour_vehicles(vehicle, lane_index), and when the lane searched is
+        vehicle.lane, vehicle.lane_distance_to(front) = s_front - s, from the very coordinates compared
+        (else None)."""
         if not self.fast_neighbours:
-            return self.road.neighbour_vehicles(vehicle, lane_index)
+            return (*self.road.neighbour_vehicles(vehicle, lane_index), None)
         lane_index = lane_index or vehicle.lane_index
         if not lane_index:
-            return None, None
+            return None, None, None
         lane = self.network.get_lane(lane_index)
         s = self.coords(lane, vehicle)[0]
         s_front = s_rear = None
@@ -606,7 +623,18 @@ class _Frame:
             if s_v < s and (s_rear is None or s_v > s_rear):
                 s_rear = s_v
                 v_rear = v
-        return v_front, v_rear
+        gap = s_front - s if v_front is not None and lane is vehicle.lane and self.lane_kind(lane) else None
+        return v_front, v_rear, gap
+
+    def is_controlled(self, v) -> bool:
+        """isinstance(v, ControlledVehicle), once per class and frame (an ABC's check is slow)."""
+        cls = type(v)
+        answer = self.controlled.get(cls)
+        if answer is None or v.__class__ is not cls:
+            answer = isinstance(v, ControlledVehicle)
+            if v.__class__ is cls:
+                self.controlled[cls] = answer
+        return answer
 
     # -- which copy a vehicle gets ------------------------------------------------------------------
     def act_of(self, v):
@@ -626,7 +654,7 @@ class _Frame:
         if not how or not _OVERRIDABLE.isdisjoint(vars(v)):
             return 0
         position = v.position
-        if type(position) is not np.ndarray or position.dtype != np.float64 or position.shape != (2,):
+        if type(position) is not np.ndarray or position.dtype is not _FLOAT64 or position.shape != (2,):
             return 0
         if type(v.speed) not in _NUMBER or type(v.heading) not in _NUMBER or type(dt) not in _NUMBER:
             return 0
@@ -641,26 +669,37 @@ class _Frame:
 # --------------------------------------------------------------------------------------------------
 
 
-def _follow_road(self, frame: _Frame) -> None:
+def _follow_road(self, frame: _Frame):
     """ControlledVehicle.follow_road: at the end of a lane, switch to the next one.
-    Stock: if network.get_lane(target_lane_index).after_end(position): target_lane_index = network.next_lane(...)"""
+    Stock: if network.get_lane(target_lane_index).after_end(position): target_lane_index = network.next_lane(...)
+    Returns (target lane index, its lane, the coordinates on it) when the target was kept, for the
+    steering to reuse; else None."""
     network = self.road.network
-    lane = network.get_lane(self.target_lane_index)
+    index = self.target_lane_index
+    lane = network.get_lane(index)
+    coords = None
     if frame.lane_kind(lane):
         # AbstractLane.after_end: longitudinal > length - VEHICLE_LENGTH / 2
-        after_end = frame.coords(lane, self)[0] > lane.length - lane.VEHICLE_LENGTH / 2
+        coords = frame.coords(lane, self)
+        after_end = coords[0] > lane.length - lane.VEHICLE_LENGTH / 2
     else:
         after_end = lane.after_end(self.position)
     if after_end:
         self.target_lane_index = network.next_lane(
             self.target_lane_index, route=self.route, position=self.position, np_random=self.road.np_random
         )
+        return None
+    return (index, lane, coords) if coords is not None else None
 
 
-def _steering_control(self, frame: _Frame, k: _Kinematics, target_lane_index) -> float:
-    """ControlledVehicle.steering_control, as a Python float (stock: float(np.clip(...)))."""
-    target_lane = self.road.network.get_lane(target_lane_index)
-    lane_coords = frame.coords(target_lane, self)
+def _steering_control(self, frame: _Frame, k: _Kinematics, target_lane_index, known=None) -> float:
+    """ControlledVehicle.steering_control, as a Python float (stock: float(np.clip(...))).
+    known: (index, lane, coordinates) from _follow_road, used when index is target_lane_index."""
+    if known is not None and known[0] is target_lane_index:
+        target_lane, lane_coords = known[1], known[2]
+    else:
+        target_lane = self.road.network.get_lane(target_lane_index)
+        lane_coords = frame.coords(target_lane, self)
     lane_next_coords = lane_coords[0] + k.speed * self.TAU_PURSUIT
     kind = frame.lane_kind(target_lane)
     if kind:
@@ -689,12 +728,18 @@ def _desired_gap(self, frame: _Frame, ego, k: _Kinematics, front, kf: _Kinematic
     d0 = self.DISTANCE_WANTED
     tau = self.TIME_WANTED
     ab = -self.COMFORT_ACC_MAX * self.COMFORT_ACC_MIN
-    dv = float(np.dot(frame.velocity(ego, k) - frame.velocity(front, kf), frame.direction(ego, k)))
+    if k.vx is None:
+        k.build(ego)
+    if kf.vx is None:
+        kf.build(front)
+    # ego.velocity - front.velocity is elementwise; the dot product stays numpy's (it may fuse).
+    dv = float(np.dot(np.array((k.vx - kf.vx, k.vy - kf.vy)), k.direction))
     return d0 + k.speed * tau + k.speed * dv / (2 * float(np.sqrt(ab)))
 
 
-def _acceleration(self, frame: _Frame, ego, front):
-    """IDMVehicle.acceleration(self, ego_vehicle=ego, front_vehicle=front): a float, or 0 as stock."""
+def _acceleration(self, frame: _Frame, ego, front, gap=None):
+    """IDMVehicle.acceleration(self, ego_vehicle=ego, front_vehicle=front): a float, or 0 as stock.
+    gap: ego.lane_distance_to(front) where the caller has it."""
     if ego is None:
         return 0  # stock: `if not ego_vehicle ...: return 0`
     k = frame.kin(ego)
@@ -725,9 +770,15 @@ def _acceleration(self, frame: _Frame, ego, front):
         frame.free[key] = (target, lane, acceleration)
     if front is not None:
         # acceleration -= COMFORT_ACC_MAX * np.power(desired_gap(ego, front) / not_zero(d), 2)
-        d = frame.lane_distance(ego, front)
-        gap = _desired_gap(self, frame, ego, k, front, kf)
-        acceleration -= self.COMFORT_ACC_MAX * float(np.power(gap / utils.not_zero(d), 2))
+        # That term reads self's class constants only (instances do not override them: _Frame.act_of),
+        # so one per (class, ego, front) and frame serves every vehicle's MOBIL.
+        key = (type(self), id(ego), id(front))
+        term = frame.pairs.get(key)
+        if term is None:
+            d = frame.lane_distance(ego, front) if gap is None else gap
+            d_star = _desired_gap(self, frame, ego, k, front, kf)
+            term = frame.pairs[key] = self.COMFORT_ACC_MAX * float(np.power(d_star / utils.not_zero(d), 2))
+        acceleration -= term
     return acceleration
 
 
@@ -771,7 +822,7 @@ def _change_lane_policy(self, frame: _Frame, k: _Kinematics) -> None:
         if self.lane_index[:2] == self.target_lane_index[:2]:
             for v in self.road.vehicles:
                 if (v is not self and v.lane_index != self.target_lane_index
-                        and isinstance(v, ControlledVehicle) and v.target_lane_index == self.target_lane_index):
+                        and frame.is_controlled(v) and v.target_lane_index == self.target_lane_index):
                     kv = frame.kin(v)
                     if kv:
                         d = frame.lane_distance(self, v)
@@ -817,19 +868,19 @@ def _idm_act(self, frame: _Frame) -> None:
     k = frame.kin(self)
     action = {}
     # Lateral: MOBIL
-    _follow_road(self, frame)
+    known = _follow_road(self, frame)
     if self.enable_lane_change:
         _change_lane_policy(self, frame, k)
-    steering = _steering_control(self, frame, k, self.target_lane_index)
+    steering = _steering_control(self, frame, k, self.target_lane_index, known)
     # np.clip(action["steering"], -MAX_STEERING_ANGLE, MAX_STEERING_ANGLE): an np.float64, as stock
     action["steering"] = np.float64(_clip(steering, -self.MAX_STEERING_ANGLE, self.MAX_STEERING_ANGLE))
     # Longitudinal: IDM
-    front_vehicle, rear_vehicle = frame.neighbours(self, self.lane_index)
-    acceleration = _acceleration(self, frame, self, front_vehicle)
+    front_vehicle, rear_vehicle, gap = frame.neighbours_and_gap(self, self.lane_index)
+    acceleration = _acceleration(self, frame, self, front_vehicle, gap)
     # When changing lane, check both current and target lanes
     if self.lane_index != self.target_lane_index:
-        front_vehicle, rear_vehicle = frame.neighbours(self, self.target_lane_index)
-        target_idm_acceleration = _acceleration(self, frame, self, front_vehicle)
+        front_vehicle, rear_vehicle, gap = frame.neighbours_and_gap(self, self.target_lane_index)
+        target_idm_acceleration = _acceleration(self, frame, self, front_vehicle, gap)
         acceleration = min(acceleration, target_idm_acceleration)
     # np.clip(action["acceleration"], -ACC_MAX, ACC_MAX): an np.float64, as stock
     action["acceleration"] = np.float64(_clip(float(acceleration), -self.ACC_MAX, self.ACC_MAX))
@@ -839,16 +890,16 @@ def _idm_act(self, frame: _Frame) -> None:
 def _controlled_act(self, frame: _Frame) -> None:
     """MDPVehicle.act() / ControlledVehicle.act() with no action: follow the road, then both controllers."""
     k = frame.kin(self)
-    _follow_road(self, frame)
+    known = _follow_road(self, frame)
     action = {
-        "steering": _steering_control(self, frame, k, self.target_lane_index),
+        "steering": _steering_control(self, frame, k, self.target_lane_index, known),
         "acceleration": self.speed_control(self.target_speed),  # the stock method
     }
     action["steering"] = np.float64(_clip(action["steering"], -self.MAX_STEERING_ANGLE, self.MAX_STEERING_ANGLE))
     self.action = action  # Vehicle.act(self, action)
 
 
-def _vehicle_step(self, dt, frame: _Frame, timer: bool) -> None:
+def _vehicle_step(self, dt, frame: _Frame, timer: bool, closest: bool) -> None:
     """IDMVehicle.step (timer += dt, then) Vehicle.step: clip the actions, integrate the bicycle model,
     then on_state_update (the closest lane)."""
     if timer:
@@ -885,8 +936,8 @@ def _vehicle_step(self, dt, frame: _Frame, timer: bool) -> None:
     road = self.road
     if road:
         network = road.network
-        if network is frame.network and frame.fast_closest:
-            self.lane_index = network._closest_lane_index(self.position, self.heading, frame)
+        if closest and network is frame.network:
+            self.lane_index = network._closest_lane_index(position, self.heading, frame)
         else:
             self.lane_index = network.get_closest_lane_index(self.position, self.heading)
         self.lane = network.get_lane(self.lane_index)
@@ -906,22 +957,84 @@ def _stock_collisions(obj) -> bool:
             and kind._is_colliding is RoadObject._is_colliding)
 
 
+_STOCK_POLYGON = RoadObject.polygon
+_COLLISION_METHODS = frozenset(("polygon", "_is_colliding", "handle_collisions"))
+_STOCK_IS_COLLIDING = RoadObject._is_colliding
+_STOCK_POLYGONS_INTERSECTING = utils.are_polygons_intersecting
+
+
+def _polygon_facts(everything: list, dt: float, checks: _Checks | None):
+    """Per object, what are_polygons_intersecting reads of it as floats: (x, y, cos, sin, half length,
+    half width, displacement x, y = velocity * dt), or None where its polygon or velocity is not the
+    stock one (or its numbers are odd); None for all when the stock collision functions were replaced."""
+    if (checks is None or RoadObject._is_colliding is not _STOCK_IS_COLLIDING
+            or utils.are_polygons_intersecting is not _STOCK_POLYGONS_INTERSECTING or type(dt) not in _NUMBER):
+        return None
+    facts = []
+    for o in everything:
+        fact = None
+        position, heading, speed = o.position, o.heading, o.speed
+        if (checks.kind(type(o)).polygon and _COLLISION_METHODS.isdisjoint(vars(o)) and type(position) is np.ndarray
+                and position.shape == (2,) and type(heading) in _NUMBER and type(speed) in _NUMBER
+                and o.LENGTH > 0 and o.WIDTH > 0):
+            c, s = math.cos(heading), math.sin(heading)
+            x, y = position.tolist()
+            fact = (x, y, c, s, o.LENGTH / 2, o.WIDTH / 2, speed * c * dt, speed * s * dt)
+        facts.append(fact)
+    return facts
+
+
+def _polygons_apart(a, b) -> bool:
+    """Whether utils.are_polygons_intersecting(a.polygon(), b.polygon(), a.velocity * dt, b.velocity * dt)
+    provably returns (False, False, None), so that handle_collisions does nothing.
+
+    Stock: for each edge normal n of both rectangles it projects both and sets intersecting = False if
+    the intervals are apart, and will_intersect = False if they are apart once a's interval is extended
+    by n . (displacement_a - displacement_b); both flags only ever go from True to False. So one normal
+    on which both gaps exceed the slack settles it. The normals are the rectangles' axes; a rectangle's
+    projection is centre . n +- (half length |axis . n| + half width |normal . n|). On floats (math.cos):
+    this is only a filter."""
+    if a is None or b is None:
+        return False
+    xa, ya, ca, sa, la, wa, dxa, dya = a
+    xb, yb, cb, sb, lb, wb, dxb, dyb = b
+    slack = _slack(abs(xa) + abs(ya) + abs(xb) + abs(yb) + la + wa + lb + wb + abs(dxa) + abs(dya) + abs(dxb) + abs(dyb))
+    rx, ry = dxa - dxb, dya - dyb
+    for nx, ny in ((ca, sa), (-sa, ca), (cb, sb), (-sb, cb)):
+        pa, pb = xa * nx + ya * ny, xb * nx + yb * ny
+        ra = la * abs(ca * nx + sa * ny) + wa * abs(ca * ny - sa * nx)
+        rb = lb * abs(cb * nx + sb * ny) + wb * abs(cb * ny - sb * nx)
+        min_a, max_a, min_b, max_b = pa - ra, pa + ra, pb - rb, pb + rb
+        if not max(min_b - max_a, min_a - max_b) > slack:
+            continue  # touching or overlapping on this axis (or NaN)
+        shift = rx * nx + ry * ny
+        if shift < 0:
+            min_a += shift
+        else:
+            max_a += shift
+        if max(min_b - max_a, min_a - max_b) > slack:
+            return True
+    return False
+
+
 _PYTHON_PAIRS = 80  # up to about this many pairs the pre-check runs pair by pair, above it as one matrix
 
 
-def _collisions(vehicles: list, everything: list, dt: float) -> None:
+def _collisions(vehicles: list, everything: list, dt: float, checks: _Checks | None = None) -> None:
     """The pair loop of Road.step: vehicles[i].handle_collisions(everything[j], dt) for j > i, in that
     order, skipping the calls that provably return at once with no side effects (RoadObject's own
     handle_collisions and _is_colliding, objects.py):
       `not (self.check_collisions or other.check_collisions)` or `not (self.collidable and other.collidable)`;
       the spherical pre-check: |p_j - p_i| > (diagonal_i + diagonal_j) / 2 + speed_i * dt (by more than _slack).
-    A vehicle with other collision code gets all its calls."""
+    A vehicle with other collision code gets all its calls. With checks (the stock functions intact),
+    a pair that passes the spherical pre-check is still dropped when _polygons_apart proves that
+    are_polygons_intersecting would find neither contact nor contact within dt."""
     n, m = len(vehicles), len(everything)
     stock = [_stock_collisions(v) for v in vehicles]
     collidable = [bool(o.collidable) for o in everything]
     checking = [bool(o.check_collisions) for o in everything]
     active = [j for j in range(m) if checking[j] and collidable[j]]
-    rows_scanned = sum(1 for i in range(n) if not stock[i] or (checking[i] and collidable[i]))
+    rows_scanned = n if len(active) == m else sum(not s or (c and k) for s, c, k in zip(stock, checking, collidable))
     if len(active) < m and rows_scanned * m + len(active) <= 4 * _PYTHON_PAIRS:
         # Few vehicles check collisions (highway-fast: the ego only): list the pairs that can matter.
         pairs = []
@@ -941,25 +1054,30 @@ def _collisions(vehicles: list, everything: list, dt: float) -> None:
     if pairs is not None:
         if not pairs:
             return
-        points = np.array([o.position for o in everything], dtype=float).reshape(-1, 2).tolist()
+        array = np.array([o.position for o in everything], dtype=float).reshape(-1, 2)
+        points = array.tolist()
         halves = [float(o.diagonal) / 2 for o in everything]
         moves = [float(v.speed) * dt for v in vehicles]
-        # One slack for the frame, from the largest coordinate and reach (as the matrix version).
-        # (NaN is skipped here: a NaN distance never exceeds the reach, so its pair is checked anyway.)
-        size = max((abs(c) for p in points for c in p if c == c), default=0.0)
-        size += 2 * max((h for h in halves if h == h), default=0.0) + max((abs(s) for s in moves if s == s), default=0.0)
-        slack = _slack(size)
+        # One slack for the frame, from the largest coordinate and reach (as the matrix version). A NaN
+        # makes it infinite: every pair is checked (max() skips a NaN unless it comes first).
+        size = float(np.abs(array).max()) + 2 * max(halves) + max(map(abs, moves))
+        slack = _slack(size) if size < math.inf else math.inf
+        sat = _polygon_facts(everything, dt, checks)
         for i, j, test in pairs:
             if test:
                 (xi, yi), (xj, yj) = points[i], points[j]
                 if math.hypot(xj - xi, yj - yi) > halves[i] + halves[j] + moves[i] + slack:
                     continue  # provably apart ("not provably apart" keeps NaN)
+                if sat is not None and _polygons_apart(sat[i], sat[j]):
+                    continue
             vehicles[i].handle_collisions(everything[j], dt)
         return
     positions = np.array([o.position for o in everything], dtype=float).reshape(-1, 2)
     diagonals = np.array([o.diagonal for o in everything], dtype=float)
     speeds = np.array([v.speed for v in vehicles], dtype=float)
-    distances = np.sqrt(((positions[:n, None, :] - positions[None, :, :]) ** 2).sum(axis=-1))
+    x, y = positions[:, 0], positions[:, 1]
+    dx, dy = x[None, :] - x[:n, None], y[None, :] - y[:n, None]
+    distances = np.sqrt(dx * dx + dy * dy)  # (a filter: any rounding is covered by the slack)
     # _is_colliding's spherical pre-check, for vehicle i (rows) against object j (columns).
     reach = (diagonals[:n, None] + diagonals[None, :]) / 2 + speeds[:, None] * dt
     slack = _slack(float(np.max(np.abs(positions))) + float(np.max(np.abs(reach))))
@@ -972,7 +1090,13 @@ def _collisions(vehicles: list, everything: list, dt: float) -> None:
             maybe[i] = True  # unknown collision code: check all its pairs, as the stock loop does
     # Columns j > i only: the other vehicles after i, then all objects. np.nonzero walks the
     # matrix row by row, so pairs come in the stock order.
+    sat = None
     for i, j in zip(*np.nonzero(np.triu(maybe, k=1))):
+        if stock[i]:
+            if sat is None:
+                sat = _polygon_facts(everything, dt, checks) or ()
+            if sat and _polygons_apart(sat[i], sat[j]):
+                continue
         vehicles[i].handle_collisions(everything[j], dt)
 
 
@@ -1014,15 +1138,16 @@ class FastRoad(Road):
             _memo_of(network).clear()  # the positions are about to change; step() fills it again
         checks = self.__dict__.pop("_fastsim_checks", None) or _Checks()
         frame = _Frame(self, checks, snapshot=False)
+        closest = frame.fast_closest
         for vehicle in self.vehicles:
             how = frame.step_of(vehicle, dt) if frame.intact else 0
             if how:
-                _vehicle_step(vehicle, dt, frame, how == 2)
+                _vehicle_step(vehicle, dt, frame, how == 2, closest)
             else:
                 vehicle.step(dt)
         vehicles, everything = self.vehicles, self.vehicles + self.objects
         if vehicles and len(everything) >= 2:
-            _collisions(vehicles, everything, dt)
+            _collisions(vehicles, everything, dt, checks if frame.intact else None)
 
     def __getstate__(self):
         # Caches are rebuilt on demand; a pickle (train.py's checkpoints) need not carry them.
@@ -1207,7 +1332,8 @@ class FastRoadNetwork(RoadNetwork):
                 s, r = float(coords[0]), float(coords[1])
                 # AbstractLane.distance: abs(r) + max(s - length, 0) + max(0 - s, 0);
                 # distance_with_heading adds heading_weight (1.0) * np.abs(wrap_to_pi(heading - heading_at(s)))
-                d = abs(r) + max(s - length, 0) + max(0 - s, 0)
+                over, under = s - length, 0 - s  # max(x, 0) is `0 if 0 > x else x`, as the builtin picks
+                d = abs(r) + (0 if 0 > over else over) + (0 if 0 > under else under)
                 if heading is not None:
                     if lane_heading is None:
                         lane_heading = float(_heading_at(lane, kind, coords[0]))
@@ -1230,6 +1356,51 @@ class FastRoadNetwork(RoadNetwork):
 
 _PURE_PREDICTIONS = (ControlledVehicle.predict_trajectory_constant_speed,
                      Vehicle.predict_trajectory_constant_speed)
+
+
+_RECTANGLE_FUNCTIONS = ("rotated_rectangles_intersect", "has_corner_inside", "rect_corners",
+                        "point_in_rotated_rectangle", "point_in_rectangle")
+_GET_RECTANGLE_FUNCTIONS = operator.attrgetter(*_RECTANGLE_FUNCTIONS)
+_STOCK_RECTANGLE_FUNCTIONS = _GET_RECTANGLE_FUNCTIONS(utils)
+
+
+def _corner_inside(rect1, rect2):
+    """utils.has_corner_inside(rect1, rect2) when the answer is clear by more than _slack, else None.
+
+    Stock: the 9 points center + R(angle1) q of rect1 (q: its corners, edge midpoints and centre), each
+    tested as point_in_rotated_rectangle does: u = R(angle2) (p - center2), inside when |u_x| <= length2 / 2
+    and |u_y| <= width2 / 2. Here the same formulas on floats (math.cos: this is only a filter); a point
+    inside, or all points outside, by more than the slack decides; anything closer is left to numpy."""
+    (center_1, length_1, width_1, angle_1), (center_2, length_2, width_2, angle_2) = rect1, rect2
+    x1, y1, x2, y2 = float(center_1[0]), float(center_1[1]), float(center_2[0]), float(center_2[1])
+    c1, s1, c2, s2 = math.cos(angle_1), math.sin(angle_1), math.cos(angle_2), math.sin(angle_2)
+    hl, hw, half_l, half_w = length_1 / 2, width_1 / 2, length_2 / 2, width_2 / 2
+    slack = _slack(abs(x1) + abs(y1) + abs(x2) + abs(y2) + abs(length_1) + abs(width_1) + abs(length_2) + abs(width_2))
+    outside = True
+    for qx, qy in ((-hl, -hw), (-hl, hw), (hl, hw), (hl, -hw), (0.0, 0.0), (-hl, 0.0), (hl, 0.0), (0.0, -hw), (0.0, hw)):
+        dx, dy = x1 + c1 * qx - s1 * qy - x2, y1 + s1 * qx + c1 * qy - y2
+        ux, uy = abs(c2 * dx - s2 * dy), abs(s2 * dx + c2 * dy)
+        if ux < half_l - slack and uy < half_w - slack:
+            return True
+        if not (ux > half_l + slack or uy > half_w + slack):
+            outside = False  # near the boundary (or NaN): undecided
+    return False if outside else None
+
+
+def _rectangles_intersect(rect1, rect2) -> bool:
+    """utils.rotated_rectangles_intersect(rect1, rect2): has_corner_inside(rect1, rect2) or
+    has_corner_inside(rect2, rect1), decided by _corner_inside where it can, else by the stock code."""
+    if _GET_RECTANGLE_FUNCTIONS(utils) == _STOCK_RECTANGLE_FUNCTIONS:
+        try:
+            first = _corner_inside(rect1, rect2)
+            if first is True:
+                return True
+            second = _corner_inside(rect2, rect1)
+            if first is False and second is not None:
+                return second
+        except (TypeError, ValueError, IndexError, OverflowError):
+            pass
+    return utils.rotated_rectangles_intersect(rect1, rect2)
 
 
 _STOCK_PREDICTION = ControlledVehicle.predict_trajectory_constant_speed
@@ -1366,7 +1537,7 @@ class FastRegulatedRoad(RegulatedRoad, FastRoad):
             position_2, heading_2 = positions_2[t], headings_2[t]
             if np.linalg.norm(position_2 - position_1) > v1.LENGTH:
                 continue
-            if utils.rotated_rectangles_intersect(
+            if _rectangles_intersect(
                 (position_1, 1.5 * v1.LENGTH, 0.9 * v1.WIDTH, heading_1),
                 (position_2, 1.5 * v2.LENGTH, 0.9 * v2.WIDTH, heading_2),
             ):

@@ -6,7 +6,9 @@
 A stock and an accelerated env run in lockstep: the same seed, the same random action, one step of
 each in turn, each step timed on its own (resets included). The machine is shared and its speed
 drifts by minutes; in lockstep both variants see the same drift, so the ratio stays meaningful even
-when the absolute numbers do not. Each step's reward and ego state are compared exactly.
+when the absolute numbers do not. Each step is timed twice: wall clock (what a training run waits)
+and this thread's CPU time (what it costs; on a loaded machine far less noisy, since time spent
+waiting for a core is not counted). Each step's reward and ego state are compared exactly.
 Prints a Markdown table and writes bench/results/fastsim.json.
 """
 
@@ -28,10 +30,10 @@ DEFAULT_STEPS = {"highway": 100, "highway-fast": 300, "intersection": 300, "roun
 
 
 def _timed(f, *args):
-    """(f(*args), seconds it took)."""
-    start = time.perf_counter()
+    """(f(*args), (wall seconds, CPU seconds of this thread) it took)."""
+    start, start_cpu = time.perf_counter(), time.thread_time()
     out = f(*args)
-    return out, time.perf_counter() - start
+    return out, np.array([time.perf_counter() - start, time.thread_time() - start_cpu])
 
 
 def _ego(env) -> bytes:
@@ -42,7 +44,7 @@ def _ego(env) -> bytes:
 def run_lockstep(name: str, actions: str, steps: int, seed: int) -> dict:
     pair = {False: envs.make_env(name, actions=actions, seed=seed, accelerate=False),
             True: envs.make_env(name, actions=actions, seed=seed, accelerate=True)}
-    seconds = {False: 0.0, True: 0.0}
+    seconds = {False: np.zeros(2), True: np.zeros(2)}  # wall, CPU
     identical, episodes = True, 0
     rng = np.random.default_rng(seed)
     for _ in range(steps):
@@ -59,9 +61,12 @@ def run_lockstep(name: str, actions: str, steps: int, seed: int) -> dict:
                 seconds[accelerate] += dt
     for env in pair.values():
         env.close()
+    (wall_stock, cpu_stock), (wall_fast, cpu_fast) = seconds[False], seconds[True]
     return {"scenario": name, "steps": steps, "episodes_ended": episodes,
-            "stock_steps_per_s": steps / seconds[False], "fast_steps_per_s": steps / seconds[True],
-            "speedup": seconds[False] / seconds[True], "identical": bool(identical)}
+            "stock_steps_per_s": steps / wall_stock, "fast_steps_per_s": steps / wall_fast,
+            "speedup": wall_stock / wall_fast,
+            "stock_cpu_ms_per_step": 1000 * cpu_stock / steps, "fast_cpu_ms_per_step": 1000 * cpu_fast / steps,
+            "speedup_cpu": cpu_stock / cpu_fast, "identical": bool(identical)}
 
 
 def main() -> None:
@@ -77,13 +82,15 @@ def main() -> None:
     rows = []
     for name in args.scenarios:
         rows.append(run_lockstep(name, args.actions, args.steps or DEFAULT_STEPS[name], args.seed))
-        print(f"{name}: {rows[-1]['speedup']:.2f}x", file=sys.stderr, flush=True)
+        print(f"{name}: {rows[-1]['speedup']:.2f}x wall, {rows[-1]['speedup_cpu']:.2f}x CPU", file=sys.stderr, flush=True)
 
-    print("| scenario | steps | stock steps/s | accelerated steps/s | speed-up | identical |")
-    print("|---|---:|---:|---:|---:|---|")
+    print("| scenario | steps | stock steps/s | accelerated steps/s | speed-up (wall) "
+          "| stock CPU ms/step | accelerated CPU ms/step | speed-up (CPU) | identical |")
+    print("|---|---:|---:|---:|---:|---:|---:|---:|---|")
     for r in rows:
         print(f"| {r['scenario']} | {r['steps']} | {r['stock_steps_per_s']:.2f} | {r['fast_steps_per_s']:.2f} "
-              f"| {r['speedup']:.2f}x | {'yes' if r['identical'] else 'NO'} |")
+              f"| {r['speedup']:.2f}x | {r['stock_cpu_ms_per_step']:.2f} | {r['fast_cpu_ms_per_step']:.2f} "
+              f"| {r['speedup_cpu']:.2f}x | {'yes' if r['identical'] else 'NO'} |")
     load_after = os.getloadavg()
     result = {
         "command": " ".join(["python", "bench/bench_fastsim.py", *sys.argv[1:]]),

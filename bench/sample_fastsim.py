@@ -31,12 +31,17 @@ def main() -> None:
     env = envs.make_env(args.scenario, actions=args.actions, seed=args.seed, accelerate=not args.stock)
     rng = np.random.default_rng(args.seed)
     own, lines, callers, total = collections.Counter(), collections.Counter(), collections.Counter(), [0]
+    inside = collections.Counter()  # by the innermost fastsim function on the stack, if any
 
     def sample(signum, frame):
         total[0] += 1
         code = frame.f_code
         own[(os.path.basename(code.co_filename), code.co_name)] += 1
         lines[(os.path.basename(code.co_filename), frame.f_lineno, code.co_name)] += 1
+        f = frame
+        while f is not None and not f.f_code.co_filename.endswith("fastsim.py"):
+            f = f.f_back
+        inside[f.f_code.co_name if f is not None else "(outside fastsim)"] += 1
         if frame.f_back is not None:  # who called the function running
             back = frame.f_back
             callers[(code.co_name, os.path.basename(back.f_code.co_filename), back.f_lineno, back.f_code.co_name)] += 1
@@ -55,6 +60,9 @@ def main() -> None:
     print("\nown time by function (the Python function running when sampled; numpy calls count for their caller)")
     for (f, name), c in own.most_common(args.top):
         print(f"{100 * c / n:6.1f}%  {f}:{name}")
+    print("\nby the innermost fastsim function on the stack (its own time and what it calls)")
+    for name, c in inside.most_common(args.top):
+        print(f"{100 * c / n:6.1f}%  {name}")
     print("\nby line")
     for (f, line, name), c in lines.most_common(args.top):
         print(f"{100 * c / n:6.1f}%  {f}:{line} ({name})")
