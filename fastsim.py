@@ -21,7 +21,9 @@ value the simulation stores is still computed by the same IEEE operations on the
 * Collisions (`Road.step`: every pair). `handle_collisions` returns at once, with no side effects, when
   neither object checks collisions or one is not collidable, and `_is_colliding` returns "no contact"
   when two objects are further apart than (diagonal_i + diagonal_j) / 2 + speed_i * dt. Those pairs are
-  dropped (pair by pair when few, by one distance matrix when many); `handle_collisions` runs on the
+  dropped (pair by pair when few, by one distance matrix when many), and so are the pairs on which a
+  separating axis of the two rectangles, with their displacements over dt, proves that
+  are_polygons_intersecting finds neither contact nor a coming one. `handle_collisions` runs on the
   others in the stock pair order (it mutates state, so order matters).
 * Closest lane (`RoadNetwork.get_closest_lane_index`: every vehicle, every frame, all lanes; 20 lanes
   at the intersection, 32 at the roundabout). Lower bounds of every lane's distance, computed once per
@@ -32,6 +34,9 @@ value the simulation stores is still computed by the same IEEE operations on the
   Each vehicle's prediction is computed once per call (by a copy of
   ControlledVehicle.predict_trajectory_constant_speed, see 2), and one matrix of the spherical
   pre-check over all pairs and time steps answers the pairs that never come within a car's length.
+  utils.rotated_rectangles_intersect is decided on floats when each of its 9 test points is inside or
+  outside the other rectangle by more than the slack (its own formulas, rotations included), else by
+  the stock code.
 
 2. Vehicle code: `FastRoad.act()` and `FastRoad.step()` run their own copies of `IDMVehicle.act` (with
    follow_road, change_lane_policy, mobil, steering_control, acceleration, desired_gap),
@@ -378,13 +383,22 @@ def _local_coordinates(lane, kind: int, position):
     delta = position - lane.center
     if type(delta) is not np.ndarray or delta.dtype != np.float64 or delta.shape != (2,):
         return lane.local_coordinates(position)
-    # CircularLane.local_coordinates, verbatim but for the norm
-    phi = np.arctan2(delta[1], delta[0])
-    phi = lane.start_phase + utils.wrap_to_pi(phi - lane.start_phase)
-    r = np.sqrt(delta.dot(delta))  # np.linalg.norm(delta)
-    longitudinal = lane.direction * (phi - lane.start_phase) * lane.radius
-    lateral = lane.direction * (lane.radius - r)
-    return longitudinal, lateral
+    start_phase, radius, direction = lane.start_phase, lane.radius, lane.direction
+    if type(start_phase) not in _NUMBER or type(radius) not in _NUMBER or type(direction) not in _NUMBER:
+        # CircularLane.local_coordinates, verbatim but for the norm
+        phi = np.arctan2(delta[1], delta[0])
+        phi = lane.start_phase + utils.wrap_to_pi(phi - lane.start_phase)
+        r = np.sqrt(delta.dot(delta))  # np.linalg.norm(delta)
+        longitudinal = lane.direction * (phi - lane.start_phase) * lane.radius
+        lateral = lane.direction * (lane.radius - r)
+        return longitudinal, lateral
+    # The same statements on floats; both results are np.float64, as stock's (phi and r are).
+    dx, dy = delta.tolist()
+    phi = float(np.arctan2(dy, dx))  # np.arctan2(delta[1], delta[0])
+    start_phase = float(start_phase)
+    phi = start_phase + utils.wrap_to_pi(phi - start_phase)
+    r = math.sqrt(float(delta.dot(delta)))  # np.linalg.norm(delta), correctly rounded either way
+    return np.float64(direction * (phi - start_phase) * radius), np.float64(direction * (radius - r))
 
 
 def _ring(lane) -> tuple:
@@ -562,11 +576,12 @@ class _Frame:
         entry = self.on_lanes.get(id(lane))
         if entry is None:
             kind = self.lane_kind(lane)
-            box = None
+            box = ring = None
             if kind and self.points is not None:
-                box = self.boxes.get(lane)
-                if box is None:
-                    box = self.boxes[lane] = _lane_box(lane)
+                shape = self.boxes.get(lane)
+                if shape is None:
+                    shape = self.boxes[lane] = (_lane_box(lane), _ring(lane) if kind == CIRCULAR else None)
+                box, ring = shape
             found = []
             if box is not None:
                 (x0, y0), (x1, y1) = box
@@ -574,7 +589,6 @@ class _Frame:
                 # np.abs(lateral) <= width / 2 + margin and -VEHICLE_LENGTH <= s < length + VEHICLE_LENGTH
                 half, rear = lane.width / 2 + NEIGHBOUR_MARGIN, -lane.VEHICLE_LENGTH
                 front = lane.length + lane.VEHICLE_LENGTH
-                ring = _ring(lane) if kind == CIRCULAR else None
                 for v, (x, y) in zip(self.candidates, self.points):
                     # "not outside" rather than "inside", so a NaN position is kept, as the stock scan would.
                     if x < x0 or x > x1 or y < y0 or y > y1:
@@ -1054,21 +1068,22 @@ def _collisions(vehicles: list, everything: list, dt: float, checks: _Checks | N
     if pairs is not None:
         if not pairs:
             return
-        array = np.array([o.position for o in everything], dtype=float).reshape(-1, 2)
-        points = array.tolist()
+        points = np.array([o.position for o in everything], dtype=float).reshape(-1, 2).tolist()
         halves = [float(o.diagonal) / 2 for o in everything]
         moves = [float(v.speed) * dt for v in vehicles]
         # One slack for the frame, from the largest coordinate and reach (as the matrix version). A NaN
         # makes it infinite: every pair is checked (max() skips a NaN unless it comes first).
-        size = float(np.abs(array).max()) + 2 * max(halves) + max(map(abs, moves))
+        size = max(max(map(abs, p)) for p in points) + 2 * max(halves) + max(map(abs, moves))
         slack = _slack(size) if size < math.inf else math.inf
-        sat = _polygon_facts(everything, dt, checks)
+        sat = None
         for i, j, test in pairs:
             if test:
                 (xi, yi), (xj, yj) = points[i], points[j]
                 if math.hypot(xj - xi, yj - yi) > halves[i] + halves[j] + moves[i] + slack:
                     continue  # provably apart ("not provably apart" keeps NaN)
-                if sat is not None and _polygons_apart(sat[i], sat[j]):
+                if sat is None:
+                    sat = _polygon_facts(everything, dt, checks) or ()
+                if sat and _polygons_apart(sat[i], sat[j]):
                     continue
             vehicles[i].handle_collisions(everything[j], dt)
         return
