@@ -4,7 +4,7 @@
     python bench/bench_fastsim.py --scenarios roundabout --steps 50
 
 A stock and an accelerated env run in lockstep: the same seed, the same random action, one step of
-each in turn, each step timed on its own (resets included). The machine is shared and its speed
+each in turn (which one goes first alternates), each step timed on its own (resets included). The machine is shared and its speed
 drifts by minutes; in lockstep both variants see the same drift, so the ratio stays meaningful even
 when the absolute numbers do not. Each step is timed twice: wall clock (what a training run waits)
 and this thread's CPU time (what it costs; on a loaded machine far less noisy, since time spent
@@ -47,11 +47,13 @@ def run_lockstep(name: str, actions: str, steps: int, seed: int) -> dict:
     seconds = {False: np.zeros(2), True: np.zeros(2)}  # wall, CPU
     identical, episodes = True, 0
     rng = np.random.default_rng(seed)
-    for _ in range(steps):
+    for t in range(steps):
         action = int(rng.integers(pair[False].action_space.n))
         out = {}
-        for accelerate, env in pair.items():
-            out[accelerate], dt = _timed(env.step, action)
+        # Which variant steps first alternates: the first of two back-to-back steps runs measurably
+        # slower here (a few %), which would otherwise always count against the same variant.
+        for accelerate in ((False, True) if t % 2 == 0 else (True, False)):
+            out[accelerate], dt = _timed(pair[accelerate].step, action)
             seconds[accelerate] += dt
         identical &= out[False][1:4] == out[True][1:4] and _ego(pair[False]) == _ego(pair[True])
         if out[False][2] or out[False][3]:
