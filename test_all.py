@@ -9,6 +9,7 @@ where a test only checks plumbing. Speed is measured in bench/, never asserted h
 
 from __future__ import annotations
 
+import collections
 import copy
 import csv
 import dataclasses
@@ -29,10 +30,12 @@ import numpy as np
 import pytest
 import torch
 from gymnasium.utils.env_checker import check_env
+from highway_env import utils as hw_utils
 from highway_env.road.lane import CircularLane, SineLane, StraightLane
 from highway_env.road.regulation import RegulatedRoad
 from highway_env.road.road import Road, RoadNetwork
 from highway_env.vehicle.behavior import IDMVehicle
+from highway_env.vehicle.controller import ControlledVehicle, MDPVehicle
 from highway_env.vehicle.kinematics import Vehicle
 from highway_env.vehicle.objects import Obstacle, RoadObject
 
@@ -2038,3 +2041,596 @@ def test_grid_rejects_bad_budgets(capsys):
     with pytest.raises(SystemExit):
         grid.parse_args(["--total-timesteps", "0"])
     assert "--total-timesteps must be a positive integer, got 0" in capsys.readouterr().err
+
+
+# ==================================================================================================
+# fastsim's vehicle copies: stock and accelerated highway-env bit-for-bit and type-for-type equal
+# (every float by its bytes and its Python type, every instance attribute of every vehicle)
+# ==================================================================================================
+
+# --------------------------------------------------------------------------------------------------
+# Strict comparison: values by bytes, and types
+# --------------------------------------------------------------------------------------------------
+
+
+def strict(x, lanes=None):
+    """A comparable form of x that keeps every float's bytes and every number's type."""
+    if isinstance(x, np.ndarray):
+        return ("ndarray", x.dtype.str, x.shape, x.tobytes())
+    if isinstance(x, (bool, int)):
+        return (type(x).__name__, repr(x))  # Python ints can be too big for numpy
+    if isinstance(x, (np.bool_, np.integer, float, np.floating)):
+        return (type(x).__name__, np.asarray(x).tobytes())
+    if isinstance(x, dict):
+        return ("dict", tuple((strict(k, lanes), strict(v, lanes)) for k, v in x.items()))  # order too
+    if isinstance(x, (list, tuple, collections.deque)):
+        return (type(x).__name__, tuple(strict(v, lanes) for v in x))
+    if x is None or isinstance(x, str):
+        return x
+    if lanes is not None and id(x) in lanes:
+        return ("lane", lanes[id(x)])
+    if isinstance(x, (Road, RoadNetwork)):
+        return ("road",)  # the vehicle's back-reference: compared on its own
+    if isinstance(x, Vehicle | Obstacle):
+        return ("object", type(x).__name__)
+    return ("other", type(x).__name__)
+
+
+def road_strict(road):
+    """Every instance attribute of every vehicle and object, strictly; lanes by their graph position."""
+    lanes = {id(lane): i for i, lane in enumerate(road.network.lanes_list())}
+    return tuple((type(o).__name__, tuple((k, strict(v, lanes)) for k, v in sorted(vars(o).items())))
+                 for o in road.vehicles + road.objects)
+
+
+def env_strict(env):
+    u = env.unwrapped
+    return (road_strict(u.road), strict(u.time), u.steps, strict(u.np_random.bit_generator.state),
+            strict(u.road.np_random.get_state() if hasattr(u.road.np_random, "get_state") else None))
+
+
+def vc_assert_same(stock, fast, where):
+    if stock == fast:
+        return
+    if isinstance(stock, tuple) and isinstance(fast, tuple) and len(stock) == len(fast):
+        for i, (a, b) in enumerate(zip(stock, fast)):
+            if a != b:
+                vc_assert_same(a, b, f"{where}[{i}]")
+    raise AssertionError(f"{where}: stock {stock!r} != accelerated {fast!r}")
+
+
+def frames(env):
+    u = env.unwrapped
+    return int(u.config["simulation_frequency"] // u.config["policy_frequency"])
+
+
+def lockstep(name, actions, seed, steps, config=None, per_frame=False):
+    """Stock and accelerated envs, the same actions; strict state after every step (or frame)."""
+    stock = envs.make_env(name, actions=actions, seed=seed, accelerate=False, config=config)
+    fast = envs.make_env(name, actions=actions, seed=seed, accelerate=True, config=config)
+    assert isinstance(fast.unwrapped.road, fastsim.FastRoad) and not isinstance(stock.unwrapped.road, fastsim.FastRoad)
+    vc_assert_same(env_strict(stock), env_strict(fast), f"{name} reset")
+    rng = np.random.default_rng(seed)
+    episodes = 0
+    for t in range(steps):
+        action = int(rng.integers(stock.action_space.n))
+        where = f"{name}/{actions} seed {seed} step {t}"
+        if per_frame:
+            # AbstractEnv._simulate, frame by frame, comparing after each act() and each step().
+            for e in (stock, fast):
+                e.unwrapped.action_type.act(action)
+            for frame in range(frames(stock)):
+                for e in (stock, fast):
+                    e.unwrapped.road.act()
+                vc_assert_same(env_strict(stock), env_strict(fast), f"{where} frame {frame} after act")
+                for e in (stock, fast):
+                    e.unwrapped.road.step(1 / e.unwrapped.config["simulation_frequency"])
+                    e.unwrapped.steps += 1
+                vc_assert_same(env_strict(stock), env_strict(fast), f"{where} frame {frame} after step")
+            continue
+        out_stock, out_fast = stock.step(action), fast.step(action)
+        vc_assert_same(strict(out_stock), strict(out_fast), where + " (obs, reward, terminated, truncated, info)")
+        vc_assert_same(env_strict(stock), env_strict(fast), where + " state")
+        if out_stock[2] or out_stock[3]:
+            episodes += 1
+            reset_seed = seed + 1000 * episodes
+            (obs_s, info_s), (obs_f, info_f) = stock.reset(seed=reset_seed), fast.reset(seed=reset_seed)
+            for info in (info_s, info_f):  # an unseeded action_space.sample(): not reproducible
+                info.pop("action"), info.pop("rewards")
+            vc_assert_same(strict((obs_s, info_s)), strict((obs_f, info_f)), where + " reset")
+            vc_assert_same(env_strict(stock), env_strict(fast), where + " state after reset")
+    return stock, fast, episodes
+
+
+# --------------------------------------------------------------------------------------------------
+# Whole episodes, strict types
+# --------------------------------------------------------------------------------------------------
+
+STRICT_CASES = [("highway", range(1), 3), ("highway-fast", range(2), 25),
+                ("intersection", range(2), 15), ("roundabout", range(2), 15)]
+
+
+@pytest.mark.parametrize("actions", envs.ACTION_SETS)
+@pytest.mark.parametrize("name, seeds, steps", STRICT_CASES, ids=[c[0] for c in STRICT_CASES])
+def test_episodes_identical_with_types(name, seeds, steps, actions):
+    """Every attribute of every vehicle, its type included (np.float64 headings, float speeds, the
+    action dict's values), and the observations, rewards and infos with their types."""
+    for seed in seeds:
+        lockstep(name, actions, seed, steps)
+
+
+@pytest.mark.parametrize("name", ["roundabout", "intersection", "highway-fast"])
+def test_frames_identical_after_act_and_after_step(name):
+    """Frame by frame: after Road.act() (the copies' action dicts: np.float64 as stock's) and after
+    Road.step()."""
+    lockstep(name, "nine", 5, 4, per_frame=True)
+
+
+def test_highway_frames_identical_five_actions():
+    """highway with the five stock actions: the ego is an MDPVehicle, driven by the ControlledVehicle copy."""
+    lockstep("highway", "five", 2, 1, per_frame=True)
+
+
+def test_long_roundabout_and_intersection_runs():
+    """Long enough for several episodes, resets and the road rules' yields."""
+    for name in ("roundabout", "intersection"):
+        _, _, episodes = lockstep(name, "nine", 11, 40)
+        assert episodes >= 2
+
+
+def test_dense_highway_fast_with_collision_checks():
+    """highway-fast with traffic-traffic collision checks on and twice the density: the pair-by-pair
+    collision pre-check with many checking vehicles."""
+    lockstep("highway-fast", "five", 3, 20, config={"disable_collision_checks": False, "vehicles_density": 2.0})
+
+
+# --------------------------------------------------------------------------------------------------
+# The copies really run, for the classes they know
+# --------------------------------------------------------------------------------------------------
+
+
+def test_copies_run_for_known_classes():
+    """Which classes get which copy: highway-env's IDMVehicle and MDPVehicle, envs.py's
+    IntersectionIDMVehicle (it only adds constants), and for envs.NineActionVehicle (its own act) only
+    the copy of the Vehicle.step it inherits unchanged."""
+    env = envs.make_env("highway", actions="five", seed=0, config={"vehicles_count": 10})
+    kinds = {type(v): fastsim._kind_of(type(v)) for v in env.unwrapped.road.vehicles}
+    assert kinds[IDMVehicle].act is fastsim._idm_act and kinds[IDMVehicle].step == 2
+    assert kinds[MDPVehicle].act is fastsim._controlled_act and kinds[MDPVehicle].step == 1
+    for name in ("intersection", "roundabout"):
+        env = envs.make_env(name, seed=0)
+        traffic = {type(v) for v in env.unwrapped.road.vehicles} - {envs.NineActionVehicle}
+        assert traffic
+        for cls in traffic:
+            assert fastsim._kind_of(cls).act is fastsim._idm_act, cls
+    assert fastsim._kind_of(envs.NineActionVehicle).act is None
+    assert fastsim._kind_of(envs.NineActionVehicle).step == 1
+    assert fastsim._kind_of(Obstacle).kinematic and fastsim._kind_of(Obstacle).step == 0
+
+
+def test_copies_are_called(monkeypatch):
+    """Count calls through the frame's dispatch: the IDM copy acts for every IDM vehicle, every frame."""
+    calls = collections.Counter()
+    idm, step = fastsim._idm_act, fastsim._vehicle_step
+
+    def counting_idm(v, frame):
+        calls["act"] += 1
+        return idm(v, frame)
+
+    def counting_step(v, dt, frame, timer, closest):
+        calls["step"] += 1
+        return step(v, dt, frame, timer, closest)
+
+    monkeypatch.setattr(fastsim, "_vehicle_step", counting_step)
+    monkeypatch.setattr(fastsim, "_KIND_CACHE", {})
+    monkeypatch.setattr(fastsim, "_idm_act", counting_idm)
+    env = envs.make_env("roundabout", seed=0)
+    road = env.unwrapped.road
+    n_idm = sum(type(v) is IDMVehicle and not v.crashed for v in road.vehicles)
+    env.step(0)
+    assert calls["act"] >= 15 * n_idm > 0
+    assert calls["step"] >= 15 * len(road.vehicles)
+
+
+# --------------------------------------------------------------------------------------------------
+# Unknown classes, monkeypatches and odd types get the stock code, with the same results
+# --------------------------------------------------------------------------------------------------
+
+
+class OwnAcceleration(IDMVehicle):
+    """Overrides one method the IDM copy replaces: the whole act() must be the stock one."""
+
+    def acceleration(self, ego_vehicle, front_vehicle=None, rear_vehicle=None):
+        return 0.5 * super().acceleration(ego_vehicle, front_vehicle, rear_vehicle)
+
+
+class SpeedProperty(IDMVehicle):
+    """A data descriptor over an attribute the copies read: no copy at all."""
+
+    @property
+    def speed(self):
+        return self.__dict__["_speed"]
+
+    @speed.setter
+    def speed(self, value):
+        self.__dict__["_speed"] = value
+
+
+class Truthy(Vehicle):
+    """Custom truth value: the copies test `if front_vehicle:` as stock does only for plain classes."""
+
+    def __bool__(self):
+        return True
+
+
+def mixed_scene(classes):
+    net = RoadNetwork.straight_road_network(3, length=400.0)
+    road = Road(network=net, np_random=np.random.RandomState(0))
+    for k in range(12):
+        cls = classes[k % len(classes)]
+        v = cls(road, [10.0 + 14.0 * k, 4.0 * (k % 3) + 0.3 * (k % 2)], speed=9.0 + k % 4)
+        road.vehicles.append(v)
+    return road
+
+
+def vc_run_scene(build, n_frames, dt=1 / 15, check_kinds=None):
+    stock, fast = build(), build()
+    fastsim.accelerate_road(fast)
+    for frame in range(n_frames):
+        for road in (stock, fast):
+            road.act()
+        vc_assert_same(road_strict(stock), road_strict(fast), f"frame {frame} after act")
+        for road in (stock, fast):
+            road.step(dt)
+        vc_assert_same(road_strict(stock), road_strict(fast), f"frame {frame} after step")
+    return stock, fast
+
+
+def test_unknown_subclasses_get_stock_code():
+    assert fastsim._kind_of(OwnAcceleration).act is None
+    assert fastsim._kind_of(OwnAcceleration).step == 2  # its step is still IDMVehicle's
+    assert fastsim._kind_of(SpeedProperty).act is None and fastsim._kind_of(SpeedProperty).step == 0
+    assert not fastsim._kind_of(SpeedProperty).kinematic
+    assert not fastsim._kind_of(Truthy).kinematic
+    vc_run_scene(lambda: mixed_scene([IDMVehicle, OwnAcceleration, SpeedProperty, Truthy]), 30)
+
+
+def test_monkeypatched_stock_method_is_honoured(monkeypatch):
+    """A stock method replaced at run time (as tests do to count calls) must be called: the copies
+    step aside from the next frame on, and results stay those of stock with the same patch."""
+    seen = collections.Counter()
+    original = IDMVehicle.acceleration
+
+    def patched(self, *args, **kwargs):
+        seen["acceleration"] += 1
+        return original(self, *args, **kwargs)
+
+    stock, fast = mixed_scene([IDMVehicle]), mixed_scene([IDMVehicle])
+    fastsim.accelerate_road(fast)
+    for road in (stock, fast):
+        road.act()
+        road.step(1 / 15)
+    monkeypatch.setattr(IDMVehicle, "acceleration", patched)
+    fast.act()
+    assert seen["acceleration"] > 0  # the patched method ran inside the accelerated road
+    stock.act()
+    for road in (stock, fast):
+        road.step(1 / 15)
+    vc_assert_same(road_strict(stock), road_strict(fast), "after the patch")
+    monkeypatch.undo()
+    for _ in range(5):  # and back to the copies
+        for road in (stock, fast):
+            road.act()
+            road.step(1 / 15)
+    vc_assert_same(road_strict(stock), road_strict(fast), "after undoing the patch")
+
+
+def test_monkeypatched_lane_and_vehicle_step(monkeypatch):
+    calls = collections.Counter()
+    local, step = StraightLane.local_coordinates, Vehicle.step
+
+    def counting_local(self, position):
+        calls["local"] += 1
+        return local(self, position)
+
+    def counting_step(self, dt):
+        calls["step"] += 1
+        return step(self, dt)
+
+    stock, fast = mixed_scene([IDMVehicle]), mixed_scene([IDMVehicle])
+    fastsim.accelerate_road(fast)
+    monkeypatch.setattr(StraightLane, "local_coordinates", counting_local)
+    monkeypatch.setattr(Vehicle, "step", counting_step)
+    for road in (stock, fast):
+        road.act()
+        road.step(1 / 15)
+    assert calls["local"] > 0 and calls["step"] == 2 * len(fast.vehicles)
+    vc_assert_same(road_strict(stock), road_strict(fast), "patched lane and step")
+
+
+def test_class_constants_changed_at_run_time(monkeypatch):
+    """highway-env's own intersection sets IDMVehicle's constants to ints (DISTANCE_WANTED = 7): the
+    copies read them as stock does, and keep running."""
+    monkeypatch.setattr(IDMVehicle, "DISTANCE_WANTED", 7)
+    monkeypatch.setattr(IDMVehicle, "COMFORT_ACC_MAX", 6)
+    monkeypatch.setattr(IDMVehicle, "COMFORT_ACC_MIN", -3)
+    assert fastsim._stock_intact() and fastsim._kind_of(IDMVehicle).act is not None
+    vc_run_scene(lambda: mixed_scene([IDMVehicle]), 20)
+    monkeypatch.setattr(IDMVehicle, "COMFORT_ACC_MAX", np.float32(6))  # == 6, but float32 arithmetic
+    assert not fastsim._stock_intact()
+    vc_run_scene(lambda: mixed_scene([IDMVehicle]), 5)
+
+
+def odd_types_scene():
+    road = mixed_scene([IDMVehicle])
+    road.vehicles[0].speed = np.float32(9.5)
+    road.vehicles[1].heading = np.float32(0.01)
+    road.vehicles[2].DELTA = np.float32(4.2)
+    road.vehicles[3].target_speed = np.float32(11.0)
+    road.vehicles[4].timer = np.float32(0.3)
+    road.vehicles[5].position = road.vehicles[5].position.astype(np.float32)
+    road.vehicles[6].ACC_MAX = 3  # an instance overriding a constant the copy reads from the class
+    return road
+
+
+def test_odd_number_types_get_stock_code():
+    """float32 speeds, headings, constants, positions: numpy's promotion differs from float arithmetic,
+    so those vehicles are left to the stock code (and everything stays identical)."""
+    road = odd_types_scene()
+    fastsim.accelerate_road(road)
+    frame = fastsim._Frame(road, fastsim._Checks())
+    # The acting copy reads positions only through lane.local_coordinates (memoised under their float64
+    # values): a float32 position is fine there, not in the copy of Vehicle.step (item assignment).
+    assert [frame.act_of(v) is None for v in road.vehicles[:8]] == [True] * 5 + [False, True, False]
+    assert frame.step_of(road.vehicles[5], 1 / 15) == 0 and frame.step_of(road.vehicles[7], 1 / 15) == 2
+    vc_run_scene(odd_types_scene, 20)
+
+
+# --------------------------------------------------------------------------------------------------
+# The building blocks, against numpy and highway-env directly
+# --------------------------------------------------------------------------------------------------
+
+EDGE_VALUES = [0.0, -0.0, 1.0, -1.0, 0.5, -0.5, np.pi / 4, -np.pi / 4, np.pi / 3, -np.pi / 3, 2.0, -2.0,
+               np.inf, -np.inf, np.nan, 1e-300, -1e-300, 5e-324, np.nextafter(1.0, 2.0), np.nextafter(-1.0, -2.0),
+               np.nextafter(np.pi / 4, 0.0), np.nextafter(np.pi / 4, 1.0), 20.0, 30.0, 6.0, -6.0]
+
+
+def test_clip_matches_numpy_bytes():
+    bounds = [(-1.0, 1.0), (-np.pi / 4, np.pi / 4), (-np.pi / 3, np.pi / 3), (0.0, 20.0), (-6.0, 6.0),
+              (0.0, 0.0), (-0.0, 0.0), (0.0, -0.0), (1.0, -1.0), (-np.inf, np.inf), (5.0, 5.0)]
+    rng = np.random.default_rng(0)
+    values = EDGE_VALUES + list(rng.normal(0, 3, 2000))
+    for lo, hi in bounds:
+        for x in values:
+            x = float(x)
+            expected = np.clip(x, lo, hi)
+            got = fastsim._clip(x, lo, hi)
+            assert type(got) is float
+            assert np.float64(got).tobytes() == expected.tobytes(), (x, lo, hi, got, expected)
+
+
+def test_python_float_and_numpy_scalar_take_the_same_ufunc_path():
+    """The copies pass Python floats where stock passes np.float64 (or 0-d arrays): numpy must compute
+    the same. A guard for numpy upgrades (its SIMD loops differ from libm by an ulp at times)."""
+    rng = np.random.default_rng(1)
+    xs = list(rng.uniform(-1, 1, 3000)) + list(rng.uniform(-50, 50, 1000)) + EDGE_VALUES
+    with np.errstate(all="ignore"):
+        for f in (np.arcsin, np.arctan, np.tan, np.sin, np.cos, np.sqrt, np.abs):
+            for x in xs:
+                x = float(x)
+                a, b, c = f(x), f(np.float64(x)), f(np.array(x))[()]
+                assert a.tobytes() == b.tobytes() == c.tobytes(), (f.__name__, x)
+        for x, y in zip(xs, reversed(xs)):
+            x, y = float(x), abs(float(y))
+            for f, args in ((np.power, (abs(x), y)), (np.power, (x, 2)), (np.arctan2, (x, y))):
+                a, b = f(*args), f(*map(np.float64, args))
+                assert a.tobytes() == b.tobytes(), (f.__name__, args)
+
+
+def test_wrap_to_pi_float_equals_numpy_scalar():
+    rng = np.random.default_rng(2)
+    xs = list(rng.uniform(-30, 30, 3000)) + [x for x in EDGE_VALUES if np.isfinite(x)] + [
+        np.pi, -np.pi, 2 * np.pi, -2 * np.pi, 3 * np.pi, np.nextafter(np.pi, 0), np.nextafter(-np.pi, 0)]
+    for x in xs:
+        assert np.float64(hw_utils.wrap_to_pi(float(x))).tobytes() == hw_utils.wrap_to_pi(np.float64(x)).tobytes()
+
+
+def scenario_lanes():
+    lanes = []
+    for name in ("roundabout", "intersection", "highway-fast"):
+        lanes += envs.make_env(name, seed=0, accelerate=False).unwrapped.road.network.lanes_list()
+    return lanes
+
+
+def test_lane_copies_match_stock():
+    """_local_coordinates (CircularLane's with its norm spelled out), _heading_at, and the memo key."""
+    rng = np.random.default_rng(3)
+    lanes = scenario_lanes()
+    kinds = {StraightLane: fastsim.STRAIGHT, SineLane: fastsim.SINE, CircularLane: fastsim.CIRCULAR}
+    for lane in lanes:
+        kind = kinds[type(lane)]
+        points = [lane.position(s, lat) for s in (0.0, lane.length / 3, lane.length, -2.0)
+                  for lat in (0.0, 1.5, -2.5)] + [rng.uniform(-120, 120, 2) for _ in range(20)]
+        points += [np.array([0.0, 0.0]), np.array([-0.0, 0.0]), np.array([0.0, -0.0])]
+        if kind == fastsim.CIRCULAR:
+            points.append(lane.center.astype(float).copy())
+        for p in points:
+            p = np.asarray(p, dtype=float)
+            expected, got = lane.local_coordinates(p), fastsim._local_coordinates(lane, kind, p)
+            assert strict(got) == strict(expected), (type(lane).__name__, p)
+            s = expected[0]
+            assert strict(fastsim._heading_at(lane, kind, s)) == strict(lane.heading_at(s))
+    assert fastsim._memo_key(lanes[0], 0.0, 1.0) != fastsim._memo_key(lanes[0], -0.0, 1.0)
+    assert fastsim._memo_key(lanes[0], 1.0, 0.0) != fastsim._memo_key(lanes[0], 1.0, -0.0)
+
+
+@pytest.mark.parametrize("name", ["intersection", "roundabout", "highway"])
+def test_closest_lane_with_frame_matches_stock(name):
+    """The copy of distance_with_heading inside FastRoad.step (memo, floats) picks the stock lane,
+    also on ±0 coordinates and on a memo filled by earlier queries."""
+    env = envs.make_env(name, seed=0, accelerate=True)
+    road = env.unwrapped.road
+    net = road.network
+    frame = fastsim._Frame(road, fastsim._Checks(), snapshot=False)
+    rng = np.random.default_rng(4)
+    points = [rng.uniform(-150, 150, 2) for _ in range(300)]
+    for lane in net.lanes_list()[:40]:
+        for s in (0.0, lane.length / 2, lane.length + 1.0):
+            for lat in (0.0, 2.0, -2.0, 4.0):
+                points.append(lane.position(s, lat))
+    points += [np.array(p) for p in ([0.0, 0.0], [-0.0, 0.0], [0.0, -0.0], [-0.0, -0.0], [0.0, 4.0], [-0.0, 4.0])]
+    for repeat in range(2):  # the second pass reads the memo
+        for p in points:
+            p = np.asarray(p, dtype=float)
+            for heading in (None, float(rng.uniform(-4, 4)), np.float64(-np.pi), 0.0, -0.0, 3):
+                expected = RoadNetwork.get_closest_lane_index(net, p, heading)
+                assert net._closest_lane_index(p, heading, frame) == expected, (p, heading)
+
+
+def test_prediction_copy_matches_stock():
+    """_predict_constant_speed against ControlledVehicle.predict_trajectory_constant_speed, for every
+    vehicle of the intersection and roundabout over a few steps (routes across lane ends included)."""
+    times = np.arange(0.25, 3, 0.25)
+    compared = 0
+    for name in ("intersection", "roundabout"):
+        env = envs.make_env(name, seed=1, accelerate=True)
+        for _ in range(6):
+            env.step(1)
+            for v in env.unwrapped.road.vehicles:
+                outcomes = []
+                for predict in (lambda: fastsim._predict_constant_speed(v, times, fastsim._known_lane_types()),
+                                lambda: ControlledVehicle.predict_trajectory_constant_speed(v, times)):
+                    try:
+                        outcomes.append(strict(predict()))
+                    except (IndexError, KeyError) as error:  # a route the stock code cannot follow either
+                        outcomes.append(type(error).__name__)
+                assert outcomes[0] is not None
+                assert outcomes[0] == outcomes[1], (name, v)
+                compared += 1
+    assert compared > 50
+
+
+def test_conflict_matrix_matches_stock():
+    """Inside enforce_road_rules (predictions cached, the pre-check matrix built), every pair's
+    is_conflict_possible equals the stock static method's."""
+    env = envs.make_env("intersection", seed=1, actions="five", accelerate=True)
+    road = env.unwrapped.road
+    results = []
+    for _ in range(8):
+        env.step(2)
+        road._fastsim_predictions = {}
+        road._fastsim_lane_types = fastsim._known_lane_types()
+        try:
+            for v1 in road.vehicles:
+                for v2 in road.vehicles:
+                    if v1 is not v2:
+                        stock = RegulatedRoad.is_conflict_possible(v1, v2)
+                        assert road.is_conflict_possible(v1, v2) == stock
+                        results.append(bool(stock))
+        finally:
+            road._fastsim_predictions = road._fastsim_apart = road._fastsim_lane_types = None
+    assert any(results) and not all(results)
+
+
+def collision_pairs_scene(check_all: bool):
+    """Parked and moving cars, most of them not checking collisions (highway-fast's setting), some
+    touching, and obstacles: the pair-by-pair pre-check and handle_collisions' early exits."""
+    net = RoadNetwork.straight_road_network(3, length=500.0)
+    road = Road(network=net, np_random=np.random.RandomState(0))
+    for k in range(9):
+        v = IDMVehicle(road, [20.0 + 4.5 * k, 4.0 * (k % 2)], speed=5.0 + k)
+        v.check_collisions = check_all or k in (0, 4)
+        road.vehicles.append(v)
+    road.objects.append(Obstacle(road, [60.0, 0.0]))
+    road.objects.append(Obstacle(road, [300.0, 8.0]))
+    return road
+
+
+@pytest.mark.parametrize("check_all", [False, True])
+def test_collision_prefilter_pair_by_pair(check_all):
+    stock, fast = vc_run_scene(lambda: collision_pairs_scene(check_all), 12)
+    assert any(v.crashed for v in stock.vehicles)
+
+
+def test_accelerated_env_pickles_mid_episode_and_continues_identically():
+    """train.py checkpoints pickle simulator states: no fastsim cache travels, the classes are
+    importable, and a restored env continues exactly as the stock one."""
+    stock = envs.make_env("roundabout", seed=7, accelerate=False)
+    fast = envs.make_env("roundabout", seed=7, accelerate=True)
+    for e in (stock, fast):
+        e.step(1)
+        e.step(5)
+    data = pickle.dumps(fast.unwrapped)
+    assert b"_fastsim_memo" not in data and b"_fastsim_boxes" not in data and b"_fastsim_checks" not in data
+    clone = pickle.loads(data)
+    assert type(clone.road) is fastsim.FastRoad and type(clone.road.network) is fastsim.FastRoadNetwork
+    deep = copy.deepcopy(fast.unwrapped)
+    for t in range(6):
+        action = t % stock.action_space.n
+        outs = [e.step(action) for e in (stock.unwrapped, clone, deep)]
+        assert strict(outs[0]) == strict(outs[1]) == strict(outs[2])
+        assert road_strict(stock.unwrapped.road) == road_strict(clone.road) == road_strict(deep.road)
+
+
+def test_memo_is_only_a_cache():
+    """Emptying the memo, or filling it by extra queries, changes nothing."""
+    a = envs.make_env("roundabout", seed=4, accelerate=True)
+    b = envs.make_env("roundabout", seed=4, accelerate=True)
+    for t in range(6):
+        memo = b.unwrapped.road.network.__dict__.get("_fastsim_memo")
+        if memo is not None:
+            memo.clear()
+        net = a.unwrapped.road.network
+        for v in a.unwrapped.road.vehicles:  # extra lookups between steps
+            net.get_closest_lane_index(v.position, v.heading)
+        outs = a.step(t % 5), b.step(t % 5)
+        assert strict(outs[0]) == strict(outs[1])
+        assert road_strict(a.unwrapped.road) == road_strict(b.unwrapped.road)
+
+
+def test_rectangle_decision_matches_stock():
+    """_rectangles_intersect (the road rules' rectangle test, decided on floats when clear by more than
+    the slack) against hw_utils.rotated_rectangles_intersect: random pairs, touching pairs, equal ones."""
+    rng = np.random.default_rng(5)
+    cases = []
+    for _ in range(3000):
+        c1 = rng.uniform(-60, 60, 2)
+        c2 = c1 + rng.uniform(-6, 6, 2)
+        cases.append(((c1, 7.5, 1.8, float(rng.uniform(-4, 4))), (c2, 7.5, 1.8, float(rng.uniform(-4, 4)))))
+    for angle in (0.0, np.pi / 2, np.pi, -np.pi / 3):
+        c = np.array([10.0, -3.0])
+        for dx in (0.0, 3.75, 7.5, np.nextafter(7.5, 9), 0.9, 1.8, 4.0):
+            cases.append(((c, 7.5, 1.8, angle), (c + np.array([dx, 0.0]), 7.5, 1.8, angle)))
+            cases.append(((c, 7.5, 1.8, angle), (c + np.array([0.0, dx]), 7.5, 1.8, -angle)))
+    decided = 0
+    for rect1, rect2 in cases:
+        expected = hw_utils.rotated_rectangles_intersect(rect1, rect2)
+        got = fastsim._rectangles_intersect(rect1, rect2)
+        assert type(got) is type(expected) and got == expected, (rect1, rect2)
+        decided += fastsim._corner_inside(rect1, rect2) is not None
+    assert decided > 0.9 * len(cases)
+
+
+def test_polygon_filter_only_drops_no_ops():
+    """_polygons_apart(a, b) must imply that the stock are_polygons_intersecting finds neither contact
+    nor contact within dt (so handle_collisions would do nothing); and it should drop most near misses."""
+    rng = np.random.default_rng(6)
+    net = RoadNetwork.straight_road_network(3, length=500.0)
+    road = Road(network=net, np_random=np.random.RandomState(0))
+    checks = fastsim._Checks()
+    dropped = tried = 0
+    for k in range(3000):
+        a = IDMVehicle(road, rng.uniform(0, 50, 2), heading=float(rng.uniform(-4, 4)), speed=float(rng.uniform(-5, 30)))
+        offset = rng.uniform(-8, 8, 2) if k % 3 else np.array([rng.choice([5.0, 2.0, 6.0]), 0.0])
+        b = IDMVehicle(road, a.position + offset, heading=float(rng.choice([a.heading, rng.uniform(-4, 4)])),
+                       speed=float(rng.uniform(0, 30)))
+        dt = 1 / 15
+        facts = fastsim._polygon_facts([a, b], dt, checks)
+        assert facts[0] is not None and facts[1] is not None
+        tried += 1
+        if fastsim._polygons_apart(facts[0], facts[1]):
+            dropped += 1
+            intersecting, will_intersect, translation = hw_utils.are_polygons_intersecting(
+                a.polygon(), b.polygon(), a.velocity * dt, b.velocity * dt)
+            assert not intersecting and not will_intersect and translation is None
+    assert dropped > tried / 4
