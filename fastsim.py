@@ -2,7 +2,7 @@
 
     fastsim.accelerate_road(env.unwrapped.road)   # right after the scenario creates its road
 
-Stock highway-env spends its time in two places: scans over all vehicles or all lanes (SPEC §3), and
+Stock highway-env spends its time in two places: scans over all vehicles or all lanes, and
 per-vehicle control code that does scalar arithmetic through numpy (np.clip on a Python float costs
 3 µs, a numpy scalar operation several times a float one). Both are kept here, rearranged so that every
 value the simulation stores is still computed by the same IEEE operations on the same operands.

@@ -964,7 +964,7 @@ def test_initialisation_keeps_latents_and_fourier_layer():
 
 
 def expected_parameter_count(name):
-    """Counted from the architecture as documented (SPEC §2, paper §III-A), independently of the code."""
+    """Counted from the architecture as documented (the baselines' public form, paper §III-A), independently of the code."""
     def linear(i, o, bias=True):
         return i * o + (o if bias else 0)
 
