@@ -60,6 +60,7 @@ import numpy as np  # noqa: E402
 
 import checkpoint  # noqa: E402
 import envs  # noqa: E402
+from sb3_train import perceiver_extractor  # noqa: E402  (bench/: the same SB3 extractor as the study)
 import ppo  # noqa: E402
 
 SMALL_NET = {"n_latents": 2, "latent_dim": 16, "n_heads": 2, "hidden": 64}
@@ -153,28 +154,6 @@ def bench_replay(env: str, n_envs: int, steps: int, seed: int, env_config: dict 
             "workers_cpu_s": children_cpu_s() - workers_start}
 
 
-def _sb3_perceiver_extractor():
-    """SB3 features extractor: the DecisionPerceiver up to its heads (agent encoder, latent attention,
-    flatten, concatenation with the ego); SB3's mlp_extractor + action/value nets then give the same
-    two 128x128 ReLU heads."""
-    from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
-
-    from perceiver import DecisionPerceiver
-
-    class PerceiverExtractor(BaseFeaturesExtractor):
-        def __init__(self, observation_space, n_actions: int):
-            net = DecisionPerceiver(n_actions)
-            super().__init__(observation_space, features_dim=net.heads.policy[0].in_features)
-            del net.heads
-            self.net = net
-
-        def forward(self, obs):
-            features, _ = self.net.encode(obs["ego"], obs["others"], obs["mask"])
-            return features
-
-    return PerceiverExtractor
-
-
 def bench_sb3(env: str, n_envs: int, steps: int, seed: int, env_config: dict | None, same_net: bool) -> dict:
     from stable_baselines3 import PPO
     from stable_baselines3.common.vec_env import SubprocVecEnv
@@ -186,7 +165,7 @@ def bench_sb3(env: str, n_envs: int, steps: int, seed: int, env_config: dict | N
                         start_method="fork")
     policy_kwargs = None
     if same_net:
-        policy_kwargs = dict(features_extractor_class=_sb3_perceiver_extractor(),
+        policy_kwargs = dict(features_extractor_class=perceiver_extractor(),
                              features_extractor_kwargs={"n_actions": envs.n_actions(env)},
                              net_arch=dict(pi=[128, 128], vf=[128, 128]), activation_fn=torch.nn.ReLU)
     s = PPO_SETTINGS
