@@ -33,6 +33,7 @@ VARIANTS = {
     "paper": [],
     "gamma0.8": ["--gamma", "0.8"],
     "gamma0.9": ["--gamma", "0.9"],
+    "gamma0.85": ["--gamma", "0.85"],
     "ent0.01": ["--ent-coef", "0.01"],
     "envs2": ["--n-envs", "2"],
     "lr1e-4": ["--learning-rate", "1e-4"],
@@ -48,7 +49,8 @@ PLANS = {
     "roundabout-screen": ("roundabout", 100_000, 25_000, 50, 200,
                           [(v, s) for s in (0, 1) for v in ("gamma0.8", "paper", "ent0.01")] + [("gamma0.8", 2)]),
     "highway-fast-screen": ("highway-fast", 100_000, 25_000, 50, 200,
-                            [(v, s) for s in (0, 1) for v in ("gamma0.8", "paper", "ent0.01", "gamma0.9")]),
+                            [(v, s) for s in (0, 1) for v in ("gamma0.8", "paper", "ent0.01", "gamma0.9")]
+                            + [("gamma0.85", 0), ("gamma0.85", 1)]),
     "roundabout-sb3": ("roundabout", 100_000, 25_000, 50, 200, [("sb3", 0), ("sb3", 1)]),
     "highway-fast-sb3": ("highway-fast", 100_000, 25_000, 50, 200, [("sb3", 0), ("sb3", 1)]),
 }
