@@ -205,6 +205,30 @@ class NineActionVehicle(MDPVehicle):
         return float(np.clip(steering_angle, -self.MAX_STEERING_ANGLE, self.MAX_STEERING_ANGLE))
 
 
+# The fast path. On all but the first frame of a policy step the ego's act() gets no action; inside
+# fastsim's road this copy runs instead, built from fastsim's exact float copies of the stock
+# controllers (np.clip on scalars alone was 8 % of a roundabout step). Same statements in the same
+# order as act(None) above, so the lockstep tests in test_all.py see the same bytes.
+def _act_without_action(vehicle: NineActionVehicle, frame) -> None:
+    """NineActionVehicle.act(None) on fastsim's copies: follow_road twice (act()'s own, then
+    ControlledVehicle.act's), then steering towards centre + lateral_offset and the stock speed control."""
+    for _ in range(2):
+        previous = vehicle.target_lane_index
+        known = fastsim.follow_road(vehicle, frame)  # (index, lane, coordinates) when the lane was kept
+        if vehicle.target_lane_index != previous and vehicle.lateral_offset:  # NineActionVehicle.follow_road
+            if not 0 <= vehicle.lateral_reference() <= vehicle._lane_count(vehicle.target_lane_index) - 1:
+                vehicle.lateral_offset = 0.0
+    steering = fastsim.steering_control(vehicle, frame, frame.kin(vehicle), vehicle.target_lane_index, known,
+                                        vehicle.lateral_offset)
+    action = {"steering": steering, "acceleration": vehicle.speed_control(vehicle.target_speed)}
+    limit = vehicle.MAX_STEERING_ANGLE
+    action["steering"] = np.float64(fastsim.clip(steering, -limit, limit))  # ControlledVehicle.act's np.clip
+    vehicle.action = action  # Vehicle.act(action)
+
+
+fastsim.register_act(NineActionVehicle, _act_without_action, ("act", "follow_road", "steering_control"))
+
+
 # --------------------------------------------------------------------------------------------------
 # 3. The nine-action type
 # --------------------------------------------------------------------------------------------------

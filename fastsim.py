@@ -101,7 +101,8 @@ from highway_env.vehicle.controller import ControlledVehicle, MDPVehicle
 from highway_env.vehicle.kinematics import Vehicle
 from highway_env.vehicle.objects import Landmark, Obstacle, RoadObject
 
-__all__ = ["accelerate_road", "FastRoad", "FastRegulatedRoad", "FastRoadNetwork"]
+__all__ = ["accelerate_road", "FastRoad", "FastRegulatedRoad", "FastRoadNetwork", "register_act",
+           "follow_road", "steering_control", "clip"]
 
 NEIGHBOUR_MARGIN = 1  # the `margin=1` of Road.neighbour_vehicles' on_lane test [m]
 PI = np.pi  # a Python float: utils.wrap_to_pi's and the controllers' np.pi
@@ -297,15 +298,46 @@ class _Kind:
         # IntersectionIDMVehicle, which only carries its own constants).
         base = _stock_base(cls)
         stock = _STOCK.get(base)
+        registered = _REGISTERED_ACTS.get(cls)
+        if registered is not None and stock is not None:
+            # A registered class: its own methods must be those it registered with, the rest stock.
+            copy, own = registered
+            stock = tuple(own.get(name, method) for name, method in zip(_VEHICLE_METHODS, stock))
         if (not self.kinematic or stock is None or _resolved(cls, _VEHICLE_METHODS) != stock
                 or cls.__mro__[-len(base.__mro__):] != base.__mro__
                 or not _numbers(cls, _CONTROL_CONSTANTS) or Vehicle.act is not _STOCK_VEHICLE_ACT):
             return
         # (MDPVehicle.act calls ControlledVehicle.act, which calls Vehicle.act: those must be stock too.)
-        if base is IDMVehicle and _numbers(cls, _IDM_CONSTANTS):
+        if registered is not None:
+            if base is MDPVehicle and ControlledVehicle.act is _STOCK_CONTROLLED_ACT:
+                self.act = copy
+        elif base is IDMVehicle and _numbers(cls, _IDM_CONSTANTS):
             self.act = _idm_act
         elif (base is MDPVehicle or base is ControlledVehicle) and ControlledVehicle.act is _STOCK_CONTROLLED_ACT:
             self.act = _controlled_act
+
+
+# class -> (its copy of act(), {method name: the class's own function at registration})
+_REGISTERED_ACTS: dict = {}
+
+
+def register_act(cls: type, copy, replaces: tuple[str, ...]) -> None:
+    """Let FastRoad.act() run copy(vehicle, frame) instead of vehicle.act() for the vehicles of exactly
+    this class, an MDPVehicle subclass outside highway-env whose `replaces` methods (its act among them)
+    are its own variants of the stock ones. The copy must give what cls.act() with no action gives, bit
+    for bit, and may use this file's copies (follow_road, steering_control, clip, frame.kin/coords).
+    The rules of section 3 still hold: every other method resolves to the stock one, and the copy runs
+    only while the class's methods are those of registration (a later change gets the stock path)."""
+    if not (isinstance(cls, type) and issubclass(cls, MDPVehicle)) or "act" not in replaces:
+        raise ValueError(f"register_act: {cls!r} must be an MDPVehicle subclass that replaces act")
+    unknown = sorted(set(replaces) - set(_VEHICLE_METHODS))
+    if unknown:
+        raise ValueError(f"register_act: cannot replace {unknown}; replaceable: {list(_VEHICLE_METHODS)}")
+    inherited = sorted(name for name in replaces if name not in vars(cls))
+    if inherited:
+        raise ValueError(f"register_act: {cls.__name__} does not define {inherited} itself")
+    _REGISTERED_ACTS[cls] = (copy, {name: vars(cls)[name] for name in replaces})
+    _KIND_CACHE.pop(cls, None)
 
 
 def _stock_base(cls: type):
@@ -412,7 +444,7 @@ def _ring(lane) -> tuple:
     return cx, cy, lane.radius - half - slack, lane.radius + half + slack
 
 
-def _clip(x: float, lo: float, hi: float) -> float:
+def clip(x: float, lo: float, hi: float) -> float:
     """float(np.clip(x, lo, hi)) for Python floats. Strictly inside or outside the bounds every clip
     returns x, lo or hi; on a bound (where the sign of a zero depends on numpy's implementation) and for
     NaN, numpy decides."""
@@ -683,7 +715,7 @@ class _Frame:
 # --------------------------------------------------------------------------------------------------
 
 
-def _follow_road(self, frame: _Frame):
+def follow_road(self, frame: _Frame):
     """ControlledVehicle.follow_road: at the end of a lane, switch to the next one.
     Stock: if network.get_lane(target_lane_index).after_end(position): target_lane_index = network.next_lane(...)
     Returns (target lane index, its lane, the coordinates on it) when the target was kept, for the
@@ -706,9 +738,12 @@ def _follow_road(self, frame: _Frame):
     return (index, lane, coords) if coords is not None else None
 
 
-def _steering_control(self, frame: _Frame, k: _Kinematics, target_lane_index, known=None) -> float:
+def steering_control(self, frame: _Frame, k: _Kinematics, target_lane_index, known=None,
+                     lateral_offset: float = 0.0) -> float:
     """ControlledVehicle.steering_control, as a Python float (stock: float(np.clip(...))).
-    known: (index, lane, coordinates) from _follow_road, used when index is target_lane_index."""
+    known: (index, lane, coordinates) from follow_road, used when index is target_lane_index.
+    lateral_offset: track the point this far from the lane's centre line (a registered class's variant,
+    see register_act); the stock 0.0 changes nothing, since x - 0.0 is x for every float, ±0 and NaN."""
     if known is not None and known[0] is target_lane_index:
         target_lane, lane_coords = known[1], known[2]
     else:
@@ -721,19 +756,19 @@ def _steering_control(self, frame: _Frame, k: _Kinematics, target_lane_index, kn
     else:
         lane_future_heading = target_lane.heading_at(lane_next_coords)
     # Lateral position control: -KP_LATERAL * lateral
-    lateral_speed_command = -self.KP_LATERAL * lane_coords[1]
+    lateral_speed_command = -self.KP_LATERAL * (lane_coords[1] - lateral_offset)
     # Lateral speed to heading: np.arcsin(np.clip(lateral_speed_command / not_zero(speed), -1, 1))
     speed = utils.not_zero(k.speed)
-    heading_command = float(np.arcsin(_clip(float(lateral_speed_command / speed), -1.0, 1.0)))
+    heading_command = float(np.arcsin(clip(float(lateral_speed_command / speed), -1.0, 1.0)))
     # heading_ref = lane_future_heading + np.clip(heading_command, -np.pi / 4, np.pi / 4)
-    heading_ref = float(lane_future_heading) + _clip(heading_command, -PI / 4, PI / 4)
+    heading_ref = float(lane_future_heading) + clip(heading_command, -PI / 4, PI / 4)
     # Heading control: KP_HEADING * wrap_to_pi(heading_ref - heading)  (on floats: Python arithmetic)
     heading_rate_command = self.KP_HEADING * utils.wrap_to_pi(heading_ref - k.heading)
     # Heading rate to steering angle: np.arcsin(np.clip(LENGTH / 2 / not_zero(speed) * rate, -1, 1))
-    slip_angle = np.arcsin(_clip(self.LENGTH / 2 / speed * heading_rate_command, -1.0, 1.0))
+    slip_angle = np.arcsin(clip(self.LENGTH / 2 / speed * heading_rate_command, -1.0, 1.0))
     # np.arctan(2 * np.tan(slip_angle)), clipped to ±MAX_STEERING_ANGLE
     steering_angle = np.arctan(2 * np.tan(slip_angle))
-    return _clip(float(steering_angle), -self.MAX_STEERING_ANGLE, self.MAX_STEERING_ANGLE)
+    return clip(float(steering_angle), -self.MAX_STEERING_ANGLE, self.MAX_STEERING_ANGLE)
 
 
 def _desired_gap(self, frame: _Frame, ego, k: _Kinematics, front, kf: _Kinematics) -> float:
@@ -776,7 +811,7 @@ def _acceleration(self, frame: _Frame, ego, front, gap=None):
             limit = lane.speed_limit
             if type(limit) not in _NUMBER:
                 return _STOCK_ACCELERATION(self, ego, front)
-            target_f = _clip(target_f, 0.0, float(limit))  # np.clip(ego_target_speed, 0, lane.speed_limit)
+            target_f = clip(target_f, 0.0, float(limit))  # np.clip(ego_target_speed, 0, lane.speed_limit)
         # COMFORT_ACC_MAX * (1 - np.power(max(speed, 0) / abs(not_zero(target_speed)), DELTA))
         acceleration = self.COMFORT_ACC_MAX * (
             1 - float(np.power(max(k.speed, 0) / abs(utils.not_zero(target_f)), self.DELTA))
@@ -882,12 +917,12 @@ def _idm_act(self, frame: _Frame) -> None:
     k = frame.kin(self)
     action = {}
     # Lateral: MOBIL
-    known = _follow_road(self, frame)
+    known = follow_road(self, frame)
     if self.enable_lane_change:
         _change_lane_policy(self, frame, k)
-    steering = _steering_control(self, frame, k, self.target_lane_index, known)
+    steering = steering_control(self, frame, k, self.target_lane_index, known)
     # np.clip(action["steering"], -MAX_STEERING_ANGLE, MAX_STEERING_ANGLE): an np.float64, as stock
-    action["steering"] = np.float64(_clip(steering, -self.MAX_STEERING_ANGLE, self.MAX_STEERING_ANGLE))
+    action["steering"] = np.float64(clip(steering, -self.MAX_STEERING_ANGLE, self.MAX_STEERING_ANGLE))
     # Longitudinal: IDM
     front_vehicle, rear_vehicle, gap = frame.neighbours_and_gap(self, self.lane_index)
     acceleration = _acceleration(self, frame, self, front_vehicle, gap)
@@ -897,19 +932,19 @@ def _idm_act(self, frame: _Frame) -> None:
         target_idm_acceleration = _acceleration(self, frame, self, front_vehicle, gap)
         acceleration = min(acceleration, target_idm_acceleration)
     # np.clip(action["acceleration"], -ACC_MAX, ACC_MAX): an np.float64, as stock
-    action["acceleration"] = np.float64(_clip(float(acceleration), -self.ACC_MAX, self.ACC_MAX))
+    action["acceleration"] = np.float64(clip(float(acceleration), -self.ACC_MAX, self.ACC_MAX))
     self.action = action  # Vehicle.act(self, action): `if action: self.action = action`
 
 
 def _controlled_act(self, frame: _Frame) -> None:
     """MDPVehicle.act() / ControlledVehicle.act() with no action: follow the road, then both controllers."""
     k = frame.kin(self)
-    known = _follow_road(self, frame)
+    known = follow_road(self, frame)
     action = {
-        "steering": _steering_control(self, frame, k, self.target_lane_index, known),
+        "steering": steering_control(self, frame, k, self.target_lane_index, known),
         "acceleration": self.speed_control(self.target_speed),  # the stock method
     }
-    action["steering"] = np.float64(_clip(action["steering"], -self.MAX_STEERING_ANGLE, self.MAX_STEERING_ANGLE))
+    action["steering"] = np.float64(clip(action["steering"], -self.MAX_STEERING_ANGLE, self.MAX_STEERING_ANGLE))
     self.action = action  # Vehicle.act(self, action)
 
 

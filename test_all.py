@@ -2191,8 +2191,8 @@ def test_dense_highway_fast_with_collision_checks():
 
 def test_copies_run_for_known_classes():
     """Which classes get which copy: highway-env's IDMVehicle and MDPVehicle, envs.py's
-    IntersectionIDMVehicle (it only adds constants), and for envs.NineActionVehicle (its own act) only
-    the copy of the Vehicle.step it inherits unchanged."""
+    IntersectionIDMVehicle (it only adds constants), and envs.NineActionVehicle its registered copy of
+    its own act() plus the copy of the Vehicle.step it inherits unchanged."""
     env = envs.make_env("highway", actions="five", seed=0, config={"vehicles_count": 10})
     kinds = {type(v): fastsim._kind_of(type(v)) for v in env.unwrapped.road.vehicles}
     assert kinds[IDMVehicle].act is fastsim._idm_act and kinds[IDMVehicle].step == 2
@@ -2203,7 +2203,7 @@ def test_copies_run_for_known_classes():
         assert traffic
         for cls in traffic:
             assert fastsim._kind_of(cls).act is fastsim._idm_act, cls
-    assert fastsim._kind_of(envs.NineActionVehicle).act is None
+    assert fastsim._kind_of(envs.NineActionVehicle).act is envs._act_without_action
     assert fastsim._kind_of(envs.NineActionVehicle).step == 1
     assert fastsim._kind_of(Obstacle).kinematic and fastsim._kind_of(Obstacle).step == 0
 
@@ -2230,6 +2230,59 @@ def test_copies_are_called(monkeypatch):
     env.step(0)
     assert calls["act"] >= 15 * n_idm > 0
     assert calls["step"] >= 15 * len(road.vehicles)
+
+
+def test_ego_copy_runs_on_every_frame_but_the_action_frame(monkeypatch):
+    """envs.NineActionVehicle's registered copy drives the ego in every Road.act() of a policy step
+    (the action itself goes to the ego's own act(), before the first frame); with act() replaced, the
+    replacement runs every frame."""
+    calls = collections.Counter()
+    copy, own = envs._act_without_action, envs.NineActionVehicle.act
+
+    def counting_copy(v, frame):
+        calls["copy"] += 1
+        return copy(v, frame)
+
+    def counting_own(self, action=None):
+        calls["own"] += 1
+        return own(self, action)
+
+    monkeypatch.setitem(fastsim._REGISTERED_ACTS, envs.NineActionVehicle,
+                        (counting_copy, fastsim._REGISTERED_ACTS[envs.NineActionVehicle][1]))
+    monkeypatch.setattr(fastsim, "_KIND_CACHE", {})
+    env = envs.make_env("roundabout", seed=0)
+    env.step(envs.action_names("roundabout").index("RIGHT_HALF"))
+    assert calls == {"copy": frames(env)}
+    calls.clear()
+    monkeypatch.setattr(envs.NineActionVehicle, "act", counting_own)  # a changed class: the stock path
+    env.step(0)
+    assert calls == {"own": 1 + frames(env)}
+
+
+class OwnNineActionSteering(envs.NineActionVehicle):
+    """A subclass of the registered class: not registered itself, so the stock code."""
+
+    def steering_control(self, target_lane_index):
+        return 0.5 * super().steering_control(target_lane_index)
+
+
+def test_registered_copy_steps_aside_for_subclasses_and_patches(monkeypatch):
+    assert fastsim._kind_of(OwnNineActionSteering).act is None
+    original = envs.NineActionVehicle.steering_control
+    monkeypatch.setattr(envs.NineActionVehicle, "steering_control", lambda self, index: 0.5 * original(self, index))
+    assert fastsim._kind_of(envs.NineActionVehicle).act is None  # the patched method must run
+    lockstep("roundabout", "nine", 3, 4)  # and both envs give the patched result
+    monkeypatch.undo()
+    assert fastsim._kind_of(envs.NineActionVehicle).act is envs._act_without_action
+
+
+def test_register_act_rejects_what_it_cannot_run():
+    with pytest.raises(ValueError, match="must be an MDPVehicle subclass that replaces act"):
+        fastsim.register_act(IDMVehicle, envs._act_without_action, ("act",))
+    with pytest.raises(ValueError, match=r"cannot replace \['predict'\]"):
+        fastsim.register_act(envs.NineActionVehicle, envs._act_without_action, ("act", "predict"))
+    with pytest.raises(ValueError, match=r"does not define \['speed_control'\] itself"):
+        fastsim.register_act(envs.NineActionVehicle, envs._act_without_action, ("act", "speed_control"))
 
 
 # --------------------------------------------------------------------------------------------------
@@ -2404,7 +2457,7 @@ def test_clip_matches_numpy_bytes():
         for x in values:
             x = float(x)
             expected = np.clip(x, lo, hi)
-            got = fastsim._clip(x, lo, hi)
+            got = fastsim.clip(x, lo, hi)
             assert type(got) is float
             assert np.float64(got).tobytes() == expected.tobytes(), (x, lo, hi, got, expected)
 

@@ -5,6 +5,7 @@ actions and against Stable-Baselines3 PPO with the same settings, measured in on
     python bench/bench_train.py --steps 2560 --rounds 3  # longer, steadier
     python bench/bench_train.py --stock                  # stock highway-env instead of fastsim's road
     python bench/bench_train.py --no-sb3                 # without Stable-Baselines3
+    python bench/bench_train.py --n-envs 24 --steps 3072 --methods train train_stock   # fastsim's gain
 
 Stable-Baselines3 is a benchmark-only dependency (pip install -r bench/requirements.txt).
 
@@ -23,6 +24,8 @@ env per rollout, minibatch 128, 10 epochs, γ 0.95, λ 0.95, c1 0.25, c2 0, ε 0
                  trajectories of `train`, so the same simulator work, without the learner (the policy
                  changes what the simulator does: e.g. 20.9 against 23.3 ms of worker CPU per step for
                  train and random on highway-fast, bench/results/train.json)
+  train_stock    train's loop on stock highway-env (envs.make_vec_env(..., accelerate=False)): what
+                 fastsim gains train.py, the same trajectories
   train_small    train's loop with a DecisionPerceiver of SB3's default MLP's size (16,602 parameters)
   sb3_mlp        SB3 PPO, MultiInputPolicy (its default: 64x64 tanh MLPs on the flattened Dict, 18,826
                  parameters), SubprocVecEnv
@@ -192,6 +195,7 @@ def main() -> int:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--stock", action="store_true", help="stock highway-env (no fastsim) for every method")
     parser.add_argument("--no-sb3", action="store_true")
+    parser.add_argument("--methods", nargs="+", default=None, help="only these methods (default: all)")
     parser.add_argument("--out", type=Path, default=None, help="default bench/results/train.json "
                                                                 "(train_stock.json with --stock)")
     args = parser.parse_args()
@@ -210,11 +214,19 @@ def main() -> int:
         "random": lambda e: bench_random(e, *common),
         "train": train_recording,
         "replay": lambda e: bench_replay(e, *common, record),
+        "train_stock": lambda e: bench_train(e, args.n_envs, args.steps, args.seed, {"accelerate": False}),
         "train_small": lambda e: bench_train(e, *common, SMALL_NET),
     }
     if not args.no_sb3:
         methods["sb3_mlp"] = lambda e: bench_sb3(e, *common, same_net=False)
         methods["sb3_same_net"] = lambda e: bench_sb3(e, *common, same_net=True)
+    if args.methods:
+        unknown = sorted(set(args.methods) - set(methods))
+        if unknown:
+            parser.error(f"unknown method(s) {unknown}; choose from {sorted(methods)}")
+        if "replay" in args.methods and "train" not in args.methods:
+            parser.error("replay replays the actions of train: give train too")
+        methods = {name: run for name, run in methods.items() if name in args.methods}
 
     measurements = []
     for round_index in range(args.rounds):
@@ -234,7 +246,7 @@ def main() -> int:
     # per scenario and method: medians over rounds, ratios taken within a round
     by = {(m["env"], m["method"], m["round"]): m for m in measurements}
     rounds = range(args.rounds)
-    references = ["random", "replay"] + ([] if args.no_sb3 else ["sb3_mlp", "sb3_same_net"])
+    references = [r for r in ("random", "replay", "train_stock", "sb3_mlp", "sb3_same_net") if r in methods]
     summary = {}
     for env in args.envs:
         summary[env] = {}
