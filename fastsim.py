@@ -79,7 +79,9 @@ customise attribute access, truth value, equality or hashing, nor define data de
 once per class). Every frame first checks that highway-env's classes, utils and Road still hold the
 functions of import time, and each class outside highway-env that its methods and constants are
 unchanged, so a monkeypatched method gets the stock path from the next frame on. Anything else, and
-any lane, road or network class this file does not know, gets highway-env's own code.
+any lane, road or network class this file does not know, gets highway-env's own code. A class outside
+highway-env with its own variant of the controllers (envs.py's NineActionVehicle) may register an
+exact copy of its act() built from the copies here (register_act); the same checks hold for it.
 
 Assumptions (all hold in highway-env 1.12.1): Vehicle.act() changes no vehicle's position, speed,
 heading or lane; lanes never move; a network's lanes change only through RoadNetwork.add_lane.

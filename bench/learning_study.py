@@ -4,6 +4,7 @@
     python bench/learning_study.py --plan roundabout-screen --seeds 0 # only its seed-0 runs
     python bench/learning_study.py --plan roundabout-screen --list    # what it holds and what is done
     python bench/learning_study.py --plan roundabout-screen --collect # results.csv from finished runs
+    python bench/learning_study.py --compare-sb3                      # train.py against SB3: sb3_vs_train.*
 
 Each run is `train.py --env ENV --seed S <variant flags>` followed by `evaluate.py RUN --episodes E`
 (greedy test episodes, seeds 20_000 onwards, never seen in training). Runs go to
@@ -47,14 +48,14 @@ VARIANTS = {
 # every variant's first seed before any second seed, so a cut-short plan still screens every variant.
 PLANS = {
     "roundabout-screen": ("roundabout", 100_000, 25_000, 50, 200,
-                          [(v, s) for s in (0, 1) for v in ("gamma0.8", "paper", "ent0.01")] + [("gamma0.8", 2)]),
+                          [(v, s) for s in (0, 1) for v in ("gamma0.8", "paper", "ent0.01")] + [("gamma0.8", 2), ("paper", 2)]),
     "highway-fast-screen": ("highway-fast", 100_000, 25_000, 50, 200,
                             [(v, s) for s in (0, 1) for v in ("gamma0.8", "paper", "ent0.01", "gamma0.9")]
                             + [("gamma0.85", 0), ("gamma0.85", 1)]),
     # the two other scenarios, one seed of the setting most likely to hold: a first look, not a result
     "highway-confirm": ("highway", 100_000, 25_000, 50, 200, [("gamma0.9", 0), ("gamma0.9", 1), ("gamma0.9", 2)]),
     "intersection-screen": ("intersection", 200_000, 50_000, 50, 200, [("gamma0.8", 0), ("paper", 0)]),
-    "roundabout-sb3": ("roundabout", 100_000, 25_000, 50, 200, [("sb3", 0), ("sb3", 1)]),
+    "roundabout-sb3": ("roundabout", 100_000, 25_000, 50, 200, [("sb3", 0), ("sb3", 1), ("sb3", 2)]),
     "highway-fast-sb3": ("highway-fast", 100_000, 25_000, 50, 200, [("sb3", 0), ("sb3", 1)]),
 }
 
@@ -213,10 +214,64 @@ def plot_curves(plan: str, env: str, floors: dict) -> None:
     plt.close(figure)
 
 
+SB3_COMPARISON = {"roundabout": ("roundabout-screen", "roundabout-sb3"),
+                  "highway-fast": ("highway-fast-screen", "highway-fast-sb3")}
+
+
+def compare_sb3() -> Path:
+    """sb3_vs_train.png and .md: train.py and Stable-Baselines3 PPO with the same network, envs and the
+    paper's settings, every finished seed of each, on each scenario of SB3_COMPARISON."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.ticker import EngFormatter
+
+    figure, axes = plt.subplots(len(SB3_COMPARISON), 2, figsize=(11, 3.6 * len(SB3_COMPARISON)), squeeze=False)
+    lines = ["# train.py against Stable-Baselines3 PPO: same network, envs and paper settings, 1e5 steps",
+             "", "| scenario | learner | seeds | velocity m/s (per seed) | early termination % (per seed) |",
+             "|---|---|---|---|---|"]
+    for (env, plans), (speed_axis, early_axis) in zip(SB3_COMPARISON.items(), axes):
+        for learner, plan, variant, colour in (("train.py", plans[0], "paper", "tab:blue"),
+                                               ("SB3", plans[1], "sb3", "tab:red")):
+            tests = []
+            for seed in sorted(s for v, s in PLANS[plan][5] if v == variant):
+                directory = run_dir(plan, variant, seed)
+                curve = read_eval_csv(directory)
+                if curve is None or status(directory) != "done":
+                    continue
+                tests.append((seed, json.loads((directory / "test.json").read_text())))
+                style = dict(color=colour, marker="o", markersize=3, linestyle=SEED_STYLES[seed % len(SEED_STYLES)])
+                label = f"{learner} seed {seed}"
+                speed_axis.plot(curve["global_step"], curve["velocity_mean"], label=label, **style)
+                early_axis.plot(curve["global_step"], 100 * curve["early_termination_rate"], **style)
+            if tests:
+                velocity = [t["velocity_mean"] for _, t in tests]
+                early = [100 * t["early_termination_rate"] for _, t in tests]
+                lines.append(f"| {env} | {learner} | {', '.join(str(s) for s, _ in tests)} "
+                             f"| **{np.mean(velocity):.2f}** ({', '.join(f'{v:.2f}' for v in velocity)}) "
+                             f"| **{np.mean(early):.1f}** ({', '.join(f'{e:.1f}' for e in early)}) |")
+        for axis, label in ((speed_axis, "average velocity [m/s]"), (early_axis, "early termination [%]")):
+            axis.set_title(env, fontsize=9)
+            axis.set_xlabel("training steps")
+            axis.set_ylabel(label)
+            axis.xaxis.set_major_formatter(EngFormatter(sep=""))
+            axis.grid(alpha=0.3)
+        speed_axis.legend(fontsize=7)
+    figure.suptitle("train.py (blue) against SB3 PPO (red), paper settings: greedy evaluations of 50 episodes")
+    figure.tight_layout()
+    figure.savefig(RESULTS / "sb3_vs_train.png", dpi=110)
+    plt.close(figure)
+    (RESULTS / "sb3_vs_train.md").write_text("\n".join(lines) + "\n")
+    return RESULTS / "sb3_vs_train.md"
+
+
 def main(argv=None) -> int:
     global RESULTS
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--plan", required=True, choices=tuple(PLANS))
+    parser.add_argument("--plan", choices=tuple(PLANS), help="required unless --compare-sb3")
+    parser.add_argument("--compare-sb3", action="store_true",
+                        help="plot and tabulate train.py's paper-settings runs against the SB3 runs")
     parser.add_argument("--seeds", type=int, nargs="+", help="only the plan's runs of these seeds")
     parser.add_argument("--variants", nargs="+", help="only the plan's runs of these variants")
     parser.add_argument("--list", action="store_true", help="show the plan's runs and their state")
@@ -224,6 +279,11 @@ def main(argv=None) -> int:
     parser.add_argument("--results", type=Path, default=RESULTS, help="folder of the plans' run directories")
     args = parser.parse_args(argv)
     RESULTS = args.results.resolve()
+    if args.compare_sb3:
+        print(compare_sb3())
+        return 0
+    if args.plan is None:
+        parser.error("--plan is required unless --compare-sb3")
     runs = [(v, s) for v, s in PLANS[args.plan][5]
             if (args.seeds is None or s in args.seeds) and (args.variants is None or v in args.variants)]
     if args.list:
