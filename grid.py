@@ -1,6 +1,6 @@
 """The paper's experiments as one command: train every run of the grid, test it, write tables and figures.
 
-    python grid.py --budget small                      # sized for 2 cores: an afternoon (1.5-2.5 h)
+    python grid.py --budget small                      # sized for 2 cores: an afternoon (1.5-2 h)
     python grid.py --budget paper --seeds 0 1 2        # the paper's budgets (days on one machine)
     python grid.py --budget paper --ray --address auto # the same grid as Ray tasks on a cluster
     python grid.py --budget small --dry-run            # list the runs and their commands, run nothing
@@ -91,8 +91,8 @@ BUDGETS = {
                     n_envs=24, eval_every=100_000, eval_episodes=200, test_episodes=500,
                     scalability_test_episodes=200),
     # Sized for an afternoon on this project's 2-core machine, one run at a time (each uses both cores
-    # through its 24 env workers): 11 runs of 1e5 steps, 7-13 min each (bench/results/study: 11-21 min
-    # before the ego's fastsim copy), 1.5-2.5 h in all. The paper's PPO with γ 0.8 (train.py's
+    # through its 24 env workers): 11 runs of 1e5 steps, 7-11 min each (bench/results/study: 11-21 min
+    # with the slower simulator of the first runs), 1.5-2 h in all. The paper's PPO with γ 0.8 (train.py's
     # short-horizon preset), the setting that learns the roundabout within this budget; highway-v0
     # costs several times a highway-fast step, so the ablations run on highway-fast.
     "small": Budget("small", scenarios=("roundabout", "highway-fast"), ablation_scenario="highway-fast",

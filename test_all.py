@@ -386,20 +386,20 @@ def test_config_accelerate_false_gives_stock_highway_env():
         envs.make_env("roundabout", config={"accelerate": False}, accelerate=True)
 
 
+def counting(calls: collections.Counter, key: str, f):
+    """f, counting its calls in calls[key]: to monkeypatch a method or function in its place."""
+    def wrapped(*args, **kwargs):
+        calls[key] += 1
+        return f(*args, **kwargs)
+    return wrapped
+
+
 def test_fast_code_paths_run(monkeypatch):
     """The filters are exercised (not a stock-against-stock comparison) and actually filter."""
-    calls = {"on_lane": 0, "pairs": 0, "cells": 0}
-    on_lane, handle, cell = fastsim._Frame.on_lane, RoadObject.handle_collisions, fastsim._LaneTable.cell
-
-    def count(key, f):
-        def wrapped(*args, **kwargs):
-            calls[key] += 1
-            return f(*args, **kwargs)
-        return wrapped
-
-    monkeypatch.setattr(fastsim._Frame, "on_lane", count("on_lane", on_lane))
-    monkeypatch.setattr(RoadObject, "handle_collisions", count("pairs", handle))
-    monkeypatch.setattr(fastsim._LaneTable, "cell", count("cells", cell))
+    calls = collections.Counter()
+    monkeypatch.setattr(fastsim._Frame, "on_lane", counting(calls, "on_lane", fastsim._Frame.on_lane))
+    monkeypatch.setattr(RoadObject, "handle_collisions", counting(calls, "pairs", RoadObject.handle_collisions))
+    monkeypatch.setattr(fastsim._LaneTable, "cell", counting(calls, "cells", fastsim._LaneTable.cell))
     env = envs.make_env("highway", seed=0, config={"vehicles_count": 30})
     n = len(env.unwrapped.road.vehicles)
     env.step(0)  # one policy step: 15 frames
@@ -2211,19 +2211,9 @@ def test_copies_run_for_known_classes():
 def test_copies_are_called(monkeypatch):
     """Count calls through the frame's dispatch: the IDM copy acts for every IDM vehicle, every frame."""
     calls = collections.Counter()
-    idm, step = fastsim._idm_act, fastsim._vehicle_step
-
-    def counting_idm(v, frame):
-        calls["act"] += 1
-        return idm(v, frame)
-
-    def counting_step(v, dt, frame, timer, closest):
-        calls["step"] += 1
-        return step(v, dt, frame, timer, closest)
-
-    monkeypatch.setattr(fastsim, "_vehicle_step", counting_step)
+    monkeypatch.setattr(fastsim, "_vehicle_step", counting(calls, "step", fastsim._vehicle_step))
     monkeypatch.setattr(fastsim, "_KIND_CACHE", {})
-    monkeypatch.setattr(fastsim, "_idm_act", counting_idm)
+    monkeypatch.setattr(fastsim, "_idm_act", counting(calls, "act", fastsim._idm_act))
     env = envs.make_env("roundabout", seed=0)
     road = env.unwrapped.road
     n_idm = sum(type(v) is IDMVehicle and not v.crashed for v in road.vehicles)
@@ -2237,24 +2227,16 @@ def test_ego_copy_runs_on_every_frame_but_the_action_frame(monkeypatch):
     (the action itself goes to the ego's own act(), before the first frame); with act() replaced, the
     replacement runs every frame."""
     calls = collections.Counter()
-    copy, own = envs._act_without_action, envs.NineActionVehicle.act
-
-    def counting_copy(v, frame):
-        calls["copy"] += 1
-        return copy(v, frame)
-
-    def counting_own(self, action=None):
-        calls["own"] += 1
-        return own(self, action)
-
     monkeypatch.setitem(fastsim._REGISTERED_ACTS, envs.NineActionVehicle,
-                        (counting_copy, fastsim._REGISTERED_ACTS[envs.NineActionVehicle][1]))
+                        (counting(calls, "copy", envs._act_without_action),
+                         fastsim._REGISTERED_ACTS[envs.NineActionVehicle][1]))
     monkeypatch.setattr(fastsim, "_KIND_CACHE", {})
     env = envs.make_env("roundabout", seed=0)
     env.step(envs.action_names("roundabout").index("RIGHT_HALF"))
     assert calls == {"copy": frames(env)}
     calls.clear()
-    monkeypatch.setattr(envs.NineActionVehicle, "act", counting_own)  # a changed class: the stock path
+    monkeypatch.setattr(envs.NineActionVehicle, "act",  # a changed class: the stock path
+                        counting(calls, "own", envs.NineActionVehicle.act))
     env.step(0)
     assert calls == {"own": 1 + frames(env)}
 
@@ -2352,12 +2334,7 @@ def test_monkeypatched_stock_method_is_honoured(monkeypatch):
     """A stock method replaced at run time (as tests do to count calls) must be called: the copies
     step aside from the next frame on, and results stay those of stock with the same patch."""
     seen = collections.Counter()
-    original = IDMVehicle.acceleration
-
-    def patched(self, *args, **kwargs):
-        seen["acceleration"] += 1
-        return original(self, *args, **kwargs)
-
+    patched = counting(seen, "acceleration", IDMVehicle.acceleration)
     stock, fast = mixed_scene([IDMVehicle]), mixed_scene([IDMVehicle])
     fastsim.accelerate_road(fast)
     for road in (stock, fast):
@@ -2380,15 +2357,8 @@ def test_monkeypatched_stock_method_is_honoured(monkeypatch):
 
 def test_monkeypatched_lane_and_vehicle_step(monkeypatch):
     calls = collections.Counter()
-    local, step = StraightLane.local_coordinates, Vehicle.step
-
-    def counting_local(self, position):
-        calls["local"] += 1
-        return local(self, position)
-
-    def counting_step(self, dt):
-        calls["step"] += 1
-        return step(self, dt)
+    counting_local = counting(calls, "local", StraightLane.local_coordinates)
+    counting_step = counting(calls, "step", Vehicle.step)
 
     stock, fast = mixed_scene([IDMVehicle]), mixed_scene([IDMVehicle])
     fastsim.accelerate_road(fast)

@@ -176,12 +176,25 @@ def collect(plan: str) -> Path:
     return out
 
 
+def label_axes(speed_axis, early_axis, title: str | None = None) -> None:
+    """The two panels of every curve figure: velocity and early termination against training steps."""
+    from matplotlib.ticker import EngFormatter
+
+    for axis, label in ((speed_axis, "average velocity [m/s]"), (early_axis, "early termination [%]")):
+        if title:
+            axis.set_title(title, fontsize=9)
+        axis.set_xlabel("training steps")
+        axis.set_ylabel(label)
+        axis.xaxis.set_major_formatter(EngFormatter(sep=""))  # 25k, 50k, not 2500050000
+        axis.grid(alpha=0.3)
+    speed_axis.legend(fontsize=7)
+
+
 def plot_curves(plan: str, env: str, floors: dict) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    from matplotlib.ticker import EngFormatter
 
     figure, (speed_axis, early_axis) = plt.subplots(1, 2, figsize=(11, 4))
     colours = dict(zip(VARIANTS, plt.rcParams["axes.prop_cycle"].by_key()["color"] * 2))
@@ -202,12 +215,7 @@ def plot_curves(plan: str, env: str, floors: dict) -> None:
     if env in PAPER_FINAL:
         speed_axis.axhline(PAPER_FINAL[env][0], color="black", linewidth=1.5, label="paper, final test")
         early_axis.axhline(PAPER_FINAL[env][1], color="black", linewidth=1.5)
-    for axis, label in ((speed_axis, "average velocity [m/s]"), (early_axis, "early termination [%]")):
-        axis.set_xlabel("training steps")
-        axis.set_ylabel(label)
-        axis.xaxis.set_major_formatter(EngFormatter(sep=""))  # 25k, 50k, not 2500050000
-        axis.grid(alpha=0.3)
-    speed_axis.legend(fontsize=7)
+    label_axes(speed_axis, early_axis)
     figure.suptitle(f"{plan}: greedy evaluations during training (seed 0 solid, 1 dashed, 2 dotted)")
     figure.tight_layout()
     figure.savefig(RESULTS / plan / "curves.png", dpi=110)
@@ -225,7 +233,6 @@ def compare_sb3() -> Path:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    from matplotlib.ticker import EngFormatter
 
     figure, axes = plt.subplots(len(SB3_COMPARISON), 2, figsize=(11, 3.6 * len(SB3_COMPARISON)), squeeze=False)
     lines = ["# train.py against Stable-Baselines3 PPO: same network, envs and paper settings, 1e5 steps",
@@ -251,13 +258,7 @@ def compare_sb3() -> Path:
                 lines.append(f"| {env} | {learner} | {', '.join(str(s) for s, _ in tests)} "
                              f"| **{np.mean(velocity):.2f}** ({', '.join(f'{v:.2f}' for v in velocity)}) "
                              f"| **{np.mean(early):.1f}** ({', '.join(f'{e:.1f}' for e in early)}) |")
-        for axis, label in ((speed_axis, "average velocity [m/s]"), (early_axis, "early termination [%]")):
-            axis.set_title(env, fontsize=9)
-            axis.set_xlabel("training steps")
-            axis.set_ylabel(label)
-            axis.xaxis.set_major_formatter(EngFormatter(sep=""))
-            axis.grid(alpha=0.3)
-        speed_axis.legend(fontsize=7)
+        label_axes(speed_axis, early_axis, title=env)
     figure.suptitle("train.py (blue) against SB3 PPO (red), paper settings: greedy evaluations of 50 episodes")
     figure.tight_layout()
     figure.savefig(RESULTS / "sb3_vs_train.png", dpi=110)
