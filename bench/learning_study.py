@@ -54,7 +54,8 @@ PLANS = {
                             + [("gamma0.85", 0), ("gamma0.85", 1)]),
     # the two other scenarios, one seed of the setting most likely to hold: a first look, not a result
     "highway-confirm": ("highway", 100_000, 25_000, 50, 200, [("gamma0.9", 0), ("gamma0.9", 1), ("gamma0.9", 2)]),
-    "intersection-screen": ("intersection", 200_000, 50_000, 50, 200, [("gamma0.8", 0), ("gamma0.8", 1), ("paper", 0)]),
+    "intersection-screen": ("intersection", 200_000, 50_000, 50, 200,
+                            [("gamma0.8", 0), ("gamma0.8", 1), ("paper", 0), ("gamma0.8", 2)]),
     "roundabout-sb3": ("roundabout", 100_000, 25_000, 50, 200, [("sb3", 0), ("sb3", 1), ("sb3", 2)]),
     "highway-fast-sb3": ("highway-fast", 100_000, 25_000, 50, 200, [("sb3", 0), ("sb3", 1)]),
 }
