@@ -37,7 +37,7 @@ VARIANTS = {
     "gamma0.85": ["--gamma", "0.85"],
     "ent0.01": ["--ent-coef", "0.01"],
     "envs2": ["--n-envs", "2"],
-    "lr1e-4": ["--learning-rate", "1e-4"],
+    "lr5e-4": ["--learning-rate", "5e-4"],  # highway-env's own PPO example
     "anneal_lr": ["--anneal-lr"],
     "vf0.5": ["--vf-coef", "0.5"],
     # not train.py: Stable-Baselines3 PPO with the same network and settings (bench/sb3_train.py)
@@ -51,7 +51,8 @@ PLANS = {
                           [(v, s) for s in (0, 1) for v in ("gamma0.8", "paper", "ent0.01")] + [("gamma0.8", 2), ("paper", 2)]),
     "highway-fast-screen": ("highway-fast", 100_000, 25_000, 50, 200,
                             [(v, s) for s in (0, 1) for v in ("gamma0.8", "paper", "ent0.01", "gamma0.9")]
-                            + [("gamma0.85", 0), ("gamma0.85", 1)]),
+                            + [("gamma0.85", 0), ("gamma0.85", 1)]
+                            + [(v, s) for s in (0, 1) for v in ("lr5e-4", "anneal_lr", "vf0.5")]),
     # the two other scenarios, one seed of the setting most likely to hold: a first look, not a result
     "highway-confirm": ("highway", 100_000, 25_000, 50, 200, [("gamma0.9", 0), ("gamma0.9", 1), ("gamma0.9", 2)]),
     "intersection-screen": ("intersection", 200_000, 50_000, 50, 200,
