@@ -4,6 +4,7 @@
     obs, info = env.reset(seed=0)
     obs["ego"]     # (6,)   [x, y, vx, vy, cos θ, sin θ] / EGO_SCALE, world frame
     obs["others"]  # (M, 6) [Δx, Δy, Δvx, Δvy, cos Δθ, sin Δθ] / OTHERS_SCALE, relative to the ego
+                   # (config "position_scale" changes the position divisors: env.observation_type.*_scale)
     obs["mask"]    # (M,)   1.0 where a vehicle is present, 0.0 for padding rows (which are all zero)
 
     vec = make_vec_env("roundabout", n_envs=24, seed=0)   # worker processes, SAME_STEP autoreset
@@ -65,6 +66,10 @@ OTHERS_SCALE = np.array([100.0, 100.0, 20.0, 20.0, 1.0, 1.0])
 # The ego's world position is clipped to ±500 m (±5 after scaling). Roundabout and intersection lie
 # well inside it; on the straight highway only x saturates, and x carries no information there.
 EGO_POSITION_BOUND = 500.0  # [m]
+# The paper gives no scales. A scenario's config key "position_scale" = [x, y] (metres per unit) replaces
+# the first two divisors of both arrays: on the highway, 100 m puts the 4 m lanes only 0.04 apart in y
+# and Δy, and [100, 10] resolves them (0.4 apart, near highway-env's own Kinematics scaling).
+DEFAULT_POSITION_SCALE = (100.0, 100.0)  # [m]
 
 # Nine meta-actions (paper §II-C), in this index order.
 NINE_ACTIONS = (
@@ -297,17 +302,27 @@ class EgoOthersObservation(ObservationType):
     front and behind) fill the first rows of "others", nearest first; padding rows are zero with mask 0.
     """
 
-    def __init__(self, env, max_vehicles: int, **kwargs) -> None:
+    def __init__(self, env, max_vehicles: int, position_scale=DEFAULT_POSITION_SCALE, **kwargs) -> None:
         super().__init__(env)
         self.max_vehicles = max_vehicles
+        try:
+            scale = np.array(position_scale, dtype=float)
+        except (TypeError, ValueError):
+            scale = None
+        if scale is None or scale.shape != (2,) or not np.all(np.isfinite(scale) & (scale > 0)):
+            raise ValueError(f"position_scale must be two positive numbers [x, y] in metres, got {position_scale!r}")
+        # This env's divisors: EGO_SCALE and OTHERS_SCALE with the position scale as their first two entries.
+        self.ego_scale = np.concatenate([scale, EGO_SCALE[2:]])
+        self.others_scale = np.concatenate([scale, OTHERS_SCALE[2:]])
 
     def space(self) -> spaces.Dict:
         # Bounds follow from the simulator: positions within the clip bound or the perception distance,
         # speeds within ±Vehicle.MAX_SPEED (so relative speeds within twice that).
         m, v_max = self.max_vehicles, Vehicle.MAX_SPEED
-        ego_bound = (np.array([EGO_POSITION_BOUND, EGO_POSITION_BOUND, v_max, v_max, 1, 1]) / EGO_SCALE).astype(np.float32)
+        ego_bound = np.array([EGO_POSITION_BOUND, EGO_POSITION_BOUND, v_max, v_max, 1, 1]) / self.ego_scale
+        ego_bound = ego_bound.astype(np.float32)
         d = self.env.PERCEPTION_DISTANCE
-        others_bound = (np.array([d, d, 2 * v_max, 2 * v_max, 1, 1]) / OTHERS_SCALE).astype(np.float32)
+        others_bound = (np.array([d, d, 2 * v_max, 2 * v_max, 1, 1]) / self.others_scale).astype(np.float32)
         return spaces.Dict({
             "ego": spaces.Box(-ego_bound, ego_bound, dtype=np.float32),
             "others": spaces.Box(np.tile(-others_bound, (m, 1)), np.tile(others_bound, (m, 1)), dtype=np.float32),
@@ -329,11 +344,11 @@ class EgoOthersObservation(ObservationType):
             nearest = [candidates[i] for i in order[:m] if distances[i] < self.env.PERCEPTION_DISTANCE]
             if nearest:
                 states = np.array([_kinematics(v) for v in nearest])                  # (k, 6)
-                others[: len(nearest)] = relative_kinematics(ego_state, states) / OTHERS_SCALE
+                others[: len(nearest)] = relative_kinematics(ego_state, states) / self.others_scale
                 mask[: len(nearest)] = 1.0
 
         ego_state[:2] = np.clip(ego_state[:2], -EGO_POSITION_BOUND, EGO_POSITION_BOUND)
-        return {"ego": (ego_state / EGO_SCALE).astype(np.float32), "others": others, "mask": mask}
+        return {"ego": (ego_state / self.ego_scale).astype(np.float32), "others": others, "mask": mask}
 
 
 # --------------------------------------------------------------------------------------------------
@@ -343,8 +358,9 @@ class EgoOthersObservation(ObservationType):
 
 class ScenarioMixin:
     """Adds to a highway-env env: the chosen action set, the Dict observation, the accelerated road,
-    and the extra `info` fields. Scenario settings live in highway-env's config under two new keys:
-    "action_set" ("nine"/"five") and "max_vehicles", plus "accelerate" (bool)."""
+    and the extra `info` fields. Scenario settings live in highway-env's config under new keys:
+    "action_set" ("nine"/"five"), "max_vehicles", "position_scale" ([x, y] metres per unit of the
+    position features) and "accelerate" (bool)."""
 
     scenario: str
 
@@ -354,13 +370,15 @@ class ScenarioMixin:
         config.update({
             "action_set": "nine",
             "max_vehicles": DEFAULT_MAX_VEHICLES[cls.scenario],
+            "position_scale": list(DEFAULT_POSITION_SCALE),
             "accelerate": True,
         })
         return config
 
     def define_spaces(self) -> None:
         # highway-env's action_factory only knows its own names, so build both types here.
-        self.observation_type = EgoOthersObservation(self, self.config["max_vehicles"])
+        self.observation_type = EgoOthersObservation(self, self.config["max_vehicles"],
+                                                     self.config["position_scale"])
         longitudinal_only = self.scenario == "intersection"
         if self.config["action_set"] == "nine":
             self.action_type = NineMetaAction(self, DEFAULT_TARGET_SPEEDS[self.scenario], longitudinal_only)

@@ -611,8 +611,9 @@ def draw_attention(frame: np.ndarray, env, obs: dict, weights: np.ndarray) -> np
     """Draw a line from the ego to each observed vehicle, width proportional to its attention weight.
 
     The observed vehicle's world position is the ego's plus the observation's (Δx, Δy) (world axes,
-    envs.OTHERS_SCALE); highway-env's viewer maps world to pixels with `sim_surface.vec2pix`, whose
-    origin the last render placed. So this must follow env.render() for the same state as `obs`.
+    scaled by the env's observation_type.others_scale); highway-env's viewer maps world to pixels with
+    `sim_surface.vec2pix`, whose origin the last render placed. So this must follow env.render() for the
+    same state as `obs`.
     """
     from PIL import Image, ImageDraw
 
@@ -623,10 +624,11 @@ def draw_attention(frame: np.ndarray, env, obs: dict, weights: np.ndarray) -> np
     pen = ImageDraw.Draw(layer)
     ego_pixel = surface.vec2pix(ego_position)
     others = np.asarray(obs["others"], dtype=float)
+    position_scale = env.unwrapped.observation_type.others_scale[:2]  # config "position_scale"
     for row, weight in zip(others, weights):
         if weight <= 0:
             continue
-        other_pixel = surface.vec2pix(ego_position + row[:2] * envs.OTHERS_SCALE[:2])
+        other_pixel = surface.vec2pix(ego_position + row[:2] * position_scale)
         width = max(1, int(round(ATTENTION_MAX_WIDTH * float(weight))))
         pen.line([ego_pixel, other_pixel], fill=ATTENTION_COLOUR, width=width)
     return np.asarray(Image.alpha_composite(image, layer).convert("RGB"))

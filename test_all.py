@@ -258,6 +258,33 @@ def test_others_are_the_true_relative_states():
     assert len(headings) > 1, "the check is only meaningful where headings differ"
 
 
+def test_position_scale_changes_only_the_position_divisors():
+    """config "position_scale" = [x, y] metres: the same trajectory, its positions divided by that scale."""
+    default = envs.make_env("highway-fast", max_vehicles=5)
+    scaled = envs.make_env("highway-fast", max_vehicles=5, config={"position_scale": [100, 10]})
+    check_env(scaled.unwrapped, skip_render_check=True)
+    obs_default, _ = default.reset(seed=4)
+    obs_scaled, _ = scaled.reset(seed=4)
+    for step in range(5):
+        for key in ("ego", "others"):
+            np.testing.assert_array_equal(obs_scaled[key][..., [0, 2, 3, 4, 5]], obs_default[key][..., [0, 2, 3, 4, 5]])
+            np.testing.assert_allclose(obs_scaled[key][..., 1], 10 * obs_default[key][..., 1], rtol=1e-6)
+        np.testing.assert_allclose(obs_scaled["ego"] * scaled.unwrapped.observation_type.ego_scale,
+                                   obs_default["ego"] * envs.EGO_SCALE, rtol=1e-6, atol=1e-6)
+        assert scaled.observation_space.contains(obs_scaled)
+        assert np.any(obs_scaled["others"][:, 1] != 0), "the check is only meaningful with vehicles in other lanes"
+        obs_default, *_ = default.step(step % default.action_space.n)
+        obs_scaled, *_ = scaled.step(step % default.action_space.n)
+    for env in (default, scaled):
+        env.close()
+
+
+@pytest.mark.parametrize("bad", [[1.0], [0, 10], [100, float("nan")], "10", None])
+def test_position_scale_rejects_what_is_not_two_positive_numbers(bad):
+    with pytest.raises(ValueError, match=r"^position_scale must be two positive numbers \[x, y\] in metres, got "):
+        envs.make_env("roundabout", config={"position_scale": bad})
+
+
 def test_the_intersection_leaves_the_other_scenarios_traffic_alone():
     # highway-env's intersection tunes its traffic's class; that class must not be every scenario's IDMVehicle
     env = envs.make_env("intersection", seed=0)
