@@ -43,8 +43,10 @@ VARIANTS = {
     # an observation change, not a task change: y and Δy in units of 10 m instead of 100 m, so the
     # highway's 4 m lanes lie 0.4 apart in the network's input instead of 0.04
     "lanes10": ["--env-config", '{"position_scale": [100, 10]}'],
-    # two changes, each screened alone first: the short horizon's speed with lanes10's safety
+    # two changes, each screened alone first: a shorter horizon's speed with lanes10's safety
     "gamma0.8_lanes10": ["--gamma", "0.8", "--env-config", '{"position_scale": [100, 10]}'],
+    "gamma0.85_lanes10": ["--gamma", "0.85", "--env-config", '{"position_scale": [100, 10]}'],
+    "gamma0.9_lanes10": ["--gamma", "0.9", "--env-config", '{"position_scale": [100, 10]}'],
     # not train.py: Stable-Baselines3 PPO with the same network and settings (bench/sb3_train.py)
     "sb3": None,
 }
@@ -58,7 +60,7 @@ PLANS = {
                             [(v, s) for s in (0, 1) for v in ("gamma0.8", "paper", "ent0.01", "gamma0.9")]
                             + [("gamma0.85", 0), ("gamma0.85", 1)]
                             + [(v, s) for s in (0, 1) for v in ("lr5e-4", "anneal_lr", "vf0.5", "lanes10")]
-                            + [("gamma0.8_lanes10", 0)]),
+                            + [(v, 0) for v in ("gamma0.8_lanes10", "gamma0.85_lanes10", "gamma0.9_lanes10")]),
     # the two other scenarios, one seed of the setting most likely to hold: a first look, not a result
     "highway-confirm": ("highway", 100_000, 25_000, 50, 200, [("gamma0.9", 0), ("gamma0.9", 1), ("gamma0.9", 2)]),
     "intersection-screen": ("intersection", 200_000, 50_000, 50, 200,
