@@ -498,7 +498,8 @@ for _name, _cls in SCENARIO_CLASSES.items():
 
 
 def make_env(name: str, actions: str = "nine", max_vehicles: int | None = None, seed: int | None = None,
-             render_mode: str | None = None, config: dict | None = None, accelerate: bool | None = None) -> gym.Env:
+             render_mode: str | None = None, config: dict | None = None, accelerate: bool | None = None,
+             position_scale=None) -> gym.Env:
     """Build one scenario env.
 
     name: one of SCENARIOS. actions: "nine" (paper's A_new) or "five" (highway-env's standard set).
@@ -506,6 +507,7 @@ def make_env(name: str, actions: str = "nine", max_vehicles: int | None = None, 
     action space. config: merged over the scenario's highway-env config, e.g. {"vehicles_count": 0}.
     accelerate: use fastsim's accelerated road (identical trajectories); False gives stock highway-env.
     None (the default): config["accelerate"] where config sets it (train.py's --env-config), else True.
+    position_scale: [x, y] metres per unit of the observed positions (None: config's, else [100, 100]).
     """
     _check_choice("scenario", name, SCENARIOS)
     _check_choice("action set", actions, ACTION_SETS)
@@ -518,6 +520,11 @@ def make_env(name: str, actions: str = "nine", max_vehicles: int | None = None, 
         accelerate = full_config.get("accelerate", True)
     elif "accelerate" in full_config and bool(full_config["accelerate"]) != bool(accelerate):
         raise ValueError(f"accelerate={accelerate!r} contradicts config['accelerate']={full_config['accelerate']!r}")
+    if position_scale is not None:
+        if "position_scale" in full_config and list(full_config["position_scale"]) != list(position_scale):
+            raise ValueError(f"position_scale={position_scale!r} contradicts "
+                             f"config['position_scale']={full_config['position_scale']!r}")
+        full_config["position_scale"] = list(position_scale)
     full_config.update({"action_set": actions, "max_vehicles": int(max_vehicles), "accelerate": bool(accelerate)})
     env = gym.make(env_id(name), config=full_config, render_mode=render_mode)
     if seed is not None:

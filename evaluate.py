@@ -73,7 +73,8 @@ def _per_env_info(info: dict, i: int, ended: bool) -> dict:
 
 @torch.no_grad()
 def evaluate_policy(model, env_name, actions="nine", max_vehicles=None, episodes=10, seed=0,
-                    n_envs=2, greedy=True, device="cpu", env_config=None, progress=False) -> dict:
+                    n_envs=2, greedy=True, device="cpu", env_config=None, progress=False,
+                    position_scale=None) -> dict:
     """Run `episodes` episodes of a policy and return each episode's metrics as numpy arrays.
 
     Episode k is played from `env.reset(seed=seed + k)`, whichever worker plays it: a worker whose
@@ -89,7 +90,8 @@ def evaluate_policy(model, env_name, actions="nine", max_vehicles=None, episodes
         raise ValueError(f"episodes must be >= 1, got {episodes}")
     n_envs = max(1, min(int(n_envs), int(episodes)))  # more workers than episodes would idle
     vec_env = envs.make_vec_env(env_name, n_envs, seed=seed, asynchronous=n_envs > 1,
-                                actions=actions, max_vehicles=max_vehicles, config=env_config)
+                                actions=actions, max_vehicles=max_vehicles, position_scale=position_scale,
+                                config=env_config)
     speed_sum = np.zeros(episodes)
     returns = np.zeros(episodes)
     lengths = np.zeros(episodes, dtype=np.int64)
@@ -236,7 +238,7 @@ class Run:
     def env_kwargs(self) -> dict:
         """What make_env needs, from the training args alone."""
         return {"actions": self.args.get("actions", "nine"), "max_vehicles": self.max_vehicles,
-                "config": self.args.get("env_config")}
+                "position_scale": self.args.get("position_scale"), "config": self.args.get("env_config")}
 
 
 def load_run(directory, with_model: bool = True) -> Run:
@@ -300,8 +302,8 @@ def run_test_episodes(run: Run, episodes: int, n_envs: int, greedy: bool = True,
     kwargs = run.env_kwargs()
     per_episode = evaluate_policy(run.model.to(device), run.scenario, actions=kwargs["actions"],
                                   max_vehicles=kwargs["max_vehicles"], env_config=kwargs["config"],
-                                  episodes=episodes, seed=test_seed, n_envs=n_envs, greedy=greedy,
-                                  device=device, progress=progress)
+                                  position_scale=kwargs["position_scale"], episodes=episodes, seed=test_seed,
+                                  n_envs=n_envs, greedy=greedy, device=device, progress=progress)
     run.test = {
         "env": run.scenario,
         "model": run.args.get("model"),
@@ -691,8 +693,7 @@ def record_videos(run: Run, n_videos: int, video_format: str = "gif", greedy: bo
 
     _use_offscreen_rendering()
     kwargs = run.env_kwargs()
-    env = envs.make_env(run.scenario, actions=kwargs["actions"], max_vehicles=kwargs["max_vehicles"],
-                        config=kwargs["config"], render_mode="rgb_array")
+    env = envs.make_env(run.scenario, **kwargs, render_mode="rgb_array")
     fps = env.unwrapped.config["policy_frequency"]  # one frame per policy step: real time
     video_dir = run.directory / "videos"
     video_dir.mkdir(exist_ok=True)

@@ -1359,6 +1359,22 @@ def test_presets_change_exactly_the_settings_they_list_and_given_flags_win():
     assert args.gamma == 0.8
 
 
+def test_position_scale_reaches_the_training_evaluation_and_test_envs(tmp_path, monkeypatch):
+    """--position-scale is saved with the run, so evaluate.py rebuilds the same observation without flags."""
+    scales, real_make_env = [], envs.make_env
+    monkeypatch.setattr(envs, "make_env",
+                        lambda *a, **k: scales.append(k.get("position_scale")) or real_make_env(*a, **k))
+    run_dir = train.train(_args(tmp_path, position_scale=[100.0, 10.0], eval_episodes=1))
+    assert json.loads((Path(run_dir) / "args.json").read_text())["position_scale"] == [100.0, 10.0]
+    run = evaluate.load_run(run_dir)
+    evaluate.run_test_episodes(run, episodes=1, n_envs=1, progress=False)
+    # 2 training envs, 1 for each of the 2 evaluations (steps 32 and 64), 1 for the test
+    assert len(scales) == 2 + 2 + 1 and all(scale == [100.0, 10.0] for scale in scales), scales
+    rebuilt = real_make_env(run.scenario, **run.env_kwargs())
+    assert list(rebuilt.unwrapped.observation_type.others_scale[:2]) == [100.0, 10.0]
+    rebuilt.close()
+
+
 def test_help_is_grouped_with_examples_and_each_default_once():
     text = train.build_parser().format_help()
     headings = [line for line in text.splitlines() if line and not line.startswith(" ") and line.endswith(":")]
@@ -1544,6 +1560,11 @@ def test_resume_with_a_different_env_or_model_is_a_clear_error(tmp_path, capsys)
     (["--env", "roundabout", "--preset", "fast"], "invalid choice: 'fast' (choose from 'paper', 'short-horizon')"),
     (["--env", "roundabout", "--preset", "short-horizon", "--gamma", "0.95"],
      "--gamma 0.95 is the paper's value, which --preset short-horizon changes to 0.8"),
+    (["--env", "highway", "--position-scale", "100", "0"],
+     "--position-scale must be two positive numbers X Y (metres), got [100.0, 0.0]"),
+    (["--env", "highway", "--position-scale", "100"], "argument --position-scale: expected 2 arguments"),
+    (["--env", "highway", "--position-scale", "100", "10", "--env-config", '{"position_scale": [100, 10]}'],
+     "--position-scale and --env-config's \"position_scale\" are the same setting: give one"),
 ])
 def test_bad_input_is_a_usage_error_without_traceback(argv, message, capsys):
     assert _usage_error(capsys, *argv, "--run-dir", "/nonexistent/never-created")

@@ -65,6 +65,7 @@ RESUMABLE_CHANGES = ("total_timesteps", "eval_every", "eval_episodes", "eval_env
 # of Args below. A preset is a dict of the same kind that replaces some of them.
 PAPER_SETTINGS = {
     "model": "decision_perceiver", "actions": "nine",
+    "position_scale": None,  # the paper gives no scales: None is envs.py's, 100 m on both axes
     "n_envs": 24, "num_steps": 64, "total_timesteps": None,  # None: 1e6, 3e6 on the roundabout
     "learning_rate": 3e-4, "anneal_lr": False, "gamma": 0.95, "gae_lambda": 0.95, "minibatch_size": 128,
     "update_epochs": 10, "norm_adv": True, "clip_coef": 0.2, "clip_vloss": False, "ent_coef": 0.0,
@@ -109,6 +110,9 @@ class Args:
     actions: str = paper("actions", "action set: the paper's nine meta-actions or highway-env's five",
                          choices=envs.ACTION_SETS)
     max_vehicles: int | None = flag(None, "observed vehicles M", "10; 15 on intersection")
+    position_scale: tuple[float, float] | None = paper(
+        "position_scale", "metres per unit of the observed positions (x, y and Δx, Δy); 100 10 resolves "
+        "the highway's 4 m lanes", shown_default="100 100", nargs=2, metavar=("X", "Y"))
     env_config: dict | None = flag(None, "JSON merged over the scenario's highway-env config, e.g. "
                                          "'{\"vehicles_count\": 30}'")
     # the network's size (None: the model's own, the paper's)
@@ -207,7 +211,8 @@ def train(args: Args) -> str:
     # StopSignals first, so that the env workers start with the signals handled
     with StopSignals() as stop, envs.closing(envs.make_vec_env(
             args.env, args.n_envs, seed=args.seed, asynchronous=args.async_envs, actions=args.actions,
-            max_vehicles=args.max_vehicles, config=args.env_config)) as train_envs:
+            max_vehicles=args.max_vehicles, position_scale=args.position_scale,
+            config=args.env_config)) as train_envs:
         run_dir.mkdir(parents=True, exist_ok=True)
         checkpoint.write_atomic(run_dir / "args.json", json.dumps(asdict(args), indent=2) + "\n")
         model = checkpoint.model_from_args(asdict(args)).to(device)
@@ -321,6 +326,7 @@ def run_evaluation(model, args: Args, device) -> dict:
     with checkpoint.preserved_rng():
         episodes = evaluate.evaluate_policy(
             model, args.env, actions=args.actions, max_vehicles=args.max_vehicles,
+            position_scale=args.position_scale,
             episodes=args.eval_episodes, seed=args.seed + EVAL_SEED_OFFSET,
             n_envs=args.eval_envs or min(args.n_envs, args.eval_episodes), greedy=True, device=device,
             env_config=args.env_config)
@@ -464,8 +470,13 @@ def check_args(args: Args) -> None:
             raise UsageError(f"{_flag_name(name)} must be >= 0, got {getattr(args, name)}")
     if args.target_kl is not None and not args.target_kl > 0:
         raise UsageError(f"--target-kl must be positive, got {args.target_kl}")
+    if args.position_scale is not None and not (
+            len(args.position_scale) == 2 and all(math.isfinite(v) and v > 0 for v in args.position_scale)):
+        raise UsageError(f"--position-scale must be two positive numbers X Y (metres), got {args.position_scale}")
     if args.env_config is not None and not isinstance(args.env_config, dict):
         raise UsageError("--env-config must be a JSON object")
+    if args.position_scale is not None and "position_scale" in (args.env_config or {}):
+        raise UsageError("--position-scale and --env-config's \"position_scale\" are the same setting: give one")
     if args.env not in envs.SCENARIOS:
         raise UsageError(f"unknown scenario {args.env!r}; choose one of: {', '.join(envs.SCENARIOS)}")
     if args.model not in baselines.MODELS:
@@ -594,6 +605,8 @@ def build_parser() -> argparse.ArgumentParser:
             group.add_argument(option, type=_json_object, metavar="JSON", help=help_text)
         elif base in (int, float):
             group.add_argument(option, type=_number(base), help=help_text, **extra)
+        elif typing.get_origin(base) is tuple:  # nargs in the field's metadata
+            group.add_argument(option, type=_number(typing.get_args(base)[0]), help=help_text, **extra)
         else:
             group.add_argument(option, type=base, help=help_text, **extra)
     return parser

@@ -1,0 +1,119 @@
+"""Why a trained highway policy crashes: replays its greedy test episodes and classifies each crash.
+
+    python bench/crash_causes.py RUN_DIR [RUN_DIR ...] [--episodes 200] [--out bench/results/crash_causes.json]
+
+Episode k is played from reset(seed=20_000 + k), the seeds of evaluate.py's test, so the crashes are
+the test's own (the script checks its crash flags against the run's test_episodes.csv where present).
+For each crash it records the vehicle the ego collided with, in world axes (the highway is straight
+along x): behind the ego and within 2 m laterally (the ego was hit from behind: it braked or cut in
+front of faster traffic), ahead and within 2 m (the ego ran into it), or further to the side (a
+sideswipe during a lane change); plus the ego's last action and its offset from its lane's centre.
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import csv
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+import envs  # noqa: E402
+import evaluate  # noqa: E402
+from perceiver import model_inputs  # noqa: E402
+
+TEST_SEED = 20_000  # evaluate.py's test seeds: 20,000 onwards
+SAME_LANE = 2.0  # [m] |Δy| below this: the partner was in the ego's lane (lanes are 4 m wide)
+HIGHWAYS = ("highway", "highway-fast")
+
+
+def crash_partner(core):
+    """The crashed vehicle nearest the ego (on highway-v0 traffic can also crash among itself)."""
+    ego = core.vehicle
+    crashed = [v for v in core.road.vehicles + core.road.objects if v is not ego and getattr(v, "crashed", False)]
+    return min(crashed, key=lambda v: np.linalg.norm(v.position - ego.position)) if crashed else None
+
+
+def geometry(ego_position: np.ndarray, partner_position: np.ndarray) -> str:
+    dx, dy = partner_position - ego_position
+    if abs(dy) >= SAME_LANE:
+        return "side"
+    return "ran into the vehicle ahead" if dx > 0 else "hit from behind"
+
+
+def replay(directory: Path, episodes: int) -> dict:
+    run = evaluate.load_run(directory)
+    if run.scenario not in HIGHWAYS:
+        raise SystemExit(f"crash_causes.py: {directory} is a {run.scenario!r} run; "
+                         f"choose one of: {', '.join(HIGHWAYS)}")
+    model = run.model.eval()
+    kwargs = run.env_kwargs()
+    env = envs.make_env(run.scenario, **kwargs)
+    names = envs.action_names(run.scenario, kwargs["actions"])
+    crashes = []
+    crashed_flags = []
+    for k in range(episodes):
+        obs, _ = env.reset(seed=TEST_SEED + k)
+        while True:
+            with torch.no_grad():
+                logits, _ = model(*model_inputs({key: value[None] for key, value in obs.items()}))  # batch of 1
+            action = int(logits.argmax(-1))
+            obs, _, terminated, truncated, info = env.step(action)
+            if terminated or truncated:
+                break
+        crashed_flags.append(bool(info["crashed"]))
+        if not info["crashed"]:
+            continue
+        core = env.unwrapped
+        ego = core.vehicle
+        partner = crash_partner(core)
+        _, lateral = ego.lane.local_coordinates(ego.position)
+        crashes.append({"episode": k, "last_action": names[action],
+                        "geometry": "unknown" if partner is None else geometry(ego.position, partner.position),
+                        "lateral_offset_m": float(lateral)})
+    env.close()
+
+    matches_test = None
+    test_csv = directory / "test_episodes.csv"
+    if test_csv.is_file():
+        with open(test_csv, newline="") as handle:
+            rows = [row for row in csv.DictReader(handle)][:episodes]
+        matches_test = [row["crashed"] == "True" for row in rows] == crashed_flags[: len(rows)]
+
+    kinds = collections.Counter(c["geometry"] for c in crashes)
+    lateral_last = sum(("LEFT" in c["last_action"] or "RIGHT" in c["last_action"]) for c in crashes)
+    return {"run": str(directory.relative_to(ROOT) if directory.is_relative_to(ROOT) else directory),
+            "env": run.scenario, "episodes": episodes, "crashes": len(crashes),
+            "geometry": dict(kinds.most_common()), "last_action_lateral": lateral_last,
+            "last_actions": dict(collections.Counter(c["last_action"] for c in crashes).most_common()),
+            "crashes_match_test_episodes_csv": matches_test, "per_crash": crashes}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("runs", nargs="+", type=Path, help="run directories (highway or highway-fast)")
+    parser.add_argument("--episodes", type=int, default=200, help="test episodes to replay (default: 200)")
+    parser.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "crash_causes.json")
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    rows = [replay(directory.resolve(), args.episodes) for directory in args.runs]
+    args.out.write_text(json.dumps({"command": "python bench/crash_causes.py " + " ".join(sys.argv[1:]),
+                                    "rows": rows}, indent=1) + "\n")
+    print("| run | crashes / episodes | hit from behind | ran into the vehicle ahead | side | last action lateral |")
+    print("|---|---|---|---|---|---|")
+    for row in rows:
+        g = row["geometry"]
+        print(f"| {row['run']} | {row['crashes']} / {row['episodes']} | {g.get('hit from behind', 0)} | "
+              f"{g.get('ran into the vehicle ahead', 0)} | {g.get('side', 0)} | {row['last_action_lateral']} |")
+    print(f"written: {args.out}")
+
+
+if __name__ == "__main__":
+    main()
