@@ -60,7 +60,8 @@ PLANS = {
                             [(v, s) for s in (0, 1) for v in ("gamma0.8", "paper", "ent0.01", "gamma0.9")]
                             + [("gamma0.85", 0), ("gamma0.85", 1)]
                             + [(v, s) for s in (0, 1) for v in ("lr5e-4", "anneal_lr", "vf0.5", "lanes10")]
-                            + [(v, 0) for v in ("gamma0.8_lanes10", "gamma0.85_lanes10", "gamma0.9_lanes10")]),
+                            + [(v, 0) for v in ("gamma0.8_lanes10", "gamma0.85_lanes10", "gamma0.9_lanes10")]
+                            + [("gamma0.9_lanes10", 1)]),
     # the two other scenarios, one seed of the setting most likely to hold: a first look, not a result
     "highway-confirm": ("highway", 100_000, 25_000, 50, 200, [("gamma0.9", 0), ("gamma0.9", 1), ("gamma0.9", 2)]),
     "intersection-screen": ("intersection", 200_000, 50_000, 50, 200,
