@@ -2,12 +2,14 @@
 
     python bench/crash_causes.py RUN_DIR [RUN_DIR ...] [--episodes 200] [--out bench/results/crash_causes.json]
 
-Episode k is played from reset(seed=20_000 + k), the seeds of evaluate.py's test, so the crashes are
-the test's own (the script checks its crash flags against the run's test_episodes.csv where present).
-For each crash it records the vehicle the ego collided with, in world axes (the highway is straight
-along x): behind the ego and within 2 m laterally (the ego was hit from behind: it braked or cut in
-front of faster traffic), ahead and within 2 m (the ego ran into it), or further to the side (a
-sideswipe during a lane change); plus the ego's last action and its offset from its lane's centre.
+Episode k is played from reset(seed=train seed + 20_000 + k), the seeds of evaluate.py's test, so the
+crashes are the test's own (the script checks its crash flags against the run's test_episodes.csv
+where present). The run's policy.pt (or checkpoint.pt) must be there.
+
+For each crash it records where the vehicle the ego collided with was, in world axes (the highway is
+straight along x): behind the ego and within 2 m laterally (the ego was hit from behind: it braked or
+cut in front of faster traffic), ahead and within 2 m (the ego ran into it), or further to the side
+(a sideswipe during a lane change); plus the ego's last action and its offset from its lane's centre.
 """
 
 from __future__ import annotations
@@ -29,7 +31,6 @@ import envs  # noqa: E402
 import evaluate  # noqa: E402
 from perceiver import model_inputs  # noqa: E402
 
-TEST_SEED = 20_000  # evaluate.py's test seeds: 20,000 onwards
 SAME_LANE = 2.0  # [m] |Δy| below this: the partner was in the ego's lane (lanes are 4 m wide)
 HIGHWAYS = ("highway", "highway-fast")
 
@@ -57,10 +58,11 @@ def replay(directory: Path, episodes: int) -> dict:
     kwargs = run.env_kwargs()
     env = envs.make_env(run.scenario, **kwargs)
     names = envs.action_names(run.scenario, kwargs["actions"])
+    test_seed = int(run.args.get("seed", 0)) + evaluate.TEST_SEED_OFFSET  # as evaluate.run_test_episodes
     crashes = []
     crashed_flags = []
     for k in range(episodes):
-        obs, _ = env.reset(seed=TEST_SEED + k)
+        obs, _ = env.reset(seed=test_seed + k)
         while True:
             with torch.no_grad():
                 logits, _ = model(*model_inputs({key: value[None] for key, value in obs.items()}))  # batch of 1
@@ -90,7 +92,8 @@ def replay(directory: Path, episodes: int) -> dict:
     kinds = collections.Counter(c["geometry"] for c in crashes)
     lateral_last = sum(("LEFT" in c["last_action"] or "RIGHT" in c["last_action"]) for c in crashes)
     return {"run": str(directory.relative_to(ROOT) if directory.is_relative_to(ROOT) else directory),
-            "env": run.scenario, "episodes": episodes, "crashes": len(crashes),
+            "env": run.scenario, "test_seeds": [test_seed, test_seed + episodes - 1], "episodes": episodes,
+            "crashes": len(crashes),
             "geometry": dict(kinds.most_common()), "last_action_lateral": lateral_last,
             "last_actions": dict(collections.Counter(c["last_action"] for c in crashes).most_common()),
             "crashes_match_test_episodes_csv": matches_test, "per_crash": crashes}

@@ -207,8 +207,8 @@ def plot_curves(plan: str, env: str, floors: dict) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    figure, (speed_axis, early_axis) = plt.subplots(1, 2, figsize=(11, 4))
-    colours = dict(zip(VARIANTS, plt.rcParams["axes.prop_cycle"].by_key()["color"] * 2))
+    figure, (speed_axis, early_axis) = plt.subplots(1, 2, figsize=(13, 4))
+    colours = dict(zip(VARIANTS, plt.get_cmap("tab20").colors))  # one colour per variant (up to 20)
     for variant, seed in PLANS[plan][5]:
         curve = read_eval_csv(run_dir(plan, variant, seed))
         if curve is None:
@@ -227,8 +227,10 @@ def plot_curves(plan: str, env: str, floors: dict) -> None:
         speed_axis.axhline(PAPER_FINAL[env][0], color="black", linewidth=1.5, label="paper, final test")
         early_axis.axhline(PAPER_FINAL[env][1], color="black", linewidth=1.5)
     label_axes(speed_axis, early_axis)
+    speed_axis.get_legend().remove()  # beside the panels: a dozen variants would cover the curves
+    figure.legend(*speed_axis.get_legend_handles_labels(), loc="center right", fontsize=7)
     figure.suptitle(f"{plan}: greedy evaluations during training (seed 0 solid, 1 dashed, 2 dotted)")
-    figure.tight_layout()
+    figure.tight_layout(rect=(0, 0, 0.88, 1))
     figure.savefig(RESULTS / plan / "curves.png", dpi=110)
     plt.close(figure)
 
