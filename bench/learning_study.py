@@ -29,6 +29,11 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 RESULTS = ROOT / "bench" / "results" / "study"  # --results moves it (e.g. when running a frozen copy of the code)
 
+# an observation change, not a task change: y and Δy in units of 10 m instead of 100 m, so the highway's
+# 4 m lanes lie 0.4 apart in the network's input instead of 0.04 (the runs used --env-config; the same
+# observations as --position-scale 100 10)
+LANES10 = ["--env-config", '{"position_scale": [100, 10]}']
+
 # variant name -> train.py flags on top of the paper's settings (one change each)
 VARIANTS = {
     "paper": [],
@@ -40,13 +45,11 @@ VARIANTS = {
     "lr5e-4": ["--learning-rate", "5e-4"],  # highway-env's own PPO example
     "anneal_lr": ["--anneal-lr"],
     "vf0.5": ["--vf-coef", "0.5"],
-    # an observation change, not a task change: y and Δy in units of 10 m instead of 100 m, so the
-    # highway's 4 m lanes lie 0.4 apart in the network's input instead of 0.04
-    "lanes10": ["--env-config", '{"position_scale": [100, 10]}'],
+    "lanes10": LANES10,
     # two changes, each screened alone first: a shorter horizon's speed with lanes10's safety
-    "gamma0.8_lanes10": ["--gamma", "0.8", "--env-config", '{"position_scale": [100, 10]}'],
-    "gamma0.85_lanes10": ["--gamma", "0.85", "--env-config", '{"position_scale": [100, 10]}'],
-    "gamma0.9_lanes10": ["--gamma", "0.9", "--env-config", '{"position_scale": [100, 10]}'],
+    "gamma0.8_lanes10": ["--gamma", "0.8", *LANES10],
+    "gamma0.85_lanes10": ["--gamma", "0.85", *LANES10],
+    "gamma0.9_lanes10": ["--gamma", "0.9", *LANES10],
     # not train.py: Stable-Baselines3 PPO with the same network and settings (bench/sb3_train.py)
     "sb3": None,
 }
@@ -187,7 +190,7 @@ def collect(plan: str) -> Path:
     return out
 
 
-def label_axes(speed_axis, early_axis, title: str | None = None) -> None:
+def label_axes(speed_axis, early_axis, title: str | None = None, legend: bool = True) -> None:
     """The two panels of every curve figure: velocity and early termination against training steps."""
     from matplotlib.ticker import EngFormatter
 
@@ -198,7 +201,8 @@ def label_axes(speed_axis, early_axis, title: str | None = None) -> None:
         axis.set_ylabel(label)
         axis.xaxis.set_major_formatter(EngFormatter(sep=""))  # 25k, 50k, not 2500050000
         axis.grid(alpha=0.3)
-    speed_axis.legend(fontsize=7)
+    if legend:
+        speed_axis.legend(fontsize=7)
 
 
 def plot_curves(plan: str, env: str, floors: dict) -> None:
@@ -226,8 +230,7 @@ def plot_curves(plan: str, env: str, floors: dict) -> None:
     if env in PAPER_FINAL:
         speed_axis.axhline(PAPER_FINAL[env][0], color="black", linewidth=1.5, label="paper, final test")
         early_axis.axhline(PAPER_FINAL[env][1], color="black", linewidth=1.5)
-    label_axes(speed_axis, early_axis)
-    speed_axis.get_legend().remove()  # beside the panels: a dozen variants would cover the curves
+    label_axes(speed_axis, early_axis, legend=False)  # beside the panels: a dozen variants would cover the curves
     figure.legend(*speed_axis.get_legend_handles_labels(), loc="center right", fontsize=7)
     figure.suptitle(f"{plan}: greedy evaluations during training (seed 0 solid, 1 dashed, 2 dotted)")
     figure.tight_layout(rect=(0, 0, 0.88, 1))
