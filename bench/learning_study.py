@@ -50,6 +50,7 @@ VARIANTS = {
     "gamma0.8_lanes10": ["--gamma", "0.8", *LANES10],
     "gamma0.85_lanes10": ["--gamma", "0.85", *LANES10],
     "gamma0.9_lanes10": ["--gamma", "0.9", *LANES10],
+    "gamma0.925_lanes10": ["--gamma", "0.925", *LANES10],  # between γ 0.9 + lanes10 (fast) and lanes10 (safe)
     # not train.py: Stable-Baselines3 PPO with the same network and settings (bench/sb3_train.py)
     "sb3": None,
 }
@@ -64,7 +65,7 @@ PLANS = {
                             + [("gamma0.85", 0), ("gamma0.85", 1)]
                             + [(v, s) for s in (0, 1) for v in ("lr5e-4", "anneal_lr", "vf0.5", "lanes10")]
                             + [(v, 0) for v in ("gamma0.8_lanes10", "gamma0.85_lanes10", "gamma0.9_lanes10")]
-                            + [("gamma0.9_lanes10", 1)]),
+                            + [("gamma0.9_lanes10", 1), ("gamma0.925_lanes10", 0)]),
     # the two other scenarios, one seed of the setting most likely to hold: a first look, not a result
     "highway-confirm": ("highway", 100_000, 25_000, 50, 200, [("gamma0.9", 0), ("gamma0.9", 1), ("gamma0.9", 2)]),
     "intersection-screen": ("intersection", 200_000, 50_000, 50, 200,
