@@ -269,21 +269,38 @@ def explained_variance(predicted: torch.Tensor, target: torch.Tensor) -> float:
 # --------------------------------------------------------------------------------------------------
 
 
+NORM_ADV_SCOPES = ("minibatch", "batch")  # where update() normalises the advantages (with norm_adv)
+
+
+def normalise(advantages: torch.Tensor) -> torch.Tensor:
+    """Zero mean, unit std (the 1e-8 keeps a constant batch finite); a single sample is left as it is."""
+    if len(advantages) < 2:
+        return advantages
+    return (advantages - advantages.mean()) / (advantages.std() + 1e-8)
+
+
 def update(model: nn.Module, optimizer: torch.optim.Optimizer, batch: dict, *, update_epochs: int,
            minibatch_size: int, clip_coef: float, clip_vloss: bool, norm_adv: bool, ent_coef: float,
-           vf_coef: float, max_grad_norm: float, target_kl: float | None = None) -> dict:
+           vf_coef: float, max_grad_norm: float, target_kl: float | None = None,
+           norm_adv_scope: str = "minibatch") -> dict:
     """Optimise the PPO loss on one rollout's batch (from RolloutBuffer.flatten).
 
     update_epochs passes over the batch, each in a fresh random order (global torch RNG) split into
-    minibatches of minibatch_size (the last one smaller when it does not divide the batch). Per
-    minibatch: advantages normalised to zero mean, unit std (norm_adv); loss = policy_loss +
+    minibatches of minibatch_size (the last one smaller when it does not divide the batch). With
+    norm_adv, advantages are normalised to zero mean, unit std: per minibatch (norm_adv_scope
+    "minibatch", Stable-Baselines3's and CleanRL's way, the paper's) or once over the whole batch
+    ("batch", Spinning Up's way: every minibatch keeps its share of the batch's sign). Per
+    minibatch: loss = policy_loss +
     vf_coef · value_loss − ent_coef · entropy; gradient clipped to a global norm of max_grad_norm;
     one Adam step. target_kl: stop the whole update, before stepping, at the first minibatch whose
     approximate KL exceeds it. Raises NonFiniteError on a NaN/inf loss, gradient norm or
     parameter (the optimizer step is skipped where the loss or gradient is bad).
     Returns the means over the minibatches stepped, plus explained_variance of the rollout's values.
     """
+    if norm_adv_scope not in NORM_ADV_SCOPES:
+        raise ValueError(f"norm_adv_scope must be one of {NORM_ADV_SCOPES}, got {norm_adv_scope!r}")
     n = batch["b_actions"].shape[0]
+    advantages = normalise(batch["b_advantages"]) if norm_adv and norm_adv_scope == "batch" else batch["b_advantages"]
     params = [p for p in model.parameters() if p.requires_grad]
     totals = {"policy_loss": 0.0, "value_loss": 0.0, "entropy": 0.0, "approx_kl": 0.0, "clipfrac": 0.0}
     steps, stopped_early = 0, False
@@ -294,9 +311,9 @@ def update(model: nn.Module, optimizer: torch.optim.Optimizer, batch: dict, *, u
             logits, new_values = model(batch["b_ego"][mb], batch["b_others"][mb], batch["b_mask"][mb])
             new_logprob, per_sample_entropy = logprobs_and_entropy(logits, batch["b_actions"][mb])
 
-            mb_advantages = batch["b_advantages"][mb]
-            if norm_adv and len(mb) > 1:
-                mb_advantages = (mb_advantages - mb_advantages.mean()) / (mb_advantages.std() + 1e-8)
+            mb_advantages = advantages[mb]
+            if norm_adv and norm_adv_scope == "minibatch":
+                mb_advantages = normalise(mb_advantages)
             pg_loss, approx_kl, clipfrac = policy_loss(new_logprob, batch["b_logprobs"][mb], mb_advantages,
                                                        clip_coef)
             v_loss = value_loss(new_values, batch["b_values"][mb], batch["b_returns"][mb],

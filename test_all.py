@@ -1166,6 +1166,45 @@ def _greedy_return(model, episodes=20, seed=123):
     return float(np.mean(returns))
 
 
+def _updated_weights(batch, **settings):
+    """The tiny DecisionPerceiver's weights after one ppo.update on `batch` (same init, same shuffles)."""
+    from perceiver import DecisionPerceiver
+
+    torch.manual_seed(0)
+    model = DecisionPerceiver(MatchTask.N_ACTIONS, **TINY)
+    optimizer = torch.optim.Adam(model.parameters(), lr=1e-2)
+    torch.manual_seed(1)
+    ppo.update(model, optimizer, batch, update_epochs=2, clip_coef=0.2, clip_vloss=False, ent_coef=0.0,
+               vf_coef=0.5, max_grad_norm=10.0, **settings)
+    return [p.detach().clone() for p in model.parameters()]
+
+
+def test_advantages_are_normalised_per_minibatch_or_once_per_batch():
+    n, generator = 24, torch.Generator().manual_seed(3)
+    batch = {"b_ego": torch.randn(n, 6, generator=generator),  # MatchTask's observation shapes
+             "b_others": torch.randn(n, MatchTask.M, 6, generator=generator),
+             "b_mask": (torch.rand(n, MatchTask.M, generator=generator) > 0.3).float(),
+             "b_actions": torch.randint(0, MatchTask.N_ACTIONS, (n,), generator=generator),
+             "b_logprobs": torch.full((n,), -np.log(3.0)), "b_values": torch.randn(n, generator=generator),
+             "b_returns": torch.randn(n, generator=generator),
+             "b_advantages": 2.0 + 3.0 * torch.randn(n, generator=generator)}  # far from zero mean
+    advantages = batch["b_advantages"]
+    by_hand = {**batch, "b_advantages": (advantages - advantages.mean()) / (advantages.std() + 1e-8)}
+    reference = _updated_weights(by_hand, minibatch_size=8, norm_adv=False)
+    per_batch = _updated_weights(batch, minibatch_size=8, norm_adv=True, norm_adv_scope="batch")
+    per_minibatch = _updated_weights(batch, minibatch_size=8, norm_adv=True)  # the default scope
+    assert all(torch.equal(a, b) for a, b in zip(per_batch, reference))
+    assert not all(torch.allclose(a, b) for a, b in zip(per_minibatch, reference))
+    # one minibatch holding the whole batch: the two scopes are the same normalisation (up to the
+    # order of summation: the minibatch's mean and std are summed in the shuffled order)
+    whole = [_updated_weights(batch, minibatch_size=n, norm_adv=True, norm_adv_scope=scope)
+             for scope in ppo.NORM_ADV_SCOPES]
+    assert all(torch.allclose(a, b, rtol=0, atol=1e-5) for a, b in zip(*whole))
+    assert torch.equal(batch["b_advantages"], advantages)  # the caller's batch is left as it was
+    with pytest.raises(ValueError, match="norm_adv_scope must be one of \\('minibatch', 'batch'\\), got 'epoch'"):
+        _updated_weights(batch, minibatch_size=8, norm_adv=True, norm_adv_scope="epoch")
+
+
 def test_ppo_learns_a_task_shown_in_the_ego_features():
     torch.set_num_threads(1)
     torch.manual_seed(0)
@@ -1563,6 +1602,10 @@ def test_resume_with_a_different_env_or_model_is_a_clear_error(tmp_path, capsys)
     (["--env", "highway", "--position-scale", "100", "0"],
      "--position-scale must be two positive numbers X Y (metres), got [100.0, 0.0]"),
     (["--env", "highway", "--position-scale", "100"], "argument --position-scale: expected 2 arguments"),
+    (["--env", "highway", "--norm-adv-scope", "epoch"],
+     "invalid choice: 'epoch' (choose from 'minibatch', 'batch')"),
+    (["--env", "highway", "--norm-adv-scope", "batch", "--no-norm-adv"],
+     "--norm-adv-scope batch needs --norm-adv (it is off)"),
     (["--env", "highway", "--position-scale", "100", "10", "--env-config", '{"position_scale": [100, 10]}'],
      "--position-scale and --env-config's \"position_scale\" are the same setting: give one"),
 ])

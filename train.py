@@ -68,8 +68,8 @@ PAPER_SETTINGS = {
     "position_scale": None,  # the paper gives no scales: None is envs.py's, 100 m on both axes
     "n_envs": 24, "num_steps": 64, "total_timesteps": None,  # None: 1e6, 3e6 on the roundabout
     "learning_rate": 3e-4, "anneal_lr": False, "gamma": 0.95, "gae_lambda": 0.95, "minibatch_size": 128,
-    "update_epochs": 10, "norm_adv": True, "clip_coef": 0.2, "clip_vloss": False, "ent_coef": 0.0,
-    "vf_coef": 0.25, "max_grad_norm": 0.5, "target_kl": None,
+    "update_epochs": 10, "norm_adv": True, "norm_adv_scope": "minibatch", "clip_coef": 0.2, "clip_vloss": False,
+    "ent_coef": 0.0, "vf_coef": 0.25, "max_grad_norm": 0.5, "target_kl": None,
     "eval_every": 100_000, "eval_episodes": 200,
 }
 
@@ -134,7 +134,9 @@ class Args:
     gae_lambda: float = paper("gae_lambda", "GAE λ [gae_lambda]")
     minibatch_size: int = paper("minibatch_size", "samples per gradient step [batch_size]")
     update_epochs: int = paper("update_epochs", "passes over each rollout [n_epochs]")
-    norm_adv: bool = paper("norm_adv", "normalise advantages per minibatch [normalize_advantage]")
+    norm_adv: bool = paper("norm_adv", "normalise advantages to zero mean, unit std [normalize_advantage]")
+    norm_adv_scope: str = paper("norm_adv_scope", "normalise them per minibatch or once over the whole batch",
+                                choices=ppo.NORM_ADV_SCOPES)
     clip_coef: float = paper("clip_coef", "PPO clip range ε [clip_range]")
     clip_vloss: bool = paper("clip_vloss", "clip the value loss with the same ε (PPO2) [clip_range_vf]")
     ent_coef: float = paper("ent_coef", "entropy coefficient c2 [ent_coef]")
@@ -240,7 +242,8 @@ def train(args: Args) -> str:
                 stats = ppo.update(model, optimizer, buffer.flatten(advantages, returns, device),
                                    update_epochs=args.update_epochs, minibatch_size=args.minibatch_size,
                                    clip_coef=args.clip_coef, clip_vloss=args.clip_vloss,
-                                   norm_adv=args.norm_adv, ent_coef=args.ent_coef, vf_coef=args.vf_coef,
+                                   norm_adv=args.norm_adv, norm_adv_scope=args.norm_adv_scope,
+                                   ent_coef=args.ent_coef, vf_coef=args.vf_coef,
                                    max_grad_norm=args.max_grad_norm, target_kl=args.target_kl)
                 counters["global_step"] += batch_size
                 counters["update"] += 1
@@ -468,6 +471,11 @@ def check_args(args: Args) -> None:
     for name in ("ent_coef", "vf_coef"):
         if not (math.isfinite(getattr(args, name)) and getattr(args, name) >= 0):
             raise UsageError(f"{_flag_name(name)} must be >= 0, got {getattr(args, name)}")
+    if args.norm_adv_scope not in ppo.NORM_ADV_SCOPES:
+        raise UsageError(f"unknown --norm-adv-scope {args.norm_adv_scope!r}; choose one of: "
+                         f"{', '.join(ppo.NORM_ADV_SCOPES)}")
+    if args.norm_adv_scope != PAPER_SETTINGS["norm_adv_scope"] and not args.norm_adv:
+        raise UsageError(f"--norm-adv-scope {args.norm_adv_scope} needs --norm-adv (it is off)")
     if args.target_kl is not None and not args.target_kl > 0:
         raise UsageError(f"--target-kl must be positive, got {args.target_kl}")
     if args.position_scale is not None and not (

@@ -45,6 +45,7 @@ VARIANTS = {
     "lr5e-4": ["--learning-rate", "5e-4"],  # highway-env's own PPO example
     "anneal_lr": ["--anneal-lr"],
     "vf0.5": ["--vf-coef", "0.5"],
+    "adv_batch": ["--norm-adv-scope", "batch"],  # advantages normalised once per batch, not per minibatch
     "lanes10": LANES10,
     # two changes, each screened alone first: a shorter horizon's speed with lanes10's safety
     "gamma0.8_lanes10": ["--gamma", "0.8", *LANES10],
@@ -65,9 +66,13 @@ PLANS = {
                             + [("gamma0.85", 0), ("gamma0.85", 1)]
                             + [(v, s) for s in (0, 1) for v in ("lr5e-4", "anneal_lr", "vf0.5", "lanes10")]
                             + [(v, 0) for v in ("gamma0.8_lanes10", "gamma0.85_lanes10", "gamma0.9_lanes10")]
-                            + [("gamma0.9_lanes10", 1), ("gamma0.925_lanes10", 0)]),
+                            + [("gamma0.9_lanes10", 1), ("gamma0.925_lanes10", 0), ("adv_batch", 0), ("adv_batch", 1),
+                               ("gamma0.925_lanes10", 1), ("gamma0.925_lanes10", 2), ("gamma0.8_lanes10", 1),
+                               ("gamma0.85_lanes10", 1)]),
     # the two other scenarios, one seed of the setting most likely to hold: a first look, not a result
-    "highway-confirm": ("highway", 100_000, 25_000, 50, 200, [("gamma0.9", 0), ("gamma0.9", 1), ("gamma0.9", 2)]),
+    "highway-confirm": ("highway", 100_000, 25_000, 50, 200,
+                        [("gamma0.9", 0), ("gamma0.925_lanes10", 0), ("gamma0.9", 1), ("gamma0.9", 2),
+                         ("gamma0.925_lanes10", 1), ("gamma0.925_lanes10", 2)]),
     "intersection-screen": ("intersection", 200_000, 50_000, 50, 200,
                             [("gamma0.8", 0), ("gamma0.8", 1), ("paper", 0), ("gamma0.8", 2)]),
     "roundabout-sb3": ("roundabout", 100_000, 25_000, 50, 200, [("sb3", 0), ("sb3", 1), ("sb3", 2)]),
