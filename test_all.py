@@ -1347,8 +1347,11 @@ def _alive(pid: int) -> bool:
 def _start_and_signal(script: str, argv: list, ready, signum, timeout=240):
     """Start `python script argv`, wait until ready(process) holds, send `signum`; returns
     (exit code, stderr, the process's children when the signal was sent)."""
+    # SIGINT handled by default in the child, as in a terminal: pytest started as a background job
+    # (`pytest &` from a script) inherits SIGINT ignored, and train.py leaves an ignored SIGINT ignored
     process = subprocess.Popen([sys.executable, script, *argv], cwd=REPO, stdout=subprocess.PIPE,
-                               stderr=subprocess.PIPE, text=True, env=dict(os.environ, OMP_NUM_THREADS="1"))
+                               stderr=subprocess.PIPE, text=True, env=dict(os.environ, OMP_NUM_THREADS="1"),
+                               preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     try:
         deadline = time.monotonic() + timeout
         while not ready(process):
