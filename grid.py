@@ -11,8 +11,9 @@ The grid (paper §III):
   scalability  DecisionPerceiver with at most 5, 10, 15, 20 observed vehicles there (paper Table III;
                the small budget: 5, 10, 20)
 Budgets: paper (the paper's steps, episodes and PPO settings) and small (1e5 steps a run, roundabout
-and highway-fast, with train.py's short-horizon preset, γ 0.8, which learns the roundabout in that
-budget; --preset overrides a budget's preset).
+and highway-fast, each with the train.py preset that learned it best in that budget: short-horizon,
+γ 0.8, on the roundabout and intersection; highway, γ 0.925 with lanes resolved in the input, on
+highway and highway-fast; --preset sets one preset for every run).
 A run shared by two groups (e.g. nine actions with the default M) is trained once.
 
 Every run is an ordinary train.py run directory under OUT/runs/<name>/, so it is independent and
@@ -45,7 +46,7 @@ import sys
 import tarfile
 import tempfile
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -78,7 +79,7 @@ class Budget:
     test_episodes: int
     scalability_test_episodes: int
     max_vehicles_grid: tuple[int, ...] = (5, 10, 15, 20)
-    preset: str = "paper"               # train.py --preset: the PPO settings
+    presets: dict = field(default_factory=lambda: dict.fromkeys(envs.SCENARIOS, "paper"))  # env -> --preset
 
 
 
@@ -92,14 +93,16 @@ BUDGETS = {
                     scalability_test_episodes=200),
     # Sized for an afternoon on this project's 2-core machine, one run at a time (each uses both cores
     # through its 24 env workers): 11 runs of 1e5 steps, 7-11 min each (bench/results/study: 11-21 min
-    # with the slower simulator of the first runs), 1.5-2 h in all. The paper's PPO with γ 0.8 (train.py's
-    # short-horizon preset), the setting that learns the roundabout within this budget; highway-v0
-    # costs several times a highway-fast step, so the ablations run on highway-fast.
+    # with the slower simulator of the first runs), 1.5-2 h in all. Each scenario with the preset that
+    # learned it best within this budget (bench/results/study); highway-v0 costs several times a
+    # highway-fast step, so the ablations run on highway-fast.
     "small": Budget("small", scenarios=("roundabout", "highway-fast"), ablation_scenario="highway-fast",
                     steps={"highway": 100_000, "highway-fast": 100_000, "intersection": 100_000,
                            "roundabout": 100_000},
                     n_envs=24, eval_every=25_000, eval_episodes=50, test_episodes=200,
-                    max_vehicles_grid=(5, 20), preset="short-horizon",
+                    max_vehicles_grid=(5, 20),
+                    presets={"roundabout": "short-horizon", "intersection": "short-horizon",
+                             "highway": "highway", "highway-fast": "highway"},
                     scalability_test_episodes=100),
 }
 
@@ -157,7 +160,7 @@ def train_command(spec: RunSpec, budget: Budget, run_dir: Path, extra_train_args
     command = [sys.executable, "train.py", "--env", spec.env, "--model", spec.model, "--actions", spec.actions,
                "--seed", str(spec.seed), "--total-timesteps", str(steps), "--n-envs", str(budget.n_envs),
                "--eval-every", str(budget.eval_every), "--eval-episodes", str(budget.eval_episodes),
-               "--preset", budget.preset, "--run-dir", str(run_dir), "--no-progress"]
+               "--preset", budget.presets[spec.env], "--run-dir", str(run_dir), "--no-progress"]
     if spec.max_vehicles is not None:
         command += ["--max-vehicles", str(spec.max_vehicles)]
     return command + list(extra_train_args)
@@ -468,7 +471,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--eval-every", type=int, default=None, help="override the budget's evaluation interval")
     parser.add_argument("--eval-episodes", type=int, default=None, help="override the budget's evaluation episodes")
     parser.add_argument("--preset", choices=tuple(train.PRESETS), default=None,
-                        help="override the budget's train.py preset (paper: paper; small: short-horizon)")
+                        help="one train.py preset for every run, instead of the budget's (paper: paper; small: "
+                             "short-horizon on roundabout and intersection, highway on highway and highway-fast)")
     parser.add_argument("--train-args", default="", help="extra train.py flags for every new run, e.g. '--hidden 64'")
     parser.add_argument("--out", type=Path, default=None, help="output folder (default grid/<budget>)")
     parser.add_argument("--jobs", type=int, default=None, help="local runs at a time (default: cores / cores per run)")
@@ -500,9 +504,11 @@ def budget_from_args(args) -> Budget:
         changes["steps"] = {env: args.total_timesteps for env in budget.steps}
     if args.test_episodes is not None:
         changes["test_episodes"] = changes["scalability_test_episodes"] = args.test_episodes
-    for name in ("n_envs", "eval_every", "eval_episodes", "preset"):
+    for name in ("n_envs", "eval_every", "eval_episodes"):
         if getattr(args, name) is not None:
             changes[name] = getattr(args, name)
+    if args.preset is not None:
+        changes["presets"] = dict.fromkeys(budget.presets, args.preset)
     return Budget(**{**asdict(budget), **changes})
 
 

@@ -1599,7 +1599,12 @@ def test_resume_with_a_different_env_or_model_is_a_clear_error(tmp_path, capsys)
     (["--env", "roundabout", "--total-timesteps", "1.5"], "not an integer"),
     (["--env", "roundabout", "--model", "deepset", "--n-latents", "2"], "--n-latents does not apply to deepset"),
     (["--model", "deepset"], "--env is required"),
-    (["--env", "roundabout", "--preset", "fast"], "invalid choice: 'fast' (choose from 'paper', 'short-horizon')"),
+    (["--env", "roundabout", "--preset", "fast"],
+     "invalid choice: 'fast' (choose from 'paper', 'short-horizon', 'highway')"),
+    (["--env", "highway", "--preset", "highway", "--gamma", "0.95"],
+     "--gamma 0.95 is the paper's value, which --preset highway changes to 0.925"),
+    # the preset's other setting, --position-scale, not given: the check goes on to the next mistake
+    (["--env", "highway", "--preset", "highway", "--total-timesteps", "0"], "--total-timesteps must be a positive integer"),
     (["--env", "roundabout", "--preset", "short-horizon", "--gamma", "0.95"],
      "--gamma 0.95 is the paper's value, which --preset short-horizon changes to 0.8"),
     (["--env", "highway", "--position-scale", "100", "0"],
@@ -2059,15 +2064,18 @@ def test_grid_lists_the_papers_runs_once_each():
 
 
 def test_grid_budgets_train_with_train_pys_presets():
-    for name, preset in (("paper", "paper"), ("small", "short-horizon")):
+    for name, env, preset in (("paper", "roundabout", "paper"), ("paper", "highway", "paper"),
+                              ("small", "roundabout", "short-horizon"), ("small", "highway-fast", "highway"),
+                              ("small", "intersection", "short-horizon")):
         budget = grid.budget_from_args(grid.parse_args(["--budget", name]))
-        assert budget.preset == preset and preset in train.PRESETS
-        command = grid.train_command(grid.RunSpec("roundabout", "deepset"), budget, Path("unused"))
+        assert set(budget.presets) == set(envs.SCENARIOS) and budget.presets[env] == preset in train.PRESETS
+        command = grid.train_command(grid.RunSpec(env, "deepset"), budget, Path("unused"))
         assert command[command.index("--preset") + 1] == preset
         parsed = train.build_parser().parse_args(command[2:])  # what train.py will see
         assert parsed.preset == preset
     override = grid.budget_from_args(grid.parse_args(["--budget", "small", "--preset", "paper"]))
-    assert override.preset == "paper" and override.steps == grid.BUDGETS["small"].steps
+    assert override.presets == dict.fromkeys(envs.SCENARIOS, "paper")
+    assert override.steps == grid.BUDGETS["small"].steps
     small = grid.build_grid(grid.BUDGETS["small"])
     assert len(small) == 2 * 4 + 1 + 2  # main; five actions; M = 5, 20 on highway-fast
     with pytest.raises(SystemExit):

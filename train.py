@@ -75,8 +75,9 @@ PAPER_SETTINGS = {
 
 
 # Named settings that differ from the paper's (--preset NAME). Each one lists exactly what it changes;
-# everything else stays the paper's. A preset changes PPO only, never the task (reward, episode length,
-# observation), so its results are results on highway-env's task. Measured in bench/learning_study.py.
+# everything else stays the paper's. A preset changes the learner only (PPO, and the units in which the
+# network sees positions), never the task (reward, episode length, traffic, which vehicles are
+# observed), so its results are results on highway-env's task. Measured in bench/learning_study.py.
 PRESETS = {
     "paper": {},
     # The roundabout's stock reward pays 0.83 per step for standing still and at most 1.0 for driving,
@@ -84,10 +85,15 @@ PRESETS = {
     # horizon (highway-env's own PPO example uses γ 0.8) weighs the next steps' speed against the
     # crash risk a few steps ahead, and the policy learns to yield and then go.
     "short-horizon": {"gamma": 0.8},
+    # On the highway γ 0.95 crawls at the lowest target speed. γ 0.925 looks far enough ahead to gain
+    # speed, and y, Δy in units of 10 m (not 100 m) put the 4 m lanes 0.4 apart in the input instead of
+    # 0.04, which alone cut highway-fast's crashes from 6.2 % to 0.8 %.
+    "highway": {"gamma": 0.925, "position_scale": [100.0, 10.0]},
 }
 PRESET_HELP = {
     "paper": "the paper's settings",
     "short-horizon": "γ 0.8 instead of 0.95, learns the roundabout (README: Learning results)",
+    "highway": "γ 0.925 and --position-scale 100 10, the best highway-fast setting found (README: Learning results)",
 }
 
 
@@ -632,7 +638,7 @@ def main(argv=None) -> int:
     given = vars(parser.parse_args(argv))
     try:
         for name, value in PRESETS[given.get("preset", "paper")].items():
-            if given.get(name) == PAPER_SETTINGS[name]:  # apply_preset could not tell it from the default
+            if name in given and given[name] == PAPER_SETTINGS[name]:  # apply_preset could not tell it from the default
                 raise UsageError(f"{_flag_name(name)} {given[name]} is the paper's value, which --preset "
                                  f"{given['preset']} changes to {value}: use --preset paper with the flags instead")
         run_dir = train(Args(**given))
