@@ -19,6 +19,7 @@ import math
 import os
 import pickle
 import re
+import shlex
 import signal
 import subprocess
 import sys
@@ -1423,7 +1424,12 @@ def test_help_is_grouped_with_examples_and_each_default_once():
     assert headings[-6:] == ["task:", "network size:", "PPO:", "evaluation:", "run control:", "examples:"], headings
     assert text.count("Stable-Baselines3") == 1 and "[gamma]" in text  # the bracket convention, said once
     examples = text.split("examples:")[1]
-    assert examples.count("python train.py") == 2 and "--resume" in examples
+    commands = [line.strip() for line in examples.splitlines() if line.strip().startswith("python train.py")]
+    assert len(commands) == 4 and "--resume" in examples
+    for command in commands:  # every example is a valid command line (argparse exits on a bad one)
+        train.build_parser().parse_args(shlex.split(command)[2:])
+    assert {"short-horizon", "highway"} <= {shlex.split(c)[shlex.split(c).index("--preset") + 1]
+                                            for c in commands if "--preset" in c}
     entries = re.split(r"\n  (?=--)", text)  # one entry per flag, its help wrapped over several lines
     assert all(entry.count("(default") <= 1 for entry in entries), [e for e in entries if e.count("(default") > 1]
     assert "(default: 5.0)" in text and "(default: 1e6; 3e6 on roundabout)" in " ".join(text.split())

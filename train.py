@@ -2,6 +2,7 @@
 
     python train.py --env roundabout                          # the paper's settings (3e6 steps)
     python train.py --env highway-fast --model deepset --total-timesteps 2e5
+    python train.py --env roundabout --preset short-horizon --total-timesteps 1e5   # learns in 1e5 steps
     python train.py --resume runs/roundabout__decision_perceiver__0__1765000000 --total-timesteps 4e6
     python train.py --help                                    # every setting, with its default
 
@@ -593,6 +594,9 @@ EXAMPLES = """examples:
       the paper's roundabout run (24 envs, 3e6 steps) in runs/roundabout__decision_perceiver__0__<time>
   python train.py --resume runs/roundabout__decision_perceiver__0__1765000000 --total-timesteps 4e6
       continue that run from its last checkpoint, to 4e6 steps
+  python train.py --env roundabout --preset short-horizon --total-timesteps 1e5
+  python train.py --env highway-fast --preset highway --total-timesteps 1e5
+      the settings that learned each scenario best in 1e5 steps on 2 cores (README: Learning results)
 """
 
 
