@@ -11,9 +11,10 @@ The grid (paper §III):
   scalability  DecisionPerceiver with at most 5, 10, 15, 20 observed vehicles there (paper Table III;
                the small budget: 5, 10, 20)
 Budgets: paper (the paper's steps, episodes and PPO settings) and small (1e5 steps a run, roundabout
-and highway-fast, each with the train.py preset that learned it best in that budget: short-horizon,
-γ 0.8, on the roundabout and intersection; highway, γ 0.925 with lanes resolved in the input, on
-highway and highway-fast; --preset sets one preset for every run).
+and highway-fast, each with the train.py preset that learned it best in the learning study:
+short-horizon, γ 0.8, on the roundabout and intersection (the intersection's runs had 2e5 steps);
+highway, γ 0.925 with lanes resolved in the input, on highway-fast and highway; --preset sets one
+preset for every run).
 A run shared by two groups (e.g. nine actions with the default M) is trained once.
 
 Every run is an ordinary train.py run directory under OUT/runs/<name>/, so it is independent and
@@ -94,8 +95,8 @@ BUDGETS = {
     # Sized for an afternoon on this project's 2-core machine, one run at a time (each uses both cores
     # through its 24 env workers): 11 runs of 1e5 steps, 7-11 min each (bench/results/study: 11-21 min
     # with the slower simulator of the first runs), 1.5-2 h in all. Each scenario with the preset that
-    # learned it best within this budget (bench/results/study); highway-v0 costs several times a
-    # highway-fast step, so the ablations run on highway-fast.
+    # learned it best in bench/results/study (1e5 steps; the intersection's runs had 2e5); highway-v0
+    # costs several times a highway-fast step, so the ablations run on highway-fast.
     "small": Budget("small", scenarios=("roundabout", "highway-fast"), ablation_scenario="highway-fast",
                     steps={"highway": 100_000, "highway-fast": 100_000, "intersection": 100_000,
                            "roundabout": 100_000},

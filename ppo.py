@@ -289,11 +289,10 @@ def update(model: nn.Module, optimizer: torch.optim.Optimizer, batch: dict, *, u
     minibatches of minibatch_size (the last one smaller when it does not divide the batch). With
     norm_adv, advantages are normalised to zero mean, unit std: per minibatch (norm_adv_scope
     "minibatch", Stable-Baselines3's and CleanRL's way, the paper's) or once over the whole batch
-    ("batch", Spinning Up's way: every minibatch keeps its share of the batch's sign). Per
-    minibatch: loss = policy_loss +
-    vf_coef · value_loss − ent_coef · entropy; gradient clipped to a global norm of max_grad_norm;
-    one Adam step. target_kl: stop the whole update, before stepping, at the first minibatch whose
-    approximate KL exceeds it. Raises NonFiniteError on a NaN/inf loss, gradient norm or
+    ("batch", Spinning Up's way: a minibatch keeps its advantages' offset from the batch's mean).
+    Per minibatch: loss = policy_loss + vf_coef · value_loss − ent_coef · entropy; gradient clipped
+    to a global norm of max_grad_norm; one Adam step. target_kl: stop the whole update, before
+    stepping, at the first minibatch whose approximate KL exceeds it. Raises NonFiniteError on a NaN/inf loss, gradient norm or
     parameter (the optimizer step is skipped where the loss or gradient is bad).
     Returns the means over the minibatches stepped, plus explained_variance of the rollout's values.
     """

@@ -1610,7 +1610,8 @@ def test_resume_with_a_different_env_or_model_is_a_clear_error(tmp_path, capsys)
     (["--env", "highway", "--preset", "highway", "--gamma", "0.95"],
      "--gamma 0.95 is the paper's value, which --preset highway changes to 0.925"),
     # the preset's other setting, --position-scale, not given: the check goes on to the next mistake
-    (["--env", "highway", "--preset", "highway", "--total-timesteps", "0"], "--total-timesteps must be a positive integer"),
+    (["--env", "highway", "--preset", "highway", "--total-timesteps", "0"],
+     "--total-timesteps must be a positive integer"),
     (["--env", "roundabout", "--preset", "short-horizon", "--gamma", "0.95"],
      "--gamma 0.95 is the paper's value, which --preset short-horizon changes to 0.8"),
     (["--env", "highway", "--position-scale", "100", "0"],

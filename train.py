@@ -481,7 +481,7 @@ def check_args(args: Args) -> None:
     if args.norm_adv_scope not in ppo.NORM_ADV_SCOPES:
         raise UsageError(f"unknown --norm-adv-scope {args.norm_adv_scope!r}; choose one of: "
                          f"{', '.join(ppo.NORM_ADV_SCOPES)}")
-    if args.norm_adv_scope != PAPER_SETTINGS["norm_adv_scope"] and not args.norm_adv:
+    if args.norm_adv_scope == "batch" and not args.norm_adv:
         raise UsageError(f"--norm-adv-scope {args.norm_adv_scope} needs --norm-adv (it is off)")
     if args.target_kl is not None and not args.target_kl > 0:
         raise UsageError(f"--target-kl must be positive, got {args.target_kl}")
