@@ -52,6 +52,8 @@ VARIANTS = {
     "gamma0.85_lanes10": ["--gamma", "0.85", *LANES10],
     "gamma0.9_lanes10": ["--gamma", "0.9", *LANES10],
     "gamma0.925_lanes10": ["--gamma", "0.925", *LANES10],  # between γ 0.9 + lanes10 (fast) and lanes10 (safe)
+    # three changes: γ 0.9 + lanes10's speed, with the annealed learning rate that cut the paper's crashes
+    "gamma0.9_lanes10_anneal": ["--gamma", "0.9", *LANES10, "--anneal-lr"],
     # not train.py: Stable-Baselines3 PPO with the same network and settings (bench/sb3_train.py)
     "sb3": None,
 }
@@ -68,7 +70,8 @@ PLANS = {
                             + [(v, 0) for v in ("gamma0.8_lanes10", "gamma0.85_lanes10", "gamma0.9_lanes10")]
                             + [("gamma0.9_lanes10", 1), ("gamma0.925_lanes10", 0), ("adv_batch", 0), ("adv_batch", 1),
                                ("gamma0.925_lanes10", 1), ("gamma0.925_lanes10", 2), ("gamma0.8_lanes10", 1),
-                               ("gamma0.85_lanes10", 1)]),
+                               ("gamma0.85_lanes10", 1), ("gamma0.9_lanes10_anneal", 0), ("gamma0.9_lanes10_anneal", 1),
+                               ("gamma0.9_lanes10_anneal", 2)]),
     # the two other scenarios, one seed of the setting most likely to hold: a first look, not a result
     "highway-confirm": ("highway", 100_000, 25_000, 50, 200,
                         [("gamma0.9", 0), ("gamma0.925_lanes10", 0), ("gamma0.9", 1), ("gamma0.9", 2),
