@@ -71,6 +71,24 @@ def _per_env_info(info: dict, i: int, ended: bool) -> dict:
             if key in source and source[f"_{key}"][i]}
 
 
+# The signal that stopped the command line, if any. A signal handler's exception is raised wherever the
+# main thread happens to be; inside a weakref callback or a __del__ Python prints "Exception ignored"
+# and carries on, so the evaluation loop also checks this at every step.
+_stop_signal: int | None = None
+
+
+def stop_on_signal(signum, frame) -> None:
+    """evaluate.py's SIGINT and SIGTERM handler: KeyboardInterrupt(signum), now and at the next step."""
+    global _stop_signal
+    _stop_signal = signum
+    raise KeyboardInterrupt(signum)
+
+
+def raise_if_stopped() -> None:
+    if _stop_signal is not None:
+        raise KeyboardInterrupt(_stop_signal)
+
+
 @torch.no_grad()
 def evaluate_policy(model, env_name, actions="nine", max_vehicles=None, episodes=10, seed=0,
                     n_envs=2, greedy=True, device="cpu", env_config=None, progress=False,
@@ -111,6 +129,7 @@ def evaluate_policy(model, env_name, actions="nine", max_vehicles=None, episodes
     with envs.closing(vec_env), _eval_mode(model), _progress_bar(episodes, env_name, progress) as bar:
         obs, _ = vec_env.reset(seed=[seed + k for k in range(n_envs)])
         while finished < episodes:
+            raise_if_stopped()
             logits, _value = model(*model_inputs(obs, device))
             if greedy:
                 action = logits.argmax(dim=-1)
@@ -782,6 +801,7 @@ def main(argv=None) -> int:
 
     if not args.plots_only:
         for run in runs:
+            raise_if_stopped()
             if args.episodes > 0:
                 print(f"{run.directory}: {args.episodes} test episodes ({run.label}, {run.scenario})", file=sys.stderr)
                 run_test_episodes(run, args.episodes, args.n_envs, greedy=not args.sample, device=args.device)
@@ -806,12 +826,10 @@ def main(argv=None) -> int:
     return 0
 
 
-def _stop(signum, frame):
-    raise KeyboardInterrupt(signum)
-
-
 if __name__ == "__main__":
-    signal.signal(signal.SIGTERM, _stop)  # as Ctrl-C: the workers are closed, one line, no traceback
+    for signum in (signal.SIGINT, signal.SIGTERM):  # SIGTERM as Ctrl-C: workers closed, one line, no traceback
+        if signal.getsignal(signum) is not signal.SIG_IGN:  # ignored on purpose, e.g. a `cmd &` job's SIGINT
+            signal.signal(signum, stop_on_signal)
     try:
         sys.exit(main())
     except KeyboardInterrupt as interrupt:

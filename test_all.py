@@ -24,6 +24,7 @@ import signal
 import subprocess
 import sys
 import time
+import weakref
 from pathlib import Path
 
 import gymnasium as gym
@@ -1889,6 +1890,25 @@ def test_evaluate_stops_on_sigterm_with_one_line_and_no_worker(tmp_path):
     while any(_alive(pid) for pid in workers) and time.monotonic() < deadline:
         time.sleep(0.1)
     assert workers and not any(_alive(pid) for pid in workers), "a worker process outlived evaluate.py"
+
+
+@pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")  # the swallowed one, on purpose
+def test_a_stop_signal_swallowed_in_a_weakref_callback_still_stops_the_evaluation(monkeypatch):
+    # CI once saw SIGTERM's KeyboardInterrupt raised inside a weakref callback, where Python prints
+    # "Exception ignored" and goes on: the evaluation then ran to the end and exited 0.
+    monkeypatch.setattr(evaluate, "_stop_signal", None)
+
+    class Collected:
+        pass
+
+    doomed = Collected()
+    watcher = weakref.ref(doomed, lambda _ref: evaluate.stop_on_signal(signal.SIGTERM, None))
+    del doomed  # the callback raises; Python reports it on stderr and carries on
+    assert watcher() is None
+    model = checkpoint.model_from_args(tiny_args())
+    with pytest.raises(KeyboardInterrupt) as stopped:
+        evaluate.evaluate_policy(model, "highway-fast", episodes=1, n_envs=1)
+    assert stopped.value.args == (signal.SIGTERM,)
 
 
 def test_best_is_bold_and_second_underlined_in_the_right_direction():
