@@ -75,7 +75,8 @@ PLANS = {
     # the two other scenarios, one seed of the setting most likely to hold: a first look, not a result
     "highway-confirm": ("highway", 100_000, 25_000, 50, 200,
                         [("gamma0.9", 0), ("gamma0.925_lanes10", 0), ("gamma0.9", 1), ("gamma0.9", 2),
-                         ("gamma0.925_lanes10", 1), ("gamma0.925_lanes10", 2)]),
+                         ("gamma0.925_lanes10", 1), ("gamma0.925_lanes10", 2), ("gamma0.9_lanes10_anneal", 0),
+                         ("gamma0.9_lanes10_anneal", 1), ("gamma0.9_lanes10_anneal", 2)]),
     "intersection-screen": ("intersection", 200_000, 50_000, 50, 200,
                             [("gamma0.8", 0), ("gamma0.8", 1), ("paper", 0), ("gamma0.8", 2)]),
     "roundabout-sb3": ("roundabout", 100_000, 25_000, 50, 200, [("sb3", 0), ("sb3", 1), ("sb3", 2)]),
