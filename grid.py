@@ -13,7 +13,7 @@ The grid (paper §III):
 Budgets: paper (the paper's steps, episodes and PPO settings) and small (1e5 steps a run, roundabout
 and highway-fast, each with the train.py preset that learned it best in the learning study:
 short-horizon, γ 0.8, on the roundabout and intersection (the intersection's runs had 2e5 steps);
-highway, γ 0.925 with lanes resolved in the input, on highway-fast and highway; --preset sets one
+highway (γ 0.9, lanes resolved in the input, annealed lr) on highway-fast and highway; --preset sets one
 preset for every run).
 A run shared by two groups (e.g. nine actions with the default M) is trained once.
 

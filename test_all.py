@@ -1401,6 +1401,9 @@ def test_presets_change_exactly_the_settings_they_list_and_given_flags_win():
     assert args.gamma == 0.9  # a flag with another value than the paper's wins over the preset
     args, _ = train.prepare(train.Args(env="roundabout", preset="short-horizon", run_dir="unused"))
     assert args.gamma == 0.8
+    # the paper's position scale is None (envs.py's 100 100), so a given 100 100 is told apart and wins
+    args, _ = train.prepare(train.Args(env="highway", preset="highway", position_scale=(100.0, 100.0), run_dir="unused"))
+    assert tuple(args.position_scale) == (100.0, 100.0) and args.gamma == 0.9 and args.anneal_lr
 
 
 def test_position_scale_reaches_the_training_evaluation_and_test_envs(tmp_path, monkeypatch):
@@ -1609,12 +1612,14 @@ def test_resume_with_a_different_env_or_model_is_a_clear_error(tmp_path, capsys)
     (["--env", "roundabout", "--preset", "fast"],
      "invalid choice: 'fast' (choose from 'paper', 'short-horizon', 'highway')"),
     (["--env", "highway", "--preset", "highway", "--gamma", "0.95"],
-     "--gamma 0.95 is the paper's value, which --preset highway changes to 0.925"),
+     "--gamma 0.95 is the paper's value, which --preset highway changes to --gamma 0.9"),
+    (["--env", "highway", "--preset", "highway", "--no-anneal-lr"],
+     "--no-anneal-lr is the paper's value, which --preset highway changes to --anneal-lr"),
     # the preset's other setting, --position-scale, not given: the check goes on to the next mistake
     (["--env", "highway", "--preset", "highway", "--total-timesteps", "0"],
      "--total-timesteps must be a positive integer"),
     (["--env", "roundabout", "--preset", "short-horizon", "--gamma", "0.95"],
-     "--gamma 0.95 is the paper's value, which --preset short-horizon changes to 0.8"),
+     "--gamma 0.95 is the paper's value, which --preset short-horizon changes to --gamma 0.8"),
     (["--env", "highway", "--position-scale", "100", "0"],
      "--position-scale must be two positive numbers X Y (metres), got [100.0, 0.0]"),
     (["--env", "highway", "--position-scale", "100"], "argument --position-scale: expected 2 arguments"),

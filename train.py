@@ -86,15 +86,17 @@ PRESETS = {
     # horizon (highway-env's own PPO example uses γ 0.8) weighs the next steps' speed against the
     # crash risk a few steps ahead, and the policy learns to yield and then go.
     "short-horizon": {"gamma": 0.8},
-    # On the highway γ 0.95 crawls at the lowest target speed. γ 0.925 looks far enough ahead to gain
-    # speed, and y, Δy in units of 10 m (not 100 m) put the 4 m lanes 0.4 apart in the input instead of
-    # 0.04, which alone cut highway-fast's crashes from 6.2 % to 0.8 %.
-    "highway": {"gamma": 0.925, "position_scale": [100.0, 10.0]},
+    # On the highway γ 0.95 crawls at the lowest target speed; γ 0.9 looks far enough ahead to gain
+    # speed. y, Δy in units of 10 m (not 100 m) put the 4 m lanes 0.4 apart in the input instead of 0.04
+    # (alone, that cut highway-fast's crashes from 6.2 % to 0.8 %), and a learning rate annealed to 0
+    # settles the policy by the end of a short budget. Together: 26.4 m/s, 8.8 % on highway-fast.
+    "highway": {"gamma": 0.9, "position_scale": [100.0, 10.0], "anneal_lr": True},
 }
 PRESET_HELP = {
     "paper": "the paper's settings",
     "short-horizon": "γ 0.8 instead of 0.95, learns the roundabout (README: Learning results)",
-    "highway": "γ 0.925 and --position-scale 100 10, the best highway-fast setting found (README: Learning results)",
+    "highway": "γ 0.9, --position-scale 100 10 and --anneal-lr, learns highway-fast in 1e5 steps "
+               "(README: Learning results)",
 }
 
 
@@ -458,6 +460,13 @@ def _flag_name(name: str) -> str:
     return "--" + name.replace("_", "-")
 
 
+def _as_flags(name: str, value) -> str:
+    """A setting as the command line writes it: --gamma 0.9, --anneal-lr, --no-anneal-lr."""
+    if isinstance(value, bool):
+        return _flag_name(name) if value else "--no-" + name.replace("_", "-")
+    return f"{_flag_name(name)} {value}"
+
+
 def check_args(args: Args) -> None:
     for name in ("n_envs", "num_steps", "total_timesteps", "eval_every", "minibatch_size", "update_epochs",
                  "torch_threads"):
@@ -643,8 +652,9 @@ def main(argv=None) -> int:
     try:
         for name, value in PRESETS[given.get("preset", "paper")].items():
             if name in given and given[name] == PAPER_SETTINGS[name]:  # apply_preset could not tell it from the default
-                raise UsageError(f"{_flag_name(name)} {given[name]} is the paper's value, which --preset "
-                                 f"{given['preset']} changes to {value}: use --preset paper with the flags instead")
+                raise UsageError(f"{_as_flags(name, given[name])} is the paper's value, which --preset "
+                                 f"{given['preset']} changes to {_as_flags(name, value)}: use --preset paper "
+                                 f"with the flags instead")
         run_dir = train(Args(**given))
     except UsageError as error:
         parser.error(str(error))
