@@ -72,11 +72,12 @@ PLANS = {
                                ("gamma0.925_lanes10", 1), ("gamma0.925_lanes10", 2), ("gamma0.8_lanes10", 1),
                                ("gamma0.85_lanes10", 1), ("gamma0.9_lanes10_anneal", 0), ("gamma0.9_lanes10_anneal", 1),
                                ("gamma0.9_lanes10_anneal", 2)]),
-    # the two other scenarios, one seed of the setting most likely to hold: a first look, not a result
+    # highway-v0: the highway preset's seeds (the highway-fast winner), and a first look at two other settings
     "highway-confirm": ("highway", 100_000, 25_000, 50, 200,
                         [("gamma0.9", 0), ("gamma0.925_lanes10", 0), ("gamma0.9", 1), ("gamma0.9", 2),
                          ("gamma0.925_lanes10", 1), ("gamma0.925_lanes10", 2), ("gamma0.9_lanes10_anneal", 0),
                          ("gamma0.9_lanes10_anneal", 1), ("gamma0.9_lanes10_anneal", 2)]),
+    # the intersection: the short-horizon preset's seeds and one seed of the paper's settings
     "intersection-screen": ("intersection", 200_000, 50_000, 50, 200,
                             [("gamma0.8", 0), ("gamma0.8", 1), ("paper", 0), ("gamma0.8", 2)]),
     "roundabout-sb3": ("roundabout", 100_000, 25_000, 50, 200, [("sb3", 0), ("sb3", 1), ("sb3", 2)]),
