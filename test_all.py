@@ -52,6 +52,9 @@ from baselines import DeepSet, EgoAttention, LFFDS, MODELS
 from perceiver import DecisionPerceiver
 
 ROOT = REPO = Path(__file__).resolve().parent
+sys.path.append(str(REPO / "bench"))  # bench/ holds scripts, not a package; one of them is tested here
+import crash_causes  # noqa: E402
+
 torch.set_num_threads(1)  # tests run beside env worker processes on 2 cores
 os.environ.setdefault("SDL_VIDEODRIVER", "offscreen")  # headless rendering (dummy gives black frames)
 
@@ -1840,6 +1843,65 @@ def test_fresh_models_give_valid_metrics_table_json_and_csv(tmp_path, capsys):
     assert "Arrival [%] ↑" not in table[0]  # only with an intersection run
     assert (out / "results.md").read_text() in capsys.readouterr().out
     assert len(json.loads((out / "results.json").read_text())) == 2
+
+
+def _crash_causes(*argv):
+    result = subprocess.run([sys.executable, "bench/crash_causes.py", *map(str, argv)], cwd=REPO,
+                            capture_output=True, text=True, timeout=240, env=dict(os.environ, OMP_NUM_THREADS="1"))
+    return result
+
+
+def test_crash_causes_replays_the_tests_crashes_and_only_those_with_only_crashed(tmp_path):
+    # An untrained greedy network on a short, sparse highway-fast crashes in some of its test episodes.
+    short_sparse = {"vehicles_count": 5, "duration": 10}
+    run = make_run_dir(tmp_path, "dp", tiny_args("decision_perceiver", env_config=short_sparse), seed=0)
+    assert evaluate.main([str(run), "--episodes", "6", "--n-envs", "2", "--out", str(tmp_path / "report")]) == 0
+    with open(run / "test_episodes.csv", newline="") as handle:
+        rows = list(csv.DictReader(handle))
+    crashed = [int(row["episode"]) for row in rows if row["crashed"] == "True"]
+    assert 0 < len(crashed) < 6, "the check needs crashed and uncrashed episodes"
+
+    full, only = tmp_path / "full.json", tmp_path / "only.json"
+    assert _crash_causes(run, "--episodes", 6, "--out", full).returncode == 0
+    assert _crash_causes(run, "--episodes", 6, "--only-crashed", "--out", only).returncode == 0
+    full_row, = json.loads(full.read_text())["rows"]
+    only_row, = json.loads(only.read_text())["rows"]
+    assert full_row["crashes_match_test_episodes_csv"] is True and only_row["crashes_match_test_episodes_csv"] is True
+    assert [c["episode"] for c in full_row["per_crash"]] == crashed
+    assert only_row["per_crash"] == full_row["per_crash"]  # same crashes, same geometry, same sideways movers
+    assert sum(full_row["moved_sideways"].values()) == len(crashed)
+
+    # A test file that no longer matches the policy stops the replay, naming the episode.
+    survivor = next(k for k in range(6) if k not in crashed)
+    rows[survivor]["crashed"] = "True"
+    with open(run / "test_episodes.csv", "w", newline="") as handle:
+        writer = csv.DictWriter(handle, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+    result = _crash_causes(run, "--episodes", 6, "--only-crashed", "--out", only)
+    assert result.returncode != 0
+    assert f"test episodes [{survivor}] crashed in evaluate.py's test but not in this replay" in result.stderr
+
+    (run / "test_episodes.csv").unlink()
+    result = _crash_causes(run, "--only-crashed", "--out", only)
+    assert result.returncode != 0 and "--only-crashed needs" in result.stderr and "test_episodes.csv" in result.stderr
+
+
+def test_crash_causes_tells_a_lane_change_from_lane_keeping():
+    # A vehicle counts as moving sideways when its heading is over 1 degree off the road: a lane change
+    # must cross that line, and lane keeping, before and after it, must stay under it.
+    env = envs.make_env("highway-fast", config={"vehicles_count": 0, "initial_lane_id": 1}, seed=0)
+    env.reset(seed=0)
+    names = envs.action_names("highway-fast", "nine")
+    ego = env.unwrapped.vehicle
+    sideways = []
+    for action in ["KEEP"] * 3 + ["LEFT_FULL"] + ["KEEP"] * 6:
+        env.step(names.index(action))
+        sideways.append(crash_causes.moving_sideways(ego))
+    assert sideways[:3] == [False] * 3 and sideways[3] and sideways[-2:] == [False, False]
+    assert ego.lane_index[2] == 0  # the lane change happened
+    assert crash_causes.who_moved_sideways(True, False) == "ego"
+    assert crash_causes.who_moved_sideways(False, True) == "other vehicle"
 
 
 def test_a_real_training_run_is_tested_and_plotted(tmp_path):

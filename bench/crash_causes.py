@@ -1,6 +1,7 @@
 """Why a trained highway policy crashes: replays its greedy test episodes and classifies each crash.
 
-    python bench/crash_causes.py RUN_DIR [RUN_DIR ...] [--episodes 200] [--out bench/results/crash_causes.json]
+    python bench/crash_causes.py RUN_DIR [RUN_DIR ...] [--episodes 200] [--only-crashed]
+                                 [--out bench/results/crash_causes.json]
 
 Episode k is played from reset(seed=train seed + 20_000 + k), the seeds of evaluate.py's test, so the
 crashes are the test's own (the script checks its crash flags against the run's test_episodes.csv
@@ -9,7 +10,13 @@ where present). The run's policy.pt (or checkpoint.pt) must be there.
 For each crash it records where the vehicle the ego collided with was, in world axes (the highway is
 straight along x): behind the ego and within 2 m laterally (the ego was hit from behind: it braked or
 cut in front of faster traffic), ahead and within 2 m (the ego ran into it), or further to the side
-(a sideswipe during a lane change); plus the ego's last action and its offset from its lane's centre.
+(a sideswipe during a lane change); plus the ego's last action and its offset from its lane's centre,
+and which of the two was moving sideways at the crash (heading more than 1° off the road's axis): the
+ego, the other vehicle, both or neither. A crash where only the other vehicle moved sideways is one the
+ego did not start, like those of a policy that never changes lane.
+
+--only-crashed replays only the episodes that test_episodes.csv marks as crashed (a highway-v0 test of
+200 episodes takes minutes instead of half an hour); each must crash again, or the script stops.
 """
 
 from __future__ import annotations
@@ -32,6 +39,7 @@ import evaluate  # noqa: E402
 from perceiver import model_inputs  # noqa: E402
 
 SAME_LANE = 2.0  # [m] |Δy| below this: the partner was in the ego's lane (lanes are 4 m wide)
+SIDEWAYS = np.sin(np.radians(1.0))  # |sin θ| above this: moving sideways (0.44 m/s at 25 m/s); lane keeping stays below
 HIGHWAYS = ("highway", "highway-fast")
 
 
@@ -49,7 +57,27 @@ def geometry(ego_position: np.ndarray, partner_position: np.ndarray) -> str:
     return "ran into the vehicle ahead" if dx > 0 else "hit from behind"
 
 
-def replay(directory: Path, episodes: int) -> dict:
+def moving_sideways(vehicle) -> bool:
+    """The highway runs along x, so a heading off that axis is a lane change (or a swerve) in progress."""
+    return bool(abs(np.sin(vehicle.heading)) > SIDEWAYS)
+
+
+def who_moved_sideways(ego_sideways: bool, partner_sideways: bool) -> str:
+    return {(True, True): "both", (True, False): "ego", (False, True): "other vehicle",
+            (False, False): "neither"}[(ego_sideways, partner_sideways)]
+
+
+def crashed_test_episodes(directory: Path) -> list[int]:
+    """Indices of the episodes that the run's test_episodes.csv marks as crashed."""
+    test_csv = directory / "test_episodes.csv"
+    if not test_csv.is_file():
+        raise SystemExit(f"crash_causes.py: --only-crashed needs {test_csv}, which is missing; "
+                         f"run evaluate.py on the run first or drop --only-crashed")
+    with open(test_csv, newline="") as handle:
+        return [int(row["episode"]) for row in csv.DictReader(handle) if row["crashed"] == "True"]
+
+
+def replay(directory: Path, episodes: int, only_crashed: bool = False) -> dict:
     run = evaluate.load_run(directory)
     if run.scenario not in HIGHWAYS:
         raise SystemExit(f"crash_causes.py: {directory} is a {run.scenario!r} run; "
@@ -59,9 +87,10 @@ def replay(directory: Path, episodes: int) -> dict:
     env = envs.make_env(run.scenario, **kwargs)
     names = envs.action_names(run.scenario, kwargs["actions"])
     test_seed = int(run.args.get("seed", 0)) + evaluate.TEST_SEED_OFFSET  # as evaluate.run_test_episodes
+    to_play = [k for k in crashed_test_episodes(directory) if k < episodes] if only_crashed else range(episodes)
     crashes = []
     crashed_flags = []
-    for k in range(episodes):
+    for k in to_play:
         obs, _ = env.reset(seed=test_seed + k)
         while True:
             with torch.no_grad():
@@ -79,12 +108,20 @@ def replay(directory: Path, episodes: int) -> dict:
         _, lateral = ego.lane.local_coordinates(ego.position)
         crashes.append({"episode": k, "last_action": names[action],
                         "geometry": "unknown" if partner is None else geometry(ego.position, partner.position),
-                        "lateral_offset_m": float(lateral)})
+                        "lateral_offset_m": float(lateral),
+                        "moved_sideways": "unknown" if partner is None else
+                        who_moved_sideways(moving_sideways(ego), moving_sideways(partner))})
     env.close()
 
     matches_test = None
     test_csv = directory / "test_episodes.csv"
-    if test_csv.is_file():
+    if only_crashed:
+        matches_test = all(crashed_flags)
+        if not matches_test:
+            missed = [k for k, flag in zip(to_play, crashed_flags) if not flag]
+            raise SystemExit(f"crash_causes.py: {directory}: test episodes {missed} crashed in evaluate.py's "
+                             f"test but not in this replay; the run's code or checkpoint has changed")
+    elif test_csv.is_file():
         with open(test_csv, newline="") as handle:
             rows = [row for row in csv.DictReader(handle)][:episodes]
         matches_test = [row["crashed"] == "True" for row in rows] == crashed_flags[: len(rows)]
@@ -93,8 +130,9 @@ def replay(directory: Path, episodes: int) -> dict:
     lateral_last = sum(("LEFT" in c["last_action"] or "RIGHT" in c["last_action"]) for c in crashes)
     return {"run": str(directory.relative_to(ROOT) if directory.is_relative_to(ROOT) else directory),
             "env": run.scenario, "test_seeds": [test_seed, test_seed + episodes - 1], "episodes": episodes,
-            "crashes": len(crashes),
+            "replayed": "crashed test episodes only" if only_crashed else "all", "crashes": len(crashes),
             "geometry": dict(kinds.most_common()), "last_action_lateral": lateral_last,
+            "moved_sideways": dict(collections.Counter(c["moved_sideways"] for c in crashes).most_common()),
             "last_actions": dict(collections.Counter(c["last_action"] for c in crashes).most_common()),
             "crashes_match_test_episodes_csv": matches_test, "per_crash": crashes}
 
@@ -103,18 +141,22 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("runs", nargs="+", type=Path, help="run directories (highway or highway-fast)")
     parser.add_argument("--episodes", type=int, default=200, help="test episodes to replay (default: 200)")
+    parser.add_argument("--only-crashed", action="store_true",
+                        help="replay only the episodes test_episodes.csv marks as crashed (same crashes, far faster)")
     parser.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "crash_causes.json")
     args = parser.parse_args()
     torch.set_num_threads(1)
-    rows = [replay(directory.resolve(), args.episodes) for directory in args.runs]
+    rows = [replay(directory.resolve(), args.episodes, args.only_crashed) for directory in args.runs]
     args.out.write_text(json.dumps({"command": "python bench/crash_causes.py " + " ".join(sys.argv[1:]),
                                     "rows": rows}, indent=1) + "\n")
-    print("| run | crashes / episodes | hit from behind | ran into the vehicle ahead | side | last action lateral |")
-    print("|---|---|---|---|---|---|")
+    print("| run | crashes / episodes | hit from behind | ran into the vehicle ahead | side | last action lateral "
+          "| moving sideways: ego / other / both / neither |")
+    print("|---|---|---|---|---|---|---|")
     for row in rows:
-        g = row["geometry"]
+        g, m = row["geometry"], row["moved_sideways"]
         print(f"| {row['run']} | {row['crashes']} / {row['episodes']} | {g.get('hit from behind', 0)} | "
-              f"{g.get('ran into the vehicle ahead', 0)} | {g.get('side', 0)} | {row['last_action_lateral']} |")
+              f"{g.get('ran into the vehicle ahead', 0)} | {g.get('side', 0)} | {row['last_action_lateral']} | "
+              f"{m.get('ego', 0)} / {m.get('other vehicle', 0)} / {m.get('both', 0)} / {m.get('neither', 0)} |")
     print(f"written: {args.out}")
 
 

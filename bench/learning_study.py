@@ -77,6 +77,9 @@ PLANS = {
                         [("gamma0.9", 0), ("gamma0.925_lanes10", 0), ("gamma0.9", 1), ("gamma0.9", 2),
                          ("gamma0.925_lanes10", 1), ("gamma0.925_lanes10", 2), ("gamma0.9_lanes10_anneal", 0),
                          ("gamma0.9_lanes10_anneal", 1), ("gamma0.9_lanes10_anneal", 2)]),
+    # highway-v0 for twice the budget: do the highway preset's crashes fall with more training? (the
+    # paper trained 1e6 steps); its learning rate anneals over the 2e5 steps
+    "highway-long": ("highway", 200_000, 25_000, 50, 200, [("gamma0.9_lanes10_anneal", 0)]),
     # the intersection: the short-horizon preset's seeds and one seed of the paper's settings
     "intersection-screen": ("intersection", 200_000, 50_000, 50, 200,
                             [("gamma0.8", 0), ("gamma0.8", 1), ("paper", 0), ("gamma0.8", 2)]),
