@@ -137,6 +137,8 @@ PAPER_FINAL = {  # the paper's DecisionPerceiver, 500 test episodes: (velocity m
     "highway": (29.25, 0.0), "intersection": (8.24, 43.2), "roundabout": (9.95, 0.0),
 }
 SEED_STYLES = ("-", "--", ":")
+# the variants that train.py's presets name: short-horizon = gamma0.8, highway = gamma0.9_lanes10_anneal
+PRESET_VARIANTS = ("gamma0.9_lanes10_anneal", "gamma0.8")
 FLOOR_STYLES = {"keep lane": ":", "stop and wait": "--", "always faster": "-."}
 
 
@@ -226,13 +228,20 @@ def plot_curves(plan: str, env: str, floors: dict) -> None:
     import matplotlib.pyplot as plt
 
     figure, (speed_axis, early_axis) = plt.subplots(1, 2, figsize=(13, 4))
-    colours = dict(zip(VARIANTS, plt.get_cmap("tab20").colors))  # one colour per variant (up to 20)
+    # One colour per variant of the plan: tab20's strong colours before its light ones, the presets'
+    # variants first and drawn thicker; tab20's greys are left to the floors.
+    tab20 = plt.get_cmap("tab20").colors
+    palette = [c for k, c in enumerate(tab20[0::2]) if k != 7] + [c for k, c in enumerate(tab20[1::2]) if k != 7]
+    in_plan = list(dict.fromkeys(v for v, _ in PLANS[plan][5]))
+    ordered = [v for v in PRESET_VARIANTS if v in in_plan] + [v for v in in_plan if v not in PRESET_VARIANTS]
+    colours = dict(zip(ordered, palette))
     for variant, seed in PLANS[plan][5]:
         curve = read_eval_csv(run_dir(plan, variant, seed))
         if curve is None:
             continue
         label = variant if seed == min(s for v, s in PLANS[plan][5] if v == variant) else None
-        style = dict(color=colours[variant], marker="o", markersize=3, linestyle=SEED_STYLES[seed % len(SEED_STYLES)])
+        style = dict(color=colours[variant], marker="o", markersize=3, linestyle=SEED_STYLES[seed % len(SEED_STYLES)],
+                     linewidth=2.5 if variant in PRESET_VARIANTS else 1.5)
         speed_axis.plot(curve["global_step"], curve["velocity_mean"], label=label, **style)
         early_axis.plot(curve["global_step"], 100 * curve["early_termination_rate"], **style)
     for name, row in floors.items():
