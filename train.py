@@ -89,7 +89,8 @@ PRESETS = {
     # On the highway γ 0.95 crawls at the lowest target speed; γ 0.9 looks far enough ahead to gain
     # speed. y, Δy in units of 10 m (not 100 m) put the 4 m lanes 0.4 apart in the input instead of 0.04
     # (alone, that cut highway-fast's crashes from 6.2 % to 0.8 %), and a learning rate annealed to 0
-    # settles the policy by the end of a short budget. Together: 26.4 m/s, 8.8 % on highway-fast.
+    # settles the policy by the end of a short budget. Together, in 1e5 steps (3 seeds): 26.4 m/s, 8.8 %
+    # on highway-fast; 28.4 m/s, 7.7 % on highway-v0.
     "highway": {"gamma": 0.9, "position_scale": [100.0, 10.0], "anneal_lr": True},
 }
 PRESET_HELP = {
