@@ -71,7 +71,7 @@ PLANS = {
                             + [("gamma0.9_lanes10", 1), ("gamma0.925_lanes10", 0), ("adv_batch", 0), ("adv_batch", 1),
                                ("gamma0.925_lanes10", 1), ("gamma0.925_lanes10", 2), ("gamma0.8_lanes10", 1),
                                ("gamma0.85_lanes10", 1), ("gamma0.9_lanes10_anneal", 0), ("gamma0.9_lanes10_anneal", 1),
-                               ("gamma0.9_lanes10_anneal", 2)]),
+                               ("gamma0.9_lanes10_anneal", 2), ("gamma0.9_lanes10_anneal", 3)]),
     # highway-v0: the highway preset's seeds (the highway-fast winner), and a first look at two other settings
     "highway-confirm": ("highway", 100_000, 25_000, 50, 200,
                         [("gamma0.9", 0), ("gamma0.925_lanes10", 0), ("gamma0.9", 1), ("gamma0.9", 2),
@@ -136,7 +136,7 @@ def run_one(plan: str, variant: str, seed: int) -> None:
 PAPER_FINAL = {  # the paper's DecisionPerceiver, 500 test episodes: (velocity m/s, early termination %)
     "highway": (29.25, 0.0), "intersection": (8.24, 43.2), "roundabout": (9.95, 0.0),
 }
-SEED_STYLES = ("-", "--", ":")
+SEED_STYLES = ("-", "--", ":", (0, (3, 1, 1, 1, 1, 1)))  # seed 0 solid, 1 dashed, 2 dotted, 3 dash-dot-dot
 # the variants that train.py's presets name: short-horizon = gamma0.8, highway = gamma0.9_lanes10_anneal
 PRESET_VARIANTS = ("gamma0.9_lanes10_anneal", "gamma0.8")
 FLOOR_STYLES = {"keep lane": ":", "stop and wait": "--", "always faster": "-."}
@@ -255,7 +255,7 @@ def plot_curves(plan: str, env: str, floors: dict) -> None:
         early_axis.axhline(PAPER_FINAL[env][1], color="black", linewidth=1.5)
     label_axes(speed_axis, early_axis, legend=False)  # beside the panels: a dozen variants would cover the curves
     figure.legend(*speed_axis.get_legend_handles_labels(), loc="center right", fontsize=7)
-    figure.suptitle(f"{plan}: greedy evaluations during training (seed 0 solid, 1 dashed, 2 dotted)")
+    figure.suptitle(f"{plan}: greedy evaluations during training (seed 0 solid, 1 dashed, 2 dotted, 3 dash-dot-dot)")
     figure.tight_layout(rect=(0, 0, 0.88, 1))
     figure.savefig(RESULTS / plan / "curves.png", dpi=110)
     plt.close(figure)
