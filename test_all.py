@@ -1322,10 +1322,14 @@ def _usage_error(capsys, *argv) -> bool:
     return exit_info.value.code == 2
 
 
-def _run_cli(*argv, timeout=240):
+def _run_script(script, *argv, timeout=240):
     env = dict(os.environ, OMP_NUM_THREADS="1")
-    return subprocess.run([sys.executable, "train.py", *argv], cwd=REPO, capture_output=True, text=True,
+    return subprocess.run([sys.executable, script, *map(str, argv)], cwd=REPO, capture_output=True, text=True,
                           timeout=timeout, env=env)
+
+
+def _run_cli(*argv, timeout=240):
+    return _run_script("train.py", *argv, timeout=timeout)
 
 
 def _children(pid: int) -> list[int]:
@@ -1845,12 +1849,6 @@ def test_fresh_models_give_valid_metrics_table_json_and_csv(tmp_path, capsys):
     assert len(json.loads((out / "results.json").read_text())) == 2
 
 
-def _crash_causes(*argv):
-    result = subprocess.run([sys.executable, "bench/crash_causes.py", *map(str, argv)], cwd=REPO,
-                            capture_output=True, text=True, timeout=240, env=dict(os.environ, OMP_NUM_THREADS="1"))
-    return result
-
-
 def test_crash_causes_replays_the_tests_crashes_and_only_those_with_only_crashed(tmp_path):
     # An untrained greedy network on a short, sparse highway-fast crashes in some of its test episodes.
     short_sparse = {"vehicles_count": 5, "duration": 10}
@@ -1862,8 +1860,8 @@ def test_crash_causes_replays_the_tests_crashes_and_only_those_with_only_crashed
     assert 0 < len(crashed) < 6, "the check needs crashed and uncrashed episodes"
 
     full, only = tmp_path / "full.json", tmp_path / "only.json"
-    assert _crash_causes(run, "--episodes", 6, "--out", full).returncode == 0
-    assert _crash_causes(run, "--episodes", 6, "--only-crashed", "--out", only).returncode == 0
+    assert _run_script("bench/crash_causes.py", run, "--episodes", 6, "--out", full).returncode == 0
+    assert _run_script("bench/crash_causes.py", run, "--episodes", 6, "--only-crashed", "--out", only).returncode == 0
     full_row, = json.loads(full.read_text())["rows"]
     only_row, = json.loads(only.read_text())["rows"]
     assert full_row["crashes_match_test_episodes_csv"] is True and only_row["crashes_match_test_episodes_csv"] is True
@@ -1878,12 +1876,12 @@ def test_crash_causes_replays_the_tests_crashes_and_only_those_with_only_crashed
         writer = csv.DictWriter(handle, fieldnames=list(rows[0]))
         writer.writeheader()
         writer.writerows(rows)
-    result = _crash_causes(run, "--episodes", 6, "--only-crashed", "--out", only)
+    result = _run_script("bench/crash_causes.py", run, "--episodes", 6, "--only-crashed", "--out", only)
     assert result.returncode != 0
     assert f"test episodes [{survivor}] crashed in evaluate.py's test but not in this replay" in result.stderr
 
     (run / "test_episodes.csv").unlink()
-    result = _crash_causes(run, "--only-crashed", "--out", only)
+    result = _run_script("bench/crash_causes.py", run, "--only-crashed", "--out", only)
     assert result.returncode != 0 and "--only-crashed needs" in result.stderr and "test_episodes.csv" in result.stderr
 
 

@@ -15,8 +15,9 @@ and which of the two was moving sideways at the crash (heading more than 1° off
 ego, the other vehicle, both or neither. A crash where only the other vehicle moved sideways is one the
 ego did not start, like those of a policy that never changes lane.
 
---only-crashed replays only the episodes that test_episodes.csv marks as crashed (a highway-v0 test of
-200 episodes takes minutes instead of half an hour); each must crash again, or the script stops.
+--only-crashed replays only the episodes that test_episodes.csv marks as crashed (on highway-v0, one
+run's 11 crashed test episodes took 11 s here, all 200 episodes 3 min 56 s); each must crash again, or
+the script stops.
 """
 
 from __future__ import annotations
@@ -67,14 +68,13 @@ def who_moved_sideways(ego_sideways: bool, partner_sideways: bool) -> str:
             (False, False): "neither"}[(ego_sideways, partner_sideways)]
 
 
-def crashed_test_episodes(directory: Path) -> list[int]:
-    """Indices of the episodes that the run's test_episodes.csv marks as crashed."""
+def test_crash_flags(directory: Path) -> list[bool] | None:
+    """Episode k's crash flag from the run's test_episodes.csv (evaluate.py's test), or None without one."""
     test_csv = directory / "test_episodes.csv"
     if not test_csv.is_file():
-        raise SystemExit(f"crash_causes.py: --only-crashed needs {test_csv}, which is missing; "
-                         f"run evaluate.py on the run first or drop --only-crashed")
+        return None
     with open(test_csv, newline="") as handle:
-        return [int(row["episode"]) for row in csv.DictReader(handle) if row["crashed"] == "True"]
+        return [row["crashed"] == "True" for row in csv.DictReader(handle)]
 
 
 def replay(directory: Path, episodes: int, only_crashed: bool = False) -> dict:
@@ -87,7 +87,11 @@ def replay(directory: Path, episodes: int, only_crashed: bool = False) -> dict:
     env = envs.make_env(run.scenario, **kwargs)
     names = envs.action_names(run.scenario, kwargs["actions"])
     test_seed = int(run.args.get("seed", 0)) + evaluate.TEST_SEED_OFFSET  # as evaluate.run_test_episodes
-    to_play = [k for k in crashed_test_episodes(directory) if k < episodes] if only_crashed else range(episodes)
+    test_flags = test_crash_flags(directory)
+    if only_crashed and test_flags is None:
+        raise SystemExit(f"crash_causes.py: --only-crashed needs {directory / 'test_episodes.csv'}, which is "
+                         f"missing; run evaluate.py on the run first or drop --only-crashed")
+    to_play = [k for k, crashed in enumerate(test_flags[:episodes]) if crashed] if only_crashed else range(episodes)
     crashes = []
     crashed_flags = []
     for k in to_play:
@@ -113,18 +117,14 @@ def replay(directory: Path, episodes: int, only_crashed: bool = False) -> dict:
                         who_moved_sideways(moving_sideways(ego), moving_sideways(partner))})
     env.close()
 
-    matches_test = None
-    test_csv = directory / "test_episodes.csv"
     if only_crashed:
-        matches_test = all(crashed_flags)
-        if not matches_test:
-            missed = [k for k, flag in zip(to_play, crashed_flags) if not flag]
+        missed = [k for k, crashed in zip(to_play, crashed_flags) if not crashed]
+        if missed:
             raise SystemExit(f"crash_causes.py: {directory}: test episodes {missed} crashed in evaluate.py's "
                              f"test but not in this replay; the run's code or checkpoint has changed")
-    elif test_csv.is_file():
-        with open(test_csv, newline="") as handle:
-            rows = [row for row in csv.DictReader(handle)][:episodes]
-        matches_test = [row["crashed"] == "True" for row in rows] == crashed_flags[: len(rows)]
+        matches_test = True
+    else:
+        matches_test = None if test_flags is None else test_flags[:episodes] == crashed_flags[: len(test_flags)]
 
     kinds = collections.Counter(c["geometry"] for c in crashes)
     lateral_last = sum(("LEFT" in c["last_action"] or "RIGHT" in c["last_action"]) for c in crashes)

@@ -230,7 +230,7 @@ def plot_curves(plan: str, env: str, floors: dict) -> None:
     figure, (speed_axis, early_axis) = plt.subplots(1, 2, figsize=(13, 4))
     # One colour per variant of the plan: tab20's strong colours before its light ones, the presets'
     # variants first and drawn thicker; tab20's greys are left to the floors.
-    tab20 = plt.get_cmap("tab20").colors
+    tab20 = plt.get_cmap("tab20").colors  # ten (strong, light) pairs; pair 7 is grey
     palette = [c for k, c in enumerate(tab20[0::2]) if k != 7] + [c for k, c in enumerate(tab20[1::2]) if k != 7]
     in_plan = list(dict.fromkeys(v for v, _ in PLANS[plan][5]))
     ordered = [v for v in PRESET_VARIANTS if v in in_plan] + [v for v in in_plan if v not in PRESET_VARIANTS]
