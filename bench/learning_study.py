@@ -54,6 +54,9 @@ VARIANTS = {
     "gamma0.925_lanes10": ["--gamma", "0.925", *LANES10],  # between γ 0.9 + lanes10 (fast) and lanes10 (safe)
     # three changes: γ 0.9 + lanes10's speed, with the annealed learning rate that cut the paper's crashes
     "gamma0.9_lanes10_anneal": ["--gamma", "0.9", *LANES10, "--anneal-lr"],
+    # the same with γ 0.925: the highway preset's highway-v0 speed has room to spare, its crashes are its own
+    # lane changes, and a longer horizon drove slower and safer on highway-fast
+    "gamma0.925_lanes10_anneal": ["--gamma", "0.925", *LANES10, "--anneal-lr"],
     # not train.py: Stable-Baselines3 PPO with the same network and settings (bench/sb3_train.py)
     "sb3": None,
 }
@@ -72,11 +75,14 @@ PLANS = {
                                ("gamma0.925_lanes10", 1), ("gamma0.925_lanes10", 2), ("gamma0.8_lanes10", 1),
                                ("gamma0.85_lanes10", 1), ("gamma0.9_lanes10_anneal", 0), ("gamma0.9_lanes10_anneal", 1),
                                ("gamma0.9_lanes10_anneal", 2), ("gamma0.9_lanes10_anneal", 3)]),
-    # highway-v0: the highway preset's seeds (the highway-fast winner), and a first look at two other settings
+    # highway-v0: the highway preset's seeds (the highway-fast winner), a first look at two other settings, and
+    # the preset with γ 0.925 (slower, to crash less)
     "highway-confirm": ("highway", 100_000, 25_000, 50, 200,
                         [("gamma0.9", 0), ("gamma0.925_lanes10", 0), ("gamma0.9", 1), ("gamma0.9", 2),
                          ("gamma0.925_lanes10", 1), ("gamma0.925_lanes10", 2), ("gamma0.9_lanes10_anneal", 0),
-                         ("gamma0.9_lanes10_anneal", 1), ("gamma0.9_lanes10_anneal", 2)]),
+                         ("gamma0.9_lanes10_anneal", 1), ("gamma0.9_lanes10_anneal", 2),
+                         ("gamma0.925_lanes10_anneal", 0), ("gamma0.925_lanes10_anneal", 1),
+                         ("gamma0.925_lanes10_anneal", 2)]),
     # highway-v0 for twice the budget: do the highway preset's crashes fall with more training? (the
     # paper trained 1e6 steps); its learning rate anneals over the 2e5 steps
     "highway-long": ("highway", 200_000, 25_000, 50, 200, [("gamma0.9_lanes10_anneal", 0)]),
