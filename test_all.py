@@ -2283,16 +2283,6 @@ def env_strict(env):
             strict(u.road.np_random.get_state() if hasattr(u.road.np_random, "get_state") else None))
 
 
-def vc_assert_same(stock, fast, where):
-    if stock == fast:
-        return
-    if isinstance(stock, tuple) and isinstance(fast, tuple) and len(stock) == len(fast):
-        for i, (a, b) in enumerate(zip(stock, fast)):
-            if a != b:
-                vc_assert_same(a, b, f"{where}[{i}]")
-    raise AssertionError(f"{where}: stock {stock!r} != accelerated {fast!r}")
-
-
 def frames(env):
     u = env.unwrapped
     return int(u.config["simulation_frequency"] // u.config["policy_frequency"])
@@ -2303,7 +2293,7 @@ def lockstep(name, actions, seed, steps, config=None, per_frame=False):
     stock = envs.make_env(name, actions=actions, seed=seed, accelerate=False, config=config)
     fast = envs.make_env(name, actions=actions, seed=seed, accelerate=True, config=config)
     assert isinstance(fast.unwrapped.road, fastsim.FastRoad) and not isinstance(stock.unwrapped.road, fastsim.FastRoad)
-    vc_assert_same(env_strict(stock), env_strict(fast), f"{name} reset")
+    assert_same(env_strict(stock), env_strict(fast), f"{name} reset")
     rng = np.random.default_rng(seed)
     episodes = 0
     for t in range(steps):
@@ -2316,23 +2306,23 @@ def lockstep(name, actions, seed, steps, config=None, per_frame=False):
             for frame in range(frames(stock)):
                 for e in (stock, fast):
                     e.unwrapped.road.act()
-                vc_assert_same(env_strict(stock), env_strict(fast), f"{where} frame {frame} after act")
+                assert_same(env_strict(stock), env_strict(fast), f"{where} frame {frame} after act")
                 for e in (stock, fast):
                     e.unwrapped.road.step(1 / e.unwrapped.config["simulation_frequency"])
                     e.unwrapped.steps += 1
-                vc_assert_same(env_strict(stock), env_strict(fast), f"{where} frame {frame} after step")
+                assert_same(env_strict(stock), env_strict(fast), f"{where} frame {frame} after step")
             continue
         out_stock, out_fast = stock.step(action), fast.step(action)
-        vc_assert_same(strict(out_stock), strict(out_fast), where + " (obs, reward, terminated, truncated, info)")
-        vc_assert_same(env_strict(stock), env_strict(fast), where + " state")
+        assert_same(strict(out_stock), strict(out_fast), where + " (obs, reward, terminated, truncated, info)")
+        assert_same(env_strict(stock), env_strict(fast), where + " state")
         if out_stock[2] or out_stock[3]:
             episodes += 1
             reset_seed = seed + 1000 * episodes
             (obs_s, info_s), (obs_f, info_f) = stock.reset(seed=reset_seed), fast.reset(seed=reset_seed)
             for info in (info_s, info_f):  # an unseeded action_space.sample(): not reproducible
                 info.pop("action"), info.pop("rewards")
-            vc_assert_same(strict((obs_s, info_s)), strict((obs_f, info_f)), where + " reset")
-            vc_assert_same(env_strict(stock), env_strict(fast), where + " state after reset")
+            assert_same(strict((obs_s, info_s)), strict((obs_f, info_f)), where + " reset")
+            assert_same(env_strict(stock), env_strict(fast), where + " state after reset")
     return stock, fast, episodes
 
 
@@ -2508,10 +2498,10 @@ def vc_run_scene(build, n_frames, dt=1 / 15, check_kinds=None):
     for frame in range(n_frames):
         for road in (stock, fast):
             road.act()
-        vc_assert_same(road_strict(stock), road_strict(fast), f"frame {frame} after act")
+        assert_same(road_strict(stock), road_strict(fast), f"frame {frame} after act")
         for road in (stock, fast):
             road.step(dt)
-        vc_assert_same(road_strict(stock), road_strict(fast), f"frame {frame} after step")
+        assert_same(road_strict(stock), road_strict(fast), f"frame {frame} after step")
     return stock, fast
 
 
@@ -2540,13 +2530,13 @@ def test_monkeypatched_stock_method_is_honoured(monkeypatch):
     stock.act()
     for road in (stock, fast):
         road.step(1 / 15)
-    vc_assert_same(road_strict(stock), road_strict(fast), "after the patch")
+    assert_same(road_strict(stock), road_strict(fast), "after the patch")
     monkeypatch.undo()
     for _ in range(5):  # and back to the copies
         for road in (stock, fast):
             road.act()
             road.step(1 / 15)
-    vc_assert_same(road_strict(stock), road_strict(fast), "after undoing the patch")
+    assert_same(road_strict(stock), road_strict(fast), "after undoing the patch")
 
 
 def test_monkeypatched_lane_and_vehicle_step(monkeypatch):
@@ -2562,7 +2552,7 @@ def test_monkeypatched_lane_and_vehicle_step(monkeypatch):
         road.act()
         road.step(1 / 15)
     assert calls["local"] > 0 and calls["step"] == 2 * len(fast.vehicles)
-    vc_assert_same(road_strict(stock), road_strict(fast), "patched lane and step")
+    assert_same(road_strict(stock), road_strict(fast), "patched lane and step")
 
 
 def test_class_constants_changed_at_run_time(monkeypatch):
