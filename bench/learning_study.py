@@ -74,7 +74,8 @@ PLANS = {
                             + [("gamma0.9_lanes10", 1), ("gamma0.925_lanes10", 0), ("adv_batch", 0), ("adv_batch", 1),
                                ("gamma0.925_lanes10", 1), ("gamma0.925_lanes10", 2), ("gamma0.8_lanes10", 1),
                                ("gamma0.85_lanes10", 1), ("gamma0.9_lanes10_anneal", 0), ("gamma0.9_lanes10_anneal", 1),
-                               ("gamma0.9_lanes10_anneal", 2), ("gamma0.9_lanes10_anneal", 3)]),
+                               ("gamma0.9_lanes10_anneal", 2), ("gamma0.9_lanes10_anneal", 3), ("envs2", 0),
+                               ("envs2", 1)]),
     # highway-v0: the highway preset's seeds (the highway-fast winner), a first look at two other settings, and
     # the preset with γ 0.925 (slower, to crash less)
     "highway-confirm": ("highway", 100_000, 25_000, 50, 200,
