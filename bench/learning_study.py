@@ -55,7 +55,8 @@ VARIANTS = {
     # three changes: γ 0.9 + lanes10's speed, with the annealed learning rate that cut the paper's crashes
     "gamma0.9_lanes10_anneal": ["--gamma", "0.9", *LANES10, "--anneal-lr"],
     # the same with γ 0.925: the highway preset's highway-v0 speed has room to spare, its crashes are its own
-    # lane changes, and a longer horizon drove slower and safer on highway-fast
+    # lane changes, and a longer horizon drove slower and safer on highway-fast (on highway-v0, seed 0: slower
+    # and crashier, 26.37 m/s at 16.5 %)
     "gamma0.925_lanes10_anneal": ["--gamma", "0.925", *LANES10, "--anneal-lr"],
     # not train.py: Stable-Baselines3 PPO with the same network and settings (bench/sb3_train.py)
     "sb3": None,
@@ -76,8 +77,8 @@ PLANS = {
                                ("gamma0.85_lanes10", 1), ("gamma0.9_lanes10_anneal", 0), ("gamma0.9_lanes10_anneal", 1),
                                ("gamma0.9_lanes10_anneal", 2), ("gamma0.9_lanes10_anneal", 3), ("envs2", 0),
                                ("envs2", 1)]),
-    # highway-v0: the highway preset's seeds (the highway-fast winner), a first look at two other settings, and
-    # the preset with γ 0.925 (slower, to crash less)
+    # highway-v0: the highway preset's seeds (the highway-fast winner), γ 0.925 + lanes10 (the safer side of the
+    # highway-fast frontier), a first look at γ 0.9, and the preset with γ 0.925 (slower, to crash less)
     "highway-confirm": ("highway", 100_000, 25_000, 50, 200,
                         [("gamma0.9", 0), ("gamma0.925_lanes10", 0), ("gamma0.9", 1), ("gamma0.9", 2),
                          ("gamma0.925_lanes10", 1), ("gamma0.925_lanes10", 2), ("gamma0.9_lanes10_anneal", 0),
