@@ -1,20 +1,27 @@
 """The paper's experiments as one command: train every run of the grid, test it, write tables and figures.
 
     python grid.py --budget small                      # sized for 2 cores: an afternoon (1.5-2 h)
+    python grid.py --budget tables                     # the paper's comparison and ablations at 1e5 steps (about a day)
     python grid.py --budget paper --seeds 0 1 2        # the paper's budgets (days on one machine)
     python grid.py --budget paper --ray --address auto # the same grid as Ray tasks on a cluster
     python grid.py --budget small --dry-run            # list the runs and their commands, run nothing
 
 The grid (paper §III):
-  main         4 models x the budget's scenarios (paper: highway, intersection, roundabout)
-  actions      DecisionPerceiver, nine vs five actions on the ablation scenario (paper Fig. 5: highway)
-  scalability  DecisionPerceiver with at most 5, 10, 15, 20 observed vehicles there (paper Table III;
-               the small budget: 5, 10, 20)
-Budgets: paper (the paper's steps, episodes and PPO settings) and small (1e5 steps a run, roundabout
-and highway-fast, each with the train.py preset that learned it best in the learning study:
-short-horizon, γ 0.8, on the roundabout and intersection (the intersection's runs had 2e5 steps);
-highway (γ 0.9, lanes resolved in the input, annealed lr) on highway-fast and highway; --preset sets one
-preset for every run).
+  main            4 models x the budget's scenarios (paper: highway, intersection, roundabout)
+  paper-settings  the main comparison again with the paper's own PPO settings, on the scenarios where the
+                  budget's main runs use a preset (tables: the roundabout)
+  actions         DecisionPerceiver, nine vs five actions on the ablation scenario (paper Fig. 5: highway)
+  scalability     DecisionPerceiver with at most 5, 10, 15, 20 observed vehicles there (paper Table III;
+                  the small budget: 5, 10, 20), highway-env's default traffic (50 vehicles) for every M
+Budgets:
+  paper   the paper's steps, episodes and PPO settings.
+  small   1e5 steps a run, roundabout and highway-fast, each with the train.py preset that learned it best
+          in the learning study: short-horizon (γ 0.8) on the roundabout and intersection; highway (γ 0.9,
+          lanes resolved in the input, annealed lr) on highway-fast and highway.
+  tables  the README's "Reproducing the paper": seeds 0 1 2; roundabout (1e5 steps) and intersection (2e5)
+          with short-horizon, highway-v0 (1e5) with highway; the roundabout also at the paper's settings;
+          the ablations on highway-v0, scalability with 2 seeds.
+--preset sets one preset for every main run.
 A run shared by two groups (e.g. nine actions with the default M) is trained once.
 
 Every run is an ordinary train.py run directory under OUT/runs/<name>/, so it is independent and
@@ -71,17 +78,23 @@ class Budget:
     """How much each run gets. Everything not named here is train.py's default (the paper's PPO)."""
 
     name: str
-    scenarios: tuple[str, ...]          # of the main comparison
+    scenarios: tuple[str, ...]          # of the main comparison, in the order they run
     ablation_scenario: str              # of the action-set and scalability ablations
     steps: dict                         # env -> total_timesteps
     n_envs: int
-    eval_every: int
+    eval_every: dict                    # env -> steps between evaluations
     eval_episodes: int
     test_episodes: int
     scalability_test_episodes: int
     max_vehicles_grid: tuple[int, ...] = (5, 10, 15, 20)
     presets: dict = field(default_factory=lambda: dict.fromkeys(envs.SCENARIOS, "paper"))  # env -> --preset
+    paper_settings_scenarios: tuple[str, ...] = ()  # the main comparison again with --preset paper there
+    seeds: tuple[int, ...] = (0,)       # default of --seeds
+    scalability_seeds: int | None = None  # the scalability runs use the first this many seeds (None: all)
 
+
+def every(steps: int) -> dict:
+    return dict.fromkeys(envs.SCENARIOS, steps)
 
 
 BUDGETS = {
@@ -90,21 +103,35 @@ BUDGETS = {
     "paper": Budget("paper", scenarios=("highway", "intersection", "roundabout"), ablation_scenario="highway",
                     steps={"highway": 1_000_000, "highway-fast": 1_000_000, "intersection": 1_000_000,
                            "roundabout": 3_000_000},
-                    n_envs=24, eval_every=100_000, eval_episodes=200, test_episodes=500,
+                    n_envs=24, eval_every=every(100_000), eval_episodes=200, test_episodes=500,
                     scalability_test_episodes=200),
     # Sized for an afternoon on this project's 2-core machine, one run at a time (each uses both cores
-    # through its 24 env workers): 11 runs of 1e5 steps, 7-11 min each (bench/results/study: 11-21 min
-    # with the slower simulator of the first runs), 1.5-2 h in all. Each scenario with the preset that
-    # learned it best in bench/results/study (1e5 steps; the intersection's runs had 2e5); highway-v0
-    # costs several times a highway-fast step, so the ablations run on highway-fast.
+    # through its 24 env workers): 11 runs of 1e5 steps, 7-11 min each, 1.5-2 h in all. Each scenario with
+    # the preset that learned it best in bench/results/study (1e5 steps; the intersection's runs had 2e5);
+    # highway-v0 costs several times a highway-fast step, so the ablations run on highway-fast.
     "small": Budget("small", scenarios=("roundabout", "highway-fast"), ablation_scenario="highway-fast",
                     steps={"highway": 100_000, "highway-fast": 100_000, "intersection": 100_000,
                            "roundabout": 100_000},
-                    n_envs=24, eval_every=25_000, eval_episodes=50, test_episodes=200,
+                    n_envs=24, eval_every=every(25_000), eval_episodes=50, test_episodes=200,
                     max_vehicles_grid=(5, 20),
                     presets={"roundabout": "short-horizon", "intersection": "short-horizon",
                              "highway": "highway", "highway-fast": "highway"},
                     scalability_test_episodes=100),
+    # The paper's comparison (Tables I-III, Fig. 3) and ablations (Fig. 5, input scalability) with the
+    # settings that learn on 2 cores, a tenth of the paper's steps or less: each scenario with the preset
+    # that learned it for DecisionPerceiver (the same settings for every network, as in the paper), the
+    # roundabout also at the paper's settings. 3 seeds (scalability: 2), 50-episode evaluations every
+    # 2.5e4 steps (5e4 on the intersection), 200 greedy test episodes. 57 runs, one at a time: 24 on the
+    # roundabout at about 7 min, 12 on the intersection at about 27, 21 on highway-v0 at about 38 (the
+    # simulator of commit 5bfdff2): about 21 h.
+    "tables": Budget("tables", scenarios=("roundabout", "intersection", "highway"), ablation_scenario="highway",
+                     steps={"highway": 100_000, "highway-fast": 100_000, "intersection": 200_000,
+                            "roundabout": 100_000},
+                     n_envs=24, eval_every={**every(25_000), "intersection": 50_000}, eval_episodes=50,
+                     test_episodes=200, scalability_test_episodes=200,
+                     presets={"roundabout": "short-horizon", "intersection": "short-horizon",
+                              "highway": "highway", "highway-fast": "highway"},
+                     paper_settings_scenarios=("roundabout",), seeds=(0, 1, 2), scalability_seeds=2),
 }
 
 
@@ -118,34 +145,51 @@ class RunSpec:
     max_vehicles: int | None = None  # None: the scenario's default (envs.DEFAULT_MAX_VEHICLES)
     seed: int = 0
     groups: tuple[str, ...] = ()
+    preset: str | None = None  # None: the budget's preset for env
 
     @property
     def name(self) -> str:
         vehicles = "mdefault" if self.max_vehicles is None else f"m{self.max_vehicles}"
-        return f"{self.env}__{self.model}__{self.actions}__{vehicles}__s{self.seed}"
+        name = f"{self.env}__{self.model}__{self.actions}__{vehicles}__s{self.seed}"
+        return name if self.preset is None else f"{name}__{self.preset}"
 
 
-def build_grid(budget: Budget, seeds=(0,), scenarios=None, models=MODELS, ablations: bool = True) -> list[RunSpec]:
-    """The grid's runs, each once: a run that two groups share carries both group names."""
+def preset_of(spec: RunSpec, budget: Budget) -> str:
+    return spec.preset or budget.presets[spec.env]
+
+
+def build_grid(budget: Budget, seeds=None, scenarios=None, models=MODELS, ablations: bool = True) -> list[RunSpec]:
+    """The grid's runs, each once, in the order they run (scenario by scenario, then the ablations): a run
+    that two groups share carries both group names."""
     runs: dict[tuple, RunSpec] = {}
+    seeds = tuple(budget.seeds if seeds is None else seeds)
 
-    def add(group, env, model, actions="nine", max_vehicles=None, seed=0):
+    def add(group, env, model, actions="nine", max_vehicles=None, seed=0, preset=None):
         if max_vehicles == envs.DEFAULT_MAX_VEHICLES[env]:
             max_vehicles = None  # the same run as the default one
-        key = (env, model, actions, max_vehicles, seed)
+        if preset == budget.presets[env]:
+            preset = None
+        key = (env, model, actions, max_vehicles, seed, preset)
         previous = runs.get(key)
         runs[key] = RunSpec(env, model, actions, max_vehicles, seed,
-                            (previous.groups if previous else ()) + (group,))
+                            (previous.groups if previous else ()) + (group,), preset)
 
-    for seed in seeds:
-        for env in scenarios or budget.scenarios:
+    for env in scenarios or budget.scenarios:
+        for seed in seeds:
             for model in models:
                 add("main", env, model, seed=seed)
-        if ablations:
+        if env in budget.paper_settings_scenarios:
+            for seed in seeds:
+                for model in models:
+                    add("paper-settings", env, model, seed=seed, preset="paper")
+    if ablations:
+        for seed in seeds:
             for actions in envs.ACTION_SETS:
                 add("actions", budget.ablation_scenario, "decision_perceiver", actions=actions, seed=seed)
+        for seed in seeds[:budget.scalability_seeds]:
             for max_vehicles in budget.max_vehicles_grid:
-                add("scalability", budget.ablation_scenario, "decision_perceiver", max_vehicles=max_vehicles, seed=seed)
+                add("scalability", budget.ablation_scenario, "decision_perceiver", max_vehicles=max_vehicles,
+                    seed=seed)
     return list(runs.values())
 
 
@@ -160,8 +204,8 @@ def train_command(spec: RunSpec, budget: Budget, run_dir: Path, extra_train_args
         return [sys.executable, "train.py", "--resume", str(run_dir), "--total-timesteps", str(steps), "--no-progress"]
     command = [sys.executable, "train.py", "--env", spec.env, "--model", spec.model, "--actions", spec.actions,
                "--seed", str(spec.seed), "--total-timesteps", str(steps), "--n-envs", str(budget.n_envs),
-               "--eval-every", str(budget.eval_every), "--eval-episodes", str(budget.eval_episodes),
-               "--preset", budget.presets[spec.env], "--run-dir", str(run_dir), "--no-progress"]
+               "--eval-every", str(budget.eval_every[spec.env]), "--eval-episodes", str(budget.eval_episodes),
+               "--preset", preset_of(spec, budget), "--run-dir", str(run_dir), "--no-progress"]
     if spec.max_vehicles is not None:
         command += ["--max-vehicles", str(spec.max_vehicles)]
     return command + list(extra_train_args)
@@ -178,11 +222,8 @@ def test_command(spec: RunSpec, budget: Budget, run_dir: Path, n_envs: int) -> l
 
 
 def run_state(spec: RunSpec, budget: Budget, run_dir: Path) -> str:
-    """"done" (trained to budget and tested), "untested", "interrupted" (a checkpoint short of the
-    budget) or "new"."""
-    checkpoint_path = run_dir / "checkpoint.pt"
-    if not checkpoint_path.is_file():
-        return "new"
+    """"done" (trained to budget and tested: its test.json says so, with or without the checkpoint, which
+    a results folder leaves out), "untested", "interrupted" (a checkpoint short of the budget) or "new"."""
     test_path = run_dir / "test.json"
     steps = budget.steps[spec.env]
     if test_path.is_file():
@@ -192,6 +233,9 @@ def run_state(spec: RunSpec, budget: Budget, run_dir: Path) -> str:
                 return "done"
         except ValueError:
             pass  # a broken test file: test again
+    checkpoint_path = run_dir / "checkpoint.pt"
+    if not checkpoint_path.is_file():
+        return "new"
     try:
         step = checkpoint.load_checkpoint(checkpoint_path)["global_step"]
     except ValueError:
@@ -406,17 +450,18 @@ def run_ray(specs, budget: Budget, out_dir: Path, address: str, extra_train_args
 SUMMARY_METRICS = (("velocity", "velocity [m/s]"), ("return", "return"), ("early_termination", "early term. %"))
 
 
-def summarize_grid(specs, out_dir: Path) -> tuple[str, list[dict]]:
+def summarize_grid(specs, budget: Budget, out_dir: Path) -> tuple[str, list[dict]]:
     """Mean ± std across seeds (of each seed's test mean) and across all test episodes, per configuration."""
     configs: dict[tuple, list[dict]] = {}
     for spec in specs:
         test_path = out_dir / "runs" / spec.name / "test.json"
         if test_path.is_file():
             test = json.loads(test_path.read_text())
-            configs.setdefault((spec.groups, spec.env, spec.model, spec.actions, spec.max_vehicles), []).append(test)
+            key = (spec.groups, spec.env, spec.model, preset_of(spec, budget), spec.actions, spec.max_vehicles)
+            configs.setdefault(key, []).append(test)
     rows = []
-    for (groups, env, model, actions, max_vehicles), tests in configs.items():
-        row = {"groups": "+".join(groups), "env": env, "model": model, "actions": actions,
+    for (groups, env, model, preset, actions, max_vehicles), tests in configs.items():
+        row = {"groups": "+".join(groups), "env": env, "model": model, "preset": preset, "actions": actions,
                "max_vehicles": max_vehicles, "seeds": len(tests), "global_step": min(t["global_step"] for t in tests),
                "episodes": sum(t["episodes"] for t in tests)}
         for key, _ in SUMMARY_METRICS:
@@ -426,23 +471,23 @@ def summarize_grid(specs, out_dir: Path) -> tuple[str, list[dict]]:
             row[f"{key}_seed_mean"], row[f"{key}_seed_std"] = float(per_seed.mean()), float(per_seed.std())
             row[f"{key}_episode_std"] = float(pooled.std())
         rows.append(row)
-    rows.sort(key=lambda r: (r["env"], r["groups"], r["actions"], r["max_vehicles"] or 0, MODELS.index(r["model"])
+    rows.sort(key=lambda r: (r["env"], r["groups"], r["preset"], r["actions"], r["max_vehicles"] or 0, MODELS.index(r["model"])
                              if r["model"] in MODELS else 99))
-    header = ("| scenario | groups | model | actions | M | seeds | steps | "
+    header = ("| scenario | groups | model | preset | actions | M | seeds | steps | "
               + " | ".join(label for _, label in SUMMARY_METRICS) + " |")
-    lines = [header, "|" + "---|" * (7 + len(SUMMARY_METRICS))]
+    lines = [header, "|" + "---|" * (8 + len(SUMMARY_METRICS))]
     for r in rows:
         cells = [f"{r[f'{key}_seed_mean']:.2f} ± {r[f'{key}_seed_std']:.2f} (ep. ± {r[f'{key}_episode_std']:.2f})"
                  for key, _ in SUMMARY_METRICS]
-        lines.append(f"| {r['env']} | {r['groups']} | {r['model']} | {r['actions']} | "
+        lines.append(f"| {r['env']} | {r['groups']} | {r['model']} | {r['preset']} | {r['actions']} | "
                      f"{r['max_vehicles'] or 'default'} | {r['seeds']} | {r['global_step']:,} | " + " | ".join(cells) + " |")
     note = ("\nEach cell: mean over seeds of the per-seed test mean ± its std across seeds "
             "(ep.: the std across all test episodes of all seeds). Early termination in %.\n")
     return "\n".join(lines) + "\n" + note, rows
 
 
-def write_reports(specs, out_dir: Path) -> Path | None:
-    table, rows = summarize_grid(specs, out_dir)
+def write_reports(specs, budget: Budget, out_dir: Path) -> Path | None:
+    table, rows = summarize_grid(specs, budget, out_dir)
     (out_dir / "summary.md").write_text(table)
     (out_dir / "summary.json").write_text(json.dumps(rows, indent=2) + "\n")
     tested = [str(out_dir / "runs" / spec.name) for spec in specs if (out_dir / "runs" / spec.name / "test.json").is_file()]
@@ -460,7 +505,8 @@ def write_reports(specs, out_dir: Path) -> Path | None:
 def parse_args(argv=None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description="Run the paper's experiment grid (train, test, tables, figures).")
     parser.add_argument("--budget", choices=tuple(BUDGETS), default="small", help="steps and episodes per run")
-    parser.add_argument("--seeds", type=int, nargs="+", default=[0], help="training seeds")
+    parser.add_argument("--seeds", type=int, nargs="+", default=None,
+                        help="training seeds (default: the budget's: 0; tables: 0 1 2)")
     parser.add_argument("--scenarios", nargs="+", choices=envs.SCENARIOS, default=None,
                         help="scenarios of the main comparison (default: the budget's)")
     parser.add_argument("--models", nargs="+", choices=MODELS, default=list(MODELS), help="networks to compare")
@@ -472,8 +518,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--eval-every", type=int, default=None, help="override the budget's evaluation interval")
     parser.add_argument("--eval-episodes", type=int, default=None, help="override the budget's evaluation episodes")
     parser.add_argument("--preset", choices=tuple(train.PRESETS), default=None,
-                        help="one train.py preset for every run, instead of the budget's (paper: paper; small: "
-                             "short-horizon on roundabout and intersection, highway on highway and highway-fast)")
+                        help="one train.py preset for every main run, instead of the budget's (paper: paper; "
+                             "small and tables: short-horizon on roundabout and intersection, highway on highway "
+                             "and highway-fast)")
     parser.add_argument("--train-args", default="", help="extra train.py flags for every new run, e.g. '--hidden 64'")
     parser.add_argument("--out", type=Path, default=None, help="output folder (default grid/<budget>)")
     parser.add_argument("--jobs", type=int, default=None, help="local runs at a time (default: cores / cores per run)")
@@ -505,9 +552,11 @@ def budget_from_args(args) -> Budget:
         changes["steps"] = {env: args.total_timesteps for env in budget.steps}
     if args.test_episodes is not None:
         changes["test_episodes"] = changes["scalability_test_episodes"] = args.test_episodes
-    for name in ("n_envs", "eval_every", "eval_episodes"):
+    for name in ("n_envs", "eval_episodes"):
         if getattr(args, name) is not None:
             changes[name] = getattr(args, name)
+    if args.eval_every is not None:
+        changes["eval_every"] = every(args.eval_every)
     if args.preset is not None:
         changes["presets"] = dict.fromkeys(budget.presets, args.preset)
     return Budget(**{**asdict(budget), **changes})
@@ -537,7 +586,7 @@ def run_grid(args) -> int:
             print(shlex.join(train_command(spec, budget, run_dir, extra)))
         return 0
     out_dir.mkdir(parents=True, exist_ok=True)
-    (out_dir / "grid.json").write_text(json.dumps({"budget": asdict(budget), "seeds": args.seeds,
+    (out_dir / "grid.json").write_text(json.dumps({"budget": asdict(budget), "seeds": args.seeds or budget.seeds,
                                                    "runs": [spec.name for spec in specs]}, indent=2) + "\n")
     print(f"{len(specs)} runs, budget {budget.name!r}, output {out_dir}", file=sys.stderr)
     if args.ray:
@@ -548,7 +597,7 @@ def run_grid(args) -> int:
         print(f"grid.py: stopped by {signal.Signals(_stop_signal).name}; the runs keep their last checkpoints, "
               f"and the same command continues the grid", file=sys.stderr)
         return 128 + _stop_signal
-    summary = write_reports(specs, out_dir)
+    summary = write_reports(specs, budget, out_dir)
     failed = [r for r in results if r["status"] == "failed"]
     print(f"summary: {summary}", file=sys.stderr)
     if failed:

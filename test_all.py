@@ -2174,6 +2174,87 @@ def test_grid_budgets_train_with_train_pys_presets():
         grid.parse_args(["--preset", "fastest"])
 
 
+def _expected_run(env, model, seed, preset, steps, eval_every, eval_episodes, actions="nine", m=None, suffix=""):
+    """One run of a grid as the README describes it: its directory name and the train.py settings it gets."""
+    name = f"{env}__{model}__{actions}__{'mdefault' if m is None else f'm{m}'}__s{seed}{suffix}"
+    return name, dict(env=env, model=model, actions=actions, seed=seed, preset=preset, total_timesteps=steps,
+                      n_envs=24, eval_every=eval_every, eval_episodes=eval_episodes, max_vehicles=m)
+
+
+GRID_MODELS = ("deepset", "lffds", "ego_attention", "decision_perceiver")
+
+
+def _expected_grid(budget):
+    """The runs of each budget, written out from the README's budget table (not from grid.py)."""
+    runs = []
+    if budget == "tables":
+        main = (("roundabout", "short-horizon", 100_000, 25_000), ("intersection", "short-horizon", 200_000, 50_000),
+                ("highway", "highway", 100_000, 25_000))
+        for env, preset, steps, every in main:
+            runs += [_expected_run(env, model, seed, preset, steps, every, 50) for seed in (0, 1, 2)
+                     for model in GRID_MODELS]
+            if env == "roundabout":  # the paper's settings too
+                runs += [_expected_run(env, model, seed, "paper", steps, every, 50, suffix="__paper")
+                         for seed in (0, 1, 2) for model in GRID_MODELS]
+        runs += [_expected_run("highway", "decision_perceiver", seed, "highway", 100_000, 25_000, 50, actions="five")
+                 for seed in (0, 1, 2)]
+        runs += [_expected_run("highway", "decision_perceiver", seed, "highway", 100_000, 25_000, 50, m=m)
+                 for seed in (0, 1) for m in (5, 15, 20)]
+    elif budget == "small":
+        runs += [_expected_run(env, model, 0, preset, 100_000, 25_000, 50)
+                 for env, preset in (("roundabout", "short-horizon"), ("highway-fast", "highway"))
+                 for model in GRID_MODELS]
+        runs += [_expected_run("highway-fast", "decision_perceiver", 0, "highway", 100_000, 25_000, 50, actions="five")]
+        runs += [_expected_run("highway-fast", "decision_perceiver", 0, "highway", 100_000, 25_000, 50, m=m)
+                 for m in (5, 20)]
+    else:  # paper
+        for env in ("highway", "intersection", "roundabout"):
+            steps = 3_000_000 if env == "roundabout" else 1_000_000
+            runs += [_expected_run(env, model, 0, "paper", steps, 100_000, 200) for model in GRID_MODELS]
+        runs += [_expected_run("highway", "decision_perceiver", 0, "paper", 1_000_000, 100_000, 200, actions="five")]
+        runs += [_expected_run("highway", "decision_perceiver", 0, "paper", 1_000_000, 100_000, 200, m=m)
+                 for m in (5, 15, 20)]
+    return runs
+
+
+@pytest.mark.parametrize("budget", ["tables", "small", "paper"])
+def test_grid_dry_run_lists_exactly_the_budgets_runs_and_commands(budget, tmp_path, capsys):
+    out = tmp_path / "grid"
+    assert grid.main(["--budget", budget, "--dry-run", "--out", str(out)]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert not out.exists()  # a dry run writes nothing
+    headers, commands = lines[0::2], lines[1::2]
+    expected = _expected_grid(budget)
+    assert [h.split()[1] for h in headers] == [name for name, _ in expected]  # the runs, in the order they run
+    assert all(h.endswith(": new") for h in headers)
+    defaults = train.Args()
+    for (name, settings), command in zip(expected, commands):
+        argv = shlex.split(command)
+        assert argv[:2] == [sys.executable, "train.py"]
+        parsed = vars(train.build_parser().parse_args(argv[2:]))  # what train.py will see
+        assert parsed.pop("run_dir") == str(out / "runs" / name)
+        assert parsed.pop("progress") is False
+        assert {k: parsed.get(k, getattr(defaults, k)) for k in settings} == settings, name
+        assert set(parsed) <= set(settings), name  # nothing else changes from train.py's defaults
+    tests = {spec.name: grid.test_episodes_for(spec, grid.BUDGETS[budget])
+             for spec in grid.build_grid(grid.BUDGETS[budget])}
+    scalability_only = {name for name, _ in expected if "__m" in name and "mdefault" not in name}
+    want = {"tables": (200, 200), "small": (200, 100), "paper": (500, 200)}[budget]
+    assert tests == {name: want[name in scalability_only] for name, _ in expected}
+
+
+def test_grid_skips_runs_whose_test_is_committed_without_a_checkpoint(tmp_path):
+    budget = grid.BUDGETS["tables"]
+    spec = grid.RunSpec("roundabout", "deepset", seed=1, preset="paper")
+    run_dir = tmp_path / spec.name
+    assert grid.run_state(spec, budget, run_dir) == "new"
+    run_dir.mkdir()
+    (run_dir / "test.json").write_text(json.dumps({"global_step": 100_032, "episodes": 200}))
+    assert grid.run_state(spec, budget, run_dir) == "done"  # a results folder keeps no checkpoints
+    (run_dir / "test.json").write_text(json.dumps({"global_step": 100_032, "episodes": 50}))
+    assert grid.run_state(spec, budget, run_dir) == "new"  # the wrong test, and nothing to test again
+
+
 def test_tiny_grid_on_a_local_ray_cluster_then_skips_finished_runs(tmp_path, capsys):
     pytest.importorskip("ray")
     out = tmp_path / "grid"
