@@ -503,7 +503,8 @@ def write_reports(specs, budget: Budget, out_dir: Path) -> Path | None:
 
 
 def parse_args(argv=None) -> argparse.Namespace:
-    parser = argparse.ArgumentParser(description="Run the paper's experiment grid (train, test, tables, figures).")
+    parser = train.OneLineErrorParser(prog="grid.py",
+                                      description="Run the paper's experiment grid (train, test, tables, figures).")
     parser.add_argument("--budget", choices=tuple(BUDGETS), default="small", help="steps and episodes per run")
     parser.add_argument("--seeds", type=int, nargs="+", default=None,
                         help="training seeds (default: the budget's: 0; tables: 0 1 2)")

@@ -530,6 +530,15 @@ def test_episodes_identical(name, seeds, steps, actions):
         run_lockstep(name, actions, seed, steps)
 
 
+@pytest.mark.parametrize("seed", [0, 1])
+def test_highway_v0_identical_for_a_whole_episode_length(seed):
+    # highway-v0's episode is 40 policy steps: 40 steps cover the longest episode, and every reset after
+    # a crash on the way
+    assert envs.make_env("highway").unwrapped.config["duration"] == 40
+    episodes = run_lockstep("highway", "nine", seed, 40)
+    assert episodes >= 1
+
+
 def test_dense_highway_identical():
     # Twice the density: more lane changes, close following and traffic-traffic contacts.
     run_lockstep("highway", "five", 7, 3, config={"vehicles_density": 2.0, "vehicles_count": 40})
@@ -1109,6 +1118,217 @@ def test_losses_by_hand():
     assert ppo.entropy(ent).item() == pytest.approx(np.log(4.0))
 
 
+def test_gae_by_hand_uses_gamma_in_delta_and_gamma_lambda_in_the_recursion():
+    # one env, three steps, no episode end: δ_t = r_t + γ V(s_{t+1}) − V(s_t), A_t = δ_t + γλ A_{t+1}
+    rewards, values, next_values = (torch.tensor([[v] for v in row], dtype=torch.float64)
+                                    for row in ([1.0, 0.0, 2.0], [0.5, 1.0, 0.0], [1.0, 0.0, 3.0]))
+    no = torch.zeros((3, 1), dtype=torch.bool)
+    adv, ret = ppo.compute_gae(rewards, values, next_values, no, no, gamma=0.9, gae_lambda=0.5)
+    deltas = [1 + 0.9 * 1 - 0.5, 0 + 0.9 * 0 - 1.0, 2 + 0.9 * 3 - 0.0]  # 1.4, -1.0, 4.7
+    a2 = deltas[2]
+    a1 = deltas[1] + 0.45 * a2
+    a0 = deltas[0] + 0.45 * a1
+    assert adv[:, 0].tolist() == pytest.approx([a0, a1, a2], abs=1e-12)
+    assert ret[:, 0].tolist() == pytest.approx([a0 + 0.5, a1 + 1.0, a2 + 0.0], abs=1e-12)
+    # a truncation at step 1 bootstraps δ_1 from next_values[1] but stops the recursion; a termination
+    # at step 1 drops the bootstrap as well
+    truncated = torch.tensor([[False], [True], [False]])
+    values_cut = values.clone()
+    next_cut = next_values.clone()
+    next_cut[1, 0] = 2.0  # V(final_obs)
+    adv_trunc, _ = ppo.compute_gae(rewards, values_cut, next_cut, no, truncated, 0.9, 0.5)
+    assert adv_trunc[1, 0].item() == pytest.approx(0 + 0.9 * 2.0 - 1.0)
+    assert adv_trunc[0, 0].item() == pytest.approx(deltas[0] + 0.45 * (0.9 * 2.0 - 1.0))
+    adv_term, _ = ppo.compute_gae(rewards, values_cut, next_cut, truncated, truncated, 0.9, 0.5)
+    assert adv_term[1, 0].item() == pytest.approx(0 - 1.0)
+    assert adv_term[2, 0].item() == pytest.approx(a2)
+
+
+@pytest.mark.parametrize("ratio, advantage, expected, clipped", [
+    (2.0, +1.0, 1.2, True),     # ρ above 1+ε with A > 0: the clipped term is the smaller
+    (2.0, -1.0, -2.0, False),   # ρ above 1+ε with A < 0: the unclipped term is the smaller (pessimism)
+    (0.5, +1.0, 0.5, False),    # ρ below 1−ε with A > 0: unclipped
+    (0.5, -1.0, -0.8, True),    # ρ below 1−ε with A < 0: clipped
+    (1.1, +1.0, 1.1, False),    # inside the clip range: ρA either way
+    (1.1, -2.0, -2.2, False),
+])
+def test_clipped_surrogate_takes_the_min_on_each_branch_and_sign(ratio, advantage, expected, clipped):
+    old = torch.log(torch.tensor([0.4], dtype=torch.float64))
+    new = (old + math.log(ratio)).requires_grad_()
+    loss, kl, clipfrac = ppo.policy_loss(new, old, torch.tensor([advantage], dtype=torch.float64), clip_coef=0.2)
+    assert loss.item() == pytest.approx(-expected)
+    assert kl.item() == pytest.approx((ratio - 1) - math.log(ratio))
+    assert clipfrac.item() == (1.0 if abs(ratio - 1) > 0.2 else 0.0)
+    loss.backward()
+    # where the clipped term is the min, its gradient is 0; elsewhere d(−ρA)/d log π = −ρA
+    assert new.grad.item() == pytest.approx(0.0 if clipped else -ratio * advantage)
+
+
+def test_kl_estimate_and_clip_fraction_have_their_exact_values():
+    old = torch.log(torch.tensor([0.25, 0.4, 0.5, 0.3], dtype=torch.float64))
+    new = old + torch.log(torch.tensor([2.0, 0.5, 1.0, 1.15], dtype=torch.float64))  # ratios 2, 0.5, 1, 1.15
+    _, kl, clipfrac = ppo.policy_loss(new, old, torch.ones(4, dtype=torch.float64), clip_coef=0.2)
+    # (ρ − 1) − log ρ: 1 − ln 2, −0.5 + ln 2, 0, 0.15 − ln 1.15
+    expected_kl = ((1 - math.log(2)) + (-0.5 + math.log(2)) + 0 + (0.15 - math.log(1.15))) / 4
+    assert kl.item() == pytest.approx(expected_kl)
+    assert ppo.policy_loss(new[:2], old[:2], torch.ones(2, dtype=torch.float64), 0.2)[1].item() == pytest.approx(0.25)
+    assert clipfrac.item() == 0.5  # ratios 2 and 0.5 lie outside [0.8, 1.2]
+
+
+def test_clipped_value_loss_takes_the_larger_error_where_the_clip_binds():
+    v_old = torch.tensor([1.0, 0.0, 1.0, 0.0])
+    v = torch.tensor([1.9, -1.0, 1.1, 2.0], requires_grad=True)
+    returns = torch.tensor([3.0, -2.0, 0.0, 0.0])
+    # per sample, V clipped to V_old ± 0.2: 1.2, -0.2, 1.1, 0.2
+    unclipped = [(1.9 - 3) ** 2, (-1 + 2) ** 2, (1.1 - 0) ** 2, (2 - 0) ** 2]   # 1.21, 1, 1.21, 4
+    clipped = [(1.2 - 3) ** 2, (-0.2 + 2) ** 2, (1.1 - 0) ** 2, (0.2 - 0) ** 2]  # 3.24, 3.24, 1.21, 0.04
+    loss = ppo.value_loss(v, v_old, returns, clip_coef=0.2)
+    assert loss.item() == pytest.approx(np.mean(np.maximum(unclipped, clipped)))
+    assert ppo.value_loss(v, v_old, returns).item() == pytest.approx(np.mean(unclipped))
+    loss.backward()
+    # samples 0 and 1 take the clipped error, whose V is constant there: no gradient; 2 and 3: 2(V − R)/n
+    assert v.grad.tolist() == pytest.approx([0.0, 0.0, 2 * 1.1 / 4, 2 * 2.0 / 4])
+
+
+def test_entropy_and_log_probabilities_by_hand():
+    logits = torch.tensor([[0.0, math.log(3.0)], [2.0, 2.0]])  # probabilities (1/4, 3/4) and (1/2, 1/2)
+    logprob, per_sample = ppo.logprobs_and_entropy(logits, torch.tensor([1, 0]))
+    assert logprob.tolist() == pytest.approx([math.log(0.75), math.log(0.5)])
+    h0 = -(0.25 * math.log(0.25) + 0.75 * math.log(0.75))
+    assert per_sample.tolist() == pytest.approx([h0, math.log(2.0)])
+    assert ppo.entropy(per_sample).item() == pytest.approx((h0 + math.log(2.0)) / 2)
+
+
+def test_explained_variance_by_hand():
+    predicted, target = torch.tensor([1.0, 2.0, 3.0]), torch.tensor([1.0, 2.0, 4.0])
+    # Var(target − predicted) = Var(0, 0, 1) = 1/3, Var(target) = 7/3 (both with n − 1): 1 − 1/7
+    assert ppo.explained_variance(predicted, target) == pytest.approx(6 / 7)
+    assert ppo.explained_variance(target, target) == 1.0
+    assert ppo.explained_variance(torch.zeros(3), target) == pytest.approx(0.0, abs=1e-7)
+    assert math.isnan(ppo.explained_variance(predicted, torch.ones(3)))
+
+
+def _reference_update(model, optimizer, batch, *, update_epochs, minibatch_size, clip_coef, clip_vloss, norm_adv,
+                      ent_coef, vf_coef, max_grad_norm, target_kl=None, norm_adv_scope="minibatch"):
+    """PPO's update written out a second way, from the paper's formulas (Spinning Up's form of the clip,
+    gradient clipping by hand), for ppo.update to be checked against. Returns its per-minibatch stats."""
+    n = len(batch["b_actions"])
+    standardise = lambda a: (a - a.mean()) / (a.std() + 1e-8)  # noqa: E731
+    all_advantages = standardise(batch["b_advantages"]) if norm_adv and norm_adv_scope == "batch" \
+        else batch["b_advantages"]
+    params = list(model.parameters())
+    stats = []
+    for _ in range(update_epochs):
+        order = torch.randperm(n)
+        for start in range(0, n, minibatch_size):
+            idx = order[start:start + minibatch_size]
+            logits, v = model(batch["b_ego"][idx], batch["b_others"][idx], batch["b_mask"][idx])
+            log_p = torch.log_softmax(logits, -1)
+            logprob = log_p[torch.arange(len(idx)), batch["b_actions"][idx]]
+            ent = -(log_p.exp() * log_p).sum(-1).mean()
+            a = all_advantages[idx]
+            if norm_adv and norm_adv_scope == "minibatch":
+                a = standardise(a)
+            ratio = torch.exp(logprob - batch["b_logprobs"][idx])
+            bound = torch.where(a >= 0, (1 + clip_coef) * a, (1 - clip_coef) * a)  # g(ε, A)
+            surrogate = torch.where(ratio * a < bound, ratio * a, bound)
+            err = (v - batch["b_returns"][idx]) ** 2
+            if clip_vloss:
+                v_old = batch["b_values"][idx]
+                v_clip = torch.maximum(torch.minimum(v, v_old + clip_coef), v_old - clip_coef)
+                err = torch.maximum(err, (v_clip - batch["b_returns"][idx]) ** 2)
+            kl = (ratio - 1 - torch.log(ratio)).mean().item()
+            if target_kl is not None and kl > target_kl:
+                return stats, True
+            loss = -surrogate.mean() + vf_coef * err.mean() - ent_coef * ent
+            optimizer.zero_grad()
+            loss.backward()
+            norm = math.sqrt(sum(float((p.grad ** 2).sum()) for p in params))
+            if norm > max_grad_norm:
+                for p in params:
+                    p.grad *= max_grad_norm / (norm + 1e-6)
+            optimizer.step()
+            stats.append({"policy_loss": -surrogate.mean().item(), "value_loss": err.mean().item(),
+                          "entropy": ent.item(), "approx_kl": kl,
+                          "clipfrac": ((ratio - 1).abs() > clip_coef).float().mean().item()})
+    return stats, False
+
+
+def _ppo_batch(model=None, n=48, seed=3):
+    """A batch of MatchTask-shaped samples; b_logprobs the model's own (on-policy) when a model is given,
+    else random ones (so that the clip binds from the first step)."""
+    g = torch.Generator().manual_seed(seed)
+    batch = {"b_ego": torch.randn(n, 6, generator=g), "b_others": torch.randn(n, MatchTask.M, 6, generator=g),
+             "b_mask": (torch.rand(n, MatchTask.M, generator=g) > 0.3).float(),
+             "b_actions": torch.randint(0, MatchTask.N_ACTIONS, (n,), generator=g),
+             "b_logprobs": torch.log(0.05 + 0.9 * torch.rand(n, generator=g)),
+             "b_values": torch.randn(n, generator=g), "b_returns": 2 * torch.randn(n, generator=g),
+             "b_advantages": 1.0 + 2.0 * torch.randn(n, generator=g)}
+    if model is not None:
+        with torch.no_grad():
+            logits, _ = model(batch["b_ego"], batch["b_others"], batch["b_mask"])
+            batch["b_logprobs"] = torch.log_softmax(logits, -1)[torch.arange(n), batch["b_actions"]]
+    return batch
+
+
+PPO_BASE = dict(update_epochs=2, minibatch_size=16, clip_coef=0.2, clip_vloss=False, norm_adv=True, ent_coef=0.0,
+                vf_coef=0.5, max_grad_norm=100.0)
+
+
+def _both_updates(batch, **settings):
+    """(weights, stats) of ppo.update and of _reference_update from the same network, optimizer and shuffles."""
+    from perceiver import DecisionPerceiver
+
+    results = []
+    for update in (ppo.update, _reference_update):
+        torch.manual_seed(0)
+        model = DecisionPerceiver(MatchTask.N_ACTIONS, **TINY)
+        optimizer = torch.optim.SGD(model.parameters(), lr=0.05)  # SGD: no Adam rescaling of tiny differences
+        torch.manual_seed(1)
+        stats = update(model, optimizer, batch, **{**PPO_BASE, **settings})
+        results.append(([p.detach().clone() for p in model.parameters()], stats))
+    return results
+
+
+def _close(a, b):
+    return all(torch.allclose(x, y, rtol=1e-4, atol=1e-6) for x, y in zip(a, b))
+
+
+@pytest.mark.parametrize("change", [
+    {}, {"ent_coef": 0.05}, {"vf_coef": 2.0}, {"max_grad_norm": 0.05}, {"clip_vloss": True},
+    {"norm_adv": False}, {"norm_adv_scope": "batch"}, {"clip_coef": 0.05},
+], ids=lambda c: ",".join(f"{k}={v}" for k, v in c.items()) or "base")
+def test_update_equals_a_second_implementation_and_every_setting_takes_effect(change):
+    batch = _ppo_batch()
+    (weights, stats), (ref_weights, (ref_stats, _)) = _both_updates(batch, **change)
+    assert _close(weights, ref_weights)
+    assert stats["minibatch_steps"] == len(ref_stats) == 2 * 3 and not stats["stopped_early"]
+    for key in ("policy_loss", "value_loss", "entropy", "approx_kl", "clipfrac"):
+        assert stats[key] == pytest.approx(np.mean([s[key] for s in ref_stats]), rel=1e-4, abs=1e-6), key
+    assert stats["explained_variance"] == pytest.approx(ppo.explained_variance(batch["b_values"], batch["b_returns"]))
+    if change:  # the setting changes the result: a code path that ignored it would equal the base run
+        (base_weights, _), _ = _both_updates(batch)
+        assert not _close(weights, base_weights)
+
+
+def test_update_stops_at_the_first_minibatch_over_target_kl():
+    from perceiver import DecisionPerceiver
+
+    torch.manual_seed(0)
+    batch = _ppo_batch(DecisionPerceiver(MatchTask.N_ACTIONS, **TINY))  # on-policy: KL 0 at the first step
+    _, (_, (ref_stats, _)) = _both_updates(batch, update_epochs=4)
+    kls = [s["approx_kl"] for s in ref_stats]
+    assert kls[0] == pytest.approx(0.0, abs=1e-7) and max(kls[1:5]) > 0
+    target = 0.999 * max(kls[1:5])
+    stop_at = next(k for k, kl in enumerate(kls) if kl > target)  # the minibatch not stepped
+    assert 1 <= stop_at <= 4
+    (weights, stats), (ref_weights, (stepped, stopped)) = _both_updates(batch, update_epochs=4, target_kl=target)
+    assert stopped and len(stepped) == stop_at
+    assert stats["stopped_early"] and stats["minibatch_steps"] == stop_at
+    assert _close(weights, ref_weights)
+    assert stats["approx_kl"] == pytest.approx(np.mean(kls[:stop_at]), abs=1e-7)  # the stepped minibatches only
+
+
 class MatchTask(gym.Env):
     """The project's Dict observation; ego[:3] one-hot shows the rewarded action (reward 1), any other
     action ends the episode (terminated). 10 steps at most (then truncated): optimum 10, chance ~0.5."""
@@ -1636,6 +1856,32 @@ def test_resume_with_a_different_env_or_model_is_a_clear_error(tmp_path, capsys)
      "--norm-adv-scope batch needs --norm-adv (it is off)"),
     (["--env", "highway", "--position-scale", "100", "10", "--env-config", '{"position_scale": [100, 10]}'],
      "--position-scale and --env-config's \"position_scale\" are the same setting: give one"),
+
+    (["--env", "roundabout", "--gamma", "1.5"], "--gamma must be in [0, 1], got 1.5"),
+    (["--env", "roundabout", "--gamma", "-0.1"], "--gamma must be in [0, 1], got -0.1"),
+    (["--env", "roundabout", "--gae-lambda", "1.01"], "--gae-lambda must be in [0, 1], got 1.01"),
+    (["--env", "roundabout", "--learning-rate", "0"], "--learning-rate must be positive, got 0.0"),
+    (["--env", "roundabout", "--learning-rate", "nan"], "--learning-rate must be positive, got nan"),
+    (["--env", "roundabout", "--learning-rate", "inf"], "--learning-rate must be positive, got inf"),
+    (["--env", "roundabout", "--clip-coef", "-0.2"], "--clip-coef must be positive, got -0.2"),
+    (["--env", "roundabout", "--max-grad-norm", "0"], "--max-grad-norm must be positive, got 0.0"),
+    (["--env", "roundabout", "--ent-coef", "-0.01"], "--ent-coef must be >= 0, got -0.01"),
+    (["--env", "roundabout", "--vf-coef", "nan"], "--vf-coef must be >= 0, got nan"),
+    (["--env", "roundabout", "--target-kl", "0"], "--target-kl must be positive, got 0.0"),
+    (["--env", "roundabout", "--minibatch-size", "0"], "--minibatch-size must be a positive integer, got 0"),
+    (["--env", "roundabout", "--update-epochs", "0"], "--update-epochs must be a positive integer, got 0"),
+    (["--env", "roundabout", "--torch-threads", "0"], "--torch-threads must be a positive integer, got 0"),
+    (["--env", "roundabout", "--eval-envs", "0"], "--eval-envs must be a positive integer, got 0"),
+    (["--env", "roundabout", "--max-vehicles", "0"], "--max-vehicles must be a positive integer, got 0"),
+    (["--env", "roundabout", "--hidden", "-4"], "--hidden must be a positive integer, got -4"),
+    (["--env", "roundabout", "--eval-episodes", "-1"], "--eval-episodes must be >= 0 (0: no evaluation), got -1"),
+    (["--env", "roundabout", "--gamma", "high"], "not a number: 'high'"),
+    (["--env", "roundabout", "--env-config", "[1, 2]"],
+     "argument --env-config: must be a JSON object, e.g. '{\"vehicles_count\": 30}'"),
+    (["--env", "roundabout", "--env-config", "{vehicles_count: 3}"], "argument --env-config: not valid JSON"),
+    (["--env", "roundabout", "--latent-dim", "18", "--n-heads", "4"],
+     "cannot build decision_perceiver with these sizes: latent_dim must be a multiple of n_heads, got 18 and 4"),
+    (["--env", "roundabout", "--device", "tpu"], "--device tpu: "),
 ])
 def test_bad_input_is_a_usage_error_without_traceback(argv, message, capsys):
     assert _usage_error(capsys, *argv, "--run-dir", "/nonexistent/never-created")
@@ -1644,11 +1890,119 @@ def test_bad_input_is_a_usage_error_without_traceback(argv, message, capsys):
     assert err.count("\n") == 1 and err.rstrip().endswith("(train.py --help lists every flag)"), err
 
 
+def test_a_non_object_env_config_is_a_usage_error_from_args_too(tmp_path):
+    with pytest.raises(train.UsageError, match=r"^--env-config must be a JSON object$"):
+        train.train(_args(tmp_path, env_config=[("vehicles_count", 3)]))
+    assert not (tmp_path / "run").exists()
+
+
 def test_a_usage_error_prints_one_line_through_the_real_command_line():
     result = _run_cli("--env", "roundabout", "--total-timesteps", "-5")
     assert result.returncode == 2
     assert result.stderr == ("train.py: error: --total-timesteps must be a positive integer, got -5 "
                              "(train.py --help lists every flag)\n")
+
+
+_REAL_UPDATE = ppo.update
+
+
+def _record_updates(monkeypatch, signal_after=None, signals=1):
+    """Wrap ppo.update as train.py calls it: record the learning rate each update gets, and after update
+    number `signal_after` send this process SIGTERM `signals` times (the second one lands mid-update)."""
+    learning_rates = []
+
+    def recording(model, optimizer, batch, **settings):
+        learning_rates.append(optimizer.param_groups[0]["lr"])
+        if len(learning_rates) == signal_after and signals == 2:
+            os.kill(os.getpid(), signal.SIGTERM)
+            os.kill(os.getpid(), signal.SIGTERM)  # the second: KeyboardInterrupt here, mid-update
+        stats = _REAL_UPDATE(model, optimizer, batch, **settings)
+        if len(learning_rates) == signal_after and signals == 1:
+            os.kill(os.getpid(), signal.SIGTERM)
+        return stats
+
+    monkeypatch.setattr(ppo, "update", recording)
+    return learning_rates
+
+
+def _weights(run_dir) -> dict:
+    return checkpoint.load_checkpoint(Path(run_dir) / "checkpoint.pt")["model"]
+
+
+def _same_weights(a: dict, b: dict) -> bool:
+    return a.keys() == b.keys() and all(torch.equal(a[key], b[key]) for key in a)
+
+
+def test_annealed_learning_rate_falls_linearly_per_update_and_continues_after_a_resume(tmp_path, monkeypatch):
+    settings = dict(anneal_lr=True, learning_rate=1e-3, total_timesteps=128)  # 4 updates of 2 x 16 steps
+    expected = [1e-3 * (1 - update / 4) for update in range(4)]  # 1e-3, 7.5e-4, 5e-4, 2.5e-4
+    learning_rates = _record_updates(monkeypatch)
+    straight = train.train(_args(tmp_path / "straight", **settings))
+    assert learning_rates == pytest.approx(expected, rel=1e-12)
+
+    before_stop = _record_updates(monkeypatch, signal_after=2)
+    with pytest.raises(train.Interrupted, match="stopped by SIGTERM after 64 steps"):
+        train.train(_args(tmp_path / "stopped", **settings))
+    assert before_stop == pytest.approx(expected[:2], rel=1e-12)
+    after_resume = _record_updates(monkeypatch)
+    resumed = train.train(train.Args(resume=str(tmp_path / "stopped" / "run"), progress=False))
+    assert after_resume == pytest.approx(expected[2:], rel=1e-12)  # the schedule of the 128-step budget
+    assert _same_weights(_weights(straight), _weights(resumed))
+
+    constant = _record_updates(monkeypatch)
+    train.train(_args(tmp_path / "constant", **{**settings, "anneal_lr": False}))
+    assert constant == [1e-3] * 4
+
+
+def test_a_run_stopped_between_evaluations_resumes_to_the_uninterrupted_run(tmp_path, monkeypatch):
+    settings = dict(total_timesteps=160, eval_every=64, eval_episodes=1, seed=4)  # evaluations at 64, 128, 160
+    _record_updates(monkeypatch, signal_after=3)  # stopped at 96: after the first evaluation, before the second
+    with pytest.raises(train.Interrupted, match="stopped by SIGTERM after 96 steps"):
+        train.train(_args(tmp_path / "stopped", **settings))
+    run_dir = tmp_path / "stopped" / "run"
+    assert checkpoint.load_checkpoint(run_dir / "checkpoint.pt")["global_step"] == 96
+    assert [int(r["global_step"]) for r in checkpoint.read_eval_rows(run_dir / "eval.csv")] == [64]
+    _record_updates(monkeypatch)
+    resumed = train.train(train.Args(resume=str(run_dir), progress=False))
+    straight = train.train(_args(tmp_path / "straight", **settings))
+    assert _same_weights(_weights(straight), _weights(resumed))
+    drop_time = lambda rows: [{k: v for k, v in row.items() if k != "wall_time_s"} for row in rows]  # noqa: E731
+    rows = checkpoint.read_eval_rows(Path(resumed) / "eval.csv")
+    assert [int(r["global_step"]) for r in rows] == [64, 128, 160]
+    assert drop_time(rows) == drop_time(checkpoint.read_eval_rows(Path(straight) / "eval.csv"))
+
+
+def test_evaluations_leave_the_training_trajectory_alone(tmp_path):
+    settings = dict(total_timesteps=96, eval_every=32, seed=2, eval_envs=2)
+    evaluated = train.train(_args(tmp_path / "evaluated", eval_episodes=2, **settings))
+    plain = train.train(_args(tmp_path / "plain", eval_episodes=0, **settings))
+    assert len(checkpoint.read_eval_rows(Path(evaluated) / "eval.csv")) == 3
+    assert not (Path(plain) / "eval.csv").exists()
+    a = checkpoint.load_checkpoint(Path(evaluated) / "checkpoint.pt")
+    b = checkpoint.load_checkpoint(Path(plain) / "checkpoint.pt")
+    assert _same_weights(a["model"], b["model"])
+    assert all(torch.equal(a["next_obs"][k], b["next_obs"][k]) for k in a["next_obs"])
+    # every RNG goes on from the same state: the evaluation drew from none of them
+    assert torch.equal(a["rng"]["torch"], b["rng"]["torch"])
+    assert torch.equal(a["rng"]["numpy"]["keys"], b["rng"]["numpy"]["keys"])
+    assert a["rng"]["numpy"]["pos"] == b["rng"]["numpy"]["pos"] and a["rng"]["python"] == b["rng"]["python"]
+
+
+def test_a_second_signal_stops_at_once_and_keeps_the_last_checkpoint(tmp_path, monkeypatch, capsys):
+    _record_updates(monkeypatch, signal_after=3, signals=2)  # during the third update, after the checkpoint at 64
+    argv = ["--env", "highway-fast", "--n-envs", "2", "--num-steps", "16", "--minibatch-size", "16",
+            "--update-epochs", "1", "--total-timesteps", "320", "--eval-every", "64", "--eval-episodes", "0",
+            "--no-async-envs", "--no-progress", "--run-dir", str(tmp_path / "run"), *TINY_FLAGS]
+    previous = signal.getsignal(signal.SIGTERM)
+    try:
+        assert train.main(argv) == 128 + signal.SIGTERM
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+    err = capsys.readouterr().err
+    assert err == (f"train.py: stopped by SIGTERM at once, after 64 steps; checkpoint of 64 steps in "
+                   f"{tmp_path / 'run' / 'checkpoint.pt'}; python train.py --resume {tmp_path / 'run'} "
+                   f"continues the run\n")
+    assert checkpoint.load_checkpoint(tmp_path / "run" / "checkpoint.pt")["global_step"] == 64
 
 
 def test_progress_bar_total_is_the_step_the_last_update_reaches():
@@ -1710,7 +2064,8 @@ class ScriptedPolicy(torch.nn.Module):
 
 
 def rollout_by_hand(policy, scenario, seed, config=None):
-    """One episode in a plain env, no vector env: (length, early_termination) to check the loop against."""
+    """One episode in a plain env, no vector env: (length, early_termination, arrived) to check the loop
+    against."""
     env = envs.make_env(scenario, config=config)
     obs, _ = env.reset(seed=seed)
     length = 0
@@ -1721,7 +2076,7 @@ def rollout_by_hand(policy, scenario, seed, config=None):
         length += 1
         if terminated or truncated:
             env.close()
-            return length, info["early_termination"]
+            return length, info["early_termination"], info.get("arrived", False)
 
 
 TINY_SIZES = {"decision_perceiver": {"latent_dim": 16, "n_heads": 2, "hidden": 16},
@@ -1768,8 +2123,18 @@ def test_always_large_faster_ends_every_highway_fast_episode_early():
     assert (result["length"] < HIGHWAY_FAST_STEPS).all()
     # Each episode's length and outcome, as a plain single-env loop sees them from the same seed.
     by_hand = [rollout_by_hand(policy, "highway-fast", 100 + k) for k in range(4)]
-    assert result["length"].tolist() == [length for length, _ in by_hand]
-    assert result["early_termination"].tolist() == [early for _, early in by_hand]
+    assert result["length"].tolist() == [length for length, _, _ in by_hand]
+    assert result["early_termination"].tolist() == [early for _, early, _ in by_hand]
+
+
+def test_intersection_arrivals_are_counted_as_a_single_env_loop_sees_them():
+    policy = ScriptedPolicy("intersection", "KEEP")  # some episodes reach the exit, some crash on the way
+    result = evaluate.evaluate_policy(policy, "intersection", episodes=6, seed=0, n_envs=2)
+    by_hand = [rollout_by_hand(policy, "intersection", k) for k in range(6)]
+    assert result["arrived"].tolist() == [arrived for _, _, arrived in by_hand]
+    assert result["early_termination"].tolist() == [early for _, early, _ in by_hand]
+    assert result["arrived"].any() and not result["arrived"].all()
+    assert evaluate.summarize(result)["arrival_rate"] == sum(a for _, _, a in by_hand) / 6
 
 
 def test_an_episode_that_runs_to_the_time_limit_is_not_early():
@@ -1900,6 +2265,43 @@ def test_crash_causes_tells_a_lane_change_from_lane_keeping():
     assert ego.lane_index[2] == 0  # the lane change happened
     assert crash_causes.who_moved_sideways(True, False) == "ego"
     assert crash_causes.who_moved_sideways(False, True) == "other vehicle"
+
+
+def _write_test(run_dir: Path, per_episode: dict) -> None:
+    """test.json as evaluate.py writes it, from per-episode outcomes."""
+    arrays = {key: np.asarray(values) for key, values in per_episode.items()}
+    args = json.loads((run_dir / "args.json").read_text())
+    test = {"env": args["env"], "model": args["model"], "actions": "nine", "max_vehicles": 15, "train_seed": 0,
+            "global_step": 1000, "episodes": len(per_episode["velocity"]), "test_seeds": [20_000, 20_003],
+            "greedy": True, **evaluate.summarize(arrays), "per_episode": per_episode}
+    (run_dir / "test.json").write_text(json.dumps(test))
+
+
+def test_the_table_gives_means_stds_rates_and_arrivals_as_computed_by_hand(tmp_path, capsys):
+    dp = make_run_dir(tmp_path, "dp", tiny_args("decision_perceiver", env="intersection"))
+    ds = make_run_dir(tmp_path, "ds", tiny_args("deepset", env="intersection"))
+    _write_test(dp, {"velocity": [5.0, 7.0, 9.0], "return": [1.0, 2.0, 6.0], "length": [3, 10, 8],
+                     "early_termination": [True, False, False], "crashed": [True, False, False],
+                     "arrived": [False, True, True]})
+    _write_test(ds, {"velocity": [4.0, 4.0, 4.0, 8.0], "return": [2.0] * 4, "length": [5] * 4,
+                     "early_termination": [False] * 4, "crashed": [False] * 4,
+                     "arrived": [True, False, False, False]})
+    out = tmp_path / "report"
+    assert evaluate.main([str(dp), str(ds), "--plots-only", "--out", str(out)]) == 0
+    header, *rows = parse_markdown_table((out / "results.md").read_text())
+    assert header == ["Scenario", "Model", "Episodes", "Velocity [m/s] ↑", "Return ↑", "Early term. [%] ↓",
+                      "Crash [%] ↓", "Length [steps]", "Arrival [%] ↑"]
+    # by hand: std over episodes with ddof 0; a rate's std is sqrt(p (1 − p)); best bold, second underlined
+    # (early termination and crashes: lower is better); length is not ranked
+    third = 100 * math.sqrt(1 / 3 * 2 / 3)  # 47.14
+    assert rows == [
+        ["intersection", "DeepSet", "4", f"<u>5.00</u> ± {math.sqrt(3):.2f}", "<u>2.00</u> ± 0.00",
+         "**0.0** ± 0.0", "**0.0** ± 0.0", "5.0 ± 0.0", f"<u>25.0</u> ± {100 * math.sqrt(0.25 * 0.75):.1f}"],
+        ["", "DecisionPerceiver", "3", f"**7.00** ± {math.sqrt(8 / 3):.2f}", f"**3.00** ± {math.sqrt(14 / 3):.2f}",
+         f"<u>33.3</u> ± {third:.1f}", f"<u>33.3</u> ± {third:.1f}", f"7.0 ± {math.sqrt(26 / 3):.1f}",
+         f"**66.7** ± {third:.1f}"],
+    ]
+    capsys.readouterr()
 
 
 def test_a_real_training_run_is_tested_and_plotted(tmp_path):
@@ -2309,13 +2711,100 @@ def test_ray_flag_without_ray_says_how_to_install(monkeypatch, capsys):
     assert "--ray needs Ray: pip install -r requirements-ray.txt" in capsys.readouterr().err
 
 
-def test_grid_rejects_bad_budgets(capsys):
-    with pytest.raises(SystemExit):
-        grid.parse_args(["--budget", "huge"])
-    assert "invalid choice: 'huge'" in capsys.readouterr().err
-    with pytest.raises(SystemExit):
-        grid.parse_args(["--total-timesteps", "0"])
-    assert "--total-timesteps must be a positive integer, got 0" in capsys.readouterr().err
+@pytest.mark.parametrize("argv, message", [
+    (["--budget", "huge"], "argument --budget: invalid choice: 'huge' (choose from 'paper', 'small', 'tables')"),
+    (["--total-timesteps", "0"], "--total-timesteps must be a positive integer, got 0"),
+    (["--test-episodes", "0"], "--test-episodes must be a positive integer, got 0"),
+    (["--n-envs", "-1"], "--n-envs must be a positive integer, got -1"),
+    (["--eval-every", "0"], "--eval-every must be a positive integer, got 0"),
+    (["--jobs", "0"], "--jobs must be a positive integer, got 0"),
+    (["--eval-episodes", "-1"], "--eval-episodes must be >= 0, got -1"),
+    (["--scenarios", "motorway"], "argument --scenarios: invalid choice: 'motorway'"),
+    (["--models", "mlp"], "argument --models: invalid choice: 'mlp'"),
+    (["--preset", "fastest"], "argument --preset: invalid choice: 'fastest' (choose from 'paper', 'short-horizon', "
+                              "'highway')"),
+    (["--seeds", "one"], "argument --seeds: invalid int value: 'one'"),
+])
+def test_grid_bad_input_is_one_line_and_status_2(argv, message, capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        grid.parse_args(argv)
+    assert exit_info.value.code == 2
+    err = capsys.readouterr().err
+    assert err.startswith("grid.py: error: ") and message in err, err
+    assert err.count("\n") == 1 and err.endswith("(grid.py --help lists every flag)\n"), err
+
+
+class _FakeCommands:
+    """grid.run_command without training: records each command and leaves what train.py (a checkpoint of
+    `steps` steps) or evaluate.py (a test.json) would, or fails with `fail`."""
+
+    def __init__(self, monkeypatch, steps, fail=None):
+        self.commands, self.steps, self.fail = [], steps, fail
+        monkeypatch.setattr(grid, "run_command", self)
+        monkeypatch.setattr(grid.checkpoint, "load_checkpoint", lambda path: json.loads(Path(path).read_text()))
+
+    def __call__(self, command, log):
+        self.commands.append(command)
+        script = Path(command[1]).name
+        if script == self.fail:
+            return 1
+        if script == "train.py":
+            run_dir = Path(command[command.index("--resume") + 1] if "--resume" in command else
+                           command[command.index("--run-dir") + 1])
+            run_dir.mkdir(parents=True, exist_ok=True)
+            (run_dir / "checkpoint.pt").write_text(json.dumps({"global_step": self.steps}))
+        else:
+            run_dir = Path(command[2])
+            test = {"global_step": json.loads((run_dir / "checkpoint.pt").read_text())["global_step"],
+                    "episodes": int(command[command.index("--episodes") + 1])}
+            (run_dir / "test.json").write_text(json.dumps(test))
+        return 0
+
+
+def test_grid_runs_new_resumes_interrupted_retests_untested_and_skips_done_runs(tmp_path, monkeypatch):
+    budget = grid.BUDGETS["tables"]
+    spec = grid.RunSpec("roundabout", "lffds", seed=2)
+    run_dir, log = tmp_path / "runs" / spec.name, tmp_path / "logs" / f"{spec.name}.log"
+    execute = lambda: grid.execute_run(spec, budget, run_dir, log, cores=2)  # noqa: E731
+
+    fake = _FakeCommands(monkeypatch, steps=50_000)  # a run that stops half way
+    result = execute()
+    assert result["before"] == "new" and result["status"] == "ran"
+    assert fake.commands == [grid.train_command(spec, budget, run_dir), grid.test_command(spec, budget, run_dir, 2)]
+    assert grid.run_state(spec, budget, run_dir) == "interrupted"  # its test.json has too few steps
+
+    fake = _FakeCommands(monkeypatch, steps=101_376)
+    assert execute()["before"] == "interrupted"
+    assert fake.commands[0] == [sys.executable, "train.py", "--resume", str(run_dir), "--total-timesteps", "100000",
+                                "--no-progress"]
+    assert fake.commands[1:] == [grid.test_command(spec, budget, run_dir, 2)] and len(fake.commands) == 2
+    assert grid.run_state(spec, budget, run_dir) == "done"
+
+    (run_dir / "test.json").unlink()  # a run trained to its budget but not tested: tested, not trained
+    fake = _FakeCommands(monkeypatch, steps=101_376)
+    assert execute()["before"] == "untested" and fake.commands == [grid.test_command(spec, budget, run_dir, 2)]
+
+    fake = _FakeCommands(monkeypatch, steps=101_376)
+    assert execute() == {"name": spec.name, "before": "done", "status": "skipped"} and fake.commands == []
+
+    (run_dir / "test.json").unlink()
+    _FakeCommands(monkeypatch, steps=101_376, fail="evaluate.py")
+    failed = execute()
+    assert failed["status"] == "failed" and failed["error"] == f"evaluate.py exited with 1; see {log}"
+    assert log.read_text().count("$ ") == 2 + 2 + 1 + 1  # every command of every call, logged before it ran
+
+
+def test_grid_main_without_ray_runs_the_grid_once_then_skips_it(tmp_path, monkeypatch, capsys):
+    argv = ["--budget", "small", "--scenarios", "roundabout", "--no-ablations", "--seeds", "0", "1",
+            "--out", str(tmp_path), "--no-progress"]
+    monkeypatch.setattr(grid, "write_reports", lambda specs, budget, out_dir: out_dir / "summary.md")
+    fake = _FakeCommands(monkeypatch, steps=101_376)
+    assert grid.main(argv) == 0
+    assert len(fake.commands) == 2 * 4 * 2  # 2 seeds x 4 networks, each trained and tested
+    assert capsys.readouterr().err.count(": ran (new, ") == 8
+    fake = _FakeCommands(monkeypatch, steps=101_376)
+    assert grid.main(argv) == 0 and fake.commands == []
+    assert capsys.readouterr().err.count(": skipped") == 8
 
 
 # ==================================================================================================

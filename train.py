@@ -596,7 +596,7 @@ class OneLineErrorParser(argparse.ArgumentParser):
     """argparse, but a usage error is one line, not the usage text first."""
 
     def error(self, message: str):
-        self.exit(2, f"{self.prog}: error: {message} (train.py --help lists every flag)\n")
+        self.exit(2, f"{self.prog}: error: {message} ({self.prog} --help lists every flag)\n")
 
 
 EXAMPLES = """examples:
