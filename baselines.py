@@ -15,7 +15,7 @@ of all four networks:
     model = build_model("decision_perceiver", 9, hidden=64)  # sizes a model takes (MODEL_SIZES)
 
 Layer sizes are the baselines' public configurations (the LFF-DS authors' code for DeepSet and
-LFFDS, Leurent & Mercat's for Ego-attention). All models end in the same ActorCriticHeads and use
+LFFDS, Leurent & Mercat's for Ego-attention). All models end in the same PolicyValueMLPs and use
 the same initialisation, imported from perceiver.py, so a comparison isolates the encoder.
 Shape names: B batch, M vehicles, F features per vehicle.
 """
@@ -27,7 +27,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from perceiver import ActorCriticHeads, DecisionPerceiver, init_orthogonal, mlp, presence, zero_absent
+from perceiver import PolicyValueMLPs, DecisionPerceiver, init_orthogonal, mlp, presence, zero_absent
 
 
 # -----------------------------------------------------------------------------
@@ -91,7 +91,7 @@ class DeepSet(nn.Module):
         self.set_encoder = SetEncoder(config)
         self.rho = mlp((config.phi_widths[-1],) + tuple(config.rho_widths))
         self.ego_encoder = mlp((ego_dim, config.ego_width))
-        self.heads = ActorCriticHeads(config.rho_widths[-1] + config.ego_width, n_actions, hidden)
+        self.heads = PolicyValueMLPs(config.rho_widths[-1] + config.ego_width, n_actions, hidden)
         init_orthogonal(self, self.heads)  # skips LearnedFourierFeatures (not an nn.Linear)
 
     def forward(self, ego, others, mask):
@@ -142,7 +142,7 @@ class EgoAttention(nn.Module):
         self.key = nn.Linear(embed_dim, embed_dim, bias=False)
         self.value = nn.Linear(embed_dim, embed_dim, bias=False)
         self.combine = nn.Linear(embed_dim, embed_dim, bias=False)  # W_o
-        self.heads = ActorCriticHeads(embed_dim, n_actions, hidden)
+        self.heads = PolicyValueMLPs(embed_dim, n_actions, hidden)
         init_orthogonal(self, self.heads)
 
     def attend(self, ego, others, mask):

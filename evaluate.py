@@ -316,7 +316,13 @@ def _check_run_args(args, where, with_model: bool = False) -> None:
 
 
 def run_test_episodes(run: Run, episodes: int, n_envs: int, greedy: bool = True, device="cpu", progress=True) -> dict:
-    """Run the test episodes of a loaded run, save them beside the run, and return the record."""
+    """Run the test episodes of a loaded run, save them beside the run, and return the record.
+
+    A test.json already there that holds more episodes of the same test (same network, seeds, greedy or
+    not) is kept rather than replaced by the shorter one: the new episodes are compared with its first
+    ones, and a line on stderr says whether they are the same (as they are for an unchanged simulator,
+    the test episodes being seeded)."""
+    earlier = run.test
     test_seed = int(run.args.get("seed", 0)) + TEST_SEED_OFFSET
     kwargs = run.env_kwargs()
     per_episode = evaluate_policy(run.model.to(device), run.scenario, actions=kwargs["actions"],
@@ -336,8 +342,26 @@ def run_test_episodes(run: Run, episodes: int, n_envs: int, greedy: bool = True,
         **summarize(per_episode),
         "per_episode": {key: value.tolist() for key, value in per_episode.items()},
     }
-    save_test(run)
+    if covers(earlier, run.test):
+        same = all(earlier["per_episode"][key][:episodes] == values for key, values in run.test["per_episode"].items())
+        verdict = "the same as" if same else "DIFFERENT from"
+        print(f"{run.directory}: these {episodes} test episodes are {verdict} the first {episodes} of its "
+              f"test.json ({earlier['episodes']} episodes), which is kept", file=sys.stderr)
+    else:
+        save_test(run)
     return run.test
+
+
+def covers(earlier: dict | None, new: dict) -> bool:
+    """Whether an earlier test record holds more episodes of the same test as `new` (a longer prefix of
+    the same seeds, the same network step, greedy or not)."""
+    if not isinstance(earlier, dict) or not isinstance(earlier.get("per_episode"), dict):
+        return False
+    same_test = all(earlier.get(key) == new[key] for key in ("env", "model", "actions", "max_vehicles",
+                                                             "global_step", "greedy"))
+    return (same_test and earlier.get("test_seeds", [None])[0] == new["test_seeds"][0]
+            and earlier.get("episodes", 0) > new["episodes"]
+            and set(new["per_episode"]) <= set(earlier["per_episode"]))
 
 
 SUMMARY_FIELDS = ("env", "model", "actions", "max_vehicles", "train_seed", "global_step", "episodes",

@@ -5,6 +5,7 @@
     python grid.py --budget paper --seeds 0 1 2        # the paper's budgets (days on one machine)
     python grid.py --budget paper --ray --address auto # the same grid as Ray tasks on a cluster
     python grid.py --budget small --dry-run            # list the runs and their commands, run nothing
+    python grid.py --budget tables --report-only       # tables and curves of the runs finished so far
 
 The grid (paper §III):
   main            4 models x the budget's scenarios (paper: highway, intersection, roundabout)
@@ -455,7 +456,7 @@ def summarize_grid(specs, budget: Budget, out_dir: Path) -> tuple[str, list[dict
     configs: dict[tuple, list[dict]] = {}
     for spec in specs:
         test_path = out_dir / "runs" / spec.name / "test.json"
-        if test_path.is_file():
+        if run_state(spec, budget, test_path.parent) == "done":  # trained to the budget, tested in full
             test = json.loads(test_path.read_text())
             key = (spec.groups, spec.env, spec.model, preset_of(spec, budget), spec.actions, spec.max_vehicles)
             configs.setdefault(key, []).append(test)
@@ -487,10 +488,12 @@ def summarize_grid(specs, budget: Budget, out_dir: Path) -> tuple[str, list[dict
 
 
 def write_reports(specs, budget: Budget, out_dir: Path) -> Path | None:
+    out_dir.mkdir(parents=True, exist_ok=True)
     table, rows = summarize_grid(specs, budget, out_dir)
     (out_dir / "summary.md").write_text(table)
     (out_dir / "summary.json").write_text(json.dumps(rows, indent=2) + "\n")
-    tested = [str(out_dir / "runs" / spec.name) for spec in specs if (out_dir / "runs" / spec.name / "test.json").is_file()]
+    tested = [str(out_dir / "runs" / spec.name) for spec in specs
+              if run_state(spec, budget, out_dir / "runs" / spec.name) == "done"]
     if tested:  # evaluate.py's paper-layout table and curves, from the files alone
         subprocess.run([sys.executable, "evaluate.py", *tested, "--plots-only", "--out", str(out_dir / "report")],
                        cwd=PROJECT_DIR, check=False, stdout=subprocess.DEVNULL)
@@ -530,6 +533,8 @@ def parse_args(argv=None) -> argparse.Namespace:
                         help="with --ray: 'auto' (the cluster this machine belongs to), 'local' (start one "
                              "here), or ray://HOST:10001 / HOST:6379")
     parser.add_argument("--dry-run", action="store_true", help="list the runs and their commands, run nothing")
+    parser.add_argument("--report-only", action="store_true",
+                        help="write summary.md/.json and the report from the runs tested so far, run nothing")
     parser.add_argument("--no-progress", dest="progress", action="store_false", help="no progress bar")
     args = parser.parse_args(argv)
     for name in ("total_timesteps", "test_episodes", "n_envs", "eval_every", "jobs"):
@@ -585,6 +590,10 @@ def run_grid(args) -> int:
             run_dir = out_dir / "runs" / spec.name
             print(f"# {spec.name} [{'+'.join(spec.groups)}]: {run_state(spec, budget, run_dir)}")
             print(shlex.join(train_command(spec, budget, run_dir, extra)))
+        return 0
+    if args.report_only:
+        done = sum(run_state(spec, budget, out_dir / "runs" / spec.name) == "done" for spec in specs)
+        print(f"{done} of {len(specs)} runs done; summary: {write_reports(specs, budget, out_dir)}", file=sys.stderr)
         return 0
     out_dir.mkdir(parents=True, exist_ok=True)
     (out_dir / "grid.json").write_text(json.dumps({"budget": asdict(budget), "seeds": args.seeds or budget.seeds,

@@ -7,14 +7,15 @@ Autonomous Driving". Section numbers below refer to it: §II-B is the network, �
     others (B, M, F) --AgentEncoder--> tokens (B, M, D)          keys and values
     latents (N, D), tiled over the batch                         queries
     LatentCrossAttention: softmax(Q K^T / sqrt(d)) V             (B, N, D), cost O(N * M)
-    flatten (B, N * D) ++ ego (B, F_ego) --ActorCriticHeads--> logits (B, n_actions), value (B,)
+    flatten (B, N * D) ++ ego (B, F_ego) --PolicyValueMLPs--> logits (B, n_actions), value (B,)
 
 Shape names used in the comments: B batch, M agents (vehicles other than the ego, padded),
-F agent features, N latents, D latent width, h heads, d = D / h head width.
+F agent features, N latents, D latent width, h attention heads, d = D / h head width. ("heads" in
+this file means attention heads; the policy and value networks at the end are `PolicyValueMLPs`.)
 
 This file also holds the pieces every model of the project shares (baselines.py imports them):
 `model_inputs` (the env's observation as the models' three tensors), `presence` (mask handling),
-`ActorCriticHeads` (one policy MLP and one value MLP) and `init_orthogonal` (the PPO initialisation).
+`PolicyValueMLPs` (one policy MLP and one value MLP) and `init_orthogonal` (the PPO initialisation).
 """
 
 import math
@@ -26,7 +27,7 @@ import torch.nn.functional as F
 
 
 # -----------------------------------------------------------------------------
-# shared pieces: inputs, mask handling, actor-critic heads, initialisation
+# shared pieces: inputs, mask handling, the policy and value MLPs, initialisation
 
 OBS_KEYS = ("ego", "others", "mask")  # the env's Dict observation, in the order every model takes it
 
@@ -46,7 +47,7 @@ def presence(mask: torch.Tensor) -> torch.Tensor:
 
 def zero_absent(others: torch.Tensor, present: torch.Tensor) -> torch.Tensor:
     """Zero the feature rows of absent vehicles, so that whatever a caller left there (garbage,
-    inf, NaN) never reaches the network. torch.where passes no gradient to the discarded rows."""
+    inf, NaN) never reaches the network. masked_fill passes no gradient to the filled rows."""
     return others.masked_fill(~present.unsqueeze(-1), 0.0)  # (B, M, F), mask (B, M) -> (B, M, 1)
 
 
@@ -60,7 +61,7 @@ def mlp(widths, final_activation=True) -> nn.Sequential:
     return nn.Sequential(*layers)
 
 
-class ActorCriticHeads(nn.Module):
+class PolicyValueMLPs(nn.Module):
     """Two separate MLPs on the same features: policy logits and state value (paper §II-B:
     "separate network heads regress the value function and the policy"; §III-A: 128 units, ReLU).
     Every model of the project ends in one of these, so comparisons isolate the encoder."""
@@ -79,7 +80,7 @@ class ActorCriticHeads(nn.Module):
         return logits, value
 
 
-def init_orthogonal(model: nn.Module, heads: ActorCriticHeads) -> None:
+def init_orthogonal(model: nn.Module, heads: PolicyValueMLPs) -> None:
     """PPO's usual initialisation: orthogonal weights and zero biases, gain sqrt(2) for hidden
     layers, 0.01 for the policy output (near-uniform first policy), 1.0 for the value output.
 
@@ -139,9 +140,9 @@ class LatentCrossAttention(nn.Module):
 
     with d = D / h the head width and X the tokens (M, D). The parameters are those of one
     nn.MultiheadAttention (paper §III-A: 4 heads, 128x128 projections W_q, W_k, W_v, W_o with biases).
-    `plain` computes the formula as written; `folded` (forward's default) computes the same numbers in
-    a cheaper order, derived in its docstring. test_all.py checks both against each other and
-    against nn.MultiheadAttention's own forward.
+    `plain` computes the formula as written; `folded` computes the same numbers in a cheaper order,
+    derived in its docstring, and is what `forward` runs unless `form` says "plain". test_all.py checks
+    both against each other and against nn.MultiheadAttention's own forward.
 
     Absent agents are masked out of the softmax. A sample with no agent present (or M = 0) would
     leave a softmax over an empty set, which is 0/0 = NaN in the forward and in the backward pass.
@@ -154,7 +155,10 @@ class LatentCrossAttention(nn.Module):
     leave every output unchanged.
     """
 
-    use_folded = True  # False: forward computes the textbook order (`plain`); same result, slower
+    # Which of the two methods below forward runs: "folded" (the default: the same numbers as "plain"
+    # in fewer operations, bench/bench_attention.py measures by how much) or "plain" (the formula as it
+    # reads, for stepping through). Set it on an instance: model.cross_attn.form = "plain".
+    form = "folded"
 
     def __init__(self, config: PerceiverConfig):
         super().__init__()
@@ -167,13 +171,14 @@ class LatentCrossAttention(nn.Module):
     def forward(self, tokens: torch.Tensor, present: torch.Tensor, need_weights: bool = False):
         """tokens (B, M, D), present (B, M) bool -> (B, N, D) and, with need_weights, each latent's
         weights over the agents averaged over heads, (B, N, M); else None."""
+        # `form` picks the computation (see above): plain and folded give the same result
+        attention = {"plain": self.plain, "folded": self.folded}[self.form]
         B, n_agents, D = tokens.shape
         if n_agents == 0:  # an empty set behaves exactly like one absent slot
             tokens = tokens.new_zeros(B, 1, D)          # (B, 1, D)
             present = present.new_zeros(B, 1)           # (B, 1)
         any_present = present.any(dim=1)                # (B,)
         ignore = ~present & any_present.unsqueeze(1)    # (B, M); nobody present: ignore nobody, zero below
-        attention = self.folded if self.use_folded else self.plain
         out, weights = attention(tokens, ignore, need_weights)
         keep = any_present.to(out.dtype).view(B, 1, 1)  # (B,) -> (B, 1, 1)
         out = out * keep                                # zero where nobody is present
@@ -194,13 +199,13 @@ class LatentCrossAttention(nn.Module):
         scores = queries @ keys.transpose(-2, -1) / math.sqrt(d)    # (h, N, d) @ (B, h, d, M) -> (B, h, N, M)
         scores = scores.masked_fill(ignore.view(B, 1, 1, M), float("-inf"))  # mask (B, 1, 1, M)
         weights = scores.softmax(dim=-1)                            # (B, h, N, M), sums to 1 over M
-        heads = weights @ values                                    # (B, h, N, M) @ (B, h, M, d) -> (B, h, N, d)
-        heads = heads.transpose(1, 2).reshape(B, N, D)              # heads concatenated: (B, N, D)
-        out = self.attn.out_proj(heads)                             # (B, N, D)
+        per_head = weights @ values                                 # (B, h, N, M) @ (B, h, M, d) -> (B, h, N, d)
+        per_head = per_head.transpose(1, 2).reshape(B, N, D)        # heads concatenated: (B, N, D)
+        out = self.attn.out_proj(per_head)                          # (B, N, D)
         return out, (weights.mean(dim=1) if need_weights else None)  # (B, h, N, M) -> (B, N, M), head mean
 
     def folded(self, tokens: torch.Tensor, ignore: torch.Tensor, need_weights: bool):
-        """The same attention as `plain`, in a cheaper order (1.6x per PPO minibatch step, bench/).
+        """The same attention as `plain`, in a cheaper order (bench/bench_attention.py times both).
 
         The scores per head: Q_h K_h^T = Q_h (X W_k,h^T + b_k,h)^T = (Q_h W_k,h) X^T + (Q_h b_k,h) 1^T.
         The last term is the same for every agent, so the softmax over agents cancels it: the scores are
@@ -234,10 +239,10 @@ class LatentCrossAttention(nn.Module):
         pooled = weights.transpose(1, 2) @ tokens                     # (B, N*h, M) @ (B, M, D) -> (B, N*h, D)
         pooled = pooled.view(B, N, h, D).permute(2, 0, 1, 3)          # (h, B, N, D), a view
         pooled = pooled.reshape(h, B * N, D)                          # (h, B*N, D), still a view
-        heads = pooled @ w_v.view(h, d, D).transpose(1, 2)            # (h, B*N, D) @ (h, D, d) -> (h, B*N, d)
-        heads = heads.view(h, B, N, d).permute(1, 2, 0, 3)            # (B, N, h, d)
-        heads = heads.reshape(B, N, D) + b_v                          # heads concatenated: (B, N, D)
-        out = self.attn.out_proj(heads)                               # (B, N, D)
+        per_head = pooled @ w_v.view(h, d, D).transpose(1, 2)         # (h, B*N, D) @ (h, D, d) -> (h, B*N, d)
+        per_head = per_head.view(h, B, N, d).permute(1, 2, 0, 3)      # (B, N, h, d)
+        per_head = per_head.reshape(B, N, D) + b_v                    # heads concatenated: (B, N, D)
+        out = self.attn.out_proj(per_head)                            # (B, N, D)
         if not need_weights:
             return out, None
         return out, weights.view(B, M, N, h).mean(dim=-1).transpose(1, 2)  # (B, M, N, h) -> (B, N, M), head mean
@@ -260,14 +265,17 @@ class DecisionPerceiver(nn.Module):
         self.encoder = AgentEncoder(config)
         self.cross_attn = LatentCrossAttention(config)
         # paper §II-B: no pooling anywhere; the N latent outputs are flattened, then joined with the ego
-        self.heads = ActorCriticHeads(n_latents * latent_dim + ego_dim, n_actions, hidden)
+        self.heads = PolicyValueMLPs(n_latents * latent_dim + ego_dim, n_actions, hidden)
         init_orthogonal(self, self.heads)  # leaves the latents' U[0, 1] alone
 
     def encode(self, ego, others, mask, need_weights=False):
         present = presence(mask)                          # (B, M) bool
         tokens = self.encoder(zero_absent(others, present))  # (B, M, F) -> (B, M, D)
-        latents, weights = self.cross_attn(tokens, present, need_weights)  # (B, N, D)
-        features = torch.cat([latents.flatten(1), ego], dim=-1)  # (B, N, D) -> (B, N*D + ego_dim)
+        attended, weights = self.cross_attn(tokens, present, need_weights)  # (B, N, D): the latents' outputs
+        # Ego fusion as paper §III-A describes it: the flattened latent outputs and the raw ego state are
+        # concatenated and fed to the two heads. (§II-B speaks of fusing the ego "through an additional MLP
+        # layer"; here that layer is the first layer of each head, no separate ego MLP: docs/design.md.)
+        features = torch.cat([attended.flatten(1), ego], dim=-1)  # (B, N, D) -> (B, N*D + ego_dim)
         return features, weights
 
     def forward(self, ego, others, mask):

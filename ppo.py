@@ -41,7 +41,8 @@ class RolloutBuffer:
     """One rollout of num_steps steps from num_envs environments; every tensor is (num_steps, num_envs, ...).
 
     obs[k][t] is the observation the policy acted on at step t. next_values[t] is V(s_{t+1}) where the
-    episode goes on, V(final_obs) where it was truncated at t, and 0 where it terminated at t.
+    episode goes on, V(final_obs) where it was truncated at t, and 0 where it terminated at t
+    (collect_rollout assembles it after the loop).
     The storage is on the CPU, where the vector env's numpy arrays are: `numpy[name]` are numpy views
     of the same memory, so the per-step writes are cheap numpy copies that torch sees without a copy.
     """
@@ -144,45 +145,47 @@ def collect_rollout(envs, model: nn.Module, buffer: RolloutBuffer, next_obs: dic
     """Fill `buffer` with num_steps steps of a gymnasium vector env that autoresets in SAME_STEP mode.
 
     Starts from `next_obs` (the envs' current observation) and returns the observation after the
-    last step, plus one dict per finished episode (EpisodeTracker.step). Per step t: store the
-    observation, act, step the envs, record what they returned.
+    last step, plus one dict per finished episode (EpisodeTracker.step). Each step t reads
+    store -> act -> step -> record; after the loop, next_values is assembled in one place.
 
     With SAME_STEP autoreset, when an episode ends at step t the vector env has already reset it:
     obs_{t+1} is the next episode's first observation and info["final_obs"][i] (masked by
     info["_final_obs"]) is the observation the episode ended in. So next_values[t] = V(final_obs)
     where the episode was truncated (the time limit cut a trajectory that would have gone on), 0
-    where it terminated (no future), and V(obs_{t+1}) otherwise; the last step's V(obs_T) comes
-    from one extra forward pass after the loop.
+    where it terminated (no future; compute_gae's (1 − term_t) says the same), and V(obs_{t+1})
+    otherwise, which is the next step's stored value, or one extra forward pass after the last step.
     """
-    store = buffer.numpy  # numpy views of the buffer's tensors
-    final_values = torch.zeros_like(buffer.next_values)  # V(final_obs) where truncated
-    truncated_at = torch.zeros_like(buffer.next_values, dtype=torch.bool)
+    store = buffer.numpy  # numpy views of the buffer's tensors: writes land in the tensors
+    final_values = torch.zeros_like(buffer.next_values)                    # (T, E): V(final_obs) where cut
+    cut_at = torch.zeros_like(buffer.next_values, dtype=torch.bool)         # (T, E): truncated, not terminated
     episodes = []
     for t in range(buffer.num_steps):
+        # store: the observation the policy acts on, (E, ...) per key
         for k in OBS_KEYS:
             store[k][t] = next_obs[k]
+        # act: a ~ π(·|s_t), log π(a|s_t) and V(s_t), each (E,)
         action, logprob, value = act(model, *(buffer.obs[k][t].to(device) for k in OBS_KEYS))
         action = action.cpu().numpy()
         store["actions"][t], store["logprobs"][t], store["values"][t] = action, logprob.cpu().numpy(), value.cpu().numpy()
-
+        # step: every env at once; an episode that ends here is already reset in next_obs
         next_obs, reward, terminated, truncated, info = envs.step(action)
-
+        # record: the reward, how episodes ended, and V(final_obs) where the time limit cut one
         store["rewards"][t], store["terminations"][t] = reward, terminated
         store["episode_ends"][t] = terminated | truncated
         cut = truncated & ~terminated  # a crash at the time limit is a termination: no bootstrap
         if cut.any():
             idx = np.flatnonzero(cut)
-            final_obs = {k: np.stack([info["final_obs"][i][k] for i in idx]) for k in OBS_KEYS}
+            final_obs = {k: np.stack([info["final_obs"][i][k] for i in idx]) for k in OBS_KEYS}  # (n_cut, ...)
             final_values[t, idx] = value_of(model, final_obs, device).cpu()
-            truncated_at[t, idx] = True
+            cut_at[t, idx] = True
         episodes += tracker.step(reward, terminated, truncated, info)
 
-    # next_values[t] = V(s_{t+1}): the next step's value, V(obs_T) after the last step, V(final_obs) at
-    # truncations; terminations are zeroed (compute_gae ignores them anyway).
-    buffer.next_values[:-1] = buffer.values[1:]
-    buffer.next_values[-1] = value_of(model, next_obs, device).cpu()
-    buffer.next_values[truncated_at] = final_values[truncated_at]
-    buffer.next_values[buffer.terminations.bool()] = 0.0
+    # next_values[t] = V(s_{t+1}), in one place: the next step's value (V(obs_T) after the last step),
+    # V(final_obs) where the episode was cut, 0 where it terminated
+    last_value = value_of(model, next_obs, device).cpu()                   # (E,)
+    following = torch.cat([buffer.values[1:], last_value.unsqueeze(0)])     # (T-1, E) ++ (1, E) -> (T, E)
+    bootstrap = torch.where(cut_at, final_values, following)               # (T, E)
+    buffer.next_values.copy_(torch.where(buffer.terminations.bool(), 0.0, bootstrap))
     return next_obs, episodes
 
 
@@ -298,19 +301,19 @@ def update(model: nn.Module, optimizer: torch.optim.Optimizer, batch: dict, *, u
     """
     if norm_adv_scope not in NORM_ADV_SCOPES:
         raise ValueError(f"norm_adv_scope must be one of {NORM_ADV_SCOPES}, got {norm_adv_scope!r}")
-    n = batch["b_actions"].shape[0]
-    advantages = normalise(batch["b_advantages"]) if norm_adv and norm_adv_scope == "batch" else batch["b_advantages"]
+    n = batch["b_actions"].shape[0]  # the batch: T·E samples, b_ego (n, 6), b_others (n, M, 6), b_mask (n, M)
+    advantages = normalise(batch["b_advantages"]) if norm_adv and norm_adv_scope == "batch" else batch["b_advantages"]  # (n,)
     params = [p for p in model.parameters() if p.requires_grad]
     totals = {"policy_loss": 0.0, "value_loss": 0.0, "entropy": 0.0, "approx_kl": 0.0, "clipfrac": 0.0}
     steps, stopped_early = 0, False
     for epoch in range(update_epochs):
-        order = torch.randperm(n, device=batch["b_actions"].device)
+        order = torch.randperm(n, device=batch["b_actions"].device)  # (n,): a fresh shuffle each epoch
         for start in range(0, n, minibatch_size):
-            mb = order[start:start + minibatch_size]
-            logits, new_values = model(batch["b_ego"][mb], batch["b_others"][mb], batch["b_mask"][mb])
-            new_logprob, per_sample_entropy = logprobs_and_entropy(logits, batch["b_actions"][mb])
+            mb = order[start:start + minibatch_size]  # (B,) indices, B = minibatch_size (the last may be smaller)
+            logits, new_values = model(batch["b_ego"][mb], batch["b_others"][mb], batch["b_mask"][mb])  # (B, A), (B,)
+            new_logprob, per_sample_entropy = logprobs_and_entropy(logits, batch["b_actions"][mb])  # (B,), (B,)
 
-            mb_advantages = advantages[mb]
+            mb_advantages = advantages[mb]  # (B,)
             if norm_adv and norm_adv_scope == "minibatch":
                 mb_advantages = normalise(mb_advantages)
             pg_loss, approx_kl, clipfrac = policy_loss(new_logprob, batch["b_logprobs"][mb], mb_advantages,
@@ -318,9 +321,9 @@ def update(model: nn.Module, optimizer: torch.optim.Optimizer, batch: dict, *, u
             v_loss = value_loss(new_values, batch["b_values"][mb], batch["b_returns"][mb],
                                 clip_coef if clip_vloss else None)
             ent = entropy(per_sample_entropy)
-            loss = pg_loss + vf_coef * v_loss - ent_coef * ent
+            loss = pg_loss + vf_coef * v_loss - ent_coef * ent  # scalars; minimising it maximises paper eq. 3
 
-            if target_kl is not None and approx_kl > target_kl:
+            if target_kl is not None and approx_kl > target_kl:  # before stepping: this minibatch is not used
                 stopped_early = True
                 break
             if not torch.isfinite(loss):
@@ -328,7 +331,7 @@ def update(model: nn.Module, optimizer: torch.optim.Optimizer, batch: dict, *, u
                                          f"value {v_loss.item()}, entropy {ent.item()})")
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
-            grad_norm = nn.utils.clip_grad_norm_(params, max_grad_norm)
+            grad_norm = nn.utils.clip_grad_norm_(params, max_grad_norm)  # the norm before clipping, a scalar
             if not torch.isfinite(grad_norm):
                 raise NonFiniteError(f"the gradient norm is {grad_norm.item()}")
             optimizer.step()

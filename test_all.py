@@ -924,7 +924,7 @@ def test_perceiver_attention_matches_nn_multiheadattention_forward_and_gradients
     torch.manual_seed(1)
     model = DecisionPerceiver(N_ACTIONS)
     cross = model.cross_attn
-    cross.use_folded = folded
+    cross.form = "folded" if folded else "plain"
     with torch.no_grad():
         cross.attn.in_proj_bias.normal_()
         cross.attn.out_proj.bias.normal_()
@@ -963,7 +963,7 @@ def test_folded_attention_equals_the_plain_formula(M):
         folded.cross_attn.attn.in_proj_bias.normal_()
         folded.cross_attn.attn.out_proj.bias.normal_()
     plain = copy.deepcopy(folded)
-    plain.cross_attn.use_folded = False
+    plain.cross_attn.form = "plain"
     ego, others, mask = make_batch(B=6, M=M)
     outputs = []
     for model in (folded, plain):
@@ -1026,17 +1026,17 @@ def expected_parameter_count(name):
     raise KeyError(name)
 
 
-def readme_parameter_counts():
-    """{model key: count} from the README's model table (rows like | `deepset` | ... | 274,314 | ...)."""
-    text = (ROOT / "README.md").read_text()
+def documented_parameter_counts():
+    """{model key: count} from docs/usage.md's model table (rows like | `deepset` | ... | 274,314 | ...)."""
+    text = (ROOT / "docs" / "usage.md").read_text()
     rows = re.findall(r"^\|\s*`(\w+)`\s*\|[^|\n]*\|\s*([\d,]+)\s*\|", text, re.M)
     counts = {key: int(n.replace(",", "")) for key, n in rows if key in MODELS}
-    assert counts, "README.md holds no model table with parameter counts"
+    assert counts, "docs/usage.md holds no model table with parameter counts"
     return counts
 
 
-def test_parameter_counts_match_architecture_and_readme():
-    readme = readme_parameter_counts()
+def test_parameter_counts_match_architecture_and_the_docs():
+    readme = documented_parameter_counts()
     for name in NAMES:
         n = sum(p.numel() for p in make_model(name).parameters())
         assert n == expected_parameter_count(name), name
@@ -2805,6 +2805,9 @@ def test_grid_main_without_ray_runs_the_grid_once_then_skips_it(tmp_path, monkey
     fake = _FakeCommands(monkeypatch, steps=101_376)
     assert grid.main(argv) == 0 and fake.commands == []
     assert capsys.readouterr().err.count(": skipped") == 8
+    (tmp_path / "runs" / "roundabout__lffds__nine__mdefault__s1" / "test.json").unlink()
+    assert grid.main(argv + ["--report-only"]) == 0 and fake.commands == []  # reports, runs nothing
+    assert "7 of 8 runs done; summary: " in capsys.readouterr().err
 
 
 # ==================================================================================================
@@ -3411,3 +3414,164 @@ def test_polygon_filter_only_drops_no_ops():
                 a.polygon(), b.polygon(), a.velocity * dt, b.velocity * dt)
             assert not intersecting and not will_intersect and translation is None
     assert dropped > tried / 4
+
+
+def _fake_tested_run(grid_dir: Path, spec, velocity: float, crashes: int, steps=101_376) -> None:
+    """A finished grid run as its files leave it: test.json of 200 episodes and a two-row eval.csv."""
+    run_dir = grid_dir / "runs" / spec.name
+    run_dir.mkdir(parents=True)
+    per_episode = {"velocity": [velocity] * 200, "return": [velocity / 2] * 200,
+                   "early_termination": [True] * crashes + [False] * (200 - crashes)}
+    (run_dir / "test.json").write_text(json.dumps({"global_step": steps, "episodes": 200, "train_seed": spec.seed,
+                                                   "per_episode": per_episode}))
+    for step in (50_688, 101_376):
+        checkpoint.append_eval_row(run_dir / "eval.csv", {
+            "global_step": step, "episodes": 50, "velocity_mean": velocity * step / 101_376, "velocity_std": 1.0,
+            "return_mean": 1.0, "return_std": 0.0, "early_termination_rate": 0.0, "crash_rate": 0.0,
+            "length_mean": 10.0, "wall_time_s": 1.0})
+
+
+def test_comparison_tables_give_seed_means_and_stds_beside_the_papers_values(tmp_path):
+    grid_dir = tmp_path / "tables"
+    _fake_tested_run(grid_dir, grid.RunSpec("roundabout", "deepset", seed=0), velocity=8.0, crashes=10)  # 5 %
+    _fake_tested_run(grid_dir, grid.RunSpec("roundabout", "deepset", seed=1), velocity=10.0, crashes=0)
+    _fake_tested_run(grid_dir, grid.RunSpec("roundabout", "decision_perceiver", seed=0), velocity=9.5, crashes=2)
+    _fake_tested_run(grid_dir, grid.RunSpec("roundabout", "lffds", seed=0, preset="paper"), velocity=3.0, crashes=0)
+    _fake_tested_run(grid_dir, grid.RunSpec("roundabout", "lffds", seed=1), velocity=7.0, crashes=0, steps=50_000)
+    result = _run_script("bench/comparison.py", "--grid", grid_dir, timeout=120)
+    assert result.returncode == 0, result.stderr
+    numbers = json.loads((grid_dir / "comparison.json").read_text())
+    main = numbers["main/roundabout"]
+    assert list(main) == ["deepset", "decision_perceiver"]  # the unfinished LFFDS run is left out
+    assert main["deepset"]["velocity"] == {"mean": 9.0, "std": 1.0, "per_seed": [8.0, 10.0]}
+    assert main["deepset"]["early_termination"]["mean"] == pytest.approx(2.5)
+    assert main["deepset"]["early_termination"]["std"] == pytest.approx(2.5)
+    assert numbers["paper-settings/roundabout"]["lffds"]["velocity"]["mean"] == 3.0
+    table = (grid_dir / "comparison.md").read_text()
+    # DecisionPerceiver is faster and crashes less (1.0 % against 2.5 %): bold; DeepSet second, underlined;
+    # the paper's value beside each
+    assert "| DeepSet | 2 | <u>9.00</u> ± 1.00 | 9.77 ± 3.06 | <u>4.50</u> ± 0.50 | 17.90 ± 2.62 | " \
+           "<u>2.5</u> ± 2.5 | 5.4 ± 2.3 |" in table, table
+    assert "| DecisionPerceiver | 1 | **9.50** ± 0.00 | 9.95 ± 2.92 |" in table, table
+    assert "**roundabout at the paper's settings**" in table
+    assert (grid_dir / "fig3_velocity.png").stat().st_size > 10_000
+
+
+# ==================================================================================================
+# README.md: its commands and its reading path stay true
+# ==================================================================================================
+
+
+def _readme_commands():
+    """Every `python X.py ...` command in the README's code blocks and inline code, as argv lists."""
+    text = (ROOT / "README.md").read_text()
+    blocks = re.findall(r"```bash\n(.*?)```", text, re.S)
+    inline = re.findall(r"`(python [^`]+)`", text)
+    commands = []
+    for line in [part for block in blocks for line in block.splitlines() for part in line.split("&&")] + inline:
+        line = line.split("#")[0].strip()
+        if line.startswith("python ") and ".py" in line.split()[1]:
+            commands.append(shlex.split(line)[1:])
+    return commands
+
+
+def test_every_readme_command_is_accepted_by_its_script(capsys):
+    commands = _readme_commands()
+    scripts = {argv[0] for argv in commands}
+    assert {"train.py", "evaluate.py", "grid.py"} <= scripts, scripts
+    for argv in commands:
+        script, rest = argv[0], argv[1:]
+        assert (ROOT / script).is_file(), script
+        if script == "train.py":
+            given = vars(train.build_parser().parse_args(rest))
+            train.check_preset_flags(given)
+            if "resume" not in given:
+                train.check_args(train.prepare(train.Args(**{**given, "run_dir": None}))[0])
+        elif script == "evaluate.py":
+            parsed = evaluate.parse_args(rest)
+            for run in parsed.runs:  # a committed folder must exist; runs/... are the reader's own
+                assert str(run).startswith("runs/") or (ROOT / run).is_dir(), run
+        elif script == "grid.py":
+            grid.parse_args(rest)
+        else:  # bench/ scripts: they exist (above) and take --help
+            assert _run_script(script, "--help", timeout=60).returncode == 0, script
+    capsys.readouterr()
+
+
+def _definition_span(path: Path, qualified: str) -> tuple[int, int]:
+    """First and last line of a module-level (or class-level, 'Class.method') definition or assignment."""
+    import ast
+
+    nodes = ast.parse(path.read_text()).body
+    node = None
+    for part in qualified.split("."):
+        node = next(n for n in nodes if getattr(n, "name", None) == part
+                    or (isinstance(n, ast.Assign) and any(getattr(t, "id", None) == part for t in n.targets)))
+        nodes = getattr(node, "body", [])
+    start = min([node.lineno] + [d.lineno for d in getattr(node, "decorator_list", [])])
+    return start, node.end_lineno
+
+
+def test_the_reading_path_links_to_the_lines_of_what_it_names():
+    text = (ROOT / "README.md").read_text()
+    path = text[text.index("## A reading path"):text.index("## Results at a glance")]
+    links = re.findall(r"\[`([\w.]+)`\]\((\w+\.py)#L(\d+)-L(\d+)\)", path)
+    assert len(links) >= 15, links
+    for name, file, first, last in links:
+        qualified = name
+        if "." not in name and name in ("plain", "forward", "folded"):
+            qualified = f"LatentCrossAttention.{name}"
+        assert _definition_span(ROOT / file, qualified) == (int(first), int(last)), (file, name)
+
+
+# ==================================================================================================
+# policies/: the trained networks in the repository
+# ==================================================================================================
+
+POLICIES = ROOT / "policies"
+# the learning study's run of the same command and seed (bench/results/study), whose test the retrained
+# policy must give again: the runs are bit-reproducible
+STUDY_TWINS = {"roundabout": "roundabout-screen/gamma0.8__s0",
+               "highway-fast": "highway-fast-screen/gamma0.9_lanes10_anneal__s0",
+               "intersection": "intersection-screen/gamma0.8__s0",
+               "highway": "highway-confirm/gamma0.9_lanes10_anneal__s0"}
+
+
+def _committed_policies():
+    return sorted(p.name for p in POLICIES.iterdir() if (p / "policy.pt").is_file()) if POLICIES.is_dir() else []
+
+
+def test_the_committed_policies_are_the_presets_runs_and_give_the_studys_test_again():
+    names = _committed_policies()
+    assert "roundabout" in names, names
+    for name in names:
+        folder = POLICIES / name
+        model, saved = checkpoint.load_policy(folder / "policy.pt")  # the network builds from its own args
+        args, test = json.loads((folder / "args.json").read_text()), json.loads((folder / "test.json").read_text())
+        assert saved["args"] == args and args["env"] == name and args["model"] == "decision_perceiver"
+        assert args["preset"] == ("highway" if name.startswith("highway") else "short-horizon") and args["seed"] == 0
+        assert test["global_step"] == saved["global_step"] >= args["total_timesteps"] and test["episodes"] == 200
+        assert (folder / "policy.pt").stat().st_size < 1.5e6
+        assert f"policies/{name}/checkpoint.pt" not in _tracked_files()  # the weights alone, no checkpoint
+        study = json.loads((ROOT / "bench/results/study" / STUDY_TWINS[name] / "test.json").read_text())
+        assert test["per_episode"] == study["per_episode"], name  # bit-reproducible: the same 200 episodes
+
+
+def _tracked_files() -> str:
+    result = subprocess.run(["git", "ls-files", "policies"], cwd=ROOT, capture_output=True, text=True)
+    return result.stdout if result.returncode == 0 else ""
+
+
+@pytest.mark.parametrize("name", _committed_policies())
+def test_a_committed_policy_beats_the_stop_and_wait_floor_on_its_first_test_episodes(name, tmp_path, capsys):
+    floors = json.loads((ROOT / "bench/results/floors.json").read_text())["rows"]
+    floor = next(r["velocity_mean"] for r in floors if r["env"] == name and r["policy"] == "stop and wait")
+    folder = POLICIES / name
+    committed = (folder / "test.json").read_bytes()
+    assert evaluate.main([str(folder), "--episodes", "3", "--n-envs", "1", "--out", str(tmp_path)]) == 0
+    err = capsys.readouterr().err
+    assert "these 3 test episodes are the same as the first 3 of its test.json (200 episodes), which is kept" in err
+    assert (folder / "test.json").read_bytes() == committed  # the 200-episode test stays
+    velocity = json.loads((tmp_path / "results.json").read_text())[0]["velocity_mean"]
+    assert velocity > floor, (name, velocity, floor)
+

@@ -62,19 +62,6 @@ RESUMABLE_CHANGES = ("total_timesteps", "eval_every", "eval_episodes", "eval_env
 # 1. Settings
 # --------------------------------------------------------------------------------------------------
 
-# The paper's settings (§III-A; Stable-Baselines3's defaults where the paper names none): the defaults
-# of Args below. A preset is a dict of the same kind that replaces some of them.
-PAPER_SETTINGS = {
-    "model": "decision_perceiver", "actions": "nine",
-    "position_scale": None,  # the paper gives no scales: None is envs.py's, 100 m on both axes
-    "n_envs": 24, "num_steps": 64, "total_timesteps": None,  # None: 1e6, 3e6 on the roundabout
-    "learning_rate": 3e-4, "anneal_lr": False, "gamma": 0.95, "gae_lambda": 0.95, "minibatch_size": 128,
-    "update_epochs": 10, "norm_adv": True, "norm_adv_scope": "minibatch", "clip_coef": 0.2, "clip_vloss": False,
-    "ent_coef": 0.0, "vf_coef": 0.25, "max_grad_norm": 0.5, "target_kl": None,
-    "eval_every": 100_000, "eval_episodes": 200,
-}
-
-
 # Named settings that differ from the paper's (--preset NAME). Each one lists exactly what it changes;
 # everything else stays the paper's. A preset changes the learner only (PPO, and the units in which the
 # network sees positions), never the task (reward, episode length, traffic, which vehicles are
@@ -87,42 +74,42 @@ PRESETS = {
     # crash risk a few steps ahead, and the policy learns to yield and then go.
     "short-horizon": {"gamma": 0.8},
     # On the highway γ 0.95 crawls at the lowest target speed; γ 0.9 looks far enough ahead to gain
-    # speed. y, Δy in units of 10 m (not 100 m) put the 4 m lanes 0.4 apart in the input instead of 0.04
-    # (alone, that cut highway-fast's crashes from 6.2 % to 0.8 %), and a learning rate annealed to 0
-    # settles the policy by the end of a short budget. Together, in 1e5 steps (3 seeds): 26.4 m/s, 8.8 %
-    # on highway-fast; 28.4 m/s, 7.7 % on highway-v0.
+    # speed. y, Δy in units of 10 m (not 100 m) put the 4 m lanes 0.4 apart in the input instead of 0.04,
+    # which made the policy safer, and a learning rate annealed to 0 settles the policy by the end of a
+    # short budget. What each preset gives: docs/learning.md.
     "highway": {"gamma": 0.9, "position_scale": [100.0, 10.0], "anneal_lr": True},
 }
 PRESET_HELP = {
     "paper": "the paper's settings",
-    "short-horizon": "γ 0.8 instead of 0.95, learns the roundabout (README: Learning results)",
-    "highway": "γ 0.9, --position-scale 100 10 and --anneal-lr, learns highway-fast in 1e5 steps "
-               "(README: Learning results)",
+    "short-horizon": "γ 0.8 instead of 0.95, learns the roundabout and the intersection (docs/learning.md)",
+    "highway": "γ 0.9, --position-scale 100 10 and --anneal-lr, learns the highway in 1e5 steps "
+               "(docs/learning.md)",
 }
 
 
-def flag(default, help: str, shown_default=None, **argparse_kwargs):
-    """A dataclass field that is also a command-line flag: its help text, the default --help shows
-    where `default` (None) alone would not say it, and argparse extras."""
-    return field(default=default, metadata={"help": help, "shown_default": shown_default, **argparse_kwargs})
-
-
-def paper(name: str, help: str, **kwargs):
-    """A flag whose default is the paper's setting `name`."""
-    return flag(PAPER_SETTINGS[name], help, **kwargs)
+def flag(default, help: str, shown_default=None, paper: bool = False, **argparse_kwargs):
+    """A dataclass field that is also a command-line flag: its default, its help text, the default --help
+    shows where `default` (None) alone would not say it, and argparse extras. paper=True marks one of the
+    paper's settings (PAPER_SETTINGS below: what a preset may change)."""
+    return field(default=default, metadata={"help": help, "shown_default": shown_default, "paper": paper,
+                                            **argparse_kwargs})
 
 
 @dataclass
 class Args:
+    """Every setting of a run, one command-line flag each. The paper's settings (§III-A; Stable-Baselines3's
+    defaults where the paper names none) are the defaults, marked paper=True."""
+
     # the task
     env: str | None = flag(None, "scenario (required unless --resume)", choices=envs.SCENARIOS)
-    model: str = paper("model", "network", choices=tuple(baselines.MODELS))
-    actions: str = paper("actions", "action set: the paper's nine meta-actions or highway-env's five",
-                         choices=envs.ACTION_SETS)
+    model: str = flag("decision_perceiver", "network", choices=tuple(baselines.MODELS), paper=True)
+    actions: str = flag("nine", "action set: the paper's nine meta-actions or highway-env's five",
+                        choices=envs.ACTION_SETS, paper=True)
     max_vehicles: int | None = flag(None, "observed vehicles M", "10; 15 on intersection")
-    position_scale: tuple[float, float] | None = paper(
-        "position_scale", "metres per unit of the observed positions (x, y and Δx, Δy); 100 10 resolves "
-        "the highway's 4 m lanes", shown_default="100 100", nargs=2, metavar=("X", "Y"))
+    # the paper gives no scales: None is envs.py's, 100 m on both axes
+    position_scale: tuple[float, float] | None = flag(
+        None, "metres per unit of the observed positions (x, y and Δx, Δy); 100 10 resolves the highway's "
+              "4 m lanes", shown_default="100 100", nargs=2, metavar=("X", "Y"), paper=True)
     env_config: dict | None = flag(None, "JSON merged over the scenario's highway-env config, e.g. "
                                          "'{\"vehicles_count\": 30}'")
     # the network's size (None: the model's own, the paper's)
@@ -134,29 +121,32 @@ class Args:
     # PPO
     preset: str = flag("paper", "named settings: " + "; ".join(f"{name}: {text}" for name, text in PRESET_HELP.items())
                        + " (a flag given with another value than the paper's wins)", choices=tuple(PRESETS))
-    n_envs: int = paper("n_envs", "parallel environments (worker processes)")
-    num_steps: int = paper("num_steps", "steps per environment per rollout [n_steps]")
-    total_timesteps: int | None = paper("total_timesteps", "environment steps in total [total_timesteps]",
-                                        shown_default="1e6; 3e6 on roundabout")
-    learning_rate: float = paper("learning_rate", "Adam learning rate [learning_rate]")
-    anneal_lr: bool = paper("anneal_lr", "decay the learning rate linearly to 0 over the budget")
-    gamma: float = paper("gamma", "discount factor γ [gamma]")
-    gae_lambda: float = paper("gae_lambda", "GAE λ [gae_lambda]")
-    minibatch_size: int = paper("minibatch_size", "samples per gradient step [batch_size]")
-    update_epochs: int = paper("update_epochs", "passes over each rollout [n_epochs]")
-    norm_adv: bool = paper("norm_adv", "normalise advantages to zero mean, unit std [normalize_advantage]")
-    norm_adv_scope: str = paper("norm_adv_scope", "normalise them per minibatch or once over the whole batch",
-                                choices=ppo.NORM_ADV_SCOPES)
-    clip_coef: float = paper("clip_coef", "PPO clip range ε [clip_range]")
-    clip_vloss: bool = paper("clip_vloss", "clip the value loss with the same ε (PPO2) [clip_range_vf]")
-    ent_coef: float = paper("ent_coef", "entropy coefficient c2 [ent_coef]")
-    vf_coef: float = paper("vf_coef", "value loss coefficient c1 [vf_coef]")
-    max_grad_norm: float = paper("max_grad_norm", "global gradient-norm clip [max_grad_norm]")
-    target_kl: float | None = paper("target_kl", "stop an update early once approximate KL exceeds this "
-                                                 "[target_kl]", shown_default="off")
+    n_envs: int = flag(24, "parallel environments (worker processes)", paper=True)
+    num_steps: int = flag(64, "steps per environment per rollout [n_steps]", paper=True)
+    total_timesteps: int | None = flag(None, "environment steps in total [total_timesteps]",  # None: by scenario
+                                       shown_default="1e6; 3e6 on roundabout", paper=True)
+    learning_rate: float = flag(3e-4, "Adam learning rate [learning_rate]", paper=True)
+    anneal_lr: bool = flag(False, "decay the learning rate linearly to 0 over the budget", paper=True)
+    gamma: float = flag(0.95, "discount factor γ [gamma]", paper=True)
+    gae_lambda: float = flag(0.95, "GAE λ [gae_lambda]", paper=True)
+    minibatch_size: int = flag(128, "samples per gradient step [batch_size]", paper=True)
+    update_epochs: int = flag(10, "passes over each rollout [n_epochs]", paper=True)
+    norm_adv: bool = flag(True, "normalise advantages to zero mean, unit std [normalize_advantage]", paper=True)
+    norm_adv_scope: str = flag("minibatch", "normalise them per minibatch or once over the whole batch",
+                               choices=ppo.NORM_ADV_SCOPES, paper=True)
+    clip_coef: float = flag(0.2, "PPO clip range ε [clip_range]", paper=True)
+    clip_vloss: bool = flag(False, "clip the value prediction's change from the rollout's values to ±ε (the "
+                                   "policy's clip range) and take the larger error (PPO2; CleanRL's clip_vloss; "
+                                   "SB3's clip_range_vf is a separate number)", paper=True)
+    ent_coef: float = flag(0.0, "entropy coefficient c2 [ent_coef]", paper=True)
+    vf_coef: float = flag(0.25, "value loss coefficient c1 [vf_coef]", paper=True)
+    max_grad_norm: float = flag(0.5, "global gradient-norm clip [max_grad_norm]", paper=True)
+    target_kl: float | None = flag(None, "stop an update early once approximate KL exceeds this [target_kl]",
+                                   shown_default="off", paper=True)
     # evaluation
-    eval_every: int = paper("eval_every", "environment steps between evaluations (each followed by a checkpoint)")
-    eval_episodes: int = paper("eval_episodes", "greedy episodes per evaluation (0: checkpoints only)")
+    eval_every: int = flag(100_000, "environment steps between evaluations (each followed by a checkpoint)",
+                           paper=True)
+    eval_episodes: int = flag(200, "greedy episodes per evaluation (0: checkpoints only)", paper=True)
     eval_envs: int | None = flag(None, "worker processes for evaluation", "min(n_envs, episodes)")
     # run control
     seed: int = flag(0, "seed of the network, the sampling, and env i (seed + i)")
@@ -169,6 +159,11 @@ class Args:
     device: str = flag("cpu", "torch device for the network (cpu, cuda, ...)")
     torch_threads: int = flag(1, "torch threads of this process (the env workers use 1 each)")
     progress: bool = flag(True, "show a progress bar")
+
+
+# The paper's settings as a dict (the fields marked paper=True, with their defaults): a preset is a dict
+# of the same kind that replaces some of them.
+PAPER_SETTINGS = {f.name: f.default for f in dataclasses.fields(Args) if f.metadata["paper"]}
 
 
 # --help shows Args in these groups; each starts at the field named here and runs to the next.
@@ -623,7 +618,7 @@ def build_parser() -> argparse.ArgumentParser:
             group = parser.add_argument_group(*FLAG_GROUPS[f.name])
         kind = hints[f.name]
         base = next((t for t in typing.get_args(kind) if t is not type(None)), kind)
-        extra = {k: v for k, v in f.metadata.items() if k not in ("help", "shown_default")}
+        extra = {k: v for k, v in f.metadata.items() if k not in ("help", "shown_default", "paper")}
         shown = f.metadata["shown_default"] if f.default is None else f.default
         help_text = f.metadata["help"] + ("" if shown is None else f" (default: {shown})")
         option = _flag_name(f.name)
@@ -640,6 +635,16 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def check_preset_flags(given: dict) -> None:
+    """A flag given with the paper's value beside a preset that changes that setting: Args cannot tell it
+    from the default (apply_preset would take the preset's value), so the command line says so instead."""
+    for name, value in PRESETS[given.get("preset", "paper")].items():
+        if name in given and given[name] == PAPER_SETTINGS[name]:
+            raise UsageError(f"{_as_flags(name, given[name])} is the paper's value, which --preset "
+                             f"{given['preset']} changes to {_as_flags(name, value)}: use --preset paper "
+                             f"with the flags instead")
+
+
 def _stop(signum, frame):
     raise KeyboardInterrupt(signum)
 
@@ -651,11 +656,7 @@ def main(argv=None) -> int:
     parser = build_parser()
     given = vars(parser.parse_args(argv))
     try:
-        for name, value in PRESETS[given.get("preset", "paper")].items():
-            if name in given and given[name] == PAPER_SETTINGS[name]:  # apply_preset could not tell it from the default
-                raise UsageError(f"{_as_flags(name, given[name])} is the paper's value, which --preset "
-                                 f"{given['preset']} changes to {_as_flags(name, value)}: use --preset paper "
-                                 f"with the flags instead")
+        check_preset_flags(given)
         run_dir = train(Args(**given))
     except UsageError as error:
         parser.error(str(error))

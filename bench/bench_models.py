@@ -53,7 +53,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from baselines import MODELS  # noqa: E402
-from perceiver import (ActorCriticHeads, AgentEncoder, PerceiverConfig, init_orthogonal,  # noqa: E402
+from perceiver import (PolicyValueMLPs, AgentEncoder, PerceiverConfig, init_orthogonal,  # noqa: E402
                        presence, zero_absent)
 
 N_ACTIONS = 9
@@ -85,7 +85,7 @@ class FullSelfAttention(nn.Module):
         self.fastpath = fastpath
         self.encoder = AgentEncoder(config)
         self.attn = nn.MultiheadAttention(latent_dim, n_heads, batch_first=True)
-        self.heads = ActorCriticHeads(latent_dim + ego_dim, n_actions, hidden)
+        self.heads = PolicyValueMLPs(latent_dim + ego_dim, n_actions, hidden)
         init_orthogonal(self, self.heads)
 
     def forward(self, ego, others, mask):
