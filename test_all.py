@@ -1316,16 +1316,30 @@ def test_update_stops_at_the_first_minibatch_over_target_kl():
 
     torch.manual_seed(0)
     batch = _ppo_batch(DecisionPerceiver(MatchTask.N_ACTIONS, **TINY))  # on-policy: KL 0 at the first step
-    _, (_, (ref_stats, _)) = _both_updates(batch, update_epochs=4)
+    settings = dict(update_epochs=2, minibatch_size=8)  # 6 minibatches an epoch
+    _, (_, (ref_stats, _)) = _both_updates(batch, **settings)
     kls = [s["approx_kl"] for s in ref_stats]
-    assert kls[0] == pytest.approx(0.0, abs=1e-7) and max(kls[1:5]) > 0
-    target = 0.999 * max(kls[1:5])
+    assert kls[0] == pytest.approx(0.0, abs=1e-7) and max(kls[1:4]) > 0
+    target = 0.999 * max(kls[1:4])
     stop_at = next(k for k, kl in enumerate(kls) if kl > target)  # the minibatch not stepped
-    assert 1 <= stop_at <= 4
-    (weights, stats), (ref_weights, (stepped, stopped)) = _both_updates(batch, update_epochs=4, target_kl=target)
+    assert 1 <= stop_at <= 3  # with minibatches after it in the same epoch
+    forwards = []
+    original_forward = DecisionPerceiver.forward
+
+    def counting_forward(self, *inputs):
+        forwards.append(1)
+        return original_forward(self, *inputs)
+
+    DecisionPerceiver.forward = counting_forward
+    try:
+        (weights, stats), (ref_weights, (stepped, stopped)) = _both_updates(batch, target_kl=target, **settings)
+    finally:
+        DecisionPerceiver.forward = original_forward
     assert stopped and len(stepped) == stop_at
     assert stats["stopped_early"] and stats["minibatch_steps"] == stop_at
     assert _close(weights, ref_weights)
+    # the whole update stops there: stop_at + 1 forward passes each, not one more minibatch after it
+    assert len(forwards) == 2 * (stop_at + 1)
     assert stats["approx_kl"] == pytest.approx(np.mean(kls[:stop_at]), abs=1e-7)  # the stepped minibatches only
 
 
