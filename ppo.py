@@ -295,14 +295,17 @@ def update(model: nn.Module, optimizer: torch.optim.Optimizer, batch: dict, *, u
     ("batch", Spinning Up's way: a minibatch keeps its advantages' offset from the batch's mean).
     Per minibatch: loss = policy_loss + vf_coef · value_loss − ent_coef · entropy; gradient clipped
     to a global norm of max_grad_norm; one Adam step. target_kl: stop the whole update, before
-    stepping, at the first minibatch whose approximate KL exceeds it. Raises NonFiniteError on a NaN/inf loss, gradient norm or
-    parameter (the optimizer step is skipped where the loss or gradient is bad).
+    stepping, at the first minibatch whose approximate KL exceeds it. Raises NonFiniteError on a
+    NaN/inf loss, gradient norm or parameter (the optimizer step is skipped where the loss or gradient
+    is bad).
     Returns the means over the minibatches stepped, plus explained_variance of the rollout's values.
     """
     if norm_adv_scope not in NORM_ADV_SCOPES:
         raise ValueError(f"norm_adv_scope must be one of {NORM_ADV_SCOPES}, got {norm_adv_scope!r}")
     n = batch["b_actions"].shape[0]  # the batch: T·E samples, b_ego (n, 6), b_others (n, M, 6), b_mask (n, M)
-    advantages = normalise(batch["b_advantages"]) if norm_adv and norm_adv_scope == "batch" else batch["b_advantages"]  # (n,)
+    advantages = batch["b_advantages"]  # (n,)
+    if norm_adv and norm_adv_scope == "batch":
+        advantages = normalise(advantages)
     params = [p for p in model.parameters() if p.requires_grad]
     totals = {"policy_loss": 0.0, "value_loss": 0.0, "entropy": 0.0, "approx_kl": 0.0, "clipfrac": 0.0}
     steps, stopped_early = 0, False

@@ -18,6 +18,7 @@ import lzma
 import math
 import os
 import pickle
+import random
 import re
 import shlex
 import signal
@@ -1471,10 +1472,11 @@ def test_ppo_learns_a_task_shown_in_the_ego_features():
 
 
 class _StepValue(torch.nn.Module):
-    """V(s) = 100 * ego[5] (the task's step counter); right 91% of the time, so episodes end both ways."""
+    """V(s) = 100 * ego[5] + 1 (ego[5] the task's step counter: 1 after the last step, 0 on a reset, so no
+    two of the values compared below coincide); right 91% of the time, so episodes end both ways."""
 
     def forward(self, ego, others, mask):
-        return 3 * ego[:, :MatchTask.N_ACTIONS], 100 * ego[:, 5]
+        return 3 * ego[:, :MatchTask.N_ACTIONS], 100 * ego[:, 5] + 1
 
 
 def test_rollout_bootstraps_truncation_from_final_obs_and_not_terminations():
@@ -1484,9 +1486,9 @@ def test_rollout_bootstraps_truncation_from_final_obs_and_not_terminations():
     ends, terms = buffer.episode_ends.bool(), buffer.terminations.bool()
     truncs = ends & ~terms
     assert truncs.any() and terms.any()
-    # at a truncation the final observation is step 10 of 10 -> V = 100, the reset one would give 0
-    assert torch.all(buffer.next_values[truncs] == 100.0)
-    assert torch.all(buffer.next_values[terms] == 0.0)
+    # at a truncation the final observation is step 10 of 10 -> V = 101, the reset one would give 1
+    assert torch.all(buffer.next_values[truncs] == 101.0)
+    assert torch.all(buffer.next_values[terms] == 0.0)  # not the reset observation's 1
     going_on = ~ends[:-1]
     assert torch.equal(buffer.next_values[:-1][going_on], buffer.values[1:][going_on])
 
@@ -1986,8 +1988,15 @@ def test_a_run_stopped_between_evaluations_resumes_to_the_uninterrupted_run(tmp_
     assert drop_time(rows) == drop_time(checkpoint.read_eval_rows(Path(straight) / "eval.csv"))
 
 
-def test_evaluations_leave_the_training_trajectory_alone(tmp_path):
+def test_evaluations_leave_the_training_trajectory_alone(tmp_path, monkeypatch):
     settings = dict(total_timesteps=96, eval_every=32, seed=2, eval_envs=2)
+    real_evaluate = evaluate.evaluate_policy
+
+    def drawing_evaluation(*args, **kwargs):  # an evaluation that samples (e.g. --sample) draws from every RNG
+        random.random(), np.random.rand(), torch.rand(1)
+        return real_evaluate(*args, **kwargs)
+
+    monkeypatch.setattr(evaluate, "evaluate_policy", drawing_evaluation)
     evaluated = train.train(_args(tmp_path / "evaluated", eval_episodes=2, **settings))
     plain = train.train(_args(tmp_path / "plain", eval_episodes=0, **settings))
     assert len(checkpoint.read_eval_rows(Path(evaluated) / "eval.csv")) == 3

@@ -140,7 +140,8 @@ def plot_fig3(cells: dict, path: Path) -> Path | None:
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description="Tables I-III and Fig. 3 from a tables-budget grid's files.")
-    parser.add_argument("--grid", type=Path, default=ROOT / "bench" / "results" / "tables", help="the grid's OUT folder")
+    parser.add_argument("--grid", type=Path, default=ROOT / "bench" / "results" / "tables",
+                        help="the grid's OUT folder")
     parser.add_argument("--out", type=Path, default=None, help="where to write (default: the grid folder)")
     args = parser.parse_args(argv)
     if not (args.grid / "runs").is_dir():
