@@ -601,7 +601,7 @@ EXAMPLES = """examples:
       continue that run from its last checkpoint, to 4e6 steps
   python train.py --env roundabout --preset short-horizon --total-timesteps 1e5
   python train.py --env highway-fast --preset highway --total-timesteps 1e5
-      the settings that learned each scenario best in 1e5 steps on 2 cores (README: Learning results)
+      the settings that learned each scenario best in 1e5 steps on 2 cores (docs/learning.md)
 """
 
 
