@@ -225,15 +225,9 @@ def test_command(spec: RunSpec, budget: Budget, run_dir: Path, n_envs: int) -> l
 def run_state(spec: RunSpec, budget: Budget, run_dir: Path) -> str:
     """"done" (trained to budget and tested: its test.json says so, with or without the checkpoint, which
     a results folder leaves out), "untested", "interrupted" (a checkpoint short of the budget) or "new"."""
-    test_path = run_dir / "test.json"
+    if tested_in_full(spec, budget, run_dir):
+        return "done"
     steps = budget.steps[spec.env]
-    if test_path.is_file():
-        try:
-            test = json.loads(test_path.read_text())
-            if test.get("global_step", 0) >= steps and test.get("episodes") == test_episodes_for(spec, budget):
-                return "done"
-        except ValueError:
-            pass  # a broken test file: test again
     checkpoint_path = run_dir / "checkpoint.pt"
     if not checkpoint_path.is_file():
         return "new"
@@ -242,6 +236,16 @@ def run_state(spec: RunSpec, budget: Budget, run_dir: Path) -> str:
     except ValueError:
         return "interrupted"  # unreadable: train.py --resume will say why
     return "untested" if step >= steps else "interrupted"
+
+
+def tested_in_full(spec: RunSpec, budget: Budget, run_dir: Path) -> bool:
+    """Whether the run's test.json is of the budget's steps and test episodes (a broken one is not)."""
+    try:
+        test = json.loads((run_dir / "test.json").read_text())
+    except (OSError, ValueError):
+        return False
+    return (test.get("global_step", 0) >= budget.steps[spec.env]
+            and test.get("episodes") == test_episodes_for(spec, budget))
 
 
 def execute_run(spec: RunSpec, budget: Budget, run_dir: Path, log_path: Path, cores: int,
@@ -451,15 +455,14 @@ def run_ray(specs, budget: Budget, out_dir: Path, address: str, extra_train_args
 SUMMARY_METRICS = (("velocity", "velocity [m/s]"), ("return", "return"), ("early_termination", "early term. %"))
 
 
-def summarize_grid(specs, budget: Budget, out_dir: Path) -> tuple[str, list[dict]]:
-    """Mean ± std across seeds (of each seed's test mean) and across all test episodes, per configuration."""
+def summarize_grid(done, budget: Budget, out_dir: Path) -> tuple[str, list[dict]]:
+    """Mean ± std across seeds (of each seed's test mean) and across all test episodes, per configuration,
+    over the `done` runs (trained to the budget and tested in full)."""
     configs: dict[tuple, list[dict]] = {}
-    for spec in specs:
-        test_path = out_dir / "runs" / spec.name / "test.json"
-        if run_state(spec, budget, test_path.parent) == "done":  # trained to the budget, tested in full
-            test = json.loads(test_path.read_text())
-            key = (spec.groups, spec.env, spec.model, preset_of(spec, budget), spec.actions, spec.max_vehicles)
-            configs.setdefault(key, []).append(test)
+    for spec in done:
+        test = json.loads((out_dir / "runs" / spec.name / "test.json").read_text())
+        key = (spec.groups, spec.env, spec.model, preset_of(spec, budget), spec.actions, spec.max_vehicles)
+        configs.setdefault(key, []).append(test)
     rows = []
     for (groups, env, model, preset, actions, max_vehicles), tests in configs.items():
         row = {"groups": "+".join(groups), "env": env, "model": model, "preset": preset, "actions": actions,
@@ -489,11 +492,11 @@ def summarize_grid(specs, budget: Budget, out_dir: Path) -> tuple[str, list[dict
 
 def write_reports(specs, budget: Budget, out_dir: Path) -> Path | None:
     out_dir.mkdir(parents=True, exist_ok=True)
-    table, rows = summarize_grid(specs, budget, out_dir)
+    done = [spec for spec in specs if tested_in_full(spec, budget, out_dir / "runs" / spec.name)]
+    table, rows = summarize_grid(done, budget, out_dir)
     (out_dir / "summary.md").write_text(table)
     (out_dir / "summary.json").write_text(json.dumps(rows, indent=2) + "\n")
-    tested = [str(out_dir / "runs" / spec.name) for spec in specs
-              if run_state(spec, budget, out_dir / "runs" / spec.name) == "done"]
+    tested = [str(out_dir / "runs" / spec.name) for spec in done]
     if tested:  # evaluate.py's paper-layout table and curves, from the files alone
         subprocess.run([sys.executable, "evaluate.py", *tested, "--plots-only", "--out", str(out_dir / "report")],
                        cwd=PROJECT_DIR, check=False, stdout=subprocess.DEVNULL)
@@ -592,7 +595,7 @@ def run_grid(args) -> int:
             print(shlex.join(train_command(spec, budget, run_dir, extra)))
         return 0
     if args.report_only:
-        done = sum(run_state(spec, budget, out_dir / "runs" / spec.name) == "done" for spec in specs)
+        done = sum(tested_in_full(spec, budget, out_dir / "runs" / spec.name) for spec in specs)
         print(f"{done} of {len(specs)} runs done; summary: {write_reports(specs, budget, out_dir)}", file=sys.stderr)
         return 0
     out_dir.mkdir(parents=True, exist_ok=True)

@@ -57,7 +57,7 @@ def finished_runs(grid_dir: Path, budget: grid.Budget) -> dict[tuple, list[Path]
     for spec in grid.build_grid(budget):
         group = "paper-settings" if "paper-settings" in spec.groups else "main" if "main" in spec.groups else None
         run_dir = grid_dir / "runs" / spec.name
-        if group and grid.run_state(spec, budget, run_dir) == "done":
+        if group and grid.tested_in_full(spec, budget, run_dir):
             cells.setdefault((group, spec.env, spec.model), []).append(run_dir)
     return cells
 
