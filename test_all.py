@@ -3480,6 +3480,37 @@ def test_comparison_tables_give_seed_means_and_stds_beside_the_papers_values(tmp
     assert (grid_dir / "fig3_velocity.png").stat().st_size > 10_000
 
 
+def test_the_claims_are_judged_only_on_full_cells_and_by_their_stated_rules(tmp_path):
+    grid_dir = tmp_path / "tables"
+    for seed in (0, 1, 2):
+        # roundabout: DecisionPerceiver never terminates early, the set-based networks are faster: confirmed
+        for model, velocity, crashes in (("deepset", 10.0, 10), ("lffds", 10.1, 10), ("ego_attention", 9.0, 4),
+                                         ("decision_perceiver", 9.9, 0)):
+            _fake_tested_run(grid_dir, grid.RunSpec("roundabout", model, seed=seed), velocity=velocity, crashes=crashes)
+        # highway: 27.8, 28.0, 28.2 m/s; 28.0 + its std 0.16 stays below 28.5: not confirmed
+        _fake_tested_run(grid_dir, grid.RunSpec("highway", "decision_perceiver", seed=seed),
+                         velocity=27.8 + 0.2 * seed, crashes=0)
+        # paper settings: the curves rise by half their end value (see _fake_tested_run): 0.5 and 2.0 m/s
+        _fake_tested_run(grid_dir, grid.RunSpec("roundabout", "deepset", seed=seed, preset="paper"), velocity=1.0, crashes=0)
+        _fake_tested_run(grid_dir, grid.RunSpec("roundabout", "lffds", seed=seed, preset="paper"), velocity=4.0, crashes=0)
+    _fake_tested_run(grid_dir, grid.RunSpec("highway", "ego_attention", seed=0), velocity=29.0, crashes=0)
+    result = _run_script("bench/comparison.py", "--grid", grid_dir, timeout=120)
+    assert result.returncode == 0, result.stderr
+    claims = json.loads((grid_dir / "comparison.json").read_text())["claims"]
+    verdicts = [(c["scenario"], c["verdict"]) for c in claims]
+    assert verdicts == [("highway", "not confirmed"), ("highway", "not testable yet"), ("highway", "not testable yet"),
+                        ("highway", "not testable yet"), ("intersection", "not testable yet"),
+                        ("roundabout", "confirmed"), ("roundabout", "not confirmed")], verdicts
+    assert claims[0]["ours"] == "28.00 ± 0.16 m/s (test after 1e5 steps)"
+    assert claims[1]["why"] == "waiting for Ego-attention (1 of 3 seeds)"  # the full cell is not waited for
+    assert claims[4]["why"].startswith("waiting for DeepSet (0 of 3 seeds)")
+    assert claims[5]["ours"].startswith("DeepSet 10.00 m/s, 5.0 %; LFFDS 10.10 m/s, 5.0 %")
+    assert claims[6]["ours"] == ("DeepSet varies by 0.50 m/s over its evaluations; "
+                                     "LFFDS varies by 2.00 m/s over its evaluations")
+    table = (grid_dir / "claims.md").read_text()
+    assert "| roundabout | DecisionPerceiver safest" in table and "| **confirmed** |" in table, table
+
+
 # ==================================================================================================
 # README.md: its commands and its reading path stay true
 # ==================================================================================================

@@ -9,7 +9,10 @@ writes to OUT (default: the grid folder):
   comparison.md     one table per scenario in the paper's layout: mean ± std across seeds of each seed's
                     test mean, the best bold and the second underlined (ours ranked among ours), the
                     paper's value beside each; the roundabout also at the paper's settings
-  comparison.json   the same numbers
+  comparison.json   the same numbers, and the claims below
+  claims.md         each claim the paper makes about the comparison, its number, ours, and a verdict:
+                    confirmed, not confirmed, not testable at this budget (with why), or not testable
+                    yet (a cell it needs has fewer seeds than the budget's)
   fig3_velocity.png velocity of the periodic evaluations against training steps, the four networks on
                     one plot per scenario, the line the mean over seeds and the band ± its std
 """
@@ -103,6 +106,144 @@ def comparison_tables(cells: dict) -> tuple[str, dict]:
     return "\n".join(lines), numbers
 
 
+# -- the paper's claims about the comparison (§III-B, training; §III-C, test) ---------------------------
+
+PAPER_BUDGET_COMMAND = "python grid.py --budget paper --seeds 0 1 2 --no-ablations"
+CONSTANT = 1.0  # [m/s] "nearly constant velocity": the seed-mean evaluation curve stays within this range
+
+
+def _name(model: str) -> str:
+    return evaluate.MODEL_DISPLAY_NAMES[model]
+
+
+def _best(rows: dict, key: str, better: str, digits: int) -> list[str]:
+    """The models in rank order of their rounded seed mean (ties keep the paper's row order)."""
+    sign = -1 if better == "higher" else 1
+    return sorted(rows, key=lambda m: sign * round(rows[m][key]["mean"], digits))
+
+
+def _strictly_first(rows: dict, model: str, key: str, better: str, digits: int) -> bool:
+    value = round(rows[model][key]["mean"], digits)
+    others = [round(rows[m][key]["mean"], digits) for m in rows if m != model]
+    return all(value > o if better == "higher" else value < o for o in others)
+
+
+def curve_range(run_dirs: list[Path]) -> float:
+    """max - min over evaluations of the evaluation velocity, averaged over seeds first."""
+    curves = [checkpoint.read_eval_rows(d / "eval.csv") for d in run_dirs]
+    length = min(len(c) for c in curves)
+    mean = np.mean([[float(r["velocity_mean"]) for r in c[:length]] for c in curves], axis=0)
+    return float(mean.max() - mean.min())
+
+
+def claims(numbers: dict, cells: dict, seeds: int) -> list[dict]:
+    """Every claim of the paper about the comparison, judged on the cells that have all `seeds` seeds.
+    Each: scenario, claim, paper (its number), ours, verdict, why."""
+    rows_out = []
+
+    def need(group: str, scenario: str, models) -> tuple[dict | None, str]:
+        rows = numbers.get(f"{group}/{scenario}", {})
+        missing = [f"{_name(m)} ({rows[m]['seeds'] if m in rows else 0} of {seeds} seeds)"
+                   for m in models if m not in rows or rows[m]["seeds"] < seeds]
+        return (None if missing else rows), ("waiting for " + ", ".join(missing) if missing else "")
+
+    def add(scenario, claim, paper, group, models, judge):
+        rows, waiting = need(group, scenario, models)
+        if rows is None:
+            rows_out.append(dict(scenario=scenario, claim=claim, paper=paper, ours="",
+                                 verdict="not testable yet", why=waiting))
+            return
+        ours, verdict, why = judge(rows)
+        rows_out.append(dict(scenario=scenario, claim=claim, paper=paper, ours=ours, verdict=verdict, why=why))
+
+    dp, ego, ds, lf = "decision_perceiver", "ego_attention", "deepset", "lffds"
+    v, r, et = ("velocity", "higher", 2), ("return", "higher", 2), ("early_termination", "lower", 1)
+
+    def first_evaluation(rows):
+        mean, std = rows[dp]["velocity"]["mean"], rows[dp]["velocity"]["std"]
+        ok = mean + std >= 28.5
+        return (f"{mean:.2f} ± {std:.2f} m/s (test after 1e5 steps)", "confirmed" if ok else "not confirmed",
+                "28.5 m/s lies within or below our mean + its std across seeds" if ok
+                else "28.5 m/s lies above our mean + its std across seeds")
+    add("highway", "DecisionPerceiver drives at 28.5 m/s from the first evaluation, at 1e5 steps",
+        "28.5 m/s", "main", [dp], first_evaluation)
+
+    def ego_later(rows):
+        d, e = rows[dp]["velocity"], rows[ego]["velocity"]
+        ours = f"at 1e5 steps: Ego-attention {e['mean']:.2f}, DecisionPerceiver {d['mean']:.2f} m/s"
+        if e["mean"] + e["std"] >= d["mean"]:
+            return ours, "not confirmed", "Ego-attention matches DecisionPerceiver already at 1e5 steps"
+        return (ours, "not testable at this budget",
+                f"the runs end at 1e5 steps, where Ego-attention is {d['mean'] - e['mean']:.2f} m/s slower "
+                f"(consistent with the claim); whether it matches by 5e5 needs `{PAPER_BUDGET_COMMAND}`")
+    add("highway", "Ego-attention needs 5e5 steps to match DecisionPerceiver", "5e5 steps", "main", [dp, ego],
+        ego_later)
+
+    def top_two(rows):
+        tops = {key: _best(rows, key, better, digits)[:2] for key, better, digits in (v, r, et)}
+        ok = all(set(t) == {dp, ego} for t in tops.values())
+        ours = "; ".join(f"{key.replace('_', ' ')}: {', '.join(_name(m) for m in t)}" for key, t in tops.items())
+        return ours, "confirmed" if ok else "not confirmed", "the first two of each metric, by seed mean"
+    add("highway", "DecisionPerceiver and Ego-attention rank first and second on velocity, return and early "
+        "termination", "Table I", "main", MODELS, top_two)
+
+    def gains(rows):
+        d = rows[dp]
+        velocity = {m: 100 * (d["velocity"]["mean"] / rows[m]["velocity"]["mean"] - 1) for m in (ds, lf)}
+        ours = (f"velocity {velocity[ds]:+.1f} % against DeepSet, {velocity[lf]:+.1f} % against LFFDS; early "
+                f"termination {d['early_termination']['mean']:.1f} against {rows[ds]['early_termination']['mean']:.1f}"
+                f" and {rows[lf]['early_termination']['mean']:.1f} %")
+        ok = all(velocity[m] > 0 and d["early_termination"]["mean"] < rows[m]["early_termination"]["mean"]
+                 for m in (ds, lf))
+        return ours, "confirmed" if ok else "not confirmed", \
+            "confirmed when DecisionPerceiver is faster than both and terminates early less often than both"
+    add("highway", "DecisionPerceiver gains 6.2 % velocity and 24.1 % early termination over DeepSet and LFFDS",
+        "+6.2 % (29.25 against 27.53 m/s); 0.0 against 8.8 and 18.0 %", "main", [dp, ds, lf], gains)
+
+    def intersection(rows):
+        fastest = _best(rows, *v)
+        parts = {"DecisionPerceiver fastest": _strictly_first(rows, dp, *v),
+                 "LFFDS second": fastest[1] == lf and _strictly_first({m: rows[m] for m in rows if m != dp}, lf, *v),
+                 "Ego-attention lowest early termination": _strictly_first(rows, ego, *et)}
+        ours = (f"velocity order {', '.join(_name(m) for m in fastest)}; lowest early termination "
+                f"{_name(_best(rows, *et)[0])}")
+        failed = [p for p, ok in parts.items() if not ok]
+        return ours, "not confirmed" if failed else "confirmed", ("fails: " + "; ".join(failed)) if failed else ""
+    add("intersection", "DecisionPerceiver fastest, LFFDS second; Ego-attention lowest early termination",
+        "8.24, 7.14 m/s; 27.4 %", "main", MODELS, intersection)
+
+    def roundabout(rows):
+        parts = {"DecisionPerceiver lowest early termination": _strictly_first(rows, dp, *et),
+                 "DeepSet and LFFDS faster than DecisionPerceiver":
+                     all(round(rows[m]["velocity"]["mean"], 2) > round(rows[dp]["velocity"]["mean"], 2)
+                         for m in (ds, lf))}
+        ours = "; ".join(f"{_name(m)} {rows[m]['velocity']['mean']:.2f} m/s, "
+                         f"{rows[m]['early_termination']['mean']:.1f} %" for m in MODELS)
+        failed = [p for p, ok in parts.items() if not ok]
+        return ours, "not confirmed" if failed else "confirmed", ("fails: " + "; ".join(failed)) if failed else ""
+    add("roundabout", "DecisionPerceiver safest (0 % early termination against about 5 %), the set-based "
+        "networks slightly faster", "0.0 against 5.4, 5.2 %; 9.95 against 9.77, 10.07 m/s", "main", MODELS,
+        roundabout)
+
+    def constant(rows):
+        ranges = {m: curve_range(cells[("paper-settings", "roundabout", m)]) for m in (ds, lf)}
+        ours = "; ".join(f"{_name(m)} varies by {ranges[m]:.2f} m/s over its evaluations" for m in ranges)
+        ok = all(x <= CONSTANT for x in ranges.values())
+        return ours, "confirmed" if ok else "not confirmed", \
+            f"nearly constant: the seed-mean evaluation velocity stays within {CONSTANT} m/s (over 1e5 steps)"
+    add("roundabout", "At the paper's settings DeepSet and LFFDS keep a nearly constant velocity through "
+        "training", "Fig. 3 (3e6 steps)", "paper-settings", [ds, lf], constant)
+    return rows_out
+
+
+def claims_table(rows: list[dict]) -> str:
+    lines = ["| scenario | the paper's claim | paper | ours | verdict |", "|---|---|---|---|---|"]
+    for row in rows:
+        verdict = f"**{row['verdict']}**" + (f": {row['why']}" if row["why"] else "")
+        lines.append(f"| {row['scenario']} | {row['claim']} | {row['paper']} | {row['ours']} | {verdict} |")
+    return "\n".join(lines)
+
+
 def plot_fig3(cells: dict, path: Path) -> Path | None:
     """Velocity of the periodic evaluations against steps: mean over seeds, band ± std across seeds."""
     panels = [(group, s) for group, s in [("main", "highway"), ("main", "intersection"), ("main", "roundabout"),
@@ -150,10 +291,14 @@ def main(argv=None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     cells = finished_runs(args.grid, grid.BUDGETS["tables"])
     table, numbers = comparison_tables(cells)
+    budget = grid.BUDGETS["tables"]
+    judged = claims(numbers, cells, seeds=len(budget.seeds))
     (out / "comparison.md").write_text(table + "\n")
-    (out / "comparison.json").write_text(json.dumps(numbers, indent=2) + "\n")
+    (out / "comparison.json").write_text(json.dumps({**numbers, "claims": judged}, indent=2) + "\n")
+    (out / "claims.md").write_text(claims_table(judged) + "\n")
     figure = plot_fig3(cells, out / "fig3_velocity.png")
     print(table)
+    print(claims_table(judged))
     print(f"{sum(len(v) for v in cells.values())} finished runs; {out / 'comparison.md'}"
           + (f", {figure}" if figure else ""), file=sys.stderr)
     return 0
