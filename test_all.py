@@ -3439,7 +3439,8 @@ def test_polygon_filter_only_drops_no_ops():
     assert dropped > tried / 4
 
 
-def _fake_tested_run(grid_dir: Path, spec, velocity: float, crashes: int, steps=101_376) -> None:
+def _fake_tested_run(grid_dir: Path, spec, velocity: float, crashes: int, steps=101_376,
+                     eval_returns=(1.0, 1.0)) -> None:
     """A finished grid run as its files leave it: test.json of 200 episodes and a two-row eval.csv."""
     run_dir = grid_dir / "runs" / spec.name
     run_dir.mkdir(parents=True)
@@ -3447,10 +3448,10 @@ def _fake_tested_run(grid_dir: Path, spec, velocity: float, crashes: int, steps=
                    "early_termination": [True] * crashes + [False] * (200 - crashes)}
     (run_dir / "test.json").write_text(json.dumps({"global_step": steps, "episodes": 200, "train_seed": spec.seed,
                                                    "per_episode": per_episode}))
-    for step in (50_688, 101_376):
+    for step, eval_return in zip((50_688, 101_376), eval_returns):
         checkpoint.append_eval_row(run_dir / "eval.csv", {
             "global_step": step, "episodes": 50, "velocity_mean": velocity * step / 101_376, "velocity_std": 1.0,
-            "return_mean": 1.0, "return_std": 0.0, "early_termination_rate": 0.0, "crash_rate": 0.0,
+            "return_mean": eval_return, "return_std": 0.0, "early_termination_rate": 0.0, "crash_rate": 0.0,
             "length_mean": 10.0, "wall_time_s": 1.0})
 
 
@@ -3500,7 +3501,8 @@ def test_the_claims_are_judged_only_on_full_cells_and_by_their_stated_rules(tmp_
     verdicts = [(c["scenario"], c["verdict"]) for c in claims]
     assert verdicts == [("highway", "not confirmed"), ("highway", "not testable yet"), ("highway", "not testable yet"),
                         ("highway", "not testable yet"), ("intersection", "not testable yet"),
-                        ("roundabout", "confirmed"), ("roundabout", "not confirmed")], verdicts
+                        ("roundabout", "confirmed"), ("roundabout", "not confirmed")] + [("highway", "not testable yet")] * 3, verdicts
+    assert claims[-1]["why"] == "waiting for M = 5 (0 of 2 seeds), M = 15 (0 of 2 seeds), M = 20 (0 of 2 seeds)"
     assert claims[0]["ours"] == "28.00 ± 0.16 m/s (test after 1e5 steps)"
     assert claims[1]["why"] == "waiting for Ego-attention (1 of 3 seeds)"  # the full cell is not waited for
     assert claims[4]["why"].startswith("waiting for DeepSet (0 of 3 seeds)")
@@ -3509,6 +3511,37 @@ def test_the_claims_are_judged_only_on_full_cells_and_by_their_stated_rules(tmp_
                                      "LFFDS varies by 2.00 m/s over its evaluations")
     table = (grid_dir / "claims.md").read_text()
     assert "| roundabout | DecisionPerceiver safest" in table and "| **confirmed** |" in table, table
+
+
+def test_the_ablations_tables_plots_and_claims_from_the_grids_action_set_and_scalability_runs(tmp_path):
+    grid_dir = tmp_path / "tables"
+    for seed in (0, 1, 2):  # nine actions at the default M = 10: the main comparison's runs, shared
+        _fake_tested_run(grid_dir, grid.RunSpec("highway", "decision_perceiver", seed=seed), velocity=28.0,
+                         crashes=0, eval_returns=(30.0, 32.0))
+        _fake_tested_run(grid_dir, grid.RunSpec("highway", "decision_perceiver", actions="five", seed=seed),
+                         velocity=26.0, crashes=0, eval_returns=(31.0, 29.0))  # a fall of 2.0
+    for seed in (0, 1):  # the budget's 2 scalability seeds
+        for m, velocity in ((5, 30.0), (15, 21.0), (20, 16.8)):
+            _fake_tested_run(grid_dir, grid.RunSpec("highway", "decision_perceiver", max_vehicles=m, seed=seed),
+                             velocity=velocity, crashes=2 * seed)
+    result = _run_script("bench/comparison.py", "--grid", grid_dir, timeout=120)
+    assert result.returncode == 0, result.stderr
+    numbers = json.loads((grid_dir / "comparison.json").read_text())
+    assert numbers["actions"]["nine"]["seeds"] == 3 and numbers["scalability"]["10"]["seeds"] == 2  # shared runs, 2 seeds
+    assert numbers["scalability"]["20"]["early_termination"] == {"mean": 0.5, "std": 0.5, "per_seed": [0.0, 1.0]}
+    table = (grid_dir / "ablations.md").read_text()
+    assert "| nine | 3 | 28.00 ± 0.00 | 14.00 ± 0.00 | 0.0 ± 0.0 |" in table, table
+    assert "| five | 3 | 26.00 ± 0.00 | 13.00 ± 0.00 | 0.0 ± 0.0 |" in table, table
+    assert "| 15 | 2 | 21.00 ± 0.00 | -25.0 % | 0.5 ± 0.5 |" in table, table
+    fig5, scalability, claim_per_five = json.loads((grid_dir / "comparison.json").read_text())["claims"][-3:]
+    assert (fig5["verdict"], fig5["ours"]) == (
+        "confirmed", "test return nine 14.00 ± 0.00, five 13.00 ± 0.00; last evaluation 32.00 against 29.00")
+    assert (scalability["verdict"], scalability["ours"]) == (
+        "confirmed", "largest fall between evaluations: nine 0.00, five 2.00")
+    assert (claim_per_five["verdict"], claim_per_five["ours"]) == (
+        "not confirmed", "M 5→10: -6.7 %; M 10→15: -25.0 %; M 15→20: -20.0 %")
+    for figure in ("fig5_actions.png", "scalability.png"):
+        assert (grid_dir / figure).stat().st_size > 10_000, figure
 
 
 # ==================================================================================================

@@ -10,6 +10,10 @@ writes to OUT (default: the grid folder):
                     test mean, the best bold and the second underlined (ours ranked among ours), the
                     paper's value beside each; the roundabout also at the paper's settings
   comparison.json   the same numbers, and the claims below
+  ablations.md      Fig. 5's nine against five actions and the input scalability (M = 5 ... 20 observed
+                    vehicles): test tables, mean ± std across seeds
+  fig5_actions.png  evaluation return against training steps, nine and five actions, band over seeds
+  scalability.png   test velocity and early termination against M, ± std across seeds
   claims.md         each claim the paper makes about the comparison, its number, ours, and a verdict:
                     confirmed, not confirmed, not testable at this budget (with why), or not testable
                     yet (a cell it needs has fewer seeds than the budget's)
@@ -28,6 +32,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 import checkpoint  # noqa: E402
+import envs  # noqa: E402
 import evaluate  # noqa: E402
 import grid  # noqa: E402
 
@@ -55,13 +60,22 @@ METRICS = (("velocity", "Velocity [m/s] ↑", "higher", 2, 0), ("return", "Retur
 
 
 def finished_runs(grid_dir: Path, budget: grid.Budget) -> dict[tuple, list[Path]]:
-    """(group, env, model) -> the run directories of that cell that are trained and tested in full."""
+    """The run directories trained and tested in full, by cell: (group, env, model) for the comparison
+    ("main", "paper-settings"), ("actions", env, action set) and ("scalability", env, M). A run that
+    several groups share (nine actions at the default M) is in each of their cells."""
     cells: dict[tuple, list[Path]] = {}
     for spec in grid.build_grid(budget):
-        group = "paper-settings" if "paper-settings" in spec.groups else "main" if "main" in spec.groups else None
         run_dir = grid_dir / "runs" / spec.name
-        if group and grid.tested_in_full(spec, budget, run_dir):
-            cells.setdefault((group, spec.env, spec.model), []).append(run_dir)
+        if not grid.tested_in_full(spec, budget, run_dir):
+            continue
+        for group in spec.groups:
+            if group == "actions":
+                key = (group, spec.env, spec.actions)
+            elif group == "scalability":
+                key = (group, spec.env, spec.max_vehicles or envs.DEFAULT_MAX_VEHICLES[spec.env])
+            else:
+                key = (group, spec.env, spec.model)
+            cells.setdefault(key, []).append(run_dir)
     return cells
 
 
@@ -74,6 +88,15 @@ def cell_numbers(run_dirs: list[Path]) -> dict:
         per_seed = np.array([np.mean(t["per_episode"][key]) for t in tests], dtype=float) * scale
         numbers[key] = {"mean": float(per_seed.mean()), "std": float(per_seed.std()), "per_seed": per_seed.tolist()}
     return numbers
+
+
+def _mean_curve(run_dirs: list[Path], column: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(steps, mean, std) over seeds of one eval.csv column, on the evaluations all seeds have."""
+    curves = [checkpoint.read_eval_rows(d / "eval.csv") for d in run_dirs]
+    length = min(len(c) for c in curves)
+    steps = np.array([float(r["global_step"]) for r in curves[0][:length]])
+    values = np.array([[float(r[column]) for r in c[:length]] for c in curves])  # (seeds, evals)
+    return steps, values.mean(axis=0), values.std(axis=0)
 
 
 def comparison_tables(cells: dict) -> tuple[str, dict]:
@@ -106,7 +129,112 @@ def comparison_tables(cells: dict) -> tuple[str, dict]:
     return "\n".join(lines), numbers
 
 
-# -- the paper's claims about the comparison (§III-B, training; §III-C, test) ---------------------------
+def plot_fig3(cells: dict, path: Path) -> Path | None:
+    """Velocity of the periodic evaluations against steps: mean over seeds, band ± std across seeds."""
+    panels = [(group, s) for group, s in [("main", "highway"), ("main", "intersection"), ("main", "roundabout"),
+                                          ("paper-settings", "roundabout")]
+              if any((group, s, m) in cells for m in MODELS)]
+    if not panels:
+        return None
+    plt = evaluate._pyplot()
+    figure, axes = plt.subplots(1, len(panels), figsize=(5.0 * len(panels), 3.6), squeeze=False)
+    for axis, (group, scenario) in zip(axes[0], panels):
+        for model in MODELS:
+            run_dirs = cells.get((group, scenario, model))
+            if not run_dirs:
+                continue
+            steps, mean, std = _mean_curve(run_dirs, "velocity_mean")
+            axis.plot(steps, mean, marker="o", markersize=3,
+                      label=f"{evaluate.MODEL_DISPLAY_NAMES[model]} ({len(run_dirs)} seeds)")
+            axis.fill_between(steps, mean - std, mean + std, alpha=0.2)
+        axis.set_title(scenario + (", paper settings" if group == "paper-settings" else ""))
+        axis.xaxis.set_major_formatter(evaluate.format_steps)
+        axis.set_xlabel("training steps")
+        axis.set_ylabel("evaluation velocity [m/s]")
+        axis.grid(alpha=0.3)
+        axis.legend(fontsize=8)
+    figure.suptitle("Fig. 3: velocity during training (mean over seeds, band ± std across seeds)")
+    figure.tight_layout()
+    figure.savefig(path, dpi=120)
+    plt.close(figure)
+    return path
+
+
+def ablation_tables(cells: dict, budget: grid.Budget) -> tuple[str, dict]:
+    """Fig. 5's test table (nine against five actions) and the scalability table (M observed vehicles)."""
+    scenario, lines, numbers = budget.ablation_scenario, [], {}
+    digits_of = {key: digits for key, _, _, digits, _ in METRICS}
+
+    def cell_text(row, key):
+        digits = digits_of[key]
+        return f"{row[key]['mean']:.{digits}f} ± {row[key]['std']:.{digits}f}"
+
+    actions = {a: cell_numbers(cells[("actions", scenario, a)]) for a in envs.ACTION_SETS
+               if ("actions", scenario, a) in cells}
+    if actions:
+        numbers["actions"] = actions
+        lines += [f"**Fig. 5: nine against five actions** ({scenario}, DecisionPerceiver)", "",
+                  "| actions | seeds | " + " | ".join(label for _, label, *_ in METRICS) + " |",
+                  "|---|---:|" + "---:|" * len(METRICS)]
+        lines += [f"| {a} | {row['seeds']} | " + " | ".join(cell_text(row, key) for key, *_ in METRICS) + " |"
+                  for a, row in actions.items()]
+        lines.append("")
+    scaling = {m: cell_numbers(cells[("scalability", scenario, m)]) for m in budget.max_vehicles_grid
+               if ("scalability", scenario, m) in cells}
+    if scaling:
+        numbers["scalability"] = {str(m): row for m, row in scaling.items()}
+        lines += [f"**Input scalability** ({scenario}, DecisionPerceiver, highway-env's traffic for every M)", "",
+                  "| M | seeds | Velocity [m/s] ↑ | change against M - 5 | Early term. [%] ↓ |",
+                  "|---:|---:|---:|---:|---:|"]
+        for m, row in scaling.items():
+            before = scaling.get(m - 5)
+            change = (f"{100 * (row['velocity']['mean'] / before['velocity']['mean'] - 1):+.1f} %"
+                      if before else "")
+            lines.append(f"| {m} | {row['seeds']} | {cell_text(row, 'velocity')} | {change} | "
+                         f"{cell_text(row, 'early_termination')} |")
+        lines.append("")
+    return "\n".join(lines), numbers
+
+
+def plot_ablations(cells: dict, budget: grid.Budget, out: Path) -> list[Path]:
+    """fig5_actions.png (evaluation return during training) and scalability.png (test against M)."""
+    scenario, written = budget.ablation_scenario, []
+    actions = [a for a in envs.ACTION_SETS if ("actions", scenario, a) in cells]
+    scaling = [m for m in budget.max_vehicles_grid if ("scalability", scenario, m) in cells]
+    plt = evaluate._pyplot() if actions or scaling else None
+    if actions:
+        figure, axis = plt.subplots(figsize=(6.0, 3.8))
+        for a in actions:
+            run_dirs = cells[("actions", scenario, a)]
+            steps, mean, std = _mean_curve(run_dirs, "return_mean")
+            axis.plot(steps, mean, marker="o", markersize=3, label=f"{a} actions ({len(run_dirs)} seeds)")
+            axis.fill_between(steps, mean - std, mean + std, alpha=0.2)
+        axis.xaxis.set_major_formatter(evaluate.format_steps)
+        axis.set(xlabel="training steps", ylabel="evaluation return (episode sum)",
+                 title=f"Fig. 5: {scenario}, DecisionPerceiver, nine against five actions")
+        axis.grid(alpha=0.3)
+        axis.legend(fontsize=8)
+        figure.tight_layout()
+        figure.savefig(out / "fig5_actions.png", dpi=120)
+        plt.close(figure)
+        written.append(out / "fig5_actions.png")
+    if scaling:
+        figure, axes = plt.subplots(1, 2, figsize=(9.0, 3.6))
+        for axis, key, label in ((axes[0], "velocity", "test velocity [m/s]"),
+                                 (axes[1], "early_termination", "test early termination [%]")):
+            rows = [cell_numbers(cells[("scalability", scenario, m)])[key] for m in scaling]
+            axis.errorbar(scaling, [r["mean"] for r in rows], yerr=[r["std"] for r in rows], marker="o", capsize=3)
+            axis.set(xlabel="M, most vehicles observed", ylabel=label, xticks=scaling)
+            axis.grid(alpha=0.3)
+        figure.suptitle(f"Input scalability: {scenario}, DecisionPerceiver (mean ± std across seeds)")
+        figure.tight_layout()
+        figure.savefig(out / "scalability.png", dpi=120)
+        plt.close(figure)
+        written.append(out / "scalability.png")
+    return written
+
+
+# -- the paper's claims about the comparison (§III-B: training, test) and the ablations (§III-C) -------
 
 PAPER_BUDGET_COMMAND = "python grid.py --budget paper --seeds 0 1 2 --no-ablations"
 CONSTANT = 1.0  # [m/s] "nearly constant velocity": the seed-mean evaluation curve stays within this range
@@ -130,31 +258,39 @@ def _strictly_first(rows: dict, model: str, key: str, better: str, digits: int) 
 
 def curve_range(run_dirs: list[Path]) -> float:
     """max - min over evaluations of the evaluation velocity, averaged over seeds first."""
-    curves = [checkpoint.read_eval_rows(d / "eval.csv") for d in run_dirs]
-    length = min(len(c) for c in curves)
-    mean = np.mean([[float(r["velocity_mean"]) for r in c[:length]] for c in curves], axis=0)
+    _, mean, _ = _mean_curve(run_dirs, "velocity_mean")
     return float(mean.max() - mean.min())
 
 
-def claims(numbers: dict, cells: dict, seeds: int) -> list[dict]:
-    """Every claim of the paper about the comparison, judged on the cells that have all `seeds` seeds.
-    Each: scenario, claim, paper (its number), ours, verdict, why."""
+def largest_fall(run_dirs: list[Path]) -> float:
+    """The largest drop of the seed-mean evaluation return from one evaluation to the next (0: none)."""
+    _, mean, _ = _mean_curve(run_dirs, "return_mean")
+    return float(np.max(-np.diff(mean), initial=0.0))
+
+
+def claims(numbers: dict, cells: dict, budget: grid.Budget) -> list[dict]:
+    """Every claim of the paper about the comparison and the ablations, judged on cells that have all the
+    budget's seeds (scalability: its scalability seeds). Each: scenario, claim, paper (its number), ours,
+    verdict, why."""
     rows_out = []
+    seeds, scalability_seeds = len(budget.seeds), budget.scalability_seeds or len(budget.seeds)
 
-    def need(group: str, scenario: str, models) -> tuple[dict | None, str]:
-        rows = numbers.get(f"{group}/{scenario}", {})
-        missing = [f"{_name(m)} ({rows[m]['seeds'] if m in rows else 0} of {seeds} seeds)"
-                   for m in models if m not in rows or rows[m]["seeds"] < seeds]
-        return (None if missing else rows), ("waiting for " + ", ".join(missing) if missing else "")
+    def waiting_for(rows: dict, keys, full: int, label) -> str:
+        missing = [f"{label(k)} ({rows[k]['seeds'] if k in rows else 0} of {full} seeds)"
+                   for k in keys if k not in rows or rows[k]["seeds"] < full]
+        return "waiting for " + ", ".join(missing) if missing else ""
 
-    def add(scenario, claim, paper, group, models, judge):
-        rows, waiting = need(group, scenario, models)
-        if rows is None:
+    def judge_when_full(scenario, claim, paper, rows, keys, full, label, judge):
+        waiting = waiting_for(rows, keys, full, label)
+        if waiting:
             rows_out.append(dict(scenario=scenario, claim=claim, paper=paper, ours="",
                                  verdict="not testable yet", why=waiting))
             return
         ours, verdict, why = judge(rows)
         rows_out.append(dict(scenario=scenario, claim=claim, paper=paper, ours=ours, verdict=verdict, why=why))
+
+    def add(scenario, claim, paper, group, models, judge):
+        judge_when_full(scenario, claim, paper, numbers.get(f"{group}/{scenario}", {}), models, seeds, _name, judge)
 
     dp, ego, ds, lf = "decision_perceiver", "ego_attention", "deepset", "lffds"
     v, r, et = ("velocity", "higher", 2), ("return", "higher", 2), ("early_termination", "lower", 1)
@@ -233,6 +369,45 @@ def claims(numbers: dict, cells: dict, seeds: int) -> list[dict]:
             f"nearly constant: the seed-mean evaluation velocity stays within {CONSTANT} m/s (over 1e5 steps)"
     add("roundabout", "At the paper's settings DeepSet and LFFDS keep a nearly constant velocity through "
         "training", "Fig. 3 (3e6 steps)", "paper-settings", [ds, lf], constant)
+
+    # The ablations, on the ablation scenario (§III-C)
+    scenario = budget.ablation_scenario
+    runs = {a: cells.get(("actions", scenario, a), []) for a in envs.ACTION_SETS}
+
+    def higher_return(rows):
+        nine, five = rows["nine"]["return"], rows["five"]["return"]
+        last = {a: _mean_curve(runs[a], "return_mean")[1][-1] for a in runs}
+        ours = (f"test return nine {nine['mean']:.2f} ± {nine['std']:.2f}, five {five['mean']:.2f} ± "
+                f"{five['std']:.2f}; last evaluation {last['nine']:.2f} against {last['five']:.2f}")
+        ok = round(nine["mean"], 2) > round(five["mean"], 2)
+        return ours, "confirmed" if ok else "not confirmed", "by the test return's seed mean"
+    judge_when_full(scenario, "Nine actions give a higher accumulated reward than five", "Fig. 5",
+                    numbers.get("actions", {}), ["nine", "five"], seeds, lambda a: f"{a} actions", higher_return)
+
+    def steadier(rows):
+        falls = {a: largest_fall(runs[a]) for a in runs}
+        ours = f"largest fall between evaluations: nine {falls['nine']:.2f}, five {falls['five']:.2f}"
+        ok = falls["nine"] < falls["five"]
+        return (ours, "confirmed" if ok else "not confirmed",
+                "steadier: a smaller largest fall of the seed-mean evaluation return between successive "
+                "evaluations; spikes 2e5 steps apart cannot show within 1e5 steps")
+    judge_when_full(scenario, "Nine actions train more steadily; five show downward spikes every 2e5 steps",
+                    "Fig. 5", numbers.get("actions", {}), ["nine", "five"], seeds, lambda a: f"{a} actions",
+                    steadier)
+
+    ms = [str(m) for m in budget.max_vehicles_grid]
+
+    def speed_per_five(rows):
+        changes = {f"{a}→{b}": 100 * (rows[b]["velocity"]["mean"] / rows[a]["velocity"]["mean"] - 1)
+                   for a, b in zip(ms, ms[1:]) if int(b) - int(a) == 5}
+        ours = "; ".join(f"M {k}: {v:+.1f} %" for k, v in changes.items())
+        ok = bool(changes) and all(-30 <= v <= -15 for v in changes.values())
+        return (ours, "confirmed" if ok else "not confirmed",
+                "confirmed when every +5 lowers the seed-mean test velocity by 15-30 %; the paper also raised "
+                "the traffic density by an amount it does not give, here highway-env's traffic stays for every M")
+    judge_when_full(scenario, "Each +5 observed vehicles lowers the average speed by 15-30 %, without "
+                    "catastrophic degradation", "15-30 % per +5 vehicles", numbers.get("scalability", {}), ms,
+                    scalability_seeds, lambda m: f"M = {m}", speed_per_five)
     return rows_out
 
 
@@ -242,41 +417,6 @@ def claims_table(rows: list[dict]) -> str:
         verdict = f"**{row['verdict']}**" + (f": {row['why']}" if row["why"] else "")
         lines.append(f"| {row['scenario']} | {row['claim']} | {row['paper']} | {row['ours']} | {verdict} |")
     return "\n".join(lines)
-
-
-def plot_fig3(cells: dict, path: Path) -> Path | None:
-    """Velocity of the periodic evaluations against steps: mean over seeds, band ± std across seeds."""
-    panels = [(group, s) for group, s in [("main", "highway"), ("main", "intersection"), ("main", "roundabout"),
-                                          ("paper-settings", "roundabout")]
-              if any((group, s, m) in cells for m in MODELS)]
-    if not panels:
-        return None
-    plt = evaluate._pyplot()
-    figure, axes = plt.subplots(1, len(panels), figsize=(5.0 * len(panels), 3.6), squeeze=False)
-    for axis, (group, scenario) in zip(axes[0], panels):
-        for model in MODELS:
-            curves = [checkpoint.read_eval_rows(d / "eval.csv") for d in cells.get((group, scenario, model), [])]
-            curves = [c for c in curves if c]
-            if not curves:
-                continue
-            length = min(len(c) for c in curves)
-            steps = np.array([float(r["global_step"]) for r in curves[0][:length]])
-            velocity = np.array([[float(r["velocity_mean"]) for r in c[:length]] for c in curves])  # (seeds, evals)
-            mean, std = velocity.mean(axis=0), velocity.std(axis=0)
-            axis.plot(steps, mean, marker="o", markersize=3,
-                      label=f"{evaluate.MODEL_DISPLAY_NAMES[model]} ({len(curves)} seeds)")
-            axis.fill_between(steps, mean - std, mean + std, alpha=0.2)
-        axis.set_title(scenario + (", paper settings" if group == "paper-settings" else ""))
-        axis.xaxis.set_major_formatter(evaluate.format_steps)
-        axis.set_xlabel("training steps")
-        axis.set_ylabel("evaluation velocity [m/s]")
-        axis.grid(alpha=0.3)
-        axis.legend(fontsize=8)
-    figure.suptitle("Fig. 3: velocity during training (mean over seeds, band ± std across seeds)")
-    figure.tight_layout()
-    figure.savefig(path, dpi=120)
-    plt.close(figure)
-    return path
 
 
 def main(argv=None) -> int:
@@ -292,14 +432,17 @@ def main(argv=None) -> int:
     cells = finished_runs(args.grid, grid.BUDGETS["tables"])
     table, numbers = comparison_tables(cells)
     budget = grid.BUDGETS["tables"]
-    judged = claims(numbers, cells, seeds=len(budget.seeds))
+    ablations, ablation_numbers = ablation_tables(cells, budget)
+    judged = claims({**numbers, **ablation_numbers}, cells, budget)
     (out / "comparison.md").write_text(table + "\n")
-    (out / "comparison.json").write_text(json.dumps({**numbers, "claims": judged}, indent=2) + "\n")
+    (out / "ablations.md").write_text((ablations or "No action-set or scalability run has finished yet.") + "\n")
+    (out / "comparison.json").write_text(json.dumps({**numbers, **ablation_numbers, "claims": judged}, indent=2) + "\n")
     (out / "claims.md").write_text(claims_table(judged) + "\n")
+    plot_ablations(cells, budget, out)
     figure = plot_fig3(cells, out / "fig3_velocity.png")
     print(table)
     print(claims_table(judged))
-    print(f"{sum(len(v) for v in cells.values())} finished runs; {out / 'comparison.md'}"
+    print(f"{len({d for v in cells.values() for d in v})} finished runs; {out / 'comparison.md'}"
           + (f", {figure}" if figure else ""), file=sys.stderr)
     return 0
 
