@@ -55,6 +55,7 @@ from perceiver import DecisionPerceiver
 ROOT = REPO = Path(__file__).resolve().parent
 sys.path.append(str(REPO / "bench"))  # bench/ holds scripts, not a package; one of them is tested here
 import crash_causes  # noqa: E402
+import reuse_study_runs  # noqa: E402
 
 torch.set_num_threads(1)  # tests run beside env worker processes on 2 cores
 os.environ.setdefault("SDL_VIDEODRIVER", "offscreen")  # headless rendering (dummy gives black frames)
@@ -3542,6 +3543,49 @@ def test_the_ablations_tables_plots_and_claims_from_the_grids_action_set_and_sca
         "not confirmed", "M 5→10: -6.7 %; M 10→15: -25.0 %; M 15→20: -20.0 %")
     for figure in ("fig5_actions.png", "scalability.png"):
         assert (grid_dir / figure).stat().st_size > 10_000, figure
+
+
+def test_study_runs_fill_grid_runs_only_where_every_resolved_setting_is_equal(tmp_path):
+    grid_dir = tmp_path / "tables"
+    twin, other_seed = ("intersection__decision_perceiver__nine__mdefault__s1", "intersection-screen/gamma0.8__s1"), \
+        ("intersection__decision_perceiver__nine__mdefault__s2", "intersection-screen/gamma0.8__s1")
+    paper = ("highway__decision_perceiver__nine__mdefault__s1", "highway-confirm/gamma0.925_lanes10__s1")
+    first = reuse_study_runs.reuse(grid_dir, reuse_study_runs.STUDY, dict([twin]), dry_run=False)
+    assert first[0]["action"].startswith("waiting for the grid's intersection__decision_perceiver__nine__mdefault__s0")
+    # the grid's own seed 0 gives the study's seed 0 (its test.json, as when reproduced): the twins may be copied
+    seed_0, study_seed_0 = reuse_study_runs.CHECKS["intersection"]
+    (grid_dir / "runs" / seed_0).mkdir(parents=True)
+    test = json.loads((reuse_study_runs.STUDY / study_seed_0 / "test.json").read_text())
+    (grid_dir / "runs" / seed_0 / "test.json").write_text(json.dumps({**test, "per_episode": {
+        **test["per_episode"], "velocity": [v + 1e-9 for v in test["per_episode"]["velocity"]]}}))
+    assert "did not reproduce" in reuse_study_runs.reuse(grid_dir, reuse_study_runs.STUDY, dict([twin]), True)[0]["action"]
+    (grid_dir / "runs" / seed_0 / "test.json").write_text(json.dumps(test))
+    (grid_dir / "runs" / seed_0 / "eval.csv").write_bytes((reuse_study_runs.STUDY / study_seed_0 / "eval.csv").read_bytes())
+    report = reuse_study_runs.reuse(grid_dir, reuse_study_runs.STUDY, dict([twin, other_seed, paper]), dry_run=False)
+    assert [r["action"] for r in report] == [
+        "copied", "settings differ: seed: 2 against 1",
+        "settings differ: anneal_lr: True against False; gamma: 0.9 against 0.925"]
+    copied, source = grid_dir / "runs" / twin[0], reuse_study_runs.STUDY / twin[1]
+    for name in ("args.json", "eval.csv", "test.json"):
+        assert (copied / name).read_bytes() == (source / name).read_bytes()
+    assert json.loads((copied / "reused_from.json").read_text())["source"] == f"bench/results/study/{twin[1]}"
+    assert not (grid_dir / "runs" / other_seed[0]).exists() and not (grid_dir / "runs" / paper[0]).exists()
+    budget = grid.BUDGETS["tables"]
+    spec = next(s for s in grid.build_grid(budget) if s.name == twin[0])
+    assert grid.run_state(spec, budget, copied) == "done"  # the grid skips it
+    again = reuse_study_runs.reuse(grid_dir, reuse_study_runs.STUDY, dict([twin]), dry_run=False)
+    assert again[0]["action"] == "the grid run has files of its own: left alone"
+    # the highway preset given by flags (the grid) and by --env-config (the study) is one setting
+    highway = next(spec for spec in grid.build_grid(budget) if spec.name == "highway__decision_perceiver__nine__mdefault__s2")
+    study_twin = reuse_study_runs.STUDY / reuse_study_runs.PAIRS[highway.name]
+    assert reuse_study_runs.differences(reuse_study_runs.grid_settings(highway, budget),
+                                        reuse_study_runs.study_settings(study_twin)) == []
+    assert reuse_study_runs.reuse(grid_dir, reuse_study_runs.STUDY, {highway.name: reuse_study_runs.PAIRS[highway.name]},
+                                  dry_run=True, checks={})[0]["action"] == "no seed-0 check for this scenario"
+    # the tables mark the reused seed beside the grid's own seed 0
+    assert _run_script("bench/comparison.py", "--grid", grid_dir, timeout=120).returncode == 0
+    table = (grid_dir / "comparison.md").read_text()
+    assert "| DecisionPerceiver | 2 (1 from the study) |" in table and "copied by bench/reuse_study_runs.py" in table
 
 
 # ==================================================================================================
