@@ -38,7 +38,9 @@ What it writes under OUT (default grid/<budget>):
   runs/<name>/        train.py's files plus test.json (evaluate.py, the budget's test episodes)
   logs/<name>.log     train.py's and evaluate.py's output for that run
   report/             evaluate.py's combined table (results.md/.json/.csv) and curves
-  summary.md, summary.json   mean ± std across seeds and across all episodes, per configuration
+  summary.md, summary.json   mean ± std across seeds and across all episodes, per configuration, of
+                      every run of the budget's grid finished so far (also after a call that ran a part)
+  grid.json           the budget and the names of its grid's runs
 """
 
 from __future__ import annotations
@@ -599,8 +601,13 @@ def run_grid(args) -> int:
         print(f"{done} of {len(specs)} runs done; summary: {write_reports(specs, budget, out_dir)}", file=sys.stderr)
         return 0
     out_dir.mkdir(parents=True, exist_ok=True)
-    (out_dir / "grid.json").write_text(json.dumps({"budget": asdict(budget), "seeds": args.seeds or budget.seeds,
-                                                   "runs": [spec.name for spec in specs]}, indent=2) + "\n")
+    # The folder holds the budget's whole grid, of which this call may run a part (--scenarios, --models,
+    # --seeds, --no-ablations): grid.json and the summary cover the whole, so that a part run last does
+    # not replace what the others wrote.
+    seeds = sorted(set(budget.seeds) | set(args.seeds or ()))
+    whole = build_grid(budget, seeds=seeds)
+    (out_dir / "grid.json").write_text(json.dumps({"budget": asdict(budget), "seeds": seeds,
+                                                   "runs": [spec.name for spec in whole]}, indent=2) + "\n")
     print(f"{len(specs)} runs, budget {budget.name!r}, output {out_dir}", file=sys.stderr)
     if args.ray:
         results = run_ray(specs, budget, out_dir, args.address, extra, args.progress)
@@ -610,7 +617,7 @@ def run_grid(args) -> int:
         print(f"grid.py: stopped by {signal.Signals(_stop_signal).name}; the runs keep their last checkpoints, "
               f"and the same command continues the grid", file=sys.stderr)
         return 128 + _stop_signal
-    summary = write_reports(specs, budget, out_dir)
+    summary = write_reports(whole, budget, out_dir)
     failed = [r for r in results if r["status"] == "failed"]
     print(f"summary: {summary}", file=sys.stderr)
     if failed:

@@ -2821,10 +2821,16 @@ def test_grid_runs_new_resumes_interrupted_retests_untested_and_skips_done_runs(
 def test_grid_main_without_ray_runs_the_grid_once_then_skips_it(tmp_path, monkeypatch, capsys):
     argv = ["--budget", "small", "--scenarios", "roundabout", "--no-ablations", "--seeds", "0", "1",
             "--out", str(tmp_path), "--no-progress"]
-    monkeypatch.setattr(grid, "write_reports", lambda specs, budget, out_dir: out_dir / "summary.md")
+    reported = []
+    monkeypatch.setattr(grid, "write_reports",
+                        lambda specs, budget, out_dir: reported.append([s.name for s in specs]) or out_dir / "summary.md")
     fake = _FakeCommands(monkeypatch, steps=101_376)
     assert grid.main(argv) == 0
     assert len(fake.commands) == 2 * 4 * 2  # 2 seeds x 4 networks, each trained and tested
+    # the summary and grid.json cover the budget's whole grid (here with seeds 0 and 1), not just this part
+    whole = [spec.name for spec in grid.build_grid(grid.BUDGETS["small"], seeds=[0, 1])]
+    assert reported == [whole] and len(whole) > 8
+    assert json.loads((tmp_path / "grid.json").read_text())["runs"] == whole
     assert capsys.readouterr().err.count(": ran (new, ") == 8
     fake = _FakeCommands(monkeypatch, steps=101_376)
     assert grid.main(argv) == 0 and fake.commands == []
