@@ -1,5 +1,6 @@
-"""The paper's comparison from a grid's files: Tables I-III beside the paper's values, and Fig. 3 with a
-band over seeds.
+"""The paper's comparison and ablations from a grid's files: Tables I-III beside the paper's values,
+Fig. 3 with a band over seeds, Fig. 5 and the input scalability, and a verdict on each of the paper's
+claims about them.
 
     python bench/comparison.py                       # bench/results/tables (grid.py --budget tables)
     python bench/comparison.py --grid grid/tables --out report/
@@ -10,6 +11,8 @@ writes to OUT (default: the grid folder):
                     test mean, the best bold and the second underlined (ours ranked among ours), the
                     paper's value beside each; the roundabout also at the paper's settings
   comparison.json   the same numbers, and the claims below
+  fig3_velocity.png velocity of the periodic evaluations against training steps, the four networks on
+                    one plot per scenario, the line the mean over seeds and the band ± its std
   ablations.md      Fig. 5's nine against five actions and the input scalability (M = 5 ... 20 observed
                     vehicles): test tables, mean ± std across seeds
   fig5_actions.png  evaluation return against training steps, nine and five actions, band over seeds
@@ -17,8 +20,6 @@ writes to OUT (default: the grid folder):
   claims.md         each claim the paper makes about the comparison, its number, ours, and a verdict:
                     confirmed, not confirmed, not testable at this budget (with why), or not testable
                     yet (a cell it needs has fewer seeds than the budget's)
-  fig3_velocity.png velocity of the periodic evaluations against training steps, the four networks on
-                    one plot per scenario, the line the mean over seeds and the band ± its std
 """
 
 from __future__ import annotations
