@@ -211,8 +211,9 @@ def ablation_tables(cells: dict, budget: grid.Budget) -> tuple[str, dict]:
     return "\n".join(lines), numbers
 
 
-def plot_ablations(cells: dict, budget: grid.Budget, out: Path) -> list[Path]:
-    """fig5_actions.png (evaluation return during training) and scalability.png (test against M)."""
+def plot_ablations(cells: dict, numbers: dict, budget: grid.Budget, out: Path) -> list[Path]:
+    """fig5_actions.png (evaluation return during training) and scalability.png (test against M, from
+    ablation_tables' numbers)."""
     scenario, written = budget.ablation_scenario, []
     actions = [a for a in envs.ACTION_SETS if ("actions", scenario, a) in cells]
     scaling = [m for m in budget.max_vehicles_grid if ("scalability", scenario, m) in cells]
@@ -237,7 +238,7 @@ def plot_ablations(cells: dict, budget: grid.Budget, out: Path) -> list[Path]:
         figure, axes = plt.subplots(1, 2, figsize=(9.0, 3.6))
         for axis, key, label in ((axes[0], "velocity", "test velocity [m/s]"),
                                  (axes[1], "early_termination", "test early termination [%]")):
-            rows = [cell_numbers(cells[("scalability", scenario, m)])[key] for m in scaling]
+            rows = [numbers["scalability"][str(m)][key] for m in scaling]
             axis.errorbar(scaling, [r["mean"] for r in rows], yerr=[r["std"] for r in rows], marker="o", capsize=3)
             axis.set(xlabel="M, most vehicles observed", ylabel=label, xticks=scaling)
             axis.grid(alpha=0.3)
@@ -453,7 +454,7 @@ def main(argv=None) -> int:
     (out / "ablations.md").write_text((ablations or "No action-set or scalability run has finished yet.") + "\n")
     (out / "comparison.json").write_text(json.dumps({**numbers, **ablation_numbers, "claims": judged}, indent=2) + "\n")
     (out / "claims.md").write_text(claims_table(judged) + "\n")
-    plot_ablations(cells, budget, out)
+    plot_ablations(cells, ablation_numbers, budget, out)
     figure = plot_fig3(cells, out / "fig3_velocity.png")
     print(table)
     print(claims_table(judged))
