@@ -55,7 +55,7 @@ value the simulation stores is still computed by the same IEEE operations on the
 * Everything that is not exactly rounded stays numpy's, one scalar at a time, on the same float64
   value: np.arcsin, np.arctan, np.tan, np.sin, np.cos, np.arctan2, np.power (numpy's SIMD versions
   differ from libm's by an ulp at times, so math.* is never used for them) and np.dot (OpenBLAS fuses
-  the multiply-add of a 2-vector dot product). Nothing transcendental is vectorised. Lane coordinates
+  the multiply-add of a 2-vector dot product). Section 4 runs the same ufuncs over arrays. Lane coordinates
   come from the lane's own `local_coordinates`, except CircularLane's, whose statements are copied
   with np.linalg.norm(delta) written as the sqrt(delta.dot(delta)) it is (numpy 2.3/2.4's source).
 * A memo of lane coordinates: `local_coordinates` of the stock lanes is a pure function of the lane
@@ -83,6 +83,12 @@ any lane, road or network class this file does not know, gets highway-env's own 
 highway-env with its own variant of the controllers (envs.py's NineActionVehicle) may register an
 exact copy of its act() built from the copies here (register_act); the same checks hold for it.
 
+4. Batched frames: on a frame of many vehicles (highway-v0's 50) that all run copies, the copies'
+arithmetic runs once over arrays of all of them: elementwise ufuncs give each element the bits they
+give a lone float (checked at import), np.dot's fused multiply-add is emulated exactly, and lanes along
+an axis get their coordinates and closest lanes from exact float formulas. The section's comment says
+what is reordered and why that is safe. `fastsim.BATCH = False` turns the batched frames off.
+
 Assumptions (all hold in highway-env 1.12.1): Vehicle.act() changes no vehicle's position, speed,
 heading or lane; lanes never move; a network's lanes change only through RoadNetwork.add_lane.
 """
@@ -90,6 +96,7 @@ heading or lane; lanes never move; a network's lanes change only through RoadNet
 from __future__ import annotations
 
 import abc
+import bisect
 import math
 import operator
 
@@ -435,6 +442,38 @@ def _local_coordinates(lane, kind: int, position):
     return np.float64(direction * (phi - start_phase) * radius), np.float64(direction * (radius - r))
 
 
+def _axis_aligned(lane) -> tuple | None:
+    """(start x, start y, direction x, y, lateral direction x, y) as floats for a StraightLane along an axis
+    (every direction component -1, 0 or 1, as on highway-v0's road), else None.
+
+    StraightLane.local_coordinates computes np.dot(position - start, direction) (and the same with
+    direction_lateral); OpenBLAS may fuse that multiply-add, which float arithmetic cannot. But with
+    components -1, 0 or 1 both products are exact, so fused or not the result is the one rounding of
+    the exact sum: `0.0 + dx * c0 + dy * c1` on floats gives the same double (the dot product's sum
+    starts at +0.0, which decides the sign of an exact zero, see _DOT_RULES)."""
+    start, direction, lateral = lane.start, lane.direction, lane.direction_lateral
+    arrays = (start, direction, lateral)
+    if any(type(a) is not np.ndarray or a.shape != (2,) for a in arrays):
+        return None
+    if direction.dtype != np.float64 or lateral.dtype != np.float64 or start.dtype not in (np.float64, np.int64):
+        return None
+    sx, sy = start.tolist()
+    components = direction.tolist() + lateral.tolist()
+    if not all(c in (-1.0, 0.0, 1.0) for c in components) or not (abs(sx) < 2**53 and abs(sy) < 2**53):
+        return None  # (an int64 start converts to float exactly below 2**53; NaN fails the test)
+    return (float(sx), float(sy), *components)
+
+
+def _axis_coordinates(axis: tuple, x: float, y: float) -> tuple[float, float]:
+    """StraightLane.local_coordinates((x, y)) for an _axis_aligned lane (finite x and y: else the stock
+    code, where inf * 0 makes NaN either way but which one is not worth reasoning about)."""
+    sx, sy, c0, c1, l0, l1 = axis
+    dx, dy = x - sx, y - sy  # position - self.start, elementwise
+    if not (math.isfinite(dx) and math.isfinite(dy)):
+        return None
+    return 0.0 + dx * c0 + dy * c1, 0.0 + dx * l0 + dy * l1
+
+
 def _ring(lane) -> tuple:
     """(cx, cy, r0, r1), or None: a CircularLane point with |p - centre| outside [r0, r1] is not on the lane
     (|lateral| > width / 2 + margin), with room for the rounding of both distances."""
@@ -476,6 +515,8 @@ def _memo_of(network) -> dict:
     return memo
 
 
+_SORTED_LANE = 8  # lanes with this many vehicles are searched by bisection (highway-v0: about 12)
+_UNSORTED = object()  # _sorted_search's answer where the loop must decide
 _MEMO_LIMIT = 100_000  # entries; the memo is emptied at every Road.step anyway
 
 
@@ -537,7 +578,7 @@ class _Frame:
         if len(self.memo) > _MEMO_LIMIT or self.lane_types is not _ALL_LANE_TYPES:
             self.memo.clear()  # too big, or a lane method was replaced since it was filled
         self.kind = checks.kind  # vehicle class -> _Kind
-        self.lanes: dict = {}  # id(lane) -> (lane, kind)
+        self.lanes: dict = {}  # id(lane) -> (lane, kind, _axis_aligned(lane) for a straight lane)
         self.kins: dict = {}  # id(vehicle) -> _Kinematics, or False: stock code for it
         self.free: dict = {}  # (id(idm vehicle), id(ego)) -> (target speed, lane, IDM free-road term)
         self.controlled: dict = {}  # class -> isinstance(an instance, ControlledVehicle)
@@ -561,12 +602,14 @@ class _Frame:
         # Lanes do not move: their boxes live as long as the road.
         self.boxes = road.__dict__.setdefault("_fastsim_boxes", {})
         self.on_lanes: dict = {}  # id(lane) -> (lane, list)
+        self.sorted_lanes: dict = {}  # id(lane) -> (s values, vehicles) of on_lane, sorted by s; () if not
 
     # -- classes and lanes ------------------------------------------------------------------------
     def lane_kind(self, lane) -> int:
         entry = self.lanes.get(id(lane))
         if entry is None:
-            entry = self.lanes[id(lane)] = (lane, _lane_kind(lane, self.lane_types))
+            kind = _lane_kind(lane, self.lane_types)
+            entry = self.lanes[id(lane)] = (lane, kind, _axis_aligned(lane) if kind == STRAIGHT else None)
         return entry[1]
 
     def kin(self, v):
@@ -585,14 +628,21 @@ class _Frame:
     def coords(self, lane, v):
         """lane.local_coordinates(v.position), memoised for the lanes this file knows."""
         entry = self.lanes.get(id(lane))
-        kind = entry[1] if entry is not None else self.lane_kind(lane)
+        if entry is None:
+            self.lane_kind(lane)
+            entry = self.lanes[id(lane)]
+        kind = entry[1]
         if kind:
             xy = self.xy.get(id(v))
             if xy is not None:
                 key = _memo_key(lane, xy[0], xy[1])
                 found = self.memo.get(key)
                 if found is None:
-                    found = self.memo[key] = _local_coordinates(lane, kind, v.position)
+                    axis = entry[2]
+                    found = _axis_coordinates(axis, xy[0], xy[1]) if axis is not None else None
+                    if found is None:
+                        found = _local_coordinates(lane, kind, v.position)
+                    self.memo[key] = found
                 return found
             return _local_coordinates(lane, kind, v.position)
         return lane.local_coordinates(v.position)
@@ -662,7 +712,14 @@ class _Frame:
         s = self.coords(lane, vehicle)[0]
         s_front = s_rear = None
         v_front = v_rear = None
-        for v, s_v in self.on_lane(lane):
+        on_lane = self.on_lane(lane)
+        if len(on_lane) >= _SORTED_LANE:
+            v_front, s_front, v_rear = self._sorted_search(lane, on_lane, vehicle, s)
+            if v_front is not _UNSORTED:
+                gap = s_front - s if v_front is not None and lane is vehicle.lane and self.lane_kind(lane) else None
+                return v_front, v_rear, gap
+            v_front = s_front = v_rear = None
+        for v, s_v in on_lane:
             if v is vehicle:
                 continue
             if s <= s_v and (s_front is None or s_v <= s_front):
@@ -673,6 +730,44 @@ class _Frame:
                 v_rear = v
         gap = s_front - s if v_front is not None and lane is vehicle.lane and self.lane_kind(lane) else None
         return v_front, v_rear, gap
+
+    def _sorted_search(self, lane, on_lane: list, vehicle, s):
+        """The loop of neighbours_and_gap by bisection in the lane's vehicles sorted by s (stably, so
+        vehicles at equal s keep their order): front = the last, in the original order, of those at the
+        smallest s_v >= s; rear = the first of those at the largest s_v < s; the vehicle itself is
+        skipped. (v_front, s_front, v_rear), or _UNSORTED where a coordinate is not a finite number."""
+        found = self.sorted_lanes.get(id(lane))
+        if found is None:
+            values = [s_v for _, s_v in on_lane]
+            if all(type(s_v) in _NUMBER and math.isfinite(s_v) for s_v in values):
+                order = sorted(range(len(values)), key=values.__getitem__)
+                found = ([values[j] for j in order], [on_lane[j][0] for j in order])
+            else:
+                found = ()
+            self.sorted_lanes[id(lane)] = found
+        if not found or not (type(s) in _NUMBER and math.isfinite(s)):
+            return _UNSORTED, None, None
+        values, vehicles = found
+        n = len(values)
+        i = bisect.bisect_left(values, s)  # values[:i] < s <= values[i:]
+        v_front = s_front = v_rear = None
+        j = i
+        while j < n and vehicles[j] is vehicle:
+            j += 1
+        if j < n:
+            s_front = values[j]
+            last = j
+            while last + 1 < n and values[last + 1] == s_front:
+                last += 1
+            if vehicles[last] is vehicle:
+                last -= 1  # j <= last: vehicles[j] is not the vehicle
+            v_front = vehicles[last]
+        r = i - 1
+        if r >= 0:
+            while r > 0 and values[r - 1] == values[r]:
+                r -= 1
+            v_rear = vehicles[r]
+        return v_front, s_front, v_rear
 
     def is_controlled(self, v) -> bool:
         """isinstance(v, ControlledVehicle), once per class and frame (an ABC's check is slow)."""
@@ -926,6 +1021,13 @@ def _idm_act(self, frame: _Frame) -> None:
     # np.clip(action["steering"], -MAX_STEERING_ANGLE, MAX_STEERING_ANGLE): an np.float64, as stock
     action["steering"] = np.float64(clip(steering, -self.MAX_STEERING_ANGLE, self.MAX_STEERING_ANGLE))
     # Longitudinal: IDM
+    action["acceleration"] = np.float64(_idm_longitudinal(self, frame))
+    self.action = action  # Vehicle.act(self, action): `if action: self.action = action`
+
+
+def _idm_longitudinal(self, frame: _Frame) -> float:
+    """The longitudinal half of IDMVehicle.act: IDM behind the front vehicle of the current lane and,
+    while changing lane, of the target lane; the smaller, clipped to ±ACC_MAX."""
     front_vehicle, rear_vehicle, gap = frame.neighbours_and_gap(self, self.lane_index)
     acceleration = _acceleration(self, frame, self, front_vehicle, gap)
     # When changing lane, check both current and target lanes
@@ -933,9 +1035,8 @@ def _idm_act(self, frame: _Frame) -> None:
         front_vehicle, rear_vehicle, gap = frame.neighbours_and_gap(self, self.target_lane_index)
         target_idm_acceleration = _acceleration(self, frame, self, front_vehicle, gap)
         acceleration = min(acceleration, target_idm_acceleration)
-    # np.clip(action["acceleration"], -ACC_MAX, ACC_MAX): an np.float64, as stock
-    action["acceleration"] = np.float64(clip(float(acceleration), -self.ACC_MAX, self.ACC_MAX))
-    self.action = action  # Vehicle.act(self, action): `if action: self.action = action`
+    # np.clip(action["acceleration"], -ACC_MAX, ACC_MAX)
+    return clip(float(acceleration), -self.ACC_MAX, self.ACC_MAX)
 
 
 def _controlled_act(self, frame: _Frame) -> None:
@@ -994,6 +1095,370 @@ def _vehicle_step(self, dt, frame: _Frame, timer: bool, closest: bool) -> None:
         self.lane = network.get_lane(self.lane_index)
         if road.record_history:
             self.history.appendleft(self.create_from(self))
+
+
+# --------------------------------------------------------------------------------------------------
+# Batched frames: the same arithmetic on numpy arrays over the vehicles of a frame
+# --------------------------------------------------------------------------------------------------
+# The copies above spend most of a highway-v0 frame (50 vehicles) on per-vehicle numpy scalar calls
+# (np.arcsin, np.tan, np.arctan, np.power, np.sin, np.cos, np.dot: a few µs each on one float) and on
+# per-vehicle lookups. Four changes, each exact:
+#
+# 1. Ufuncs over arrays. An elementwise ufunc computes each element of an array as it computes a lone
+#    float (the same loop), so the steering, IDM and bicycle-model arithmetic runs once per frame over
+#    all vehicles. _array_ufuncs_exact() checks this at import; where it fails, nothing is batched.
+#    What may be reordered: in Road.act() a vehicle's steering and acceleration read its own target lane
+#    and every vehicle's position, speed, heading and lane, which no act changes; what an act does
+#    change (its own target lane, by follow_road and MOBIL, and the road's random generator) stays a
+#    loop in the stock order. So when every vehicle of the frame runs a copy, the lateral decisions run
+#    vehicle by vehicle, then the steering and acceleration of all IDM vehicles at once. In Road.step()
+#    a vehicle's motion reads only its own state: the bicycle model runs for all at once, then each
+#    vehicle in turn stores its new state and finds its lane.
+# 2. np.dot of desired_gap's 2-vectors. OpenBLAS fuses its multiply-add; _fma emulates one rounding
+#    exactly (Boldo and Melquiond's algorithm), and _np_dot_rule() checks at import which formula
+#    gives np.dot's bits here. Where none does, nothing is batched.
+# 3. Lanes along an axis (every lane of highway-v0 and highway-fast). With direction components -1, 0
+#    or 1 the products of local_coordinates are exact, so its np.dot is float arithmetic, and the
+#    closest lane of all vehicles after a move is one (vehicles, lanes) array of distances.
+# 4. A lane with many vehicles is searched for front and rear by bisection (_Frame._sorted_search).
+#
+# Rows whose numbers are not all finite go to the per-vehicle copies (a NaN's bits are not worth
+# reasoning about), as do vehicles whose clip bounds are not positive (the sign of a zero result is
+# numpy's choice) or whose numbers the copies would leave to the stock code. Below BATCH_MIN_VEHICLES a
+# frame's fixed numpy cost exceeds what it saves (the roundabout, the intersection): the copies run.
+
+BATCH = True  # False: no batched frames, every vehicle runs the per-vehicle copies (the tests compare both);
+# 3's coordinates on floats and 4's bisection serve the copies too (they are exact either way)
+
+
+def _array_ufuncs_exact() -> bool:
+    """Whether the ufuncs the batch uses give, over an array, the bits they give on each float alone
+    (numpy's SIMD dispatch could in principle differ by length), and np.remainder equals Python's %."""
+    rng = np.random.default_rng(12345)
+    x = np.concatenate([rng.uniform(-1, 1, 256), rng.normal(0, 3, 256), rng.uniform(-40, 40, 256),
+                        [0.0, -0.0, 1.0, -1.0, 0.5, 1e-300, np.pi / 4, -np.pi / 4]])
+    positive = np.abs(x) + 1e-3
+    for ufunc in (np.arcsin, np.arctan, np.tan, np.sin, np.cos):
+        xs = np.clip(x, -1, 1) if ufunc is np.arcsin else x
+        if ufunc(xs).tobytes() != np.array([ufunc(v) for v in xs.tolist()]).tobytes():
+            return False
+    for exponent in (np.full(x.shape, 4.0), rng.uniform(3.5, 4.5, x.shape), 2):
+        e = exponent.tolist() if isinstance(exponent, np.ndarray) else [exponent] * len(x)
+        one_by_one = np.array([np.power(v, k) for v, k in zip(positive.tolist(), e)])
+        if np.power(positive, exponent).tobytes() != one_by_one.tobytes():
+            return False
+    if np.remainder(x, 2 * PI).tobytes() != np.array([v % (2 * PI) for v in x.tolist()]).tobytes():
+        return False
+    return np.clip(x, -0.5, 0.5).tobytes() == np.array([clip(v, -0.5, 0.5) for v in x.tolist()]).tobytes()
+
+
+_ARRAYS_EXACT = _array_ufuncs_exact()
+BATCH_MIN_VEHICLES = 16  # fewer vehicles: the copies (measured in docs/fastsim.md, "Batched frames")
+_EPS = 1e-2  # utils.not_zero's eps
+
+
+def _not_zero(x: np.ndarray) -> np.ndarray:
+    """utils.not_zero elementwise: x if |x| > eps, else eps with x's sign (-eps for NaN)."""
+    return np.where(np.abs(x) > _EPS, x, np.where(x >= 0, _EPS, -_EPS))
+
+
+def _wrap_to_pi(x: np.ndarray) -> np.ndarray:
+    return ((x + PI) % (2 * PI)) - PI  # utils.wrap_to_pi
+
+
+def _two_product(a: np.ndarray, b: np.ndarray):
+    """(a * b, its rounding error), both exact: Dekker's product with Veltkamp's split."""
+    split = 134217729.0  # 2**27 + 1
+    t = split * a
+    a_hi = t - (t - a)
+    a_lo = a - a_hi
+    t = split * b
+    b_hi = t - (t - b)
+    b_lo = b - b_hi
+    p = a * b
+    return p, ((a_hi * b_hi - p) + a_hi * b_lo + a_lo * b_hi) + a_lo * b_lo
+
+
+def _two_sum(a: np.ndarray, b: np.ndarray):
+    """(a + b, its rounding error), both exact: Knuth's sum."""
+    s = a + b
+    z = s - a
+    return s, (a - (s - z)) + (b - z)
+
+
+def _fma(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """a * b + c with one rounding, from ordinary operations (Boldo and Melquiond, "Emulation of FMA and
+    correctly rounded sums: proved algorithms using rounding to odd", IEEE TC 2008): the exact product,
+    added to c exactly, and the two error terms summed rounded to odd before the last rounding. Exact
+    while nothing overflows or underflows: callers keep every nonzero magnitude within 2**±300."""
+    product, product_error = _two_product(a, b)
+    high, low = _two_sum(c, product)
+    s, s_error = _two_sum(low, product_error)
+    # Round to odd: an inexact sum whose last mantissa bit is even moves one ulp towards the exact value.
+    even = (s.view(np.int64) & 1) == 0
+    s = np.where((s_error != 0) & even, np.nextafter(s, np.where(s_error > 0, np.inf, -np.inf)), s)
+    return high + s
+
+
+# np.dot of two 2-vectors as BLAS kernels compute it: a sum that starts at +0.0 (so an exact zero is
+# +0.0, never -0.0), with or without fused multiply-adds.
+_DOT_RULES = {
+    "unfused": lambda a0, a1, b0, b1: (0.0 + a0 * b0) + a1 * b1,
+    "fused": lambda a0, a1, b0, b1: _fma(a1, b1, 0.0 + a0 * b0),  # OpenBLAS on this x86-64 machine
+    "fused, first term last": lambda a0, a1, b0, b1: _fma(a0, b0, 0.0 + a1 * b1),
+}
+
+
+def _np_dot_rule():
+    """The formula that gives np.dot's bits for 2-vectors on this machine, of _DOT_RULES, or None."""
+    rng = np.random.default_rng(2024)
+    angles = rng.uniform(-4, 4, 4000)
+    b = np.stack([np.cos(angles), np.sin(angles)], axis=1)
+    a = rng.normal(0, 1, (4000, 2)) * 10.0 ** rng.integers(-3, 4, (4000, 1))
+    a[:40] = 0.0
+    a[40:80] = -0.0  # signed zeros: the sign of an exact zero tells the rules apart too
+    a[80:120, 0] = -0.0
+    reference = np.array([np.dot(x, y) for x, y in zip(a, b)]).tobytes()
+    for name, rule in _DOT_RULES.items():
+        if rule(a[:, 0], a[:, 1], b[:, 0], b[:, 1]).tobytes() == reference:
+            return name
+    return None
+
+
+_DOT_RULE = _np_dot_rule()
+
+
+def _dot(a0, a1, b0, b1):
+    """np.dot((a0, a1), (b0, b1)) row by row, and per row whether the emulation is exact for its
+    magnitudes (rows where it is not go to the per-vehicle copies)."""
+    exact = np.ones(a0.shape, dtype=bool)
+    for x in (a0, a1, b0, b1):
+        magnitude = np.abs(x)
+        exact &= (magnitude == 0) | ((magnitude > 2.0**-300) & (magnitude < 2.0**300))
+    return _DOT_RULES[_DOT_RULE](a0, a1, b0, b1), exact
+
+
+def _batch_steering(s, lat, speed, heading, lane_heading, kp_lateral, kp_heading, half_length, max_steering):
+    """steering_control for rows of (target-lane coordinates, speed, heading, lane heading ahead) and the
+    class constants, lateral_offset 0, then act()'s clip: the same operations in the same order."""
+    lateral_speed_command = -kp_lateral * (lat - 0.0)
+    speed = _not_zero(speed)
+    heading_command = np.arcsin(np.clip(lateral_speed_command / speed, -1.0, 1.0))
+    heading_ref = lane_heading + np.clip(heading_command, -PI / 4, PI / 4)
+    heading_rate_command = kp_heading * _wrap_to_pi(heading_ref - heading)
+    slip_angle = np.arcsin(np.clip(half_length / speed * heading_rate_command, -1.0, 1.0))
+    steering_angle = np.arctan(2 * np.tan(slip_angle))
+    steering = np.clip(steering_angle, -max_steering, max_steering)
+    return np.clip(steering, -max_steering, max_steering)  # IDMVehicle.act's np.clip of the action
+
+
+def _batch_idm(speed, target, delta, comfort_acc_max, owner, speed_e, heading_e, speed_f, heading_f, d, d0,
+               tau, two_sqrt_ab):
+    """_acceleration's free-road term per vehicle, and per pair row (ego = vehicle owner[r], its front
+    vehicle) that term minus the interaction term COMFORT_ACC_MAX * (desired_gap / not_zero(d)) ** 2;
+    also per row whether its dot product is exact (see _dot)."""
+    # COMFORT_ACC_MAX * (1 - np.power(max(speed, 0) / abs(not_zero(target_speed)), DELTA))
+    free = comfort_acc_max * (1 - np.power(np.where(0 > speed, 0.0, speed) / np.abs(_not_zero(target)), delta))
+    # desired_gap: dv = np.dot(ego.velocity - front.velocity, ego.direction), direction = (cos, sin)
+    cos_e, sin_e = np.cos(heading_e), np.sin(heading_e)
+    dv_x = speed_e * cos_e - speed_f * np.cos(heading_f)
+    dv_y = speed_e * sin_e - speed_f * np.sin(heading_f)
+    dv, exact = _dot(dv_x, dv_y, cos_e, sin_e)
+    # d0 + speed * tau + speed * dv / (2 * np.sqrt(ab))
+    d_star = d0 + speed_e * tau + speed_e * dv / two_sqrt_ab
+    return free, free[owner] - comfort_acc_max[owner] * np.power(d_star / _not_zero(d), 2), exact
+
+
+def _batched_idm_acts(items: list, frame: _Frame) -> None:
+    """The steering and longitudinal halves of _idm_act for (vehicle, follow_road's result) items whose
+    lateral decisions are made, in one batch; vehicles the batch cannot take go to the copies."""
+    network = frame.network
+    fallback = []  # (vehicle, known) for the per-vehicle copies
+    batched = []  # per batched vehicle: (vehicle, known, its pair rows or None where no front, ACC_MAX)
+    steer_in, free_in = [], []  # one row per batched vehicle
+    pair_in = []  # one row per (vehicle, front vehicle): vehicle row, kinematics slots, d, constants
+    slots: dict = {}  # id(vehicle) -> its row in `kinematics`, for the velocities of desired_gap
+    kinematics = []  # (speed, heading) as floats
+    for v, known in items:
+        k = frame.kin(v)
+        cls = type(v)
+        # Steering inputs: the target lane's coordinates and its heading TAU_PURSUIT ahead.
+        target_index = v.target_lane_index
+        if known is not None and known[0] is target_index:
+            lane, coords = known[1], known[2]
+        else:
+            lane = network.get_lane(target_index)
+            coords = frame.coords(lane, v)
+        kind = frame.lane_kind(lane)
+        ahead = coords[0] + k.speed * cls.TAU_PURSUIT
+        lane_heading = _heading_at(lane, kind, ahead) if kind else lane.heading_at(ahead)
+        max_steering, acc_max = cls.MAX_STEERING_ANGLE, cls.ACC_MAX
+        limit = v.lane.speed_limit if v.lane else None
+        if (type(coords[0]) not in _NUMBER or type(coords[1]) not in _NUMBER or type(lane_heading) not in _NUMBER
+                or not max_steering > 0 or not acc_max > 0 or (limit is not None and type(limit) not in _NUMBER)):
+            fallback.append((v, known))
+            continue
+        # Acceleration inputs: the free-road term's, then one row per front vehicle.
+        target = float(v.target_speed)
+        if limit is not None:
+            target = clip(target, 0.0, float(limit))  # np.clip(ego_target_speed, 0, lane.speed_limit)
+        fronts = [frame.neighbours_and_gap(v, v.lane_index)]
+        if v.lane_index != target_index:
+            fronts.append(frame.neighbours_and_gap(v, target_index))
+        rows, pairs = [], []
+        for front, _, gap in fronts:
+            if front is None:
+                rows.append(None)
+                continue
+            kf = frame.kin(front)
+            if kf is False:
+                break  # a front vehicle the copies leave to the stock code
+            d = frame.lane_distance(v, front) if gap is None else gap
+            ends = []
+            for vehicle, kv in ((v, k), (front, kf)):
+                slot = slots.get(id(vehicle))
+                if slot is None:
+                    slot = slots[id(vehicle)] = len(kinematics)
+                    kinematics.append((kv.speed, kv.heading))
+                ends.append(slot)
+            rows.append(len(pair_in) + len(pairs))
+            pairs.append((len(free_in), *ends, float(d), cls.DISTANCE_WANTED, cls.TIME_WANTED,
+                          2 * float(np.sqrt(-cls.COMFORT_ACC_MAX * cls.COMFORT_ACC_MIN))))
+        else:
+            steer_in.append((coords[0], coords[1], k.speed, k.heading, lane_heading, cls.KP_LATERAL,
+                             cls.KP_HEADING, cls.LENGTH / 2, max_steering))
+            free_in.append((k.speed, target, v.DELTA, cls.COMFORT_ACC_MAX))
+            pair_in += pairs
+            batched.append((v, known, rows, acc_max))
+            continue
+        fallback.append((v, known))
+    if batched:
+        steer_table = np.array(steer_in, dtype=float)
+        free_table = np.array(free_in, dtype=float)
+        pair_table = np.array(pair_in, dtype=float).reshape(-1, 7)
+        steering = _batch_steering(*steer_table.T)
+        owner, ego, front = (pair_table[:, j].astype(int) for j in range(3))
+        speed, heading = np.array(kinematics, dtype=float).reshape(-1, 2).T
+        free, interaction, exact = _batch_idm(*free_table.T, owner, speed[ego], heading[ego], speed[front],
+                                              heading[front], *pair_table[:, 3:].T)
+        finite = (np.isfinite(steer_table).all(axis=1) & np.isfinite(steering)
+                  & np.isfinite(free_table).all(axis=1) & np.isfinite(free)).tolist()
+        row_ok = (exact & np.isfinite(interaction) & np.isfinite(pair_table).all(axis=1)).tolist()
+        steering, free, interaction = steering.tolist(), free.tolist(), interaction.tolist()
+        for n, (v, known, rows, acc_max) in enumerate(batched):
+            if not finite[n] or not all(r is None or row_ok[r] for r in rows):
+                fallback.append((v, known))
+                continue
+            acceleration = free[n] if rows[0] is None else interaction[rows[0]]
+            if len(rows) == 2:
+                target_idm_acceleration = free[n] if rows[1] is None else interaction[rows[1]]
+                if target_idm_acceleration < acceleration:
+                    acceleration = target_idm_acceleration  # min(acceleration, target_idm_acceleration)
+            v.action = {"steering": np.float64(steering[n]),
+                        "acceleration": np.float64(clip(acceleration, -acc_max, acc_max))}
+    for v, known in fallback:
+        steering = steering_control(v, frame, frame.kin(v), v.target_lane_index, known)
+        limit = v.MAX_STEERING_ANGLE
+        action = {"steering": np.float64(clip(steering, -limit, limit))}
+        action["acceleration"] = np.float64(_idm_longitudinal(v, frame))
+        v.action = action
+
+
+def _acts_batchable(vehicles: list) -> bool:
+    """Whether Road.act() may batch this frame's IDM vehicles."""
+    return BATCH and _ARRAYS_EXACT and _DOT_RULE is not None and len(vehicles) >= BATCH_MIN_VEHICLES
+
+
+def _steps_batchable(vehicles: list) -> bool:
+    """Whether Road.step() may batch this frame's motion."""
+    return BATCH and _ARRAYS_EXACT and len(vehicles) >= BATCH_MIN_VEHICLES
+
+
+def _batched_steps(vehicles: list, hows: list, dt, frame: _Frame, closest: bool) -> bool:
+    """_vehicle_step for every vehicle of the frame, the bicycle model as arrays; False (nothing changed)
+    when a number is not finite or two vehicles share a position array, for the per-vehicle copies."""
+    clipped, kinematics = [], []
+    for v in vehicles:
+        # Vehicle.clip_actions, as _vehicle_step computes it; stored below, in the stock order
+        action = v.action
+        if v.crashed:
+            steering, acceleration = 0, -1.0 * v.speed
+        else:
+            steering, acceleration = action["steering"], action["acceleration"]
+        steering, acceleration = float(steering), float(acceleration)
+        if v.speed > v.MAX_SPEED:
+            acceleration = min(acceleration, 1.0 * (v.MAX_SPEED - v.speed))
+        elif v.speed < v.MIN_SPEED:
+            acceleration = max(acceleration, 1.0 * (v.MIN_SPEED - v.speed))
+        clipped.append((steering, acceleration))
+        x, y = v.position.tolist()
+        kinematics.append((steering, float(v.speed), float(v.heading), x, y, v.LENGTH / 2))
+    if len({id(v.position) for v in vehicles}) != len(vehicles):
+        return False
+    table = np.array(kinematics, dtype=float)
+    steering, speed, heading, x, y, half_length = table.T
+    beta = np.arctan(1 / 2 * np.tan(steering))
+    angle = heading + beta
+    new_x = x + speed * np.cos(angle) * dt
+    new_y = y + speed * np.sin(angle) * dt
+    new_heading = heading + speed * np.sin(beta) / half_length * dt
+    if not (np.isfinite(table).all() and np.isfinite(new_x).all() and np.isfinite(new_y).all()
+            and np.isfinite(new_heading).all()):
+        return False
+    network = frame.network
+    closest_lanes = _batched_closest_lanes(new_x, new_y, new_heading, frame) if closest else None
+    for n, (v, how, (steering, acceleration), px, py, h) in enumerate(
+            zip(vehicles, hows, clipped, new_x.tolist(), new_y.tolist(), new_heading.tolist())):
+        if how == 2:
+            v.timer += dt  # IDMVehicle.step
+        action = v.action
+        action["steering"], action["acceleration"] = steering, acceleration
+        position = v.position
+        position[0], position[1] = px, py
+        impact = v.impact
+        if v.impact is not None:
+            v.position += v.impact
+            v.crashed = True
+            v.impact = None
+        v.heading = np.float64(h)
+        v.speed += action["acceleration"] * dt  # verbatim: the stock type
+        # Vehicle.on_state_update
+        road = v.road
+        if road:
+            if closest_lanes is not None and road.network is network and v.position is position and impact is None:
+                v.lane_index = closest_lanes[n]
+            elif closest and road.network is network:
+                v.lane_index = road.network._closest_lane_index(position, v.heading, frame)
+            else:
+                v.lane_index = road.network.get_closest_lane_index(v.position, v.heading)
+            v.lane = road.network.get_lane(v.lane_index)
+            if road.record_history:
+                v.history.appendleft(v.create_from(v))
+    return True
+
+
+def _batched_closest_lanes(x: np.ndarray, y: np.ndarray, heading: np.ndarray, frame: _Frame) -> list | None:
+    """network.get_closest_lane_index for every vehicle's new pose at once, on a network of lanes along
+    the axes (None otherwise): AbstractLane.distance_with_heading's formula, as _closest_lane_index
+    computes it on floats, over (vehicles, lanes) arrays; np.argmin takes the first lane of the smallest
+    distance, as stock. The coordinates go to the memo, where the next frame's controllers look."""
+    network = frame.network
+    table = network._axis_table(frame.lane_types) if isinstance(network, FastRoadNetwork) else None
+    if table is None:
+        return None
+    indexes, lanes, sx, sy, c0, c1, l0, l1, length, lane_heading = table
+    dx, dy = x[:, None] - sx, y[:, None] - sy  # (vehicles, lanes): position - lane.start
+    s, r = 0.0 + dx * c0 + dy * c1, 0.0 + dx * l0 + dy * l1  # exact products: see _axis_aligned
+    over, under = s - length, 0 - s
+    distance = np.abs(r) + np.where(0 > over, 0.0, over) + np.where(0 > under, 0.0, under)
+    distance = distance + 1.0 * np.abs(_wrap_to_pi(heading[:, None] - lane_heading))
+    if not np.isfinite(distance).all():
+        return None
+    memo = frame.memo
+    for xi, yi, s_i, r_i in zip(x.tolist(), y.tolist(), s.tolist(), r.tolist()):
+        for lane, s_ij, r_ij in zip(lanes, s_i, r_i):
+            memo[(lane, xi, yi) if xi and yi else _memo_key(lane, xi, yi)] = (s_ij, r_ij)
+    return [indexes[k] for k in np.argmin(distance, axis=1).tolist()]
 
 
 # --------------------------------------------------------------------------------------------------
@@ -1165,13 +1630,28 @@ class FastRoad(Road):
             if not frame.intact:
                 super().act()  # something fastsim relies on was replaced: the stock loop
                 return
-            # Road.act: every vehicle decides, in order.
-            for vehicle in self.vehicles:
-                act = frame.act_of(vehicle)
-                if act is None:
-                    vehicle.act()
-                else:
-                    act(vehicle, frame)
+            acts = [frame.act_of(vehicle) for vehicle in self.vehicles] if _acts_batchable(self.vehicles) else ()
+            if acts and None not in acts:
+                # Every vehicle runs a copy: the lateral decisions in order, then the IDM vehicles'
+                # steering and acceleration in one batch (see "Batched frames").
+                lateral_done = []
+                for vehicle, act in zip(self.vehicles, acts):
+                    if act is not _idm_act:
+                        act(vehicle, frame)
+                    elif not vehicle.crashed:  # _idm_act up to its steering
+                        known = follow_road(vehicle, frame)
+                        if vehicle.enable_lane_change:
+                            _change_lane_policy(vehicle, frame, frame.kin(vehicle))
+                        lateral_done.append((vehicle, known))
+                _batched_idm_acts(lateral_done, frame)
+            else:
+                # Road.act: every vehicle decides, in order.
+                for vehicle in self.vehicles:
+                    act = frame.act_of(vehicle)
+                    if act is None:
+                        vehicle.act()
+                    else:
+                        act(vehicle, frame)
         finally:
             self._fastsim_frame = None  # queries outside act() get the stock scan
         self._fastsim_checks = checks  # for the step() of this frame
@@ -1191,15 +1671,21 @@ class FastRoad(Road):
         checks = self.__dict__.pop("_fastsim_checks", None) or _Checks()
         frame = _Frame(self, checks, snapshot=False)
         closest = frame.fast_closest
+        batchable = frame.intact and _steps_batchable(self.vehicles)
+        hows = [frame.step_of(vehicle, dt) for vehicle in self.vehicles] if batchable else ()
+        if not (hows and 0 not in hows and _batched_steps(self.vehicles, hows, dt, frame, closest)):
+            self._step_one_by_one(dt, frame, closest)
+        vehicles, everything = self.vehicles, self.vehicles + self.objects
+        if vehicles and len(everything) >= 2:
+            _collisions(vehicles, everything, dt, checks if frame.intact else None)
+
+    def _step_one_by_one(self, dt: float, frame: _Frame, closest: bool) -> None:
         for vehicle in self.vehicles:
             how = frame.step_of(vehicle, dt) if frame.intact else 0
             if how:
                 _vehicle_step(vehicle, dt, frame, how == 2, closest)
             else:
                 vehicle.step(dt)
-        vehicles, everything = self.vehicles, self.vehicles + self.objects
-        if vehicles and len(everything) >= 2:
-            _collisions(vehicles, everything, dt, checks if frame.intact else None)
 
     def __getstate__(self):
         # Caches are rebuilt on demand; a pickle (train.py's checkpoints) need not carry them.
@@ -1314,10 +1800,11 @@ class FastRoadNetwork(RoadNetwork):
     The lane list is read once; `add_lane`, the only way highway-env changes a graph, drops it."""
 
     _fastsim_lanes: tuple | None = None  # (lane indexes, lanes, _LaneTable), in graph order
+    _fastsim_axis: tuple | None = None  # _axis_table(), () when the lanes are not all along an axis
 
     def add_lane(self, _from: str, _to: str, lane) -> None:
         super().add_lane(_from, _to, lane)
-        self._fastsim_lanes = None
+        self._fastsim_lanes = self._fastsim_axis = None
 
     def _lane_table(self) -> tuple:
         if self._fastsim_lanes is None:
@@ -1344,6 +1831,23 @@ class FastRoadNetwork(RoadNetwork):
 
     def get_closest_lane_index(self, position, heading=None):
         return self._closest_lane_index(position, heading, None)
+
+    def _axis_table(self, lane_types: frozenset):
+        """When every lane is a StraightLane along an axis (highway-v0, highway-fast): the lane indexes,
+        the lanes, and per lane (start x, y, direction x, y, lateral x, y, length, heading) as arrays of
+        shape (lanes,); else None."""
+        indexes, lanes, _, facts = self._lane_table()
+        if self._fastsim_axis is None:
+            axes = [_axis_aligned(lane) if kind == STRAIGHT and heading is not None else None
+                    for lane, (_, kind, _, heading) in zip(lanes, facts)]
+            if lanes and None not in axes:
+                columns = np.array([axis + (length, heading) for axis, (_, _, length, heading) in zip(axes, facts)])
+                self._fastsim_axis = (indexes, lanes, *columns.T)
+            else:
+                self._fastsim_axis = ()
+        if not self._fastsim_axis or StraightLane not in lane_types:
+            return None
+        return self._fastsim_axis
 
     def _closest_lane_index(self, position, heading, frame: _Frame | None):
         """get_closest_lane_index; with a frame (inside FastRoad.step), known lanes' distances are

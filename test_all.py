@@ -13,6 +13,7 @@ import collections
 import copy
 import csv
 import dataclasses
+import fractions
 import json
 import lzma
 import math
@@ -588,10 +589,10 @@ def run_scene(build, frames, dt=1 / 15):
     return stock_road, fast_road
 
 
-def straight_scene():
+def straight_scene(probe=True):
     """Three 100 m lanes (centres y = 0, 4, 8). The neighbour test's lane band is |y - centre| <= 3 and
     -5 <= s < 105: vehicles sit exactly on those limits, one float step inside or outside them, and
-    several share one longitudinal position (ties for front and rear)."""
+    several share one longitudinal position (ties for front and rear). The probe records neighbours."""
     net = RoadNetwork.straight_road_network(3, length=100.0)
     road = Road(network=net, np_random=np.random.RandomState(0))
     tiny = 1e-12
@@ -605,7 +606,8 @@ def straight_scene():
     for k, (x, y) in enumerate(spots):
         v = IDMVehicle(road, [x, y], heading=0.0, speed=5.0 + (k % 3))
         road.vehicles.append(v)
-    road.vehicles.append(Probe(road, [50.0, 20.0], net.lanes_dict()))
+    if probe:
+        road.vehicles.append(Probe(road, [50.0, 20.0], net.lanes_dict()))
     return road
 
 
@@ -3444,6 +3446,178 @@ def test_polygon_filter_only_drops_no_ops():
                 a.polygon(), b.polygon(), a.velocity * dt, b.velocity * dt)
             assert not intersecting and not will_intersect and translation is None
     assert dropped > tried / 4
+
+
+# --------------------------------------------------------------------------------------------------
+# Batched frames: the same bits as stock and as the per-vehicle copies
+# --------------------------------------------------------------------------------------------------
+
+
+@pytest.fixture
+def batch_every_frame(monkeypatch):
+    """Batch every frame, however few its vehicles (by default only frames of 16 or more are)."""
+    monkeypatch.setattr(fastsim, "BATCH_MIN_VEHICLES", 1)
+
+
+def count_batches(monkeypatch) -> collections.Counter:
+    calls = collections.Counter()
+    for name in ("_batched_idm_acts", "_batched_steps", "_batched_closest_lanes", "_idm_act"):
+        monkeypatch.setattr(fastsim, name, counting(calls, name, getattr(fastsim, name)))
+    monkeypatch.setattr(fastsim, "_KIND_CACHE", {})  # kinds hold _idm_act itself: look them up again
+    return calls
+
+
+def test_batch_preconditions_hold_on_this_machine():
+    """Where these fail the batch is off (and the tests below would only test the copies)."""
+    assert fastsim._ARRAYS_EXACT and fastsim._DOT_RULE is not None
+
+
+def test_highway_frames_are_batched(monkeypatch):
+    calls = count_batches(monkeypatch)
+    env = envs.make_env("highway", seed=0)
+    assert len(env.unwrapped.road.vehicles) >= fastsim.BATCH_MIN_VEHICLES
+    env.step(1)
+    assert calls["_batched_idm_acts"] == calls["_batched_steps"] == calls["_batched_closest_lanes"] == 15
+    assert calls["_idm_act"] == 0
+    monkeypatch.setattr(fastsim, "_ARRAYS_EXACT", False)  # the guard of _array_ufuncs_exact
+    env.step(1)
+    assert calls["_batched_idm_acts"] == calls["_batched_steps"] == 15 and calls["_idm_act"] > 0
+
+
+@pytest.mark.parametrize("name", ["roundabout", "intersection", "highway-fast"])
+def test_batched_frames_identical_on_every_scenario(name, batch_every_frame, monkeypatch):
+    """Every frame batched: curved and sine lanes (no lane table along the axes), routes, speed limits,
+    the road rules; frame by frame, every attribute with its type, against stock."""
+    calls = count_batches(monkeypatch)
+    _, fast, _ = lockstep(name, "nine", 5, 4, per_frame=True)
+    assert calls["_batched_idm_acts"] > 0 and calls["_batched_steps"] > 0
+    # highway-fast's lanes run along the x axis: their closest lanes are batched too
+    axis_table = fast.unwrapped.road.network._axis_table(fastsim._ALL_LANE_TYPES)
+    assert (axis_table is not None) == (name == "highway-fast")
+
+
+def test_batched_highway_identical_frame_by_frame(monkeypatch):
+    calls = count_batches(monkeypatch)
+    lockstep("highway", "nine", 3, 1, per_frame=True)
+    assert calls["_batched_idm_acts"] == 15
+
+
+def wild_scene():
+    """40 IDM vehicles in states traffic rarely reaches: far off their lane centres, at steep headings,
+    still, crawling (|speed| below not_zero's eps) or reversing, and over the speed limit, so that every
+    clip of the steering and of IDM bites and not_zero and max(speed, 0) decide."""
+    net = RoadNetwork.straight_road_network(3, length=400.0)
+    road = Road(network=net, np_random=np.random.RandomState(0))
+    rng = np.random.default_rng(12)
+    speeds = [0.0, -0.0, 0.005, -0.005, -2.0, 45.0]
+    for k in range(40):
+        speed = speeds[k] if k < len(speeds) else float(rng.uniform(-3, 40))
+        v = IDMVehicle(road, [float(rng.uniform(0, 300)), float(rng.uniform(-6, 14))],
+                       heading=float(rng.uniform(-1.2, 1.2)), speed=speed, target_speed=float(rng.uniform(-5, 40)))
+        road.vehicles.append(v)
+    return road
+
+
+def test_batched_scenes_identical(batch_every_frame):
+    """The constructed scenes, batched: ties and band edges (no probe, so that act() batches too), the
+    roundabout's joints and centre, collisions."""
+    run_scene(lambda: straight_scene(probe=False), frames=12)
+    run_scene(wild_scene, frames=8)
+    run_scene(roundabout_scene, frames=5)
+    run_scene(collision_scene, frames=6)
+
+
+def test_batch_equals_the_copies_over_many_highway_steps(monkeypatch):
+    """Two accelerated envs, one batched and one on the per-vehicle copies, 30 policy steps (450 frames,
+    resets included): every attribute of every vehicle with its type."""
+    batched, copies = envs.make_env("highway", seed=4), envs.make_env("highway", seed=4)
+    rng = np.random.default_rng(4)
+    for t in range(30):
+        action = int(rng.integers(batched.action_space.n))
+        outs = []
+        for env, flag in ((batched, True), (copies, False)):
+            monkeypatch.setattr(fastsim, "BATCH", flag)
+            outs.append(env.step(action))
+            if outs[-1][2] or outs[-1][3]:
+                env.reset(seed=100 + t)
+        assert_same(strict(outs[0][:4]), strict(outs[1][:4]), f"step {t}")
+        assert_same(env_strict(batched), env_strict(copies), f"step {t} state")
+
+
+def test_rows_the_batch_cannot_take_go_to_the_copies(monkeypatch):
+    """No row exact (the dot product's guard), or a steering that is not finite: the copies decide those
+    vehicles, and the frame stays stock's."""
+    monkeypatch.setattr(fastsim, "_dot", lambda a0, a1, b0, b1: (a0 * 0.0, np.zeros(a0.shape, dtype=bool)))
+    lockstep("highway", "nine", 1, 1, per_frame=True)
+    monkeypatch.undo()
+    real = fastsim._batch_steering
+    monkeypatch.setattr(fastsim, "_batch_steering", lambda *columns: real(*columns) * np.nan)
+    lockstep("highway", "nine", 2, 1, per_frame=True)
+
+
+def test_fma_emulation_is_one_rounding_of_the_exact_value():
+    """_fma(a, b, c) against the exact a * b + c in rationals, rounded once (float(Fraction) rounds
+    correctly): random operands, and cancellations, where a lone product's rounding would show."""
+    rng = np.random.default_rng(8)
+    a = rng.normal(0, 1, 3000) * 10.0 ** rng.integers(-8, 9, 3000)
+    b = rng.normal(0, 1, 3000) * 10.0 ** rng.integers(-8, 9, 3000)
+    c = np.where(np.arange(3000) % 3 == 0, -(a * b), rng.normal(0, 1, 3000) * 10.0 ** rng.integers(-8, 9, 3000))
+    c[1::7] = 0.0
+    got = fastsim._fma(a, b, c)
+    exact = [float(fractions.Fraction(x) * fractions.Fraction(y) + fractions.Fraction(z)) for x, y, z in zip(a.tolist(), b.tolist(), c.tolist())]
+    assert got.tobytes() == np.array(exact).tobytes()
+
+
+def test_dot_rule_gives_numpys_dot_bits():
+    """The rule picked at import gives np.dot's bits on fresh 2-vectors (the velocity projections of
+    desired_gap), and differs from the plain sum of products on some, so the choice mattered."""
+    rng = np.random.default_rng(9)
+    angles = rng.uniform(-4, 4, 5000)
+    a, b = rng.normal(0, 20, (5000, 2)), np.stack([np.cos(angles), np.sin(angles)], axis=1)
+    a[:100] = 0.0  # equal velocities: an exact zero, whose sign np.dot decides (+0.0)
+    a[100:200] = -0.0
+    got, exact = fastsim._dot(a[:, 0], a[:, 1], b[:, 0], b[:, 1])
+    assert exact.all()
+    assert got.tobytes() == np.array([np.dot(x, y) for x, y in zip(a, b)]).tobytes()
+    if fastsim._DOT_RULE != "unfused":
+        assert got.tobytes() != (a[:, 0] * b[:, 0] + a[:, 1] * b[:, 1]).tobytes()
+
+
+def test_axis_aligned_lane_coordinates_equal_stock():
+    """highway-v0's lanes run along the x axis: their coordinates on floats give local_coordinates' bits
+    (signed zeros included); a diagonal lane is not taken."""
+    net = envs.make_env("highway", seed=0, accelerate=False).unwrapped.road.network
+    rng = np.random.default_rng(10)
+    lanes = net.lanes_list() + [StraightLane([0, 0], [0, -50]), StraightLane([3, 2], [-40, 2])]
+    points = [rng.uniform(-100, 600, 2) for _ in range(300)] + [np.array([0.0, 0.0]), np.array([-0.0, 4.0]),
+                                                               np.array([3.0, -0.0]), np.array([1e-300, 8.0])]
+    for lane in lanes:
+        axis = fastsim._axis_aligned(lane)
+        assert axis is not None
+        for p in points:
+            assert strict(fastsim._axis_coordinates(axis, *p.tolist())) == strict(lane.local_coordinates(p))
+    assert fastsim._axis_aligned(StraightLane([0, 0], [30, 40])) is None
+    assert fastsim._axis_coordinates(fastsim._axis_aligned(lanes[0]), math.inf, 0.0) is None
+
+
+def test_sorted_neighbour_search_equals_the_loop(monkeypatch):
+    """Lanes crowded with ties (vehicles at a handful of longitudinal positions): every vehicle's front
+    and rear on every lane, by bisection, equal the stock loop's, which a huge _SORTED_LANE forces."""
+    net = RoadNetwork.straight_road_network(2, length=100.0)
+    road = Road(network=net, np_random=np.random.RandomState(0))
+    rng = np.random.default_rng(11)
+    for _ in range(40):
+        x = float(rng.choice([10.0, 20.0, 20.0, 35.0, np.nextafter(35.0, 0.0)]))
+        road.vehicles.append(IDMVehicle(road, [x, float(rng.choice([0.0, 4.0, 1.0]))], heading=0.0, speed=5.0))
+    fastsim.accelerate_road(road)
+    answers, bisected = [], fastsim._SORTED_LANE
+    for limit in (bisected, 10**9):
+        monkeypatch.setattr(fastsim, "_SORTED_LANE", limit)
+        frame = fastsim._Frame(road, fastsim._Checks())
+        answers.append([tuple(map(id, frame.neighbours_and_gap(v, lane)[:2])) + (frame.neighbours_and_gap(v, lane)[2],)
+                        for v in road.vehicles for lane in net.lanes_dict()])
+    assert answers[0] == answers[1]
+    assert len(fastsim._Frame(road, fastsim._Checks()).on_lane(net.get_lane(("0", "1", 0)))) >= bisected
 
 
 def _fake_tested_run(grid_dir: Path, spec, velocity: float, crashes: int, steps=101_376,

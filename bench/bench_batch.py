@@ -1,0 +1,91 @@
+"""fastsim's batched frames against its per-vehicle copies: CPU per env step, in lockstep, one run.
+
+    python bench/bench_batch.py                               # every scenario, frames of 16+ vehicles batched
+    python bench/bench_batch.py --min-vehicles 1 --out bench/results/batch_every_frame.json
+
+Two accelerated envs of one scenario, the same seed and random actions, step in turn (which goes first
+alternates): one with `fastsim.BATCH` on, one with it off. Each step's CPU time (this thread's, so a
+loaded machine's waits do not count) is summed per variant; the ratio is copies / batched. Every step
+the rewards and the ego's position are compared by their bytes (test_all.py compares every attribute).
+`--min-vehicles` sets fastsim.BATCH_MIN_VEHICLES: 1 batches every frame, however few its vehicles,
+which is how the default threshold was chosen. Writes bench/results/batch.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+import checkpoint  # noqa: E402
+import envs  # noqa: E402
+import fastsim  # noqa: E402
+
+DEFAULT_STEPS = {"highway": 60, "highway-fast": 300, "intersection": 300, "roundabout": 300}
+
+
+def measure(name: str, steps: int, seed: int) -> dict:
+    pair = {True: envs.make_env(name, seed=seed), False: envs.make_env(name, seed=seed)}
+    cpu = {True: 0.0, False: 0.0}
+    rng = np.random.default_rng(seed)
+    vehicles = []
+    for t in range(steps):
+        action = int(rng.integers(pair[True].action_space.n))
+        rewards = {}
+        for batch in ((True, False) if t % 2 else (False, True)):
+            env = pair[batch]
+            fastsim.BATCH = batch
+            start = time.thread_time()
+            _, rewards[batch], terminated, truncated, _ = env.step(action)
+            cpu[batch] += time.thread_time() - start
+            if terminated or truncated:
+                env.reset(seed=seed + 1000 * (t + 1))
+        same_ego = pair[True].unwrapped.vehicle.position.tobytes() == pair[False].unwrapped.vehicle.position.tobytes()
+        if np.float64(rewards[True]).tobytes() != np.float64(rewards[False]).tobytes() or not same_ego:
+            raise SystemExit(f"{name}: batched and per-vehicle runs differ at step {t}")
+        vehicles.append(len(pair[True].unwrapped.road.vehicles))
+    fastsim.BATCH = True
+    return {"scenario": name, "steps": steps, "vehicles_mean": float(np.mean(vehicles)),
+            "batched_cpu_ms_per_step": 1000 * cpu[True] / steps, "copies_cpu_ms_per_step": 1000 * cpu[False] / steps,
+            "speedup": cpu[False] / cpu[True], "identical": True}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--scenarios", nargs="+", default=list(DEFAULT_STEPS), choices=envs.SCENARIOS)
+    parser.add_argument("--steps", type=int, help="policy steps per scenario (default: 60 on highway, 300 else)")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--min-vehicles", type=int, default=fastsim.BATCH_MIN_VEHICLES,
+                        help=f"fastsim.BATCH_MIN_VEHICLES for this run (default {fastsim.BATCH_MIN_VEHICLES})")
+    parser.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "batch.json")
+    args = parser.parse_args()
+    if args.min_vehicles < 1:
+        parser.error(f"--min-vehicles must be at least 1, got {args.min_vehicles}")
+    fastsim.BATCH_MIN_VEHICLES = args.min_vehicles
+    rows = []
+    print("| scenario | vehicles | batched CPU ms/step | copies CPU ms/step | speed-up | identical |")
+    print("|---|---:|---:|---:|---:|---|")
+    for name in args.scenarios:
+        row = measure(name, args.steps or DEFAULT_STEPS[name], args.seed)
+        rows.append(row)
+        print(f"| {name} | {row['vehicles_mean']:.1f} | {row['batched_cpu_ms_per_step']:.2f} | "
+              f"{row['copies_cpu_ms_per_step']:.2f} | {row['speedup']:.2f}x | yes |", flush=True)
+    record = {"command": "python bench/bench_batch.py " + " ".join(sys.argv[1:]), "min_vehicles": args.min_vehicles,
+              "machine": {"cpus": os.cpu_count(), "processor": platform.processor() or platform.machine(),
+                          "python": platform.python_version(), "load_avg_1min_at_end": os.getloadavg()[0]},
+              "rows": rows}
+    checkpoint.write_atomic(args.out, json.dumps(record, indent=2) + "\n")
+    print(f"saved {args.out}")
+
+
+if __name__ == "__main__":
+    main()
