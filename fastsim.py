@@ -1283,19 +1283,22 @@ def _batched_idm_acts(items: list, frame: _Frame) -> None:
         k = frame.kin(v)
         cls = type(v)
         # Steering inputs: the target lane's coordinates and its heading TAU_PURSUIT ahead.
+        # (A lane this file does not know goes to the copies first: its methods then run once, there.)
         target_index = v.target_lane_index
         if known is not None and known[0] is target_index:
             lane, coords = known[1], known[2]
         else:
             lane = network.get_lane(target_index)
-            coords = frame.coords(lane, v)
+            coords = frame.coords(lane, v) if frame.lane_kind(lane) else None
         kind = frame.lane_kind(lane)
-        ahead = coords[0] + k.speed * cls.TAU_PURSUIT
-        lane_heading = _heading_at(lane, kind, ahead) if kind else lane.heading_at(ahead)
         max_steering, acc_max = cls.MAX_STEERING_ANGLE, cls.ACC_MAX
         limit = v.lane.speed_limit if v.lane else None
-        if (type(coords[0]) not in _NUMBER or type(coords[1]) not in _NUMBER or type(lane_heading) not in _NUMBER
+        if (not kind or type(coords[0]) not in _NUMBER or type(coords[1]) not in _NUMBER
                 or not max_steering > 0 or not acc_max > 0 or (limit is not None and type(limit) not in _NUMBER)):
+            fallback.append((v, known))
+            continue
+        lane_heading = _heading_at(lane, kind, coords[0] + k.speed * cls.TAU_PURSUIT)
+        if type(lane_heading) not in _NUMBER:
             fallback.append((v, known))
             continue
         # Acceleration inputs: the free-road term's, then one row per front vehicle.

@@ -746,7 +746,7 @@ class BigBumper(IDMVehicle):
         return close, False, np.zeros(2)
 
 
-def unknown_types_scene():
+def unknown_types_scene(probe=True):
     net = RoadNetwork()
     for k in range(9):  # enough lanes for the lane table, one of them of an unknown type
         lane_cls = WideLane if k == 4 else StraightLane
@@ -755,7 +755,8 @@ def unknown_types_scene():
     for k in range(12):
         cls = BigBumper if k % 4 == 0 else IDMVehicle
         road.vehicles.append(cls(road, [20.0 + 9.0 * k, 4.0 * (k % 9) + 0.5 * (k % 3)], speed=8.0 + k % 5))
-    road.vehicles.append(Probe(road, [0.0, -20.0], net.lanes_dict()))
+    if probe:
+        road.vehicles.append(Probe(road, [0.0, -20.0], net.lanes_dict()))
     return road
 
 
@@ -3519,10 +3520,12 @@ def wild_scene():
 
 
 def test_batched_scenes_identical(batch_every_frame):
-    """The constructed scenes, batched: ties and band edges (no probe, so that act() batches too), the
-    roundabout's joints and centre, collisions."""
+    """The constructed scenes, batched: ties and band edges (no probe, so that act() batches too), wild
+    states, an unknown lane type (its vehicles go to the copies), the roundabout's joints and centre,
+    collisions."""
     run_scene(lambda: straight_scene(probe=False), frames=12)
     run_scene(wild_scene, frames=8)
+    run_scene(lambda: unknown_types_scene(probe=False), frames=10)  # a lane type fastsim does not know
     run_scene(roundabout_scene, frames=5)
     run_scene(collision_scene, frames=6)
 
