@@ -579,6 +579,7 @@ class _Frame:
             self.memo.clear()  # too big, or a lane method was replaced since it was filled
         self.kind = checks.kind  # vehicle class -> _Kind
         self.lanes: dict = {}  # id(lane) -> (lane, kind, _axis_aligned(lane) for a straight lane)
+        self.axes = road.__dict__.setdefault("_fastsim_axes", {})  # lane -> _axis_aligned(lane): lanes never move
         self.kins: dict = {}  # id(vehicle) -> _Kinematics, or False: stock code for it
         self.free: dict = {}  # (id(idm vehicle), id(ego)) -> (target speed, lane, IDM free-road term)
         self.controlled: dict = {}  # class -> isinstance(an instance, ControlledVehicle)
@@ -609,7 +610,12 @@ class _Frame:
         entry = self.lanes.get(id(lane))
         if entry is None:
             kind = _lane_kind(lane, self.lane_types)
-            entry = self.lanes[id(lane)] = (lane, kind, _axis_aligned(lane) if kind == STRAIGHT else None)
+            axis = None
+            if kind == STRAIGHT:
+                if lane not in self.axes:
+                    self.axes[lane] = _axis_aligned(lane)
+                axis = self.axes[lane]
+            entry = self.lanes[id(lane)] = (lane, kind, axis)
         return entry[1]
 
     def kin(self, v):
@@ -1011,23 +1017,26 @@ def _idm_act(self, frame: _Frame) -> None:
     """IDMVehicle.act(): MOBIL lane changes, steering, IDM acceleration; then Vehicle.act(action)."""
     if self.crashed:
         return
-    k = frame.kin(self)
-    action = {}
-    # Lateral: MOBIL
+    known = _idm_lateral(self, frame)
+    _idm_control(self, frame, known)
+
+
+def _idm_lateral(self, frame: _Frame):
+    """The lateral half of IDMVehicle.act: follow the road, then MOBIL. Returns follow_road's result."""
     known = follow_road(self, frame)
     if self.enable_lane_change:
-        _change_lane_policy(self, frame, k)
-    steering = steering_control(self, frame, k, self.target_lane_index, known)
+        _change_lane_policy(self, frame, frame.kin(self))
+    return known
+
+
+def _idm_control(self, frame: _Frame, known) -> None:
+    """The rest of IDMVehicle.act: steering towards the target lane, IDM behind the front vehicle of the
+    current lane and, while changing lane, of the target lane (the smaller), both clipped."""
+    action = {}
+    steering = steering_control(self, frame, frame.kin(self), self.target_lane_index, known)
     # np.clip(action["steering"], -MAX_STEERING_ANGLE, MAX_STEERING_ANGLE): an np.float64, as stock
     action["steering"] = np.float64(clip(steering, -self.MAX_STEERING_ANGLE, self.MAX_STEERING_ANGLE))
     # Longitudinal: IDM
-    action["acceleration"] = np.float64(_idm_longitudinal(self, frame))
-    self.action = action  # Vehicle.act(self, action): `if action: self.action = action`
-
-
-def _idm_longitudinal(self, frame: _Frame) -> float:
-    """The longitudinal half of IDMVehicle.act: IDM behind the front vehicle of the current lane and,
-    while changing lane, of the target lane; the smaller, clipped to ±ACC_MAX."""
     front_vehicle, rear_vehicle, gap = frame.neighbours_and_gap(self, self.lane_index)
     acceleration = _acceleration(self, frame, self, front_vehicle, gap)
     # When changing lane, check both current and target lanes
@@ -1035,8 +1044,9 @@ def _idm_longitudinal(self, frame: _Frame) -> float:
         front_vehicle, rear_vehicle, gap = frame.neighbours_and_gap(self, self.target_lane_index)
         target_idm_acceleration = _acceleration(self, frame, self, front_vehicle, gap)
         acceleration = min(acceleration, target_idm_acceleration)
-    # np.clip(action["acceleration"], -ACC_MAX, ACC_MAX)
-    return clip(float(acceleration), -self.ACC_MAX, self.ACC_MAX)
+    # np.clip(action["acceleration"], -ACC_MAX, ACC_MAX): an np.float64, as stock
+    action["acceleration"] = np.float64(clip(float(acceleration), -self.ACC_MAX, self.ACC_MAX))
+    self.action = action  # Vehicle.act(self, action): `if action: self.action = action`
 
 
 def _controlled_act(self, frame: _Frame) -> None:
@@ -1279,6 +1289,7 @@ def _batched_idm_acts(items: list, frame: _Frame) -> None:
     pair_in = []  # one row per (vehicle, front vehicle): vehicle row, kinematics slots, d, constants
     slots: dict = {}  # id(vehicle) -> its row in `kinematics`, for the velocities of desired_gap
     kinematics = []  # (speed, heading) as floats
+    two_sqrt_ab: dict = {}  # class -> desired_gap's 2 * np.sqrt(-COMFORT_ACC_MAX * COMFORT_ACC_MIN)
     for v, known in items:
         k = frame.kin(v)
         cls = type(v)
@@ -1287,10 +1298,11 @@ def _batched_idm_acts(items: list, frame: _Frame) -> None:
         target_index = v.target_lane_index
         if known is not None and known[0] is target_index:
             lane, coords = known[1], known[2]
+            kind = frame.lane_kind(lane)
         else:
             lane = network.get_lane(target_index)
-            coords = frame.coords(lane, v) if frame.lane_kind(lane) else None
-        kind = frame.lane_kind(lane)
+            kind = frame.lane_kind(lane)
+            coords = frame.coords(lane, v) if kind else None
         max_steering, acc_max = cls.MAX_STEERING_ANGLE, cls.ACC_MAX
         limit = v.lane.speed_limit if v.lane else None
         if (not kind or type(coords[0]) not in _NUMBER or type(coords[1]) not in _NUMBER
@@ -1309,6 +1321,8 @@ def _batched_idm_acts(items: list, frame: _Frame) -> None:
         if v.lane_index != target_index:
             fronts.append(frame.neighbours_and_gap(v, target_index))
         rows, pairs = [], []
+        if cls not in two_sqrt_ab:
+            two_sqrt_ab[cls] = 2 * float(np.sqrt(-cls.COMFORT_ACC_MAX * cls.COMFORT_ACC_MIN))
         for front, _, gap in fronts:
             if front is None:
                 rows.append(None)
@@ -1325,8 +1339,7 @@ def _batched_idm_acts(items: list, frame: _Frame) -> None:
                     kinematics.append((kv.speed, kv.heading))
                 ends.append(slot)
             rows.append(len(pair_in) + len(pairs))
-            pairs.append((len(free_in), *ends, float(d), cls.DISTANCE_WANTED, cls.TIME_WANTED,
-                          2 * float(np.sqrt(-cls.COMFORT_ACC_MAX * cls.COMFORT_ACC_MIN))))
+            pairs.append((len(free_in), *ends, float(d), cls.DISTANCE_WANTED, cls.TIME_WANTED, two_sqrt_ab[cls]))
         else:
             steer_in.append((coords[0], coords[1], k.speed, k.heading, lane_heading, cls.KP_LATERAL,
                              cls.KP_HEADING, cls.LENGTH / 2, max_steering))
@@ -1360,11 +1373,7 @@ def _batched_idm_acts(items: list, frame: _Frame) -> None:
             v.action = {"steering": np.float64(steering[n]),
                         "acceleration": np.float64(clip(acceleration, -acc_max, acc_max))}
     for v, known in fallback:
-        steering = steering_control(v, frame, frame.kin(v), v.target_lane_index, known)
-        limit = v.MAX_STEERING_ANGLE
-        action = {"steering": np.float64(clip(steering, -limit, limit))}
-        action["acceleration"] = np.float64(_idm_longitudinal(v, frame))
-        v.action = action
+        _idm_control(v, frame, known)
 
 
 def _acts_batchable(vehicles: list) -> bool:
@@ -1419,8 +1428,8 @@ def _batched_steps(vehicles: list, hows: list, dt, frame: _Frame, closest: bool)
         position = v.position
         position[0], position[1] = px, py
         impact = v.impact
-        if v.impact is not None:
-            v.position += v.impact
+        if impact is not None:
+            v.position += impact
             v.crashed = True
             v.impact = None
         v.heading = np.float64(h)
@@ -1641,14 +1650,12 @@ class FastRoad(Road):
                 for vehicle, act in zip(self.vehicles, acts):
                     if act is not _idm_act:
                         act(vehicle, frame)
-                    elif not vehicle.crashed:  # _idm_act up to its steering
-                        known = follow_road(vehicle, frame)
-                        if vehicle.enable_lane_change:
-                            _change_lane_policy(vehicle, frame, frame.kin(vehicle))
-                        lateral_done.append((vehicle, known))
+                    elif not vehicle.crashed:  # _idm_act's lateral half now, its control in the batch
+                        lateral_done.append((vehicle, _idm_lateral(vehicle, frame)))
                 _batched_idm_acts(lateral_done, frame)
             else:
-                # Road.act: every vehicle decides, in order.
+                # Road.act: every vehicle decides, in order (act_of again for each: a stock act() may
+                # change what the next vehicle's check finds).
                 for vehicle in self.vehicles:
                     act = frame.act_of(vehicle)
                     if act is None:

@@ -436,7 +436,7 @@ def claims_table(rows: list[dict]) -> str:
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description="Tables I-III and Fig. 3 from a tables-budget grid's files.")
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--grid", type=Path, default=ROOT / "bench" / "results" / "tables",
                         help="the grid's OUT folder")
     parser.add_argument("--out", type=Path, default=None, help="where to write (default: the grid folder)")
@@ -445,9 +445,9 @@ def main(argv=None) -> int:
         parser.error(f"--grid {args.grid}: no runs/ folder there (run grid.py --budget tables --out {args.grid})")
     out = args.out or args.grid
     out.mkdir(parents=True, exist_ok=True)
-    cells = finished_runs(args.grid, grid.BUDGETS["tables"])
-    table, numbers = comparison_tables(cells)
     budget = grid.BUDGETS["tables"]
+    cells = finished_runs(args.grid, budget)
+    table, numbers = comparison_tables(cells)
     ablations, ablation_numbers = ablation_tables(cells, budget)
     judged = claims({**numbers, **ablation_numbers}, cells, budget)
     (out / "comparison.md").write_text(table + "\n")

@@ -16,9 +16,9 @@ For each pair, both runs' train.py settings are resolved (the grid's command par
 parser, presets applied; the study's args.json) and every setting is compared but the ones that name
 things (run_dir, resume, preset) or cannot change a trajectory (progress, checkpoint_minutes); the
 position scale counts as one setting whether given by flag or by --env-config. Only when all are equal,
-the scenario's seed-0 check has passed, and the grid run has no results of its own, are the study run's args.json, eval.csv and test.json copied
-into the grid's run folder, with reused_from.json naming the source. The grid then counts the run as
-done; bench/comparison.py marks reused runs in its tables.
+the scenario's seed-0 check has passed, and the grid run has no results of its own, are the study run's
+args.json, eval.csv and test.json copied into the grid's run folder, with reused_from.json naming the
+source. The grid then counts the run as done; bench/comparison.py marks reused runs in its tables.
 """
 
 from __future__ import annotations
