@@ -101,6 +101,10 @@ REUSED_NOTE = ("Seeds \"from the study\": the learning study's runs of the same 
                "bench/reuse_study_runs.py instead of trained again (train.py's runs are bit-reproducible).")
 
 
+def _seeds(count: int) -> str:
+    return f"{count} seed" if count == 1 else f"{count} seeds"
+
+
 def _mean_curve(run_dirs: list[Path], column: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(steps, mean, std) over seeds of one eval.csv column, on the evaluations all seeds have."""
     curves = [checkpoint.read_eval_rows(d / "eval.csv") for d in run_dirs]
@@ -158,7 +162,7 @@ def plot_fig3(cells: dict, path: Path) -> Path | None:
                 continue
             steps, mean, std = _mean_curve(run_dirs, "velocity_mean")
             axis.plot(steps, mean, marker="o", markersize=3,
-                      label=f"{evaluate.MODEL_DISPLAY_NAMES[model]} ({len(run_dirs)} seeds)")
+                      label=f"{evaluate.MODEL_DISPLAY_NAMES[model]} ({_seeds(len(run_dirs))})")
             axis.fill_between(steps, mean - std, mean + std, alpha=0.2)
         axis.set_title(scenario + (", paper settings" if group == "paper-settings" else ""))
         axis.xaxis.set_major_formatter(evaluate.format_steps)
@@ -223,7 +227,7 @@ def plot_ablations(cells: dict, numbers: dict, budget: grid.Budget, out: Path) -
         for a in actions:
             run_dirs = cells[("actions", scenario, a)]
             steps, mean, std = _mean_curve(run_dirs, "return_mean")
-            axis.plot(steps, mean, marker="o", markersize=3, label=f"{a} actions ({len(run_dirs)} seeds)")
+            axis.plot(steps, mean, marker="o", markersize=3, label=f"{a} actions ({_seeds(len(run_dirs))})")
             axis.fill_between(steps, mean - std, mean + std, alpha=0.2)
         axis.xaxis.set_major_formatter(evaluate.format_steps)
         axis.set(xlabel="training steps", ylabel="evaluation return (episode sum)",
