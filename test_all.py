@@ -54,7 +54,8 @@ from baselines import DeepSet, EgoAttention, LFFDS, MODELS
 from perceiver import DecisionPerceiver
 
 ROOT = REPO = Path(__file__).resolve().parent
-sys.path.append(str(REPO / "bench"))  # bench/ holds scripts, not a package; one of them is tested here
+sys.path.append(str(REPO / "bench"))  # bench/ holds scripts, not a package; some of them are tested here
+import comparison  # noqa: E402
 import crash_causes  # noqa: E402
 import reuse_study_runs  # noqa: E402
 
@@ -3769,6 +3770,32 @@ def test_study_runs_fill_grid_runs_only_where_every_resolved_setting_is_equal(tm
     assert _run_script("bench/comparison.py", "--grid", grid_dir, timeout=120).returncode == 0
     table = (grid_dir / "comparison.md").read_text()
     assert "| DecisionPerceiver | 2 (1 from the study) |" in table and "copied by bench/reuse_study_runs.py" in table
+
+
+def test_the_readme_shows_what_the_committed_runs_give(tmp_path):
+    """README.md's results block is bench/comparison.py's rendering of the committed tables runs: a run
+    committed without `comparison.py --readme`, or a number edited by hand, fails here."""
+    budget = grid.BUDGETS["tables"]
+    grid_dir = ROOT / "bench" / "results" / "tables"
+    found = comparison.results(grid_dir, budget)
+    assert found["cells"], "no finished run of the tables budget is committed"
+    figures = comparison.readme_figures(grid_dir)
+    assert "fig3_velocity.png" in figures and all((ROOT / path).is_file() for path in figures.values())
+    block = comparison.readme_block(found["table"], found["ablations"], found["claims_md"], found["cells"],
+                                    budget, figures)
+    readme = (ROOT / "README.md").read_text()
+    assert block in readme, "README.md's results block is stale: run python bench/comparison.py --readme"
+    # the committed comparison.md is the same table (grid.py --report-only and comparison.py were rerun)
+    assert (grid_dir / "comparison.md").read_text() == found["table"] + "\n"
+    assert comparison.replace_readme_block(readme, block) == readme
+    assert comparison.replace_readme_block(readme, "X").count(comparison.README_BEGIN) == 0
+    with pytest.raises(ValueError, match="README.md needs the line"):
+        comparison.replace_readme_block(readme.replace(comparison.README_END, ""), block)
+    # a grid outside the repository cannot be shown: one line, status 2, the README untouched
+    (tmp_path / "runs").mkdir()
+    result = _run_script("bench/comparison.py", "--grid", tmp_path, "--readme", timeout=120)
+    assert result.returncode == 2 and "is outside the repository" in result.stderr.strip().splitlines()[-1]
+    assert (ROOT / "README.md").read_text() == readme
 
 
 # ==================================================================================================

@@ -4,6 +4,7 @@ claims about them.
 
     python bench/comparison.py                       # bench/results/tables (grid.py --budget tables)
     python bench/comparison.py --grid grid/tables --out report/
+    python bench/comparison.py --readme              # and README.md's results block, from the same numbers
 
 Reads every finished run of the `tables` budget (its test.json and eval.csv, no network needed) and
 writes to OUT (default: the grid folder):
@@ -20,6 +21,8 @@ writes to OUT (default: the grid folder):
   claims.md         each claim the paper makes about the comparison, its number, ours, and a verdict:
                     confirmed, not confirmed, not testable at this budget (with why), or not testable
                     yet (a cell it needs has fewer seeds than the budget's)
+With --readme, README.md's block between README_BEGIN and README_END gets the tables, the figures and
+the claims (test_all.py checks that the committed README shows what the committed runs give).
 """
 
 from __future__ import annotations
@@ -27,6 +30,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import textwrap
 from pathlib import Path
 
 import numpy as np
@@ -439,29 +443,99 @@ def claims_table(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
+# The README's copy of the results, between these two lines; `--readme` rewrites it, and a test checks
+# that it is what the committed runs give.
+README_BEGIN = "<!-- results: written by `python bench/comparison.py --readme` from bench/results/tables; not by hand -->"
+README_END = "<!-- end of results -->"
+
+
+def readme_block(table: str, ablations: str, claims_md: str, cells: dict, budget: grid.Budget,
+                 figures: dict[str, str]) -> str:
+    """The results section the README shows: how far the grid is, Tables I-III and Fig. 3, the ablations
+    and their figures, the claims. `figures`: file name -> path relative to the README."""
+    done = len({d for run_dirs in cells.values() for d in run_dirs})
+    total = len(grid.build_grid(budget))
+    intro = (f"Finished so far: {done} of the `{budget.name}` budget's {total} runs. Each row: mean ± std across "
+             f"seeds of each seed's test mean (200 greedy episodes, seeds 20000-20199); best bold, second "
+             f"underlined, among ours; the paper's value (500 episodes after 1e6 steps, 3e6 on the roundabout) "
+             f"beside it.")
+    lines = [README_BEGIN, "", *textwrap.wrap(intro, 100), "", (table or "No comparison run has finished yet.").strip(), ""]
+
+    def figure(name: str, caption: str) -> None:
+        if name in figures:
+            lines.extend([f"![{caption}]({figures[name]})", ""])
+
+    figure("fig3_velocity.png", "Fig. 3: evaluation velocity against training steps")
+    if ablations:
+        lines.extend([ablations.strip(), ""])
+    figure("fig5_actions.png", "Fig. 5: evaluation return against training steps, nine and five actions")
+    figure("scalability.png", "Input scalability: test velocity and early termination against M")
+    lines += [*textwrap.wrap("The paper's claims, judged by the rule in each verdict (a claim waits until every "
+                             "cell it needs has all its seeds):", 100), "", claims_md.strip(), "", README_END]
+    return "\n".join(lines)
+
+
+def results(grid_dir: Path, budget: grid.Budget) -> dict:
+    """Everything comparison.py writes, computed from the grid's finished runs."""
+    cells = finished_runs(grid_dir, budget)
+    table, numbers = comparison_tables(cells)
+    ablations, ablation_numbers = ablation_tables(cells, budget)
+    judged = claims({**numbers, **ablation_numbers}, cells, budget)
+    return {"cells": cells, "table": table, "numbers": numbers, "ablations": ablations,
+            "ablation_numbers": ablation_numbers, "claims": judged, "claims_md": claims_table(judged)}
+
+
+def readme_figures(out: Path) -> dict[str, str]:
+    """The figures comparison.py wrote to OUT, by name, relative to the README (OUT inside the repository)."""
+    names = ("fig3_velocity.png", "fig5_actions.png", "scalability.png")
+    return {name: (out / name).resolve().relative_to(ROOT).as_posix() for name in names if (out / name).is_file()}
+
+
+def replace_readme_block(readme: str, block: str) -> str:
+    """The README text with its results block replaced; a clear error where the two marker lines are not
+    there once each, in order."""
+    if readme.count(README_BEGIN) != 1 or readme.count(README_END) != 1 or \
+            readme.index(README_BEGIN) > readme.index(README_END):
+        raise ValueError(f"README.md needs the line {README_BEGIN!r} and, after it, {README_END!r}, once each")
+    start, end = readme.index(README_BEGIN), readme.index(README_END) + len(README_END)
+    return readme[:start] + block + readme[end:]
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--grid", type=Path, default=ROOT / "bench" / "results" / "tables",
                         help="the grid's OUT folder")
     parser.add_argument("--out", type=Path, default=None, help="where to write (default: the grid folder)")
+    parser.add_argument("--readme", action="store_true",
+                        help="also rewrite README.md's results block (OUT must be inside the repository)")
     args = parser.parse_args(argv)
     if not (args.grid / "runs").is_dir():
         parser.error(f"--grid {args.grid}: no runs/ folder there (run grid.py --budget tables --out {args.grid})")
     out = args.out or args.grid
+    if args.readme and not out.resolve().is_relative_to(ROOT):
+        parser.error(f"--readme: OUT {out} is outside the repository {ROOT}, so the README cannot show its figures")
     out.mkdir(parents=True, exist_ok=True)
     budget = grid.BUDGETS["tables"]
-    cells = finished_runs(args.grid, budget)
-    table, numbers = comparison_tables(cells)
-    ablations, ablation_numbers = ablation_tables(cells, budget)
-    judged = claims({**numbers, **ablation_numbers}, cells, budget)
+    found = results(args.grid, budget)
+    cells, table, judged = found["cells"], found["table"], found["claims"]
+    ablations, ablation_numbers = found["ablations"], found["ablation_numbers"]
     (out / "comparison.md").write_text(table + "\n")
     (out / "ablations.md").write_text((ablations or "No action-set or scalability run has finished yet.") + "\n")
-    (out / "comparison.json").write_text(json.dumps({**numbers, **ablation_numbers, "claims": judged}, indent=2) + "\n")
-    (out / "claims.md").write_text(claims_table(judged) + "\n")
+    (out / "comparison.json").write_text(
+        json.dumps({**found["numbers"], **ablation_numbers, "claims": judged}, indent=2) + "\n")
+    (out / "claims.md").write_text(found["claims_md"] + "\n")
     plot_ablations(cells, ablation_numbers, budget, out)
     figure = plot_fig3(cells, out / "fig3_velocity.png")
+    if args.readme:
+        readme = ROOT / "README.md"
+        block = readme_block(table, ablations, found["claims_md"], cells, budget, readme_figures(out))
+        try:
+            text = replace_readme_block(readme.read_text(), block)
+        except ValueError as error:
+            parser.error(str(error))
+        readme.write_text(text)
     print(table)
-    print(claims_table(judged))
+    print(found["claims_md"])
     print(f"{len({d for v in cells.values() for d in v})} finished runs; {out / 'comparison.md'}"
           + (f", {figure}" if figure else ""), file=sys.stderr)
     return 0
