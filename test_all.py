@@ -3698,6 +3698,29 @@ def test_the_claims_are_judged_only_on_full_cells_and_by_their_stated_rules(tmp_
     assert "| roundabout | DecisionPerceiver safest" in table and "| **confirmed** |" in table, table
 
 
+def test_a_failed_rank_claim_shows_how_far_apart_the_networks_are():
+    budget = grid.BUDGETS["tables"]
+
+    def row(velocity, velocity_std, early, early_std):
+        return {"seeds": 3, "velocity": {"mean": velocity, "std": velocity_std},
+                "return": {"mean": 1.0, "std": 0.0}, "early_termination": {"mean": early, "std": early_std}}
+
+    # DeepSet terminates early less often than DecisionPerceiver: the claim fails, with the spread beside it
+    rows = {"deepset": row(9.87, 0.11, 1.3, 0.5), "lffds": row(10.31, 1.46, 2.2, 0.6),
+            "ego_attention": row(9.76, 0.15, 1.7, 0.6), "decision_perceiver": row(9.62, 0.16, 1.5, 0.7)}
+    def safest_claim():
+        return next(c for c in comparison.claims({"main/roundabout": rows}, {}, budget)
+                    if c["scenario"] == "roundabout" and "safest" in c["claim"])
+
+    claim = safest_claim()
+    assert claim["verdict"] == "not confirmed"
+    assert claim["why"] == ("fails: DecisionPerceiver lowest early termination (velocity means span 9.62-10.31 m/s, "
+                            "stds across seeds 0.11-1.46 m/s; early termination means span 1.3-2.2 %, stds across "
+                            "seeds 0.5-0.7 %)")
+    rows["decision_perceiver"] = row(9.62, 0.16, 1.0, 0.7)
+    assert (safest_claim()["verdict"], safest_claim()["why"]) == ("confirmed", "")
+
+
 def test_the_ablations_tables_plots_and_claims_from_the_grids_action_set_and_scalability_runs(tmp_path):
     grid_dir = tmp_path / "tables"
     for seed in (0, 1, 2):  # nine actions at the default M = 10: the main comparison's runs, shared

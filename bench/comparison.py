@@ -280,6 +280,15 @@ def _strictly_first(rows: dict, model: str, key: str, better: str, digits: int) 
     return all(value > o if better == "higher" else value < o for o in others)
 
 
+def _spread(rows: dict, key: str, unit: str, digits: int) -> str:
+    """How far apart the networks' seed means are, beside their stds across seeds: whether a failed rank
+    is a wide gap or lies within the seeds' own spread is the reader's to see."""
+    means = [rows[m][key]["mean"] for m in rows]
+    stds = [rows[m][key]["std"] for m in rows]
+    return (f"{key.replace('_', ' ')} means span {min(means):.{digits}f}-{max(means):.{digits}f}{unit}, "
+            f"stds across seeds {min(stds):.{digits}f}-{max(stds):.{digits}f}{unit}")
+
+
 def curve_range(run_dirs: list[Path]) -> float:
     """max - min over evaluations of the evaluation velocity, averaged over seeds first."""
     _, mean, _ = _mean_curve(run_dirs, "velocity_mean")
@@ -368,7 +377,9 @@ def claims(numbers: dict, cells: dict, budget: grid.Budget) -> list[dict]:
         ours = (f"velocity order {', '.join(_name(m) for m in fastest)}; lowest early termination "
                 f"{_name(_best(rows, *et)[0])}")
         failed = [p for p, ok in parts.items() if not ok]
-        return ours, "not confirmed" if failed else "confirmed", ("fails: " + "; ".join(failed)) if failed else ""
+        spreads = [_spread(rows, "velocity", " m/s", 2), _spread(rows, "early_termination", " %", 1)]
+        return ours, "not confirmed" if failed else "confirmed", \
+            ("fails: " + "; ".join(failed) + " (" + "; ".join(spreads) + ")") if failed else ""
     add("intersection", "DecisionPerceiver fastest, LFFDS second; Ego-attention lowest early termination",
         "8.24, 7.14 m/s; 27.4 %", "main", MODELS, intersection)
 
@@ -380,7 +391,9 @@ def claims(numbers: dict, cells: dict, budget: grid.Budget) -> list[dict]:
         ours = "; ".join(f"{_name(m)} {rows[m]['velocity']['mean']:.2f} m/s, "
                          f"{rows[m]['early_termination']['mean']:.1f} %" for m in MODELS)
         failed = [p for p, ok in parts.items() if not ok]
-        return ours, "not confirmed" if failed else "confirmed", ("fails: " + "; ".join(failed)) if failed else ""
+        spreads = [_spread(rows, "velocity", " m/s", 2), _spread(rows, "early_termination", " %", 1)]
+        return ours, "not confirmed" if failed else "confirmed", \
+            ("fails: " + "; ".join(failed) + " (" + "; ".join(spreads) + ")") if failed else ""
     add("roundabout", "DecisionPerceiver safest (0 % early termination against about 5 %), the set-based "
         "networks slightly faster", "0.0 against 5.4, 5.2 %; 9.95 against 9.77, 10.07 m/s", "main", MODELS,
         roundabout)
