@@ -165,9 +165,10 @@ def plot_fig3(cells: dict, path: Path) -> Path | None:
             if not run_dirs:
                 continue
             steps, mean, std = _mean_curve(run_dirs, "velocity_mean")
-            axis.plot(steps, mean, marker="o", markersize=3,
+            color = f"C{MODELS.index(model)}"  # one colour per network in every panel
+            axis.plot(steps, mean, marker="o", markersize=3, color=color,
                       label=f"{evaluate.MODEL_DISPLAY_NAMES[model]} ({_seeds(len(run_dirs))})")
-            axis.fill_between(steps, mean - std, mean + std, alpha=0.2)
+            axis.fill_between(steps, mean - std, mean + std, alpha=0.2, color=color)
         axis.set_title(scenario + (", paper settings" if group == "paper-settings" else ""))
         axis.xaxis.set_major_formatter(evaluate.format_steps)
         axis.set_xlabel("training steps")
