@@ -3708,6 +3708,7 @@ def test_a_failed_rank_claim_shows_how_far_apart_the_networks_are():
     # DeepSet terminates early less often than DecisionPerceiver: the claim fails, with the spread beside it
     rows = {"deepset": row(9.87, 0.11, 1.3, 0.5), "lffds": row(10.31, 1.46, 2.2, 0.6),
             "ego_attention": row(9.76, 0.15, 1.7, 0.6), "decision_perceiver": row(9.62, 0.16, 1.5, 0.7)}
+
     def safest_claim():
         return next(c for c in comparison.claims({"main/roundabout": rows}, {}, budget)
                     if c["scenario"] == "roundabout" and "safest" in c["claim"])

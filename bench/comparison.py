@@ -468,9 +468,11 @@ def readme_block(table: str, ablations: str, claims_md: str, cells: dict, budget
     """The results section the README shows: how far the grid is, Tables I-III and Fig. 3, the ablations
     and their figures, the claims. `figures`: file name -> path relative to the README."""
     done = len({d for run_dirs in cells.values() for d in run_dirs})
-    total = len(grid.build_grid(budget))
-    intro = (f"Finished so far: {done} of the `{budget.name}` budget's {total} runs. Each row: mean ± std across "
-             f"seeds of each seed's test mean (200 greedy episodes, seeds 20000-20199); best bold, second "
+    specs = grid.build_grid(budget)
+    episodes = "/".join(str(n) for n in sorted({grid.test_episodes_for(spec, budget) for spec in specs}))
+    intro = (f"Finished so far: {done} of the `{budget.name}` budget's {len(specs)} runs. Each row: mean ± std "
+             f"across seeds of each seed's test mean ({episodes} greedy episodes, their env seeds from "
+             f"{evaluate.TEST_SEED_OFFSET} + the training seed on); best bold, second "
              f"underlined, among ours; the paper's value (500 episodes after 1e6 steps, 3e6 on the roundabout) "
              f"beside it.")
     lines = [README_BEGIN, "", *textwrap.wrap(intro, 100), "", (table or "No comparison run has finished yet.").strip(), ""]
