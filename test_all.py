@@ -3761,7 +3761,8 @@ def test_study_runs_fill_grid_runs_only_where_every_resolved_setting_is_equal(tm
     first = reuse_study_runs.reuse(grid_dir, reuse_study_runs.STUDY, dict([twin]), dry_run=False)
     assert first[0]["action"].startswith("waiting for the grid's intersection__decision_perceiver__nine__mdefault__s0")
     # the grid's own seed 0 gives the study's seed 0 (its test.json, as when reproduced): the twins may be copied
-    seed_0, study_seed_0 = reuse_study_runs.CHECKS["intersection"]
+    seed_0 = "intersection__decision_perceiver__nine__mdefault__s0"
+    study_seed_0 = reuse_study_runs.CHECKS[seed_0]
     (grid_dir / "runs" / seed_0).mkdir(parents=True)
     test = json.loads((reuse_study_runs.STUDY / study_seed_0 / "test.json").read_text())
     (grid_dir / "runs" / seed_0 / "test.json").write_text(json.dumps({**test, "per_episode": {
@@ -3789,7 +3790,7 @@ def test_study_runs_fill_grid_runs_only_where_every_resolved_setting_is_equal(tm
     assert reuse_study_runs.differences(reuse_study_runs.grid_settings(highway, budget),
                                         reuse_study_runs.study_settings(study_twin)) == []
     assert reuse_study_runs.reuse(grid_dir, reuse_study_runs.STUDY, {highway.name: reuse_study_runs.PAIRS[highway.name]},
-                                  dry_run=True, checks={})[0]["action"] == "no seed-0 check for this scenario"
+                                  dry_run=True, checks={})[0]["action"] == "no seed-0 check for this cell"
     # the tables mark the reused seed beside the grid's own seed 0
     assert _run_script("bench/comparison.py", "--grid", grid_dir, timeout=120).returncode == 0
     table = (grid_dir / "comparison.md").read_text()

@@ -9,14 +9,14 @@ before the presets had names: `--gamma 0.8` for `--preset short-horizon`, `--gam
 --env-config '{"position_scale": [100, 10]}'` for `--preset highway`. train.py's runs are
 bit-reproducible, so a study run whose resolved settings equal a grid run's is that grid run: the grid's
 own reruns of such twins gave the same 200 test episodes, episode for episode (the roundabout's three
-seeds, highway-fast's seed 0), and a scenario's twins are copied only once the grid's own seed 0 there
-has done the same. Copying saves hours of machine time a run.
+seeds, highway-fast's seed 0), and a cell's twins are copied only once the grid's own seed 0 of that cell
+has done the same (a cell: scenario, network and preset). Copying saves hours of machine time a run.
 
 For each pair, both runs' train.py settings are resolved (the grid's command parsed by train.py's own
 parser, presets applied; the study's args.json) and every setting is compared but the ones that name
 things (run_dir, resume, preset) or cannot change a trajectory (progress, checkpoint_minutes); the
 position scale counts as one setting whether given by flag or by --env-config. Only when all are equal,
-the scenario's seed-0 check has passed, and the grid run has no results of its own, are the study run's
+the cell's seed-0 check has passed, and the grid run has no results of its own, are the study run's
 args.json, eval.csv and test.json copied into the grid's run folder, with reused_from.json naming the
 source. The grid then counts the run as done; bench/comparison.py marks reused runs in its tables.
 """
@@ -37,18 +37,22 @@ import grid  # noqa: E402
 import train  # noqa: E402
 
 STUDY = ROOT / "bench" / "results" / "study"
-# grid run -> study run, seeds 1 and 2. Seed 0 of each scenario is trained by the grid itself: a twin is
-# copied only once the grid's seed 0 has given the study's seed 0's 200 test episodes, episode for episode
-# (CHECKS), which shows the twins of that scenario are the same runs. Seed 0 is also policies/<scenario>.
+# grid run -> study run, seeds 1 and 2. Seed 0 of each cell is trained by the grid itself: a twin is
+# copied only once the grid's seed 0 of its cell has given the study's seed 0's 200 test episodes, episode
+# for episode (CHECKS), which shows the twins of that cell are the same runs. The main cells' seed 0 is
+# also policies/<scenario>.
 PAIRS = {
     "intersection__decision_perceiver__nine__mdefault__s1": "intersection-screen/gamma0.8__s1",
     "intersection__decision_perceiver__nine__mdefault__s2": "intersection-screen/gamma0.8__s2",
     "highway__decision_perceiver__nine__mdefault__s1": "highway-confirm/gamma0.9_lanes10_anneal__s1",
     "highway__decision_perceiver__nine__mdefault__s2": "highway-confirm/gamma0.9_lanes10_anneal__s2",
+    "roundabout__decision_perceiver__nine__mdefault__s1__paper": "roundabout-screen/paper__s1",
+    "roundabout__decision_perceiver__nine__mdefault__s2__paper": "roundabout-screen/paper__s2",
 }
-CHECKS = {  # scenario -> (the grid's seed 0 run, the study's seed 0 run)
-    "intersection": ("intersection__decision_perceiver__nine__mdefault__s0", "intersection-screen/gamma0.8__s0"),
-    "highway": ("highway__decision_perceiver__nine__mdefault__s0", "highway-confirm/gamma0.9_lanes10_anneal__s0"),
+CHECKS = {  # the grid's seed-0 run of a cell -> the study's seed-0 run
+    "intersection__decision_perceiver__nine__mdefault__s0": "intersection-screen/gamma0.8__s0",
+    "highway__decision_perceiver__nine__mdefault__s0": "highway-confirm/gamma0.9_lanes10_anneal__s0",
+    "roundabout__decision_perceiver__nine__mdefault__s0__paper": "roundabout-screen/paper__s0",
 }
 NAMING = {"run_dir", "resume", "preset", "progress", "checkpoint_minutes"}
 COPIED = ("args.json", "eval.csv", "test.json")
@@ -91,7 +95,7 @@ def differences(a: dict, b: dict) -> list[str]:
 def reproduced(grid_dir: Path, study: Path, check: tuple[str, str] | None) -> str:
     """"" when the grid's own run gave the study twin's test episodes exactly, else why not."""
     if check is None:
-        return "no seed-0 check for this scenario"
+        return "no seed-0 check for this cell"
     name, source = check
     try:
         ours = json.loads((grid_dir / "runs" / name / "test.json").read_text())["per_episode"]
@@ -108,7 +112,8 @@ def reuse(grid_dir: Path, study: Path, pairs: dict, dry_run: bool, checks: dict 
     for name, source in pairs.items():
         spec, study_dir, run_dir = specs[name], study / source, grid_dir / "runs" / name
         diff = differences(grid_settings(spec, budget), study_settings(study_dir))
-        not_reproduced = reproduced(grid_dir, study, checks.get(spec.env))
+        seed_0 = dataclasses.replace(spec, seed=0).name  # the same cell's seed 0
+        not_reproduced = reproduced(grid_dir, study, (seed_0, checks[seed_0]) if seed_0 in checks else None)
         if diff:
             action = "settings differ: " + "; ".join(diff)
         elif not_reproduced:
