@@ -46,14 +46,15 @@ PAIRS = {
     "intersection__decision_perceiver__nine__mdefault__s2": "intersection-screen/gamma0.8__s2",
     "highway__decision_perceiver__nine__mdefault__s1": "highway-confirm/gamma0.9_lanes10_anneal__s1",
     "highway__decision_perceiver__nine__mdefault__s2": "highway-confirm/gamma0.9_lanes10_anneal__s2",
-    "roundabout__decision_perceiver__nine__mdefault__s1__paper": "roundabout-screen/paper__s1",
-    "roundabout__decision_perceiver__nine__mdefault__s2__paper": "roundabout-screen/paper__s2",
 }
 CHECKS = {  # the grid's seed-0 run of a cell -> the study's seed-0 run
     "intersection__decision_perceiver__nine__mdefault__s0": "intersection-screen/gamma0.8__s0",
     "highway__decision_perceiver__nine__mdefault__s0": "highway-confirm/gamma0.9_lanes10_anneal__s0",
-    "roundabout__decision_perceiver__nine__mdefault__s0__paper": "roundabout-screen/paper__s0",
 }
+# Not paired: the study's paper-settings roundabout runs (roundabout-screen/paper__s*). Their resolved
+# settings equal the grid's paper-settings DecisionPerceiver runs, but the grid's seed 0 there gave other
+# evaluations from the first one on (5.59 against 3.80 m/s at 26,112 steps), so they are not the same
+# runs (the study's γ 0.8 runs of the same scenario are).
 NAMING = {"run_dir", "resume", "preset", "progress", "checkpoint_minutes"}
 COPIED = ("args.json", "eval.csv", "test.json")
 
