@@ -290,6 +290,15 @@ def _spread(rows: dict, key: str, unit: str, digits: int) -> str:
             f"stds across seeds {min(stds):.{digits}f}-{max(stds):.{digits}f}{unit}")
 
 
+def _rank_verdict(rows: dict, parts: dict[str, bool]) -> tuple[str, str]:
+    """(verdict, why) of a ranking claim made of named parts; a failed one shows the networks' spread."""
+    failed = [p for p, ok in parts.items() if not ok]
+    if not failed:
+        return "confirmed", ""
+    spreads = [_spread(rows, "velocity", " m/s", 2), _spread(rows, "early_termination", " %", 1)]
+    return "not confirmed", "fails: " + "; ".join(failed) + " (" + "; ".join(spreads) + ")"
+
+
 def curve_range(run_dirs: list[Path]) -> float:
     """max - min over evaluations of the evaluation velocity, averaged over seeds first."""
     _, mean, _ = _mean_curve(run_dirs, "velocity_mean")
@@ -377,10 +386,7 @@ def claims(numbers: dict, cells: dict, budget: grid.Budget) -> list[dict]:
                  "Ego-attention lowest early termination": _strictly_first(rows, ego, *et)}
         ours = (f"velocity order {', '.join(_name(m) for m in fastest)}; lowest early termination "
                 f"{_name(_best(rows, *et)[0])}")
-        failed = [p for p, ok in parts.items() if not ok]
-        spreads = [_spread(rows, "velocity", " m/s", 2), _spread(rows, "early_termination", " %", 1)]
-        return ours, "not confirmed" if failed else "confirmed", \
-            ("fails: " + "; ".join(failed) + " (" + "; ".join(spreads) + ")") if failed else ""
+        return (ours, *_rank_verdict(rows, parts))
     add("intersection", "DecisionPerceiver fastest, LFFDS second; Ego-attention lowest early termination",
         "8.24, 7.14 m/s; 27.4 %", "main", MODELS, intersection)
 
@@ -391,10 +397,7 @@ def claims(numbers: dict, cells: dict, budget: grid.Budget) -> list[dict]:
                          for m in (ds, lf))}
         ours = "; ".join(f"{_name(m)} {rows[m]['velocity']['mean']:.2f} m/s, "
                          f"{rows[m]['early_termination']['mean']:.1f} %" for m in MODELS)
-        failed = [p for p, ok in parts.items() if not ok]
-        spreads = [_spread(rows, "velocity", " m/s", 2), _spread(rows, "early_termination", " %", 1)]
-        return ours, "not confirmed" if failed else "confirmed", \
-            ("fails: " + "; ".join(failed) + " (" + "; ".join(spreads) + ")") if failed else ""
+        return (ours, *_rank_verdict(rows, parts))
     add("roundabout", "DecisionPerceiver safest (0 % early termination against about 5 %), the set-based "
         "networks slightly faster", "0.0 against 5.4, 5.2 %; 9.95 against 9.77, 10.07 m/s", "main", MODELS,
         roundabout)
@@ -482,8 +485,9 @@ def readme_block(table: str, ablations: str, claims_md: str, cells: dict, budget
             lines.extend([f"![{caption}]({figures[name]})", ""])
 
     figure("fig3_velocity.png", "Fig. 3: evaluation velocity against training steps")
-    if ablations:
-        lines.extend([ablations.strip(), ""])
+    if ablations:  # the note on copied seeds once, under the first table that has it
+        shown = ablations.replace(REUSED_NOTE, "") if REUSED_NOTE in table else ablations
+        lines.extend([shown.strip(), ""])
     figure("fig5_actions.png", "Fig. 5: evaluation return against training steps, nine and five actions")
     figure("scalability.png", "Input scalability: test velocity and early termination against M")
     lines += [*textwrap.wrap("The paper's claims, judged by the rule in each verdict (a claim waits until every "
