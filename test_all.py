@@ -876,6 +876,11 @@ def test_no_vehicle_present_is_finite_forward_and_backward(name, M):
         w = weights_of(model, ego, others, mask)
         if w is not None:
             assert torch.all(w == 0)
+        if isinstance(model, DecisionPerceiver):  # the choice LatentCrossAttention documents:
+            for p in model.parameters():  # (nonzero biases: with the zero initial ones any sum is 0)
+                p.add_(torch.randn_like(p))
+            features, _ = model.encode(ego, others, mask)  # the empty weighted sum, exactly 0
+            assert torch.all(features[:, :-ego.shape[1]] == 0) and torch.equal(features[:, -ego.shape[1]:], ego)
 
 
 @pytest.mark.parametrize("name", NAMES)
@@ -1474,6 +1479,22 @@ def test_ppo_learns_a_task_shown_in_the_ego_features():
     assert np.mean(returns[:20]) < 2.0
     assert np.mean(returns[-20:]) > 5.0  # sampled actions, still exploring
     assert _greedy_return(model) >= 7.0  # seeds 0-5 give 7.45-10 after these 30 updates; chance is 0.5
+
+
+def test_episode_tracker_sums_each_episode_and_starts_the_next_from_zero():
+    """Returns and lengths per env, reset where an episode ends; early_termination and crashed from the
+    final info where the env reported them (its `_key` mask), else terminated and False."""
+    tracker = ppo.EpisodeTracker(2)
+    no = np.array([False, False])
+    assert tracker.step(np.array([1.0, 2.0]), no, no, {}) == []
+    final_info = {"early_termination": np.array([True, False]), "_early_termination": np.array([True, False]),
+                  "crashed": np.array([True, False]), "_crashed": np.array([True, False])}
+    ended = tracker.step(np.array([0.5, 3.0]), np.array([True, False]), no, {"final_info": final_info})
+    assert ended == [{"return": 1.5, "length": 2, "early_termination": True, "crashed": True}]
+    ended = tracker.step(np.array([4.0, 1.0]), np.array([True, False]), np.array([False, True]), {})
+    assert ended == [{"return": 4.0, "length": 1, "early_termination": True, "crashed": False},
+                     {"return": 6.0, "length": 3, "early_termination": False, "crashed": False}]
+    assert tracker.returns.tolist() == [0.0, 0.0] and tracker.lengths.tolist() == [0, 0]
 
 
 class _StepValue(torch.nn.Module):
@@ -3605,14 +3626,18 @@ def test_axis_aligned_lane_coordinates_equal_stock():
 
 
 def test_sorted_neighbour_search_equals_the_loop(monkeypatch):
-    """Lanes crowded with ties (vehicles at a handful of longitudinal positions): every vehicle's front
-    and rear on every lane, by bisection, equal the stock loop's, which a huge _SORTED_LANE forces."""
+    """Lanes crowded with ties (vehicles at a handful of longitudinal positions, two at the same point,
+    some on or just beyond a lane's band or ends): every vehicle's front and rear on every lane, by
+    bisection, equal the stock loop's, which a huge _SORTED_LANE forces."""
     net = RoadNetwork.straight_road_network(2, length=100.0)
     road = Road(network=net, np_random=np.random.RandomState(0))
     rng = np.random.default_rng(11)
+    band = 4.0 / 2 + fastsim.NEIGHBOUR_MARGIN  # the on_lane test's |lateral| limit on a 4 m lane
     for _ in range(40):
-        x = float(rng.choice([10.0, 20.0, 20.0, 35.0, np.nextafter(35.0, 0.0)]))
-        road.vehicles.append(IDMVehicle(road, [x, float(rng.choice([0.0, 4.0, 1.0]))], heading=0.0, speed=5.0))
+        x = float(rng.choice([-5.0, 10.0, 20.0, 20.0, 35.0, np.nextafter(35.0, 0.0), 100.0 + 5.0]))
+        y = float(rng.choice([0.0, 4.0, 1.0, band, np.nextafter(band, 9.0), 4.0 + band]))
+        road.vehicles.append(IDMVehicle(road, [x, y], heading=0.0, speed=5.0))
+    road.vehicles.append(IDMVehicle(road, [20.0, 0.0], heading=0.0, speed=5.0))  # the same point as others
     fastsim.accelerate_road(road)
     answers, bisected = [], fastsim._SORTED_LANE
     for limit in (bisected, 10**9):
@@ -3621,7 +3646,10 @@ def test_sorted_neighbour_search_equals_the_loop(monkeypatch):
         answers.append([tuple(map(id, frame.neighbours_and_gap(v, lane)[:2])) + (frame.neighbours_and_gap(v, lane)[2],)
                         for v in road.vehicles for lane in net.lanes_dict()])
     assert answers[0] == answers[1]
+    stock = [tuple(map(id, Road.neighbour_vehicles(road, v, lane))) for v in road.vehicles for lane in net.lanes_dict()]
+    assert [answer[:2] for answer in answers[0]] == stock
     assert len(fastsim._Frame(road, fastsim._Checks()).on_lane(net.get_lane(("0", "1", 0)))) >= bisected
+    assert {type(gap) for answer in answers for *_, gap in answer} == {float, type(None)}
 
 
 def _fake_tested_run(grid_dir: Path, spec, velocity: float, crashes: int, steps=101_376,
