@@ -267,6 +267,28 @@ def test_others_are_the_true_relative_states():
     assert len(headings) > 1, "the check is only meaningful where headings differ"
 
 
+def test_vehicles_beyond_the_perception_distance_are_not_observed_and_the_ego_position_is_clipped():
+    """highway-env's 200 m perception distance bounds "others" (the nearest first, however many slots are
+    free); the ego's world position saturates at ±EGO_POSITION_BOUND, so the observation stays in its space."""
+    env = envs.make_env("highway-fast", max_vehicles=15, seed=0)
+    env.reset(seed=0)
+    core = env.unwrapped
+    ego, others = core.vehicle, [v for v in core.road.vehicles if v is not core.vehicle]
+    limit = core.PERCEPTION_DISTANCE
+    for k, v in enumerate(others):  # every other vehicle ahead in the ego's lane, 60 m apart
+        v.position = ego.position + np.array([60.0 * (k + 1), 0.0])
+    seen = [v for v in others if np.linalg.norm(v.position - ego.position) < limit]
+    assert 0 < len(seen) < 15 < len(others), "the check needs vehicles beyond the limit and free slots"
+    obs = core.observation_type.observe()
+    assert obs["mask"].tolist() == [1.0] * len(seen) + [0.0] * (15 - len(seen))
+    np.testing.assert_allclose(obs["others"][: len(seen), 0] * envs.OTHERS_SCALE[0], [60.0 * (k + 1) for k in range(len(seen))],
+                               rtol=1e-5)
+    ego.position = np.array([envs.EGO_POSITION_BOUND + 250.0, -(envs.EGO_POSITION_BOUND + 1.0)])
+    obs = core.observation_type.observe()
+    assert obs["ego"][:2].tolist() == [envs.EGO_POSITION_BOUND / envs.EGO_SCALE[0], -envs.EGO_POSITION_BOUND / envs.EGO_SCALE[1]]
+    assert env.observation_space.contains(obs)
+
+
 def test_position_scale_changes_only_the_position_divisors():
     """config "position_scale" = [x, y] metres: the same trajectory, its positions divided by that scale."""
     default = envs.make_env("highway-fast", max_vehicles=5)
@@ -927,6 +949,45 @@ def test_perceiver_attention_is_explicit_softmax_qk_v():
         logits_m, value_m = model(ego, others, mask)
         torch.testing.assert_close(logits_m, logits, rtol=1e-5, atol=1e-5)
         torch.testing.assert_close(value_m, value, rtol=1e-5, atol=1e-5)
+
+
+def test_ego_attention_is_explicit_softmax_qk_v_with_the_ego_as_query_and_key():
+    """Leurent & Mercat's ego-attention as its formula reads, per head h of width d = E / h:
+    softmax(q_h [k_ego; K_h]^T / sqrt(d)) [v_ego; V_h] over the ego and the present vehicles,
+    then (W_o concat_h + ego embedding) / 2 into the heads."""
+    torch.manual_seed(0)
+    model = EgoAttention(N_ACTIONS)
+    ego, others, mask = make_batch(B=6, M=7)
+    E, h = model.config.embed_dim, model.config.n_heads
+    d = E // h
+    B, M = others.shape[:2]
+    with torch.no_grad():
+        ego_emb = model.ego_encoder(ego)                                          # (B, E)
+        everyone = torch.cat([ego_emb.unsqueeze(1), model.others_encoder(others * mask.unsqueeze(-1))], 1)
+        present = torch.cat([torch.ones(B, 1, dtype=torch.bool), mask], dim=1)     # (B, 1 + M)
+        heads = []
+        for head in range(h):
+            rows = slice(head * d, (head + 1) * d)
+            q = ego_emb @ model.query.weight[rows].T                              # (B, d)
+            K, V = everyone @ model.key.weight[rows].T, everyone @ model.value.weight[rows].T  # (B, 1+M, d)
+            scores = torch.einsum("bd,bmd->bm", q, K) / math.sqrt(d)               # (B, 1 + M)
+            weights = scores.masked_fill(~present, float("-inf")).softmax(-1)
+            heads.append(torch.einsum("bm,bmd->bd", weights, V))
+        attended = (torch.cat(heads, dim=-1) @ model.combine.weight.T + ego_emb) / 2
+        logits, value = model.heads(attended)
+        logits_m, value_m = model(ego, others, mask)
+        torch.testing.assert_close(logits_m, logits, rtol=1e-5, atol=1e-5)
+        torch.testing.assert_close(value_m, value, rtol=1e-5, atol=1e-5)
+
+
+def test_lffds_fourier_layer_is_sin_of_pi_times_an_affine_map():
+    """Li et al.'s learned Fourier features: sin(pi (W x + b)), written out."""
+    torch.manual_seed(0)
+    fourier = LFFDS(N_ACTIONS).set_encoder.phi[0]
+    x = torch.randn(5, 3, 6)
+    with torch.no_grad():
+        expected = torch.sin(math.pi * (x @ fourier.weight.T + fourier.bias))
+        torch.testing.assert_close(fourier(x), expected, rtol=1e-6, atol=1e-6)
 
 
 @pytest.mark.parametrize("folded", [True, False], ids=["folded", "plain"])
