@@ -2244,6 +2244,7 @@ def test_intersection_arrivals_are_counted_as_a_single_env_loop_sees_them():
     assert result["arrived"].tolist() == [arrived for _, _, arrived in by_hand]
     assert result["early_termination"].tolist() == [early for _, early, _ in by_hand]
     assert result["arrived"].any() and not result["arrived"].all()
+    assert not (result["arrived"] & result["early_termination"]).any()  # reaching the exit ends it on time
     assert evaluate.summarize(result)["arrival_rate"] == sum(a for _, _, a in by_hand) / 6
 
 
@@ -2267,6 +2268,18 @@ def test_results_do_not_depend_on_the_number_of_workers(greedy):
     two = evaluate.evaluate_policy(model, "highway-fast", episodes=5, seed=7, n_envs=2, greedy=greedy)
     for key in one:
         np.testing.assert_array_equal(one[key], two[key], err_msg=key)
+
+
+def test_episode_k_of_an_evaluation_is_episode_0_of_one_seeded_k_later():
+    """Each episode has its own env seed and, when sampling, its own generator (seed + k): so episodes do
+    not share their random draws, and any one of them can be replayed alone."""
+    torch.manual_seed(0)
+    model = DecisionPerceiver(envs.n_actions("highway-fast"), latent_dim=16, hidden=16, n_heads=2)
+    three = evaluate.evaluate_policy(model, "highway-fast", episodes=3, seed=7, n_envs=1, greedy=False)
+    for k in (1, 2):
+        alone = evaluate.evaluate_policy(model, "highway-fast", episodes=1, seed=7 + k, n_envs=1, greedy=False)
+        for key in three:
+            np.testing.assert_array_equal(three[key][k:k + 1], alone[key], err_msg=f"episode {k}: {key}")
 
 
 def test_summarize_gives_means_stds_and_rates():
