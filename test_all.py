@@ -1861,6 +1861,24 @@ def test_sigterm_leaves_one_line_a_checkpoint_and_no_worker(tmp_path):
     assert not any(_alive(pid) for pid in workers), "a worker process outlived train.py"
 
 
+def test_the_seed_decides_the_initial_network(tmp_path, monkeypatch):
+    """The seeding block seeds torch with --seed: runs of one seed start from the same weights, runs of
+    two seeds from different ones (the env seeds alone would hide a fixed torch seed after an update)."""
+    initial = {}  # run directory -> the weights of the last network built for it: the one trained
+    build = checkpoint.model_from_args
+
+    def recording(args):
+        model = build(args)
+        initial[args["run_dir"]] = {k: v.clone() for k, v in model.state_dict().items()}
+        return model
+
+    monkeypatch.setattr(checkpoint, "model_from_args", recording)
+    first, same, other = (initial[train.train(_args(tmp_path / f"run{n}", seed=seed, total_timesteps=32))]
+                          for n, seed in enumerate((0, 0, 1)))
+    assert all(torch.equal(first[k], same[k]) for k in same)
+    assert not all(torch.equal(first[k], other[k]) for k in other)
+
+
 @pytest.mark.parametrize("async_envs", [False, True])  # True: worker processes
 def test_resume_is_exact(tmp_path, async_envs):
     torch.set_num_threads(1)
