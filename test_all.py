@@ -3926,8 +3926,7 @@ def test_the_readme_shows_what_the_committed_runs_give(tmp_path):
     assert found["cells"], "no finished run of the tables budget is committed"
     figures = comparison.readme_figures(grid_dir)
     assert "fig3_velocity.png" in figures and all((ROOT / path).is_file() for path in figures.values())
-    block = comparison.readme_block(found["table"], found["ablations"], found["claims_md"], found["cells"],
-                                    budget, figures)
+    block = comparison.readme_block(found, budget, figures)
     readme = (ROOT / "README.md").read_text()
     assert block in readme, "README.md's results block is stale: run python bench/comparison.py --readme"
     # the committed comparison.md is the same table (grid.py --report-only and comparison.py were rerun)

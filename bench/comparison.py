@@ -466,11 +466,16 @@ README_BEGIN = "<!-- results: written by `python bench/comparison.py --readme` f
 README_END = "<!-- end of results -->"
 
 
-def readme_block(table: str, ablations: str, claims_md: str, cells: dict, budget: grid.Budget,
-                 figures: dict[str, str]) -> str:
-    """The results section the README shows: how far the grid is, Tables I-III and Fig. 3, the ablations
-    and their figures, the claims. `figures`: file name -> path relative to the README."""
-    done = len({d for run_dirs in cells.values() for d in run_dirs})
+def finished_count(cells: dict) -> int:
+    """How many runs the cells hold (a run serving several cells counts once)."""
+    return len({d for run_dirs in cells.values() for d in run_dirs})
+
+
+def readme_block(found: dict, budget: grid.Budget, figures: dict[str, str]) -> str:
+    """The results section the README shows, from results(): how far the grid is, Tables I-III and Fig. 3,
+    the ablations and their figures, the claims. `figures`: file name -> path relative to the README."""
+    table, ablations = found["table"], found["ablations"]
+    done = finished_count(found["cells"])
     specs = grid.build_grid(budget)
     episodes = "/".join(str(n) for n in sorted({grid.test_episodes_for(spec, budget) for spec in specs}))
     intro = (f"Finished so far: {done} of the `{budget.name}` budget's {len(specs)} runs. Each row: mean ± std "
@@ -491,7 +496,7 @@ def readme_block(table: str, ablations: str, claims_md: str, cells: dict, budget
     figure("fig5_actions.png", "Fig. 5: evaluation return against training steps, nine and five actions")
     figure("scalability.png", "Input scalability: test velocity and early termination against M")
     lines += [*textwrap.wrap("The paper's claims, judged by the rule in each verdict (a claim waits until every "
-                             "cell it needs has all its seeds):", 100), "", claims_md.strip(), "", README_END]
+                             "cell it needs has all its seeds):", 100), "", found["claims_md"].strip(), "", README_END]
     return "\n".join(lines)
 
 
@@ -537,26 +542,26 @@ def main(argv=None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     budget = grid.BUDGETS["tables"]
     found = results(args.grid, budget)
-    cells, table, judged = found["cells"], found["table"], found["claims"]
-    ablations, ablation_numbers = found["ablations"], found["ablation_numbers"]
-    (out / "comparison.md").write_text(table + "\n")
-    (out / "ablations.md").write_text((ablations or "No action-set or scalability run has finished yet.") + "\n")
+    cells, ablation_numbers = found["cells"], found["ablation_numbers"]
+    (out / "comparison.md").write_text(found["table"] + "\n")
+    (out / "ablations.md").write_text((found["ablations"] or "No action-set or scalability run has finished yet.")
+                                      + "\n")
     (out / "comparison.json").write_text(
-        json.dumps({**found["numbers"], **ablation_numbers, "claims": judged}, indent=2) + "\n")
+        json.dumps({**found["numbers"], **ablation_numbers, "claims": found["claims"]}, indent=2) + "\n")
     (out / "claims.md").write_text(found["claims_md"] + "\n")
     plot_ablations(cells, ablation_numbers, budget, out)
     figure = plot_fig3(cells, out / "fig3_velocity.png")
     if args.readme:
         readme = ROOT / "README.md"
-        block = readme_block(table, ablations, found["claims_md"], cells, budget, readme_figures(out))
+        block = readme_block(found, budget, readme_figures(out))
         try:
             text = replace_readme_block(readme.read_text(), block)
         except ValueError as error:
             parser.error(str(error))
         readme.write_text(text)
-    print(table)
+    print(found["table"])
     print(found["claims_md"])
-    print(f"{len({d for v in cells.values() for d in v})} finished runs; {out / 'comparison.md'}"
+    print(f"{finished_count(cells)} finished runs; {out / 'comparison.md'}"
           + (f", {figure}" if figure else ""), file=sys.stderr)
     return 0
 

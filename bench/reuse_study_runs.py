@@ -52,9 +52,9 @@ CHECKS = {  # the grid's seed-0 run of a cell -> the study's seed-0 run
     "highway__decision_perceiver__nine__mdefault__s0": "highway-confirm/gamma0.9_lanes10_anneal__s0",
 }
 # Not paired: the study's paper-settings roundabout runs (roundabout-screen/paper__s*). Their resolved
-# settings equal the grid's paper-settings DecisionPerceiver runs, but the grid's seed 0 there gave other
-# evaluations from the first one on (5.59 against 3.80 m/s at 26,112 steps), so they are not the same
-# runs (the study's γ 0.8 runs of the same scenario are).
+# settings equal the grid's paper-settings DecisionPerceiver runs, but the grid's seeds 0 and 1 there gave
+# other evaluations from the first one on (5.59, 5.84 against 3.80, 7.73 m/s at 26,112 steps), so they are
+# not the same runs (the study's γ 0.8 runs of the same scenario are).
 NAMING = {"run_dir", "resume", "preset", "progress", "checkpoint_minutes"}
 COPIED = ("args.json", "eval.csv", "test.json")
 
