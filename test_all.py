@@ -57,7 +57,8 @@ ROOT = REPO = Path(__file__).resolve().parent
 sys.path.append(str(REPO / "bench"))  # bench/ holds scripts, not a package; some of them are tested here
 import comparison  # noqa: E402
 import crash_causes  # noqa: E402
-import reuse_study_runs  # noqa: E402
+import check_study_runs  # noqa: E402
+import learning_study  # noqa: E402
 
 torch.set_num_threads(1)  # tests run beside env worker processes on 2 cores
 os.environ.setdefault("SDL_VIDEODRIVER", "offscreen")  # headless rendering (dummy gives black frames)
@@ -3873,48 +3874,94 @@ def test_the_ablations_tables_plots_and_claims_from_the_grids_action_set_and_sca
         assert (grid_dir / figure).stat().st_size > 10_000, figure
 
 
-def test_study_runs_fill_grid_runs_only_where_every_resolved_setting_is_equal(tmp_path):
-    grid_dir = tmp_path / "tables"
-    twin, other_seed = ("intersection__decision_perceiver__nine__mdefault__s1", "intersection-screen/gamma0.8__s1"), \
-        ("intersection__decision_perceiver__nine__mdefault__s2", "intersection-screen/gamma0.8__s1")
-    paper = ("highway__decision_perceiver__nine__mdefault__s1", "highway-confirm/gamma0.925_lanes10__s1")
-    first = reuse_study_runs.reuse(grid_dir, reuse_study_runs.STUDY, dict([twin]), dry_run=False)
-    assert first[0]["action"].startswith("waiting for the grid's intersection__decision_perceiver__nine__mdefault__s0")
-    # the grid's own seed 0 gives the study's seed 0 (its test.json, as when reproduced): the twins may be copied
-    seed_0 = "intersection__decision_perceiver__nine__mdefault__s0"
-    study_seed_0 = reuse_study_runs.CHECKS[seed_0]
-    (grid_dir / "runs" / seed_0).mkdir(parents=True)
-    test = json.loads((reuse_study_runs.STUDY / study_seed_0 / "test.json").read_text())
-    (grid_dir / "runs" / seed_0 / "test.json").write_text(json.dumps({**test, "per_episode": {
-        **test["per_episode"], "velocity": [v + 1e-9 for v in test["per_episode"]["velocity"]]}}))
-    assert "did not reproduce" in reuse_study_runs.reuse(grid_dir, reuse_study_runs.STUDY, dict([twin]), True)[0]["action"]
-    (grid_dir / "runs" / seed_0 / "test.json").write_text(json.dumps(test))
-    (grid_dir / "runs" / seed_0 / "eval.csv").write_bytes((reuse_study_runs.STUDY / study_seed_0 / "eval.csv").read_bytes())
-    report = reuse_study_runs.reuse(grid_dir, reuse_study_runs.STUDY, dict([twin, other_seed, paper]), dry_run=False)
-    assert [r["action"] for r in report] == [
-        "copied", "settings differ: seed: 2 against 1",
-        "settings differ: anneal_lr: True against False; gamma: 0.9 against 0.925"]
-    copied, source = grid_dir / "runs" / twin[0], reuse_study_runs.STUDY / twin[1]
-    for name in ("args.json", "eval.csv", "test.json"):
-        assert (copied / name).read_bytes() == (source / name).read_bytes()
-    assert json.loads((copied / "reused_from.json").read_text())["source"] == f"bench/results/study/{twin[1]}"
-    assert not (grid_dir / "runs" / other_seed[0]).exists() and not (grid_dir / "runs" / paper[0]).exists()
-    budget = grid.BUDGETS["tables"]
-    spec = next(s for s in grid.build_grid(budget) if s.name == twin[0])
-    assert grid.run_state(spec, budget, copied) == "done"  # the grid skips it
-    again = reuse_study_runs.reuse(grid_dir, reuse_study_runs.STUDY, dict([twin]), dry_run=False)
-    assert again[0]["action"] == "the grid run has files of its own: left alone"
-    # the highway preset given by flags (the grid) and by --env-config (the study) is one setting
-    highway = next(spec for spec in grid.build_grid(budget) if spec.name == "highway__decision_perceiver__nine__mdefault__s2")
-    study_twin = reuse_study_runs.STUDY / reuse_study_runs.PAIRS[highway.name]
-    assert reuse_study_runs.differences(reuse_study_runs.grid_settings(highway, budget),
-                                        reuse_study_runs.study_settings(study_twin)) == []
-    assert reuse_study_runs.reuse(grid_dir, reuse_study_runs.STUDY, {highway.name: reuse_study_runs.PAIRS[highway.name]},
-                                  dry_run=True, checks={})[0]["action"] == "no seed-0 check for this cell"
-    # the tables mark the reused seed beside the grid's own seed 0
-    assert _run_script("bench/comparison.py", "--grid", grid_dir, timeout=120).returncode == 0
-    table = (grid_dir / "comparison.md").read_text()
-    assert "| DecisionPerceiver | 2 (1 from the study) |" in table and "copied by bench/reuse_study_runs.py" in table
+def test_study_checks_compare_first_evaluations_only_where_every_resolved_setting_is_equal(tmp_path, monkeypatch):
+    study, budget, grid_dir = check_study_runs.STUDY, grid.BUDGETS["tables"], tmp_path / "tables"
+    specs = {spec.name: spec for spec in grid.build_grid(budget)}
+    # every committed pair is of equal settings; the highway preset by flags (the grid) and by --env-config
+    # (the study) is one setting
+    for name, source in check_study_runs.PAIRS.items():
+        assert check_study_runs.differences(check_study_runs.grid_settings(specs[name], budget),
+                                            check_study_runs.study_settings(study / source)) == [], name
+    same, changed, missing = ("roundabout__decision_perceiver__nine__mdefault__s0", "roundabout__decision_perceiver__"
+                              "nine__mdefault__s0__paper", "intersection__decision_perceiver__nine__mdefault__s1")
+    pairs = {same: "roundabout-screen/gamma0.8__s0", changed: "roundabout-screen/paper__s0",
+             missing: "intersection-screen/gamma0.8__s1",
+             "intersection__decision_perceiver__nine__mdefault__s2": "intersection-screen/gamma0.8__s1",
+             "highway__decision_perceiver__nine__mdefault__s1": "highway-confirm/gamma0.925_lanes10__s1"}
+    for name in (same, changed):
+        (grid_dir / "runs" / name).mkdir(parents=True)
+    (grid_dir / "runs" / same / "eval.csv").write_bytes((study / pairs[same] / "eval.csv").read_bytes())
+    header, first, *rest = (study / pairs[changed] / "eval.csv").read_text().splitlines(keepends=True)
+    cells = first.split(",")
+    cells[2] = repr(float(cells[2]) + 1e-12)  # velocity_mean, one digit at the end
+    (grid_dir / "runs" / changed / "eval.csv").write_text(header + ",".join(cells) + "".join(rest))
+    checks = check_study_runs.check(grid_dir, study, pairs, scratch=None)
+    outcomes = {c["run"]: (c["outcome"], c.get("differences")) for c in checks}
+    assert outcomes == {
+        same: ("same first evaluation", []),
+        changed: ("differs", [f"velocity_mean: {cells[2]} against {first.split(',')[2]}"]),
+        missing: ("no first evaluation yet (--retrain trains one)", None),
+        "intersection__decision_perceiver__nine__mdefault__s2": ("settings differ", ["seed: 2 against 1"]),
+        "highway__decision_perceiver__nine__mdefault__s1": (
+            "settings differ", ["anneal_lr: True against False", "gamma: 0.9 against 0.925"])}
+    assert json.loads((grid_dir / "study_checks.json").read_text()) == checks
+    assert check_study_runs.main(["--grid", str(grid_dir)]) == 0  # the committed pairs: none of unequal settings
+    # --retrain: the grid's own command for the run the grid lacks; its evaluation stands until the grid's run
+    commands = []
+
+    def retrained(command, work):
+        commands.append(command)
+        return check_study_runs.first_evaluation(study / pairs[missing] / "eval.csv")
+    monkeypatch.setattr(check_study_runs, "retrain_to_first_evaluation", retrained)
+    retrain = check_study_runs.check(grid_dir, study, {missing: pairs[missing]}, scratch=tmp_path / "scratch")
+    assert commands == [grid.train_command(specs[missing], budget, tmp_path / "scratch" / missing / "run", [])]
+    assert retrain[0]["outcome"] == "same first evaluation"
+    assert retrain[0]["evaluation from"].startswith("retrained to its first evaluation: python train.py --env intersection")
+    assert check_study_runs.check(grid_dir, study, {missing: pairs[missing]}, scratch=None) == retrain
+    (grid_dir / "runs" / missing).mkdir()
+    (grid_dir / "runs" / missing / "eval.csv").write_text(header + first)  # the grid's own run, at last
+    own = check_study_runs.check(grid_dir, study, {missing: pairs[missing]}, scratch=None)[0]
+    assert (own["evaluation from"], own["outcome"]) == ("the grid's run", "differs") and len(commands) == 1
+
+
+def test_train_py_against_sb3_uses_the_grids_paper_settings_roundabout_runs_and_the_committed_table_says_so():
+    """The study's own paper-settings roundabout runs are not reproduced (study_checks.json), so the SB3
+    comparison reads the grid's; highway-fast keeps the study's."""
+    runs = {env: {learner: dirs for learner, _, dirs in learning_study.sb3_comparison_runs(env)}
+            for env in learning_study.SB3_COMPARISON}
+    tables = ROOT / "bench" / "results" / "tables" / "runs"
+    assert runs["roundabout"]["train.py"] == {
+        s: tables / f"roundabout__decision_perceiver__nine__mdefault__s{s}__paper" for s in (0, 1, 2)}
+    assert runs["highway-fast"]["train.py"] == {
+        s: learning_study.RESULTS / "highway-fast-screen" / f"paper__s{s}" for s in (0, 1)}
+    assert runs["roundabout"]["SB3"][2] == learning_study.RESULTS / "roundabout-sb3" / "sb3__s2"
+    velocity = [json.loads((d / "test.json").read_text())["velocity_mean"] for d in runs["roundabout"]["train.py"].values()]
+    table = (learning_study.RESULTS / "sb3_vs_train.md").read_text()
+    assert (f"| roundabout | train.py, the comparison grid's runs | 0, 1, 2 | **{np.mean(velocity):.2f}** "
+            f"({', '.join(f'{v:.2f}' for v in velocity)}) |") in table
+
+
+def test_a_retrain_stops_at_its_first_evaluation(tmp_path):
+    """The retrain waits for a complete first row, then stops the command with SIGTERM; a command that
+    exits before it says so with its status."""
+    run_dir = tmp_path / "run"
+    fake_train = f"""
+import pathlib, signal, sys, time
+signal.signal(signal.SIGTERM, lambda *a: (pathlib.Path({str(tmp_path)!r}, "stopped").write_text("yes"), sys.exit(143)))
+run = pathlib.Path({str(run_dir)!r}); run.mkdir()
+with open(run / "eval.csv", "w") as f:
+    f.write("global_step,velocity_mean,wall_time_s\\n26112,5.5"); f.flush(); time.sleep(0.5)
+    f.write("9,12.0\\n"); f.flush()
+time.sleep(60)
+"""
+    row = check_study_runs.retrain_to_first_evaluation([sys.executable, "-c", fake_train], run_dir, poll_s=0.05)
+    assert row == {"global_step": "26112", "velocity_mean": "5.59", "wall_time_s": "12.0"}
+    assert (tmp_path / "stopped").read_text() == "yes"
+    with pytest.raises(RuntimeError, match="exited with 3 before its first evaluation"):
+        check_study_runs.retrain_to_first_evaluation([sys.executable, "-c", "raise SystemExit(3)"],
+                                                     tmp_path / "never", poll_s=0.05)
+    assert check_study_runs.row_differences({"a": "1.0", "wall_time_s": "5"}, {"a": "1.00", "wall_time_s": "7"}) == [
+        "a: 1.0 against 1.00"]
 
 
 def test_the_readme_shows_what_the_committed_runs_give(tmp_path):

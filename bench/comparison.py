@@ -87,22 +87,12 @@ def finished_runs(grid_dir: Path, budget: grid.Budget) -> dict[tuple, list[Path]
 def cell_numbers(run_dirs: list[Path]) -> dict:
     """Mean and std across seeds of each seed's test mean (early termination in %)."""
     tests = [json.loads((d / "test.json").read_text()) for d in run_dirs]
-    numbers = {"seeds": len(tests), "train_seeds": sorted(t["train_seed"] for t in tests),
-               "reused": sum((d / "reused_from.json").is_file() for d in run_dirs)}  # bench/reuse_study_runs.py
+    numbers = {"seeds": len(tests), "train_seeds": sorted(t["train_seed"] for t in tests)}
     for key, *_ in METRICS:
         scale = 100.0 if key == "early_termination" else 1.0
         per_seed = np.array([np.mean(t["per_episode"][key]) for t in tests], dtype=float) * scale
         numbers[key] = {"mean": float(per_seed.mean()), "std": float(per_seed.std()), "per_seed": per_seed.tolist()}
     return numbers
-
-
-def seeds_text(row: dict) -> str:
-    """The seeds column: how many, and how many of them are the learning study's runs."""
-    return f"{row['seeds']}" + (f" ({row['reused']} from the study)" if row["reused"] else "")
-
-
-REUSED_NOTE = ("Seeds \"from the study\": the learning study's runs of the same resolved settings, copied by "
-               "bench/reuse_study_runs.py instead of trained again (train.py's runs are bit-reproducible).")
 
 
 def _seeds(count: int) -> str:
@@ -143,10 +133,8 @@ def comparison_tables(cells: dict) -> tuple[str, dict]:
                 cells_text += [f"{text} ± {row[key]['std']:.{digits}f}",
                                f"{paper[paper_index]:.{digits}f} ± {paper[paper_index + 1]:.{digits}f}"]
             name = evaluate.MODEL_DISPLAY_NAMES[model]
-            lines.append(f"| {name} | {seeds_text(row)} | " + " | ".join(cells_text) + " |")
+            lines.append(f"| {name} | {row['seeds']} | " + " | ".join(cells_text) + " |")
         lines.append("")
-    if any(row["reused"] for rows in numbers.values() for row in rows.values()):
-        lines += [REUSED_NOTE, ""]
     return "\n".join(lines), numbers
 
 
@@ -198,7 +186,7 @@ def ablation_tables(cells: dict, budget: grid.Budget) -> tuple[str, dict]:
         lines += [f"**Fig. 5: nine against five actions** ({scenario}, DecisionPerceiver)", "",
                   "| actions | seeds | " + " | ".join(label for _, label, *_ in METRICS) + " |",
                   "|---|---:|" + "---:|" * len(METRICS)]
-        lines += [f"| {a} | {seeds_text(row)} | " + " | ".join(cell_text(row, key) for key, *_ in METRICS) + " |"
+        lines += [f"| {a} | {row['seeds']} | " + " | ".join(cell_text(row, key) for key, *_ in METRICS) + " |"
                   for a, row in actions.items()]
         lines.append("")
     scaling = {m: cell_numbers(cells[("scalability", scenario, m)]) for m in budget.max_vehicles_grid
@@ -212,11 +200,9 @@ def ablation_tables(cells: dict, budget: grid.Budget) -> tuple[str, dict]:
             before = scaling.get(m - 5)
             change = (f"{100 * (row['velocity']['mean'] / before['velocity']['mean'] - 1):+.1f} %"
                       if before else "")
-            lines.append(f"| {m} | {seeds_text(row)} | {cell_text(row, 'velocity')} | {change} | "
+            lines.append(f"| {m} | {row['seeds']} | {cell_text(row, 'velocity')} | {change} | "
                          f"{cell_text(row, 'early_termination')} |")
         lines.append("")
-    if any(row["reused"] for rows in numbers.values() for row in rows.values()):
-        lines += [REUSED_NOTE, ""]
     return "\n".join(lines), numbers
 
 
@@ -490,9 +476,8 @@ def readme_block(found: dict, budget: grid.Budget, figures: dict[str, str]) -> s
             lines.extend([f"![{caption}]({figures[name]})", ""])
 
     figure("fig3_velocity.png", "Fig. 3: evaluation velocity against training steps")
-    if ablations:  # the note on copied seeds once, under the first table that has it
-        shown = ablations.replace(REUSED_NOTE, "") if REUSED_NOTE in table else ablations
-        lines.extend([shown.strip(), ""])
+    if ablations:
+        lines.extend([ablations.strip(), ""])
     figure("fig5_actions.png", "Fig. 5: evaluation return against training steps, nine and five actions")
     figure("scalability.png", "Input scalability: test velocity and early termination against M")
     lines += [*textwrap.wrap("The paper's claims, judged by the rule in each verdict (a claim waits until every "

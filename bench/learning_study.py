@@ -271,6 +271,20 @@ def plot_curves(plan: str, env: str, floors: dict) -> None:
 
 SB3_COMPARISON = {"roundabout": ("roundabout-screen", "roundabout-sb3"),
                   "highway-fast": ("highway-fast-screen", "highway-fast-sb3")}
+# train.py's paper-settings roundabout runs are the comparison grid's: the study's own (roundabout-screen/
+# paper__s*) came from a working tree under edit, and the code committed with them gives other runs
+# (bench/results/tables/rerun_paper_s0/README.md).
+TABLES_RUNS = ROOT / "bench" / "results" / "tables" / "runs"
+TRAIN_PY_RUNS = {"roundabout": {seed: TABLES_RUNS / f"roundabout__decision_perceiver__nine__mdefault__s{seed}__paper"
+                                for seed in (0, 1, 2)}}
+
+
+def sb3_comparison_runs(env: str) -> list[tuple[str, str, dict[int, Path]]]:
+    """(learner, colour, {seed: run directory}) of train.py and SB3 at the paper's settings on env."""
+    train_plan, sb3_plan = SB3_COMPARISON[env]
+    study = {learner: {seed: run_dir(plan, variant, seed) for v, seed in PLANS[plan][5] if v == variant}
+             for learner, plan, variant in (("train.py", train_plan, "paper"), ("SB3", sb3_plan, "sb3"))}
+    return [("train.py", "tab:blue", TRAIN_PY_RUNS.get(env, study["train.py"])), ("SB3", "tab:red", study["SB3"])]
 
 
 def compare_sb3() -> Path:
@@ -285,12 +299,10 @@ def compare_sb3() -> Path:
     lines = ["# train.py against Stable-Baselines3 PPO: same network, envs and paper settings, 1e5 steps",
              "", "| scenario | learner | seeds | velocity m/s (per seed) | early termination % (per seed) |",
              "|---|---|---|---|---|"]
-    for (env, plans), (speed_axis, early_axis) in zip(SB3_COMPARISON.items(), axes):
-        for learner, plan, variant, colour in (("train.py", plans[0], "paper", "tab:blue"),
-                                               ("SB3", plans[1], "sb3", "tab:red")):
+    for env, (speed_axis, early_axis) in zip(SB3_COMPARISON, axes):
+        for learner, colour, runs in sb3_comparison_runs(env):
             tests = []
-            for seed in sorted(s for v, s in PLANS[plan][5] if v == variant):
-                directory = run_dir(plan, variant, seed)
+            for seed, directory in sorted(runs.items()):
                 curve = read_eval_csv(directory)
                 if curve is None or status(directory) != "done":
                     continue
@@ -302,7 +314,8 @@ def compare_sb3() -> Path:
             if tests:
                 velocity = [t["velocity_mean"] for _, t in tests]
                 early = [100 * t["early_termination_rate"] for _, t in tests]
-                lines.append(f"| {env} | {learner} | {', '.join(str(s) for s, _ in tests)} "
+                source = ", the comparison grid's runs" if env in TRAIN_PY_RUNS and learner == "train.py" else ""
+                lines.append(f"| {env} | {learner}{source} | {', '.join(str(s) for s, _ in tests)} "
                              f"| **{np.mean(velocity):.2f}** ({', '.join(f'{v:.2f}' for v in velocity)}) "
                              f"| **{np.mean(early):.1f}** ({', '.join(f'{e:.1f}' for e in early)}) |")
         label_axes(speed_axis, early_axis, title=env)
