@@ -7,9 +7,11 @@ settings equal a `tables` grid run's is compared with that grid run at their fir
 The learning study (bench/learning_study.py) trained DecisionPerceiver with each preset's settings
 before the presets had names: `--gamma 0.8` for `--preset short-horizon`, `--gamma 0.9 --anneal-lr
 --env-config '{"position_scale": [100, 10]}'` for `--preset highway`. train.py's runs are
-bit-reproducible, so a study run made by committed code is the grid run of the same settings, to the
-last digit. But the study trained from a working tree while code was being written in it, so a run
-could start from code no commit holds. This script says which of its runs today's code gives.
+meant to be bit-reproducible, so a study run made by committed code should be the grid run of the same
+settings, to the last digit. But the study trained from a working tree while code was being written in
+it, and on the intersection a retrain of the grid's own seed 0 differed from the grid's run
+(bench/results/tables/rerun_intersection_s0.json): a difference here says the runs differ, not why.
+This script says which of the study's runs today's code gave again.
 
 For each pair of PAIRS, both runs' train.py settings are resolved (the grid's command parsed by
 train.py's own parser, presets applied; the study's args.json) and every setting is compared but the
