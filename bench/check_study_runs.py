@@ -40,6 +40,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
+import checkpoint  # noqa: E402
 import grid  # noqa: E402
 import train  # noqa: E402
 
@@ -144,21 +145,22 @@ def check(grid_dir: Path, study: Path, pairs: dict, scratch: Path | None) -> lis
         elif ours is None and scratch is None:
             entry.update(outcome="no first evaluation yet (--retrain trains one)")
         else:
-            entry["evaluation from"] = "the grid's run"
+            origin = "the grid's run"
             if ours is None:
                 work = scratch / name / "run"
                 work.parent.mkdir(parents=True, exist_ok=True)
                 command = grid.train_command(spec, budget, work, [])
-                entry["evaluation from"] = ("retrained to its first evaluation: "
-                                            + " ".join(["python", *command[1:]]).replace(str(work), "RUN_DIR"))
+                origin = ("retrained to its first evaluation: "
+                          + " ".join(["python", *command[1:]]).replace(str(work), "RUN_DIR"))
                 ours = retrain_to_first_evaluation(command, work)
-            diff = row_differences(ours, first_evaluation(study_dir / "eval.csv"))
-            entry.update(outcome="differs" if diff else "same first evaluation", differences=diff,
-                         ours=ours, study_row=first_evaluation(study_dir / "eval.csv"))
+            study_row = first_evaluation(study_dir / "eval.csv")
+            diff = row_differences(ours, study_row)
+            entry.update({"evaluation from": origin, "outcome": "differs" if diff else "same first evaluation",
+                          "differences": diff, "ours": ours, "study_row": study_row})
         checks.append(entry)
         print(f"{name} <- {source}: {entry['outcome']}" + (": " + "; ".join(entry["differences"])
                                                           if entry.get("differences") else ""), flush=True)
-        (grid_dir / "study_checks.json").write_text(json.dumps(checks, indent=2) + "\n")
+        checkpoint.write_atomic(grid_dir / "study_checks.json", json.dumps(checks, indent=2) + "\n")
     return checks
 
 

@@ -272,7 +272,7 @@ def plot_curves(plan: str, env: str, floors: dict) -> None:
 SB3_COMPARISON = {"roundabout": ("roundabout-screen", "roundabout-sb3"),
                   "highway-fast": ("highway-fast-screen", "highway-fast-sb3")}
 # train.py's paper-settings roundabout runs are the comparison grid's: the study's own (roundabout-screen/
-# paper__s*) came from a working tree under edit, and the code committed with them gives other runs
+# paper__s*) are not given again by a rerun, of today's code or of the commit that recorded them
 # (bench/results/tables/rerun_paper_s0/README.md).
 TABLES_RUNS = ROOT / "bench" / "results" / "tables" / "runs"
 TRAIN_PY_RUNS = {"roundabout": {seed: TABLES_RUNS / f"roundabout__decision_perceiver__nine__mdefault__s{seed}__paper"
