@@ -20,15 +20,18 @@ Contents, top-down:
   4. policy.pt: the network alone; model_from_args rebuilds a network from a run's settings
   5. checkpoint.pt: save, load, restore
   6. eval.csv: one row per periodic evaluation
+  7. machine.json: the machine (CPU, PyTorch's kernel set, versions) of each training session
 """
 
 from __future__ import annotations
 
 import csv
 import io
+import json
 import lzma
 import os
 import pickle
+import platform
 import random
 from pathlib import Path
 
@@ -266,3 +269,50 @@ def keep_eval_rows_up_to(path: Path, global_step: int) -> None:
         writer.writeheader()
         writer.writerows(kept)
         write_atomic(path, text.getvalue())
+
+
+# --------------------------------------------------------------------------------------------------
+# 7. machine.json: which machine trained which steps
+# --------------------------------------------------------------------------------------------------
+# A resume is exact on the same kind of machine. Another CPU runs other floating-point kernels
+# (PyTorch dispatches on the instruction set, e.g. AVX2 against AVX-512), which round differently,
+# and PPO amplifies the last-bit differences within a few updates: the same seed then gives another
+# run. machine.json records, per training session, the machine that ran it, so a run says where its
+# numbers came from.
+
+MACHINE_KEYS = ("cpu", "torch_cpu_capability", "torch", "numpy", "python")
+
+
+def machine_info() -> dict:
+    """This machine, as far as a run's numbers depend on it: CPU model, PyTorch's kernel set, versions."""
+    cpu = platform.processor() or platform.machine()
+    try:
+        with open("/proc/cpuinfo") as handle:  # Linux: the model name; platform.processor() says "x86_64"
+            cpu = next((line.split(":", 1)[1].strip() for line in handle if line.startswith("model name")), cpu)
+    except OSError:
+        pass
+    return {"cpu": cpu, "torch_cpu_capability": torch.backends.cpu.get_cpu_capability(),
+            "torch": torch.__version__, "numpy": np.__version__, "python": platform.python_version()}
+
+
+def record_machine(path: Path, global_step: int) -> str | None:
+    """Append this session (from global_step on) to machine.json. Sessions that began after the
+    checkpoint resumed from are dropped (their steps are trained again). Returns a one-line note when
+    the machine differs from the one that trained the steps before, else None."""
+    try:
+        sessions = json.loads(Path(path).read_text())
+    except (OSError, ValueError):
+        sessions = []
+    sessions = [s for s in sessions if isinstance(s, dict) and s.get("from_step", 0) < global_step]
+    this = {"from_step": global_step, **machine_info()}
+    write_atomic(path, json.dumps(sessions + [this], indent=2) + "\n")
+    if not sessions:
+        return None
+    before = sessions[-1]
+    changed = [f"{key} {before.get(key)!r} -> {this[key]!r}" for key in MACHINE_KEYS if before.get(key) != this[key]]
+    if not changed:
+        return None
+    return (f"note: steps {before.get('from_step', 0):,}-{global_step:,} of this run were trained on another machine "
+            f"({'; '.join(changed)}); "
+            f"it continues exactly from its checkpoint, but its numbers from here will not equal those that "
+            f"machine would have given (floating-point kernels differ between CPUs)")

@@ -1904,6 +1904,33 @@ def test_resume_is_exact(tmp_path, async_envs):
             {k: v for k, v in straight_row.items() if k != "wall_time_s"}
 
 
+def test_machine_json_records_each_session_and_a_resume_on_another_cpu_says_so(tmp_path, monkeypatch, capsys):
+    """Bit-exactness holds on one kind of CPU only, so each session's machine is kept; a resume on
+    another one prints a note naming both, and a resume from an earlier checkpoint forgets the
+    sessions after it (their steps are trained again)."""
+    run = Path(train.train(_args(tmp_path / "run", total_timesteps=32, num_steps=16)))
+    here = checkpoint.machine_info()
+    assert json.loads((run / "machine.json").read_text()) == [{"from_step": 0, **here}]
+    assert "another machine" not in capsys.readouterr().err  # a fresh run: nothing to compare with
+
+    train.train(train.Args(resume=str(run), total_timesteps=64, progress=False))
+    assert [s["from_step"] for s in json.loads((run / "machine.json").read_text())] == [0, 32]
+    assert "another machine" not in capsys.readouterr().err  # same machine: no note
+
+    other = {**here, "cpu": "Other CPU 9000", "torch_cpu_capability": "AVX512"}
+    monkeypatch.setattr(checkpoint, "machine_info", lambda: dict(other))
+    train.train(train.Args(resume=str(run), total_timesteps=96, progress=False))
+    sessions = json.loads((run / "machine.json").read_text())
+    assert [s["from_step"] for s in sessions] == [0, 32, 64] and sessions[-1] == {"from_step": 64, **other}
+    err = capsys.readouterr().err
+    assert (f"steps 32-64 of this run were trained on another machine (cpu {here['cpu']!r} -> 'Other CPU 9000'; "
+            f"torch_cpu_capability {here['torch_cpu_capability']!r} -> 'AVX512')") in err
+
+    # a session starting at step 32 again (a resume from an older checkpoint) replaces those from 32 on
+    assert "steps 0-32 of this run" in checkpoint.record_machine(run / "machine.json", 32)
+    assert json.loads((run / "machine.json").read_text()) == [{"from_step": 0, **here}, {"from_step": 32, **other}]
+
+
 def test_env_snapshot_is_compressed_and_old_uncompressed_checkpoints_still_resume_exactly(tmp_path):
     run = train.train(_args(tmp_path / "run", total_timesteps=32))
     path = Path(run) / "checkpoint.pt"
@@ -3891,6 +3918,8 @@ def test_study_checks_compare_first_evaluations_only_where_every_resolved_settin
     for name in (same, changed):
         (grid_dir / "runs" / name).mkdir(parents=True)
     (grid_dir / "runs" / same / "eval.csv").write_bytes((study / pairs[same] / "eval.csv").read_bytes())
+    (grid_dir / "runs" / same / "machine.json").write_text(json.dumps(  # two sessions, two CPUs
+        [{"from_step": 0, "cpu": "CPU A"}, {"from_step": 64, "cpu": "CPU B"}, {"from_step": 96, "cpu": "CPU A"}]))
     header, first, *rest = (study / pairs[changed] / "eval.csv").read_text().splitlines(keepends=True)
     cells = first.split(",")
     cells[2] = repr(float(cells[2]) + 1e-12)  # velocity_mean, one digit at the end
@@ -3905,6 +3934,8 @@ def test_study_checks_compare_first_evaluations_only_where_every_resolved_settin
         "highway__decision_perceiver__nine__mdefault__s1": (
             "settings differ", ["anneal_lr: True against False", "gamma: 0.9 against 0.925"])}
     assert json.loads((grid_dir / "study_checks.json").read_text()) == checks
+    assert next(c for c in checks if c["run"] == same)["cpus"] == {
+        "ours": ["CPU A", "CPU B"], "study": "not recorded (trained before train.py wrote machine.json)"}
     assert check_study_runs.main(["--grid", str(grid_dir)]) == 0  # the committed pairs: none of unequal settings
     # --retrain: the grid's own command for the run the grid lacks; its evaluation stands until the grid's run
     commands = []

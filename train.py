@@ -7,16 +7,18 @@
     python train.py --help                                    # every setting, with its default
 
 A run directory runs/{env}__{model}__{seed}__{time}/ receives args.json, eval.csv (one row per
-evaluation), TensorBoard events (`tensorboard --logdir runs`), and policy.pt (the network alone) with
-checkpoint.pt (everything a resume needs), both at each evaluation, every --checkpoint-minutes, at the
-end, and before stopping on Ctrl-C or SIGTERM (which then exits with one line, status 130 or 143).
+evaluation), machine.json (the CPU and library versions of each session), TensorBoard events
+(`tensorboard --logdir runs`), and policy.pt (the network alone) with checkpoint.pt (everything a
+resume needs), both at each evaluation, every --checkpoint-minutes, at the end, and before stopping on
+Ctrl-C or SIGTERM (which then exits with one line, status 130 or 143).
 
 Defaults are the paper's (§III-A, Stable-Baselines3 PPO otherwise): DecisionPerceiver, nine actions,
 24 environments x 64 steps, minibatch 128, 10 epochs, γ 0.95, GAE λ 0.95, value coefficient 0.25,
 entropy coefficient 0, clip 0.2, Adam lr 3e-4, gradient norm 0.5, a budget of 1e6 steps (3e6 on the
 roundabout), and a greedy evaluation every 1e5 steps on 200 episodes.
 
-Resume is exact (checkpoint.py): N steps then --resume to 2N gives the same network as 2N steps.
+Resume is exact (checkpoint.py): N steps then --resume to 2N gives the same network as 2N steps,
+on the same kind of CPU (another CPU's floating-point kernels round differently).
 
 Contents, top-down:
   1. Args: the paper's settings as defaults, one field per command-line flag
@@ -234,6 +236,8 @@ def train(args: Args) -> str:
             checkpoint.keep_eval_rows_up_to(run_dir / "eval.csv", counters["global_step"])
         last_saved_step, last_saved_time = counters["global_step"], time.monotonic()
         log = RunLog(run_dir, args, counters["global_step"], batch_size)
+        if note := checkpoint.record_machine(run_dir / "machine.json", counters["global_step"]):
+            log.bar.write(f"train.py: {note}", file=sys.stderr)
         try:
             # ---- the PPO loop: collect a rollout, compute advantages, optimise, log, evaluate ----
             while counters["global_step"] < args.total_timesteps:

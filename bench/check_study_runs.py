@@ -8,10 +8,11 @@ The learning study (bench/learning_study.py) trained DecisionPerceiver with each
 before the presets had names: `--gamma 0.8` for `--preset short-horizon`, `--gamma 0.9 --anneal-lr
 --env-config '{"position_scale": [100, 10]}'` for `--preset highway`. train.py's runs are
 meant to be bit-reproducible, so a study run made by committed code should be the grid run of the same
-settings, to the last digit. But the study trained from a working tree while code was being written in
-it, and on the intersection a retrain of the grid's own seed 0 differed from the grid's run
-(bench/results/tables/rerun_intersection_s0.json): a difference here says the runs differ, not why.
-This script says which of the study's runs today's code gave again.
+settings, to the last digit, when both were trained on the same kind of CPU: another CPU's
+floating-point kernels round differently (bench/cpu_kernels.py), and the run diverges within a few
+updates (bench/results/tables/rerun_intersection_s0.json). A run's machine.json names its CPU; the
+study's runs and the grid's before 2026-12-21 have none, and were trained on the earlier Intel Xeon VM.
+This script says which of the study's runs the grid's runs repeat.
 
 For each pair of PAIRS, both runs' train.py settings are resolved (the grid's command parsed by
 train.py's own parser, presets applied; the study's args.json) and every setting is compared but the
@@ -124,6 +125,14 @@ def retrain_to_first_evaluation(command: list[str], run_dir: Path, poll_s: float
     return row
 
 
+def cpus(run_dir: Path) -> list[str] | str:
+    """The CPUs that trained a run, from its machine.json (train.py writes one per session)."""
+    try:
+        return list(dict.fromkeys(s["cpu"] for s in json.loads((run_dir / "machine.json").read_text())))
+    except (OSError, ValueError, KeyError, TypeError):
+        return "not recorded (trained before train.py wrote machine.json)"
+
+
 def check(grid_dir: Path, study: Path, pairs: dict, scratch: Path | None) -> list[dict]:
     """Compare each pair's first evaluations; retrain a grid run that has none when scratch is given."""
     budget = grid.BUDGETS["tables"]
@@ -145,18 +154,19 @@ def check(grid_dir: Path, study: Path, pairs: dict, scratch: Path | None) -> lis
         elif ours is None and scratch is None:
             entry.update(outcome="no first evaluation yet (--retrain trains one)")
         else:
-            origin = "the grid's run"
+            origin, trained_by = "the grid's run", grid_dir / "runs" / name
             if ours is None:
                 work = scratch / name / "run"
                 work.parent.mkdir(parents=True, exist_ok=True)
                 command = grid.train_command(spec, budget, work, [])
                 origin = ("retrained to its first evaluation: "
                           + " ".join(["python", *command[1:]]).replace(str(work), "RUN_DIR"))
-                ours = retrain_to_first_evaluation(command, work)
+                ours, trained_by = retrain_to_first_evaluation(command, work), work
             study_row = first_evaluation(study_dir / "eval.csv")
             diff = row_differences(ours, study_row)
             entry.update({"evaluation from": origin, "outcome": "differs" if diff else "same first evaluation",
-                          "differences": diff, "ours": ours, "study_row": study_row})
+                          "differences": diff, "ours": ours, "study_row": study_row,
+                          "cpus": {"ours": cpus(trained_by), "study": cpus(study_dir)}})
         checks.append(entry)
         print(f"{name} <- {source}: {entry['outcome']}" + (": " + "; ".join(entry["differences"])
                                                           if entry.get("differences") else ""), flush=True)

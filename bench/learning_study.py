@@ -272,8 +272,8 @@ def plot_curves(plan: str, env: str, floors: dict) -> None:
 SB3_COMPARISON = {"roundabout": ("roundabout-screen", "roundabout-sb3"),
                   "highway-fast": ("highway-fast-screen", "highway-fast-sb3")}
 # train.py's paper-settings roundabout runs are the comparison grid's: the study's own (roundabout-screen/
-# paper__s*) are not given again by a rerun, of today's code or of the commit that recorded them
-# (bench/results/tables/rerun_paper_s0/README.md).
+# paper__s*) were trained on the earlier machine's CPU, and a rerun on today's gives other runs
+# (bench/results/tables/rerun_paper_s0/README.md), of today's code and of the study's commit alike.
 TABLES_RUNS = ROOT / "bench" / "results" / "tables" / "runs"
 TRAIN_PY_RUNS = {"roundabout": {seed: TABLES_RUNS / f"roundabout__decision_perceiver__nine__mdefault__s{seed}__paper"
                                 for seed in (0, 1, 2)}}
