@@ -19,7 +19,10 @@ with the portable ones that a CPU without AVX would get:
 
 If the weights differ with the kernel set, a retrain on another CPU is not expected to repeat a run
 to the last digit either; train.py's machine.json records the CPU of every training session for that
-reason. Results: bench/results/cpu_kernels.json, with this machine's checkpoint.machine_info().
+reason. The simulator can be equal here and still differ elsewhere: on a CPU with AVX-512 numpy and
+OpenBLAS take other paths than the portable ones (bench/exactness_probe.py's two results files: np.dot
+fused, np.tan and others not the C library's). Results: bench/results/cpu_kernels.json, with this
+machine's checkpoint.machine_info().
 """
 
 from __future__ import annotations

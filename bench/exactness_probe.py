@@ -15,7 +15,11 @@ replacement gives a different double:
   ufunc_array     np.f(x) on a 1-element float against np.f over an array of all samples
   ufunc_vs_math   np.f(x) against the C library's (Python's math.f)
 
-Results: bench/results/exactness_probe.json.
+Results: bench/results/exactness_probe.json (the project's earlier Intel Xeon VM, 2026-12-17) and
+bench/results/exactness_probe_amd_epyc.json (`--out` it; the AMD EPYC VM of 2026-12-21): the answers
+differ between the two CPUs (np.dot fused on the first, not on the second; np.tan, np.arcsin, np.arctan
+and np.power equal to the C library's on the second only), so highway-env itself computes other
+doubles on each.
 """
 
 from __future__ import annotations
@@ -32,6 +36,9 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+import checkpoint  # noqa: E402
 
 
 def fused(a: float, b: float, c: float) -> float:
@@ -78,7 +85,7 @@ def main() -> int:
     result = probe(args.samples, args.seed)
     record = {"command": "python bench/exactness_probe.py " + " ".join(sys.argv[1:]),
               "machine": {"cpus": os.cpu_count(), "processor": platform.processor() or platform.machine(),
-                          "numpy": np.__version__, "python": platform.python_version()},
+                          **checkpoint.machine_info()},  # the answers depend on the CPU: record which
               "result": result}
     print(json.dumps(result, indent=2))
     args.out.write_text(json.dumps(record, indent=2) + "\n")
