@@ -274,10 +274,10 @@ def keep_eval_rows_up_to(path: Path, global_step: int) -> None:
 # --------------------------------------------------------------------------------------------------
 # 7. machine.json: which machine trained which steps
 # --------------------------------------------------------------------------------------------------
-# A resume is exact on the same kind of machine. Another CPU runs other floating-point kernels
-# (PyTorch dispatches on the instruction set, e.g. AVX2 against AVX-512), which round differently,
-# and PPO amplifies the last-bit differences within a few updates: the same seed then gives another
-# run. machine.json records, per training session, the machine that ran it, so a run says where its
+# A resume is exact on the same kind of machine. Another CPU runs other floating-point kernels, in
+# the network (PyTorch dispatches on the instruction set, e.g. AVX2 against AVX-512) and in the
+# simulator (numpy's np.dot is fused on one CPU and not on another), which round differently, and PPO
+# amplifies the last-bit differences within a few updates: the same seed then gives another run. machine.json records, per training session, the machine that ran it, so a run says where its
 # numbers came from.
 
 MACHINE_KEYS = ("cpu", "torch_cpu_capability", "torch", "numpy", "python")
