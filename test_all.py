@@ -58,6 +58,7 @@ sys.path.append(str(REPO / "bench"))  # bench/ holds scripts, not a package; som
 import comparison  # noqa: E402
 import crash_causes  # noqa: E402
 import check_study_runs  # noqa: E402
+import cpu_kernels  # noqa: E402
 import learning_study  # noqa: E402
 
 torch.set_num_threads(1)  # tests run beside env worker processes on 2 cores
@@ -3899,6 +3900,17 @@ def test_the_ablations_tables_plots_and_claims_from_the_grids_action_set_and_sca
         "not confirmed", "M 5→10: -6.7 %; M 10→15: -25.0 %; M 15→20: -20.0 %")
     for figure in ("fig5_actions.png", "scalability.png"):
         assert (grid_dir / figure).stat().st_size > 10_000, figure
+
+
+def test_cpu_kernels_tells_weights_one_ulp_apart_and_its_simulator_digest_repeats():
+    """bench/cpu_kernels.py's verdicts: weights equal only bit for bit (a last-bit change is a
+    difference, with its size), and the simulator digest a function of the scenario alone."""
+    weights = {"w": torch.tensor([1.0, 2.0]), "b": torch.tensor([0.5])}
+    nudged = {**weights, "w": torch.nextafter(weights["w"], torch.tensor(3.0))}  # each one ulp up
+    same = cpu_kernels.compare(weights, {k: v.clone() for k, v in weights.items()})
+    assert same == {"bit_equal": True, "max_abs_difference": 0.0}
+    assert cpu_kernels.compare(weights, nudged) == {"bit_equal": False, "max_abs_difference": 2.0 ** -22}
+    assert cpu_kernels.simulator_digest("roundabout") == cpu_kernels.simulator_digest("roundabout")
 
 
 def test_study_checks_compare_first_evaluations_only_where_every_resolved_setting_is_equal(tmp_path, monkeypatch):
