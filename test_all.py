@@ -3789,6 +3789,23 @@ def _fake_tested_run(grid_dir: Path, spec, velocity: float, crashes: int, steps=
             "length_mean": 10.0, "wall_time_s": 1.0})
 
 
+def test_the_comparison_states_the_fixed_policies_for_scale_from_floors_json(tmp_path):
+    """A network that learned only full throttle must be recognisable beside the tables: the README's
+    results block quotes bench/floors.py's keep-lane and always-faster rows, from the file."""
+    rows = [{"env": "intersection", "policy": "always faster", "velocity_mean": 8.7204, "early_termination_rate": 0.495},
+            {"env": "intersection", "policy": "keep lane", "velocity_mean": 8.7204, "early_termination_rate": 0.495},
+            {"env": "intersection", "policy": "random", "velocity_mean": 5.8, "early_termination_rate": 0.5},
+            {"env": "roundabout", "policy": "keep lane", "velocity_mean": 7.866, "early_termination_rate": 0.205}]
+    (tmp_path / "floors.json").write_text(json.dumps({"rows": rows}))
+    assert comparison.floors_sentence(tmp_path / "floors.json") == (
+        "For scale, fixed policies (`bench/results/floors.json`, test seeds from 20000): intersection keep lane "
+        "8.72 m/s at 49.5 %, always faster 8.72 m/s at 49.5 %; roundabout keep lane 7.87 m/s at 20.5 %.")
+    assert comparison.floors_sentence(tmp_path / "none.json") == ""
+    readme = (ROOT / "README.md").read_text()
+    committed = comparison.floors_sentence()
+    assert "always faster 8.72 m/s at 49.5 %" in committed and " ".join(readme.split()).count(committed) == 1
+
+
 def test_comparison_tables_give_seed_means_and_stds_beside_the_papers_values(tmp_path):
     grid_dir = tmp_path / "tables"
     _fake_tested_run(grid_dir, grid.RunSpec("roundabout", "deepset", seed=0), velocity=8.0, crashes=10)  # 5 %

@@ -452,6 +452,31 @@ README_BEGIN = "<!-- results: written by `python bench/comparison.py --readme` f
 README_END = "<!-- end of results -->"
 
 
+FLOORS = ROOT / "bench" / "results" / "floors.json"
+FLOOR_POLICIES = ("keep lane", "always faster")
+
+
+def floors_sentence(path: Path = FLOORS) -> str:
+    """For scale beside the tables: the fixed policies' test velocity and early termination per
+    scenario, from bench/floors.py's results ("" without them). A network that learned nothing more
+    than full throttle shows as exactly "always faster"."""
+    try:
+        rows = json.loads(Path(path).read_text())["rows"]
+    except (OSError, ValueError, KeyError):
+        return ""
+    parts = []
+    for scenario in ("highway", "intersection", "roundabout"):
+        found = {r["policy"]: r for r in rows if r.get("env") == scenario and r.get("policy") in FLOOR_POLICIES}
+        text = [f"{policy} {found[policy]['velocity_mean']:.2f} m/s at {100 * found[policy]['early_termination_rate']:.1f} %"
+                for policy in FLOOR_POLICIES if policy in found]
+        if text:
+            parts.append(f"{scenario} " + ", ".join(text))
+    if not parts:
+        return ""
+    return (f"For scale, fixed policies (`bench/results/floors.json`, test seeds from {evaluate.TEST_SEED_OFFSET}): "
+            + "; ".join(parts) + ".")
+
+
 def finished_count(cells: dict) -> int:
     """How many runs the cells hold (a run serving several cells counts once)."""
     return len({d for run_dirs in cells.values() for d in run_dirs})
@@ -468,7 +493,7 @@ def readme_block(found: dict, budget: grid.Budget, figures: dict[str, str]) -> s
              f"across seeds of each seed's test mean ({episodes} greedy episodes, their env seeds from "
              f"{evaluate.TEST_SEED_OFFSET} + the training seed on); best bold, second "
              f"underlined, among ours; the paper's value (500 episodes after 1e6 steps, 3e6 on the roundabout) "
-             f"beside it.")
+             f"beside it. " + floors_sentence())
     lines = [README_BEGIN, "", *textwrap.wrap(intro, 100), "", (table or "No comparison run has finished yet.").strip(), ""]
 
     def figure(name: str, caption: str) -> None:
