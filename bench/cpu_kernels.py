@@ -1,7 +1,7 @@
 """Does the CPU's choice of floating-point kernels change a run? Measured on one machine by forcing
 other kernels through the libraries' own switches.
 
-    python bench/cpu_kernels.py                     # intersection, short-horizon, 3 updates (~4 min)
+    python bench/cpu_kernels.py                     # intersection, short-horizon, 3 updates (6.7 min beside the grid)
     python bench/cpu_kernels.py --env roundabout --steps 4608
 
 train.py's runs are bit-reproducible on one machine (test_all.py's resume and seeding tests). But a
