@@ -3774,7 +3774,7 @@ def test_sorted_neighbour_search_equals_the_loop(monkeypatch):
 
 
 def _fake_tested_run(grid_dir: Path, spec, velocity: float, crashes: int, steps=101_376,
-                     eval_returns=(1.0, 1.0)) -> None:
+                     eval_returns=(1.0, 1.0), minutes=1.0) -> None:
     """A finished grid run as its files leave it: test.json of 200 episodes and a two-row eval.csv."""
     run_dir = grid_dir / "runs" / spec.name
     run_dir.mkdir(parents=True)
@@ -3786,7 +3786,7 @@ def _fake_tested_run(grid_dir: Path, spec, velocity: float, crashes: int, steps=
         checkpoint.append_eval_row(run_dir / "eval.csv", {
             "global_step": step, "episodes": 50, "velocity_mean": velocity * step / 101_376, "velocity_std": 1.0,
             "return_mean": eval_return, "return_std": 0.0, "early_termination_rate": 0.0, "crash_rate": 0.0,
-            "length_mean": 10.0, "wall_time_s": 1.0})
+            "length_mean": 10.0, "wall_time_s": 60.0 * minutes * step / 101_376})
 
 
 def test_the_comparison_states_the_fixed_policies_for_scale_from_floors_json(tmp_path):
@@ -3808,11 +3808,17 @@ def test_the_comparison_states_the_fixed_policies_for_scale_from_floors_json(tmp
 
 def test_comparison_tables_give_seed_means_and_stds_beside_the_papers_values(tmp_path):
     grid_dir = tmp_path / "tables"
-    _fake_tested_run(grid_dir, grid.RunSpec("roundabout", "deepset", seed=0), velocity=8.0, crashes=10)  # 5 %
-    _fake_tested_run(grid_dir, grid.RunSpec("roundabout", "deepset", seed=1), velocity=10.0, crashes=0)
-    _fake_tested_run(grid_dir, grid.RunSpec("roundabout", "decision_perceiver", seed=0), velocity=9.5, crashes=2)
-    _fake_tested_run(grid_dir, grid.RunSpec("roundabout", "lffds", seed=0, preset="paper"), velocity=3.0, crashes=0)
-    _fake_tested_run(grid_dir, grid.RunSpec("roundabout", "lffds", seed=1), velocity=7.0, crashes=0, steps=50_000)
+    _fake_tested_run(grid_dir, grid.RunSpec("roundabout", "deepset", seed=0), velocity=8.0, crashes=10, minutes=20)  # 5 %
+    _fake_tested_run(grid_dir, grid.RunSpec("roundabout", "deepset", seed=1), velocity=10.0, crashes=0, minutes=40)
+    _fake_tested_run(grid_dir, grid.RunSpec("roundabout", "decision_perceiver", seed=0), velocity=9.5, crashes=2,
+                     minutes=30)
+    _fake_tested_run(grid_dir, grid.RunSpec("roundabout", "lffds", seed=0, preset="paper"), velocity=3.0, crashes=0,
+                     minutes=10)
+    _fake_tested_run(grid_dir, grid.RunSpec("roundabout", "lffds", seed=1), velocity=7.0, crashes=0, steps=50_000,
+                     minutes=1000)
+    # one run in three cells (main, nine actions, M = 10), timed once
+    _fake_tested_run(grid_dir, grid.RunSpec("highway", "decision_perceiver", seed=0), velocity=28.0, crashes=0,
+                     minutes=90)
     result = _run_script("bench/comparison.py", "--grid", grid_dir, timeout=120)
     assert result.returncode == 0, result.stderr
     numbers = json.loads((grid_dir / "comparison.json").read_text())
@@ -3822,6 +3828,13 @@ def test_comparison_tables_give_seed_means_and_stds_beside_the_papers_values(tmp
     assert main["deepset"]["early_termination"]["mean"] == pytest.approx(2.5)
     assert main["deepset"]["early_termination"]["std"] == pytest.approx(2.5)
     assert numbers["paper-settings/roundabout"]["lffds"]["velocity"]["mean"] == 3.0
+    # training wall time per scenario: the finished runs' last wall_time_s, the unfinished LFFDS run left out
+    assert numbers["training_minutes"]["roundabout"] == pytest.approx(
+        {"runs": 4, "min": 10.0, "median": 25.0, "max": 40.0, "total_h": 100 / 60})
+    assert numbers["training_minutes"]["highway"]["runs"] == 1
+    assert comparison.training_times_sentence(numbers["training_minutes"]).endswith(
+        "highway 1 run, 90 min, 1.5 h; roundabout 4 runs, 10-40 min (median 25), 1.7 h; 3.2 h in all.")
+    assert comparison.training_times_sentence({}) == ""
     table = (grid_dir / "comparison.md").read_text()
     # DecisionPerceiver is faster and crashes less (1.0 % against 2.5 %): bold; DeepSet second, underlined;
     # the paper's value beside each

@@ -24,6 +24,7 @@ import time
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+import checkpoint  # noqa: E402
 import envs  # noqa: E402
 
 DEFAULT_STEPS = {"highway": 100, "highway-fast": 300, "intersection": 300, "roundabout": 300}
@@ -97,7 +98,7 @@ def main() -> None:
     result = {
         "command": " ".join(["python", "bench/bench_fastsim.py", *sys.argv[1:]]),
         "actions": args.actions, "seed": args.seed,
-        "machine": {"cpus": os.cpu_count(), "platform": platform.platform(), "python": platform.python_version(),
+        "machine": {"cpus": os.cpu_count(), "platform": platform.platform(), **checkpoint.machine_info(),
                     "load_average_before": load_before, "load_average_after": load_after},
         "results": rows,
     }

@@ -11,7 +11,7 @@ writes to OUT (default: the grid folder):
   comparison.md     one table per scenario in the paper's layout: mean ± std across seeds of each seed's
                     test mean, the best bold and the second underlined (ours ranked among ours), the
                     paper's value beside each; the roundabout also at the paper's settings
-  comparison.json   the same numbers, and the claims below
+  comparison.json   the same numbers, the claims below, and each scenario's training wall time
   fig3_velocity.png velocity of the periodic evaluations against training steps, the four networks on
                     one plot per scenario, the line the mean over seeds and the band ± its std
   ablations.md      Fig. 5's nine against five actions and the input scalability (M = 5 ... 20 observed
@@ -482,6 +482,34 @@ def finished_count(cells: dict) -> int:
     return len({d for run_dirs in cells.values() for d in run_dirs})
 
 
+def training_times(cells: dict) -> dict:
+    """Per scenario, the training wall time of its finished runs in minutes: the last `wall_time_s` of
+    each eval.csv (train.py's clock, summed over a resumed run's sessions, evaluations included, the
+    200-episode test not). A run serving several cells counts once."""
+    envs_of = {d: env for (_, env, _), run_dirs in cells.items() for d in run_dirs}  # run dir -> scenario
+    minutes: dict[str, list[float]] = {}
+    for run_dir, env in sorted(envs_of.items()):
+        last = checkpoint.read_eval_rows(run_dir / "eval.csv")[-1]
+        minutes.setdefault(env, []).append(float(last["wall_time_s"]) / 60)
+    return {env: {"runs": len(m), "min": min(m), "median": float(np.median(m)), "max": max(m),
+                  "total_h": sum(m) / 60} for env, m in sorted(minutes.items())}
+
+
+def training_times_sentence(times: dict) -> str:
+    """One sentence of training_times() for the README ("" before any run has finished)."""
+    if not times:
+        return ""
+    parts = []
+    for env, t in times.items():
+        runs = f"{t['runs']} run" if t["runs"] == 1 else f"{t['runs']} runs"
+        each = f"{t['min']:.0f} min" if round(t["min"]) == round(t["max"]) else \
+            f"{t['min']:.0f}-{t['max']:.0f} min (median {t['median']:.0f})"
+        parts.append(f"{env} {runs}, {each}, {t['total_h']:.1f} h")
+    total = sum(t["total_h"] for t in times.values())
+    return ("Training wall time (each eval.csv's last `wall_time_s`, evaluations included; one run at a time "
+            "on the 2-core machine, many beside other jobs): " + "; ".join(parts) + f"; {total:.1f} h in all.")
+
+
 def readme_block(found: dict, budget: grid.Budget, figures: dict[str, str]) -> str:
     """The results section the README shows, from results(): how far the grid is, Tables I-III and Fig. 3,
     the ablations and their figures, the claims. `figures`: file name -> path relative to the README."""
@@ -494,7 +522,10 @@ def readme_block(found: dict, budget: grid.Budget, figures: dict[str, str]) -> s
              f"{evaluate.TEST_SEED_OFFSET} + the training seed on); best bold, second "
              f"underlined, among ours; the paper's value (500 episodes after 1e6 steps, 3e6 on the roundabout) "
              f"beside it. " + floors_sentence())
-    lines = [README_BEGIN, "", *textwrap.wrap(intro, 100), "", (table or "No comparison run has finished yet.").strip(), ""]
+    lines = [README_BEGIN, "", *textwrap.wrap(intro, 100), ""]
+    if found["times"]:
+        lines += [*textwrap.wrap(training_times_sentence(found["times"]), 100), ""]
+    lines += [(table or "No comparison run has finished yet.").strip(), ""]
 
     def figure(name: str, caption: str) -> None:
         if name in figures:
@@ -517,7 +548,8 @@ def results(grid_dir: Path, budget: grid.Budget) -> dict:
     ablations, ablation_numbers = ablation_tables(cells, budget)
     judged = claims({**numbers, **ablation_numbers}, cells, budget)
     return {"cells": cells, "table": table, "numbers": numbers, "ablations": ablations,
-            "ablation_numbers": ablation_numbers, "claims": judged, "claims_md": claims_table(judged)}
+            "ablation_numbers": ablation_numbers, "claims": judged, "claims_md": claims_table(judged),
+            "times": training_times(cells)}
 
 
 def readme_figures(out: Path) -> dict[str, str]:
@@ -557,7 +589,8 @@ def main(argv=None) -> int:
     (out / "ablations.md").write_text((found["ablations"] or "No action-set or scalability run has finished yet.")
                                       + "\n")
     (out / "comparison.json").write_text(
-        json.dumps({**found["numbers"], **ablation_numbers, "claims": found["claims"]}, indent=2) + "\n")
+        json.dumps({**found["numbers"], **ablation_numbers, "claims": found["claims"],
+                    "training_minutes": found["times"]}, indent=2) + "\n")
     (out / "claims.md").write_text(found["claims_md"] + "\n")
     plot_ablations(cells, ablation_numbers, budget, out)
     figure = plot_fig3(cells, out / "fig3_velocity.png")
