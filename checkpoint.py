@@ -1,4 +1,4 @@
-"""What a training run keeps on disk, and how it comes back: the policy, checkpoints for an exact resume, eval.csv.
+"""What a training run keeps on disk, and how it comes back: the policy, checkpoints for an exact resume, its CSV logs.
 
     model, policy = checkpoint.load_policy("runs/RUN/policy.pt")   # the trained network, ready to use
 
@@ -19,7 +19,7 @@ Contents, top-down:
   3. environment snapshots: every worker's simulator state, pickled and compressed
   4. policy.pt: the network alone; model_from_args rebuilds a network from a run's settings
   5. checkpoint.pt: save, load, restore
-  6. eval.csv: one row per periodic evaluation
+  6. eval.csv and train.csv: one row per periodic evaluation, one per update
   7. machine.json: the machine (CPU, PyTorch's kernel set, versions) of each training session
 """
 
@@ -235,37 +235,49 @@ def restore(saved: dict, model, optimizer, train_envs, tracker) -> tuple[dict, d
 
 
 # --------------------------------------------------------------------------------------------------
-# 6. eval.csv
+# 6. eval.csv and train.csv: one row per periodic evaluation, one per update
 # --------------------------------------------------------------------------------------------------
+# Plain text beside the TensorBoard events, so that a run's curves can be committed and read without
+# TensorBoard: eval.csv the greedy evaluations, train.csv the training episodes that ended during each
+# update's rollout (the paper's Fig. 5 plots that training reward) and the update's losses.
 
 EVAL_FIELDS = ("global_step", "episodes", "velocity_mean", "velocity_std", "return_mean", "return_std",
                "early_termination_rate", "crash_rate", "length_mean", "wall_time_s")
+TRAIN_FIELDS = ("global_step", "update", "episodes", "return_mean", "length_mean", "early_termination_rate",
+                "policy_loss", "value_loss", "entropy", "approx_kl", "clipfrac", "explained_variance",
+                "learning_rate", "wall_time_s")
 
 
-def append_eval_row(path: Path, row: dict) -> None:
+def append_row(path: Path, fields: tuple[str, ...], row: dict) -> None:
+    """One row appended to a CSV file with these columns (the header first, in a new file)."""
     new = not Path(path).exists()
     with open(path, "a", newline="") as handle:
-        writer = csv.DictWriter(handle, fieldnames=EVAL_FIELDS)
+        writer = csv.DictWriter(handle, fieldnames=fields)
         if new:
             writer.writeheader()
         writer.writerow(row)
 
 
-def read_eval_rows(path: Path) -> list[dict]:
-    """eval.csv's rows as dicts of strings; [] when there is none."""
+def read_rows(path: Path) -> list[dict]:
+    """A CSV file's rows as dicts of strings; [] when there is none."""
     if not Path(path).is_file():
         return []
     with open(path, newline="") as handle:
         return list(csv.DictReader(handle))
 
 
-def keep_eval_rows_up_to(path: Path, global_step: int) -> None:
-    """On resume: drop rows written after the checkpoint (an evaluation whose checkpoint never landed)."""
-    rows = read_eval_rows(path)
-    kept = [row for row in rows if int(float(row["global_step"])) <= global_step]
+def keep_rows_up_to(path: Path, global_step: int) -> None:
+    """On resume: drop the rows written after the checkpoint (an evaluation or update whose checkpoint
+    never landed, trained again now), and a row with fields missing (a write cut short by a crash)."""
+    if not Path(path).is_file():
+        return
+    with open(path, newline="") as handle:
+        reader = csv.DictReader(handle)
+        rows, fields = list(reader), reader.fieldnames
+    kept = [row for row in rows if None not in row.values() and int(float(row["global_step"])) <= global_step]
     if len(kept) != len(rows):
         text = io.StringIO()
-        writer = csv.DictWriter(text, fieldnames=EVAL_FIELDS)
+        writer = csv.DictWriter(text, fieldnames=fields)
         writer.writeheader()
         writer.writerows(kept)
         write_atomic(path, text.getvalue())

@@ -513,7 +513,7 @@ def save_combined(runs: list[Run], out_dir: Path, table: str) -> None:
 
 def read_eval_csv(run: Run) -> dict[str, np.ndarray] | None:
     """A run's periodic evaluations (train.py's eval.csv) as columns, or None when it has none."""
-    rows = checkpoint.read_eval_rows(run.directory / "eval.csv")
+    rows = checkpoint.read_rows(run.directory / "eval.csv")
     if not rows:
         return None
     return {key: np.array([float(row[key]) for row in rows]) for key in rows[0] if key}

@@ -1784,7 +1784,7 @@ def test_cli_smoke_run_writes_checkpoint_and_eval_csv(tmp_path):
     assert set(saved["rng"]) == {"python", "numpy", "torch"}
     model = checkpoint.model_from_args(saved["args"])
     model.load_state_dict(saved["model"])
-    rows = checkpoint.read_eval_rows(run_dir / "eval.csv")
+    rows = checkpoint.read_rows(run_dir / "eval.csv")
     assert list(rows[0]) == list(checkpoint.EVAL_FIELDS)
     assert [int(r["global_step"]) for r in rows] == [128] and int(rows[0]["episodes"]) == 2
     assert 0 < float(rows[0]["velocity_mean"]) < 40
@@ -1842,7 +1842,7 @@ def test_run_interrupted_before_its_first_evaluation_resumes_exactly(tmp_path):
     assert a["global_step"] == b["global_step"] == step + 32
     for key, tensor in a["model"].items():
         assert torch.equal(tensor, b["model"][key]), key
-    assert [int(r["global_step"]) for r in checkpoint.read_eval_rows(run_dir / "eval.csv")] == [step + 32]
+    assert [int(r["global_step"]) for r in checkpoint.read_rows(run_dir / "eval.csv")] == [step + 32]
 
 
 def test_sigterm_leaves_one_line_a_checkpoint_and_no_worker(tmp_path):
@@ -1897,8 +1897,8 @@ def test_resume_is_exact(tmp_path, async_envs):
     for k in ("ego", "others", "mask"):
         assert torch.equal(a["next_obs"][k], b["next_obs"][k])
     # the same CSV, extended; its evaluations equal the straight run's
-    rows = checkpoint.read_eval_rows(Path(resumed) / "eval.csv")
-    straight_rows = checkpoint.read_eval_rows(Path(straight) / "eval.csv")
+    rows = checkpoint.read_rows(Path(resumed) / "eval.csv")
+    straight_rows = checkpoint.read_rows(Path(straight) / "eval.csv")
     assert [int(r["global_step"]) for r in rows] == [64, 128]
     for row, straight_row in zip(rows, straight_rows):
         assert {k: v for k, v in row.items() if k != "wall_time_s"} == \
@@ -2111,15 +2111,75 @@ def test_a_run_stopped_between_evaluations_resumes_to_the_uninterrupted_run(tmp_
         train.train(_args(tmp_path / "stopped", **settings))
     run_dir = tmp_path / "stopped" / "run"
     assert checkpoint.load_checkpoint(run_dir / "checkpoint.pt")["global_step"] == 96
-    assert [int(r["global_step"]) for r in checkpoint.read_eval_rows(run_dir / "eval.csv")] == [64]
+    assert [int(r["global_step"]) for r in checkpoint.read_rows(run_dir / "eval.csv")] == [64]
     _record_updates(monkeypatch)
     resumed = train.train(train.Args(resume=str(run_dir), progress=False))
     straight = train.train(_args(tmp_path / "straight", **settings))
     assert _same_weights(_weights(straight), _weights(resumed))
     drop_time = lambda rows: [{k: v for k, v in row.items() if k != "wall_time_s"} for row in rows]  # noqa: E731
-    rows = checkpoint.read_eval_rows(Path(resumed) / "eval.csv")
+    rows = checkpoint.read_rows(Path(resumed) / "eval.csv")
     assert [int(r["global_step"]) for r in rows] == [64, 128, 160]
-    assert drop_time(rows) == drop_time(checkpoint.read_eval_rows(Path(straight) / "eval.csv"))
+    assert drop_time(rows) == drop_time(checkpoint.read_rows(Path(straight) / "eval.csv"))
+
+
+def test_train_csv_logs_each_update_and_a_resume_continues_it_as_the_straight_run(tmp_path, monkeypatch):
+    """train.csv (the training curve of the paper's Fig. 5): one row per update, with the mean return,
+    length and early termination of the training episodes that update's rollout ended (empty when it
+    ended none), and the update's losses and learning rate. A resume drops the rows written after its
+    checkpoint and a row cut short, so the file ends as the uninterrupted run's."""
+    settings = dict(total_timesteps=160, eval_every=64, eval_episodes=0, seed=4, anneal_lr=True)
+    ended, losses = [], []
+    real_collect, real_update = ppo.collect_rollout, ppo.update
+
+    def collecting(*args, **kwargs):
+        next_obs, episodes = real_collect(*args, **kwargs)
+        ended.append(episodes)
+        return next_obs, episodes
+
+    def updating(*args, **kwargs):
+        losses.append(real_update(*args, **kwargs))
+        return losses[-1]
+
+    monkeypatch.setattr(ppo, "collect_rollout", collecting)
+    monkeypatch.setattr(ppo, "update", updating)
+    straight = Path(train.train(_args(tmp_path / "straight", **settings)))
+    rows = checkpoint.read_rows(straight / "train.csv")
+    assert list(rows[0]) == list(checkpoint.TRAIN_FIELDS)
+    assert [(int(r["global_step"]), int(r["update"])) for r in rows] == [(32 * i, i) for i in range(1, 6)]
+    assert any(ended)
+    for row, episodes, stats in zip(rows, ended, losses, strict=True):
+        assert int(row["episodes"]) == len(episodes)
+        if episodes:
+            assert float(row["return_mean"]) == np.mean([e["return"] for e in episodes])
+            assert float(row["length_mean"]) == np.mean([e["length"] for e in episodes])
+            assert float(row["early_termination_rate"]) == np.mean([e["early_termination"] for e in episodes])
+        else:
+            assert row["return_mean"] == row["length_mean"] == row["early_termination_rate"] == ""
+        for key in ("policy_loss", "value_loss", "entropy", "approx_kl", "clipfrac"):
+            assert float(row[key]) == stats[key], key
+        assert float(row["learning_rate"]) == 3e-4 * (1 - (int(row["update"]) - 1) / 5)  # the lr of this update
+    assert [float(r["wall_time_s"]) for r in rows] == sorted(float(r["wall_time_s"]) for r in rows)
+    # an update whose rollout ended no episode (here every one did) leaves the episode columns empty
+    (tmp_path / "quiet").mkdir()
+    log = train.RunLog(tmp_path / "quiet", train.Args(total_timesteps=64, progress=False), 0, 32)
+    log.update(32, 1, losses[0], [], 3e-4, 1.0)
+    log.close()
+    quiet = checkpoint.read_rows(tmp_path / "quiet" / "train.csv")
+    assert quiet[0]["episodes"] == "0" and quiet[0]["return_mean"] == quiet[0]["early_termination_rate"] == ""
+
+    monkeypatch.setattr(ppo, "collect_rollout", real_collect)
+    _record_updates(monkeypatch, signal_after=3)  # stopped, with a checkpoint, at 96 steps
+    with pytest.raises(train.Interrupted):
+        train.train(_args(tmp_path / "stopped", **settings))
+    run_dir = tmp_path / "stopped" / "run"
+    # a crash after the checkpoint: the next update's row landed, the one after it only in part ("16" of
+    # "160,5,..." reads as step 16)
+    with open(run_dir / "train.csv", "a") as handle:
+        handle.write(",".join(rows[3][k] for k in checkpoint.TRAIN_FIELDS) + "\n16")
+    _record_updates(monkeypatch)
+    resumed = Path(train.train(train.Args(resume=str(run_dir), progress=False)))
+    drop_time = lambda rows: [{k: v for k, v in row.items() if k != "wall_time_s"} for row in rows]  # noqa: E731
+    assert drop_time(checkpoint.read_rows(resumed / "train.csv")) == drop_time(rows)
 
 
 def test_evaluations_leave_the_training_trajectory_alone(tmp_path, monkeypatch):
@@ -2133,7 +2193,7 @@ def test_evaluations_leave_the_training_trajectory_alone(tmp_path, monkeypatch):
     monkeypatch.setattr(evaluate, "evaluate_policy", drawing_evaluation)
     evaluated = train.train(_args(tmp_path / "evaluated", eval_episodes=2, **settings))
     plain = train.train(_args(tmp_path / "plain", eval_episodes=0, **settings))
-    assert len(checkpoint.read_eval_rows(Path(evaluated) / "eval.csv")) == 3
+    assert len(checkpoint.read_rows(Path(evaluated) / "eval.csv")) == 3
     assert not (Path(plain) / "eval.csv").exists()
     a = checkpoint.load_checkpoint(Path(evaluated) / "checkpoint.pt")
     b = checkpoint.load_checkpoint(Path(plain) / "checkpoint.pt")
@@ -3783,7 +3843,7 @@ def _fake_tested_run(grid_dir: Path, spec, velocity: float, crashes: int, steps=
     (run_dir / "test.json").write_text(json.dumps({"global_step": steps, "episodes": 200, "train_seed": spec.seed,
                                                    "per_episode": per_episode}))
     for step, eval_return in zip((50_688, 101_376), eval_returns):
-        checkpoint.append_eval_row(run_dir / "eval.csv", {
+        checkpoint.append_row(run_dir / "eval.csv", checkpoint.EVAL_FIELDS, {
             "global_step": step, "episodes": 50, "velocity_mean": velocity * step / 101_376, "velocity_std": 1.0,
             "return_mean": eval_return, "return_std": 0.0, "early_termination_rate": 0.0, "crash_rate": 0.0,
             "length_mean": 10.0, "wall_time_s": 60.0 * minutes * step / 101_376})

@@ -7,10 +7,11 @@
     python train.py --help                                    # every setting, with its default
 
 A run directory runs/{env}__{model}__{seed}__{time}/ receives args.json, eval.csv (one row per
-evaluation), machine.json (the CPU and library versions of each session), TensorBoard events
-(`tensorboard --logdir runs`), and policy.pt (the network alone) with checkpoint.pt (everything a
-resume needs), both at each evaluation, every --checkpoint-minutes, at the end, and before stopping on
-Ctrl-C or SIGTERM (which then exits with one line, status 130 or 143).
+evaluation), train.csv (one row per update: the training episodes it ended, its losses), machine.json
+(the CPU and library versions of each session), TensorBoard events (`tensorboard --logdir runs`),
+and policy.pt (the network alone) with checkpoint.pt (everything a resume needs), both at each
+evaluation, every --checkpoint-minutes, at the end, and before stopping on Ctrl-C or SIGTERM (which
+then exits with one line, status 130 or 143).
 
 Defaults are the paper's (§III-A, Stable-Baselines3 PPO otherwise): DecisionPerceiver, nine actions,
 24 environments x 64 steps, minibatch 128, 10 epochs, γ 0.95, GAE λ 0.95, value coefficient 0.25,
@@ -233,7 +234,8 @@ def train(args: Args) -> str:
         counters = {"global_step": 0, "update": 0, "wall_time_s": 0.0}
         if saved is not None:  # exact resume: everything above as the checkpoint left it
             next_obs, counters = checkpoint.restore(saved, model, optimizer, train_envs, tracker)
-            checkpoint.keep_eval_rows_up_to(run_dir / "eval.csv", counters["global_step"])
+            for log_file in ("eval.csv", "train.csv"):
+                checkpoint.keep_rows_up_to(run_dir / log_file, counters["global_step"])
         last_saved_step, last_saved_time = counters["global_step"], time.monotonic()
         log = RunLog(run_dir, args, counters["global_step"], batch_size)
         if note := checkpoint.record_machine(run_dir / "machine.json", counters["global_step"]):
@@ -257,7 +259,8 @@ def train(args: Args) -> str:
                 counters["global_step"] += batch_size
                 counters["update"] += 1
                 step = counters["global_step"]
-                log.update(step, stats, episodes, optimizer.param_groups[0]["lr"])
+                log.update(step, counters["update"], stats, episodes, optimizer.param_groups[0]["lr"],
+                           counters["wall_time_s"] + log.session_seconds(peek=True))
 
                 # ---- an evaluation after each update that crosses a multiple of eval_every, and after
                 # the last; a checkpoint with each, every checkpoint_minutes, and before stopping ----
@@ -346,16 +349,16 @@ def run_evaluation(model, args: Args, device) -> dict:
 
 
 class RunLog:
-    """What a run reports while it trains: TensorBoard scalars, eval.csv rows, the progress bar."""
+    """What a run reports while it trains: TensorBoard scalars, train.csv and eval.csv rows, the progress bar."""
 
     def __init__(self, run_dir: Path, args: Args, global_step: int, batch_size: int) -> None:
-        self.eval_csv = run_dir / "eval.csv"
+        self.eval_csv, self.train_csv = run_dir / "eval.csv", run_dir / "train.csv"
         self.writer = SummaryWriter(str(run_dir), purge_step=global_step or None)  # drop events past a resume
         # the bar's total is the step the last update will reach, so it never runs past it
         total = final_step(args.total_timesteps, batch_size, global_step)
         self.bar = tqdm(total=total, initial=global_step, unit="step", unit_scale=True, dynamic_ncols=True,
                         disable=not args.progress, desc=f"{args.env} {args.model}")
-        rows = checkpoint.read_eval_rows(self.eval_csv)
+        rows = checkpoint.read_rows(self.eval_csv)
         if rows:
             self.bar.set_postfix_str(format_eval({k: float(v) for k, v in rows[-1].items()}))
         self.step, self.session_start_step = global_step, global_step
@@ -370,23 +373,32 @@ class RunLog:
             self.last_taken = now
         return seconds
 
-    def update(self, step: int, stats: dict, episodes: list[dict], learning_rate: float) -> None:
-        for key in ("policy_loss", "value_loss", "entropy", "approx_kl", "clipfrac", "explained_variance"):
+    def update(self, step: int, update: int, stats: dict, episodes: list[dict], learning_rate: float,
+               wall_time_s: float) -> None:
+        """After each update: its losses, and the training episodes its rollout ended."""
+        losses = ("policy_loss", "value_loss", "entropy", "approx_kl", "clipfrac", "explained_variance")
+        row = {"global_step": step, "update": update, "episodes": len(episodes), "learning_rate": learning_rate,
+               "wall_time_s": round(wall_time_s, 2), **{key: stats[key] for key in losses}}
+        for key in losses:
             self.writer.add_scalar(f"losses/{key}", stats[key], step)
         self.writer.add_scalar("charts/learning_rate", learning_rate, step)
         steps_per_s = (step - self.session_start_step) / (time.perf_counter() - self.session_start)
         self.writer.add_scalar("charts/SPS", steps_per_s, step)
-        if episodes:
-            for key, name in (("return", "episode_return"), ("length", "episode_length"),
-                              ("early_termination", "early_termination_rate")):
-                self.writer.add_scalar(f"charts/{name}", np.mean([e[key] for e in episodes]), step)
+        if episodes:  # a rollout may end no episode: then those columns stay empty
+            row["return_mean"] = float(np.mean([e["return"] for e in episodes]))
+            row["length_mean"] = float(np.mean([e["length"] for e in episodes]))
+            row["early_termination_rate"] = float(np.mean([e["early_termination"] for e in episodes]))
+            for name, column in (("episode_return", "return_mean"), ("episode_length", "length_mean"),
+                                 ("early_termination_rate", "early_termination_rate")):
+                self.writer.add_scalar(f"charts/{name}", row[column], step)
+        checkpoint.append_row(self.train_csv, checkpoint.TRAIN_FIELDS, row)
         self.bar.update(step - self.step)
         self.step = step
 
     def evaluation(self, step: int, episodes: int, summary: dict, wall_time_s: float) -> None:
         row = {"global_step": step, "episodes": episodes, **{k: summary[k] for k in checkpoint.EVAL_FIELDS[2:-1]},
                "wall_time_s": round(wall_time_s, 2)}
-        checkpoint.append_eval_row(self.eval_csv, row)
+        checkpoint.append_row(self.eval_csv, checkpoint.EVAL_FIELDS, row)
         for key in checkpoint.EVAL_FIELDS[2:-1]:
             self.writer.add_scalar(f"eval/{key}", summary[key], step)
         self.bar.set_postfix_str(format_eval(row))

@@ -101,7 +101,7 @@ def _seeds(count: int) -> str:
 
 def _mean_curve(run_dirs: list[Path], column: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(steps, mean, std) over seeds of one eval.csv column, on the evaluations all seeds have."""
-    curves = [checkpoint.read_eval_rows(d / "eval.csv") for d in run_dirs]
+    curves = [checkpoint.read_rows(d / "eval.csv") for d in run_dirs]
     length = min(len(c) for c in curves)
     steps = np.array([float(r["global_step"]) for r in curves[0][:length]])
     values = np.array([[float(r[column]) for r in c[:length]] for c in curves])  # (seeds, evals)
@@ -489,7 +489,7 @@ def training_times(cells: dict) -> dict:
     envs_of = {d: env for (_, env, _), run_dirs in cells.items() for d in run_dirs}  # run dir -> scenario
     minutes: dict[str, list[float]] = {}
     for run_dir, env in sorted(envs_of.items()):
-        last = checkpoint.read_eval_rows(run_dir / "eval.csv")[-1]
+        last = checkpoint.read_rows(run_dir / "eval.csv")[-1]
         minutes.setdefault(env, []).append(float(last["wall_time_s"]) / 60)
     return {env: {"runs": len(m), "min": min(m), "median": float(np.median(m)), "max": max(m),
                   "total_h": sum(m) / 60} for env, m in sorted(minutes.items())}
