@@ -289,7 +289,8 @@ def keep_rows_up_to(path: Path, global_step: int) -> None:
 # A resume is exact on the same kind of machine. Another CPU runs other floating-point kernels, in
 # the network (PyTorch dispatches on the instruction set, e.g. AVX2 against AVX-512) and in the
 # simulator (numpy's np.dot is fused on one CPU and not on another), which round differently, and PPO
-# amplifies the last-bit differences within a few updates: the same seed then gives another run. machine.json records, per training session, the machine that ran it, so a run says where its
+# amplifies the last-bit differences within a few updates: the same seed then gives another run.
+# machine.json records, per training session, the machine that ran it, so a run says where its
 # numbers came from.
 
 MACHINE_KEYS = ("cpu", "torch_cpu_capability", "torch", "numpy", "python")

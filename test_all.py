@@ -3981,15 +3981,42 @@ def test_the_ablations_tables_plots_and_claims_from_the_grids_action_set_and_sca
     assert "| nine | 3 | 28.00 ± 0.00 | 14.00 ± 0.00 | 0.0 ± 0.0 |" in table, table
     assert "| five | 3 | 26.00 ± 0.00 | 13.00 ± 0.00 | 0.0 ± 0.0 |" in table, table
     assert "| 15 | 2 | 21.00 ± 0.00 | -25.0 % | 0.5 ± 0.5 |" in table, table
-    fig5, scalability, claim_per_five = json.loads((grid_dir / "comparison.json").read_text())["claims"][-3:]
-    assert (fig5["verdict"], fig5["ours"]) == (
+    higher, steadier, per_five = json.loads((grid_dir / "comparison.json").read_text())["claims"][-3:]
+    assert (higher["verdict"], higher["ours"]) == (
         "confirmed", "test return nine 14.00 ± 0.00, five 13.00 ± 0.00; last evaluation 32.00 against 29.00")
-    assert (scalability["verdict"], scalability["ours"]) == (
+    assert (steadier["verdict"], steadier["ours"]) == (  # no train.csv: judged on the evaluations
         "confirmed", "largest fall between evaluations: nine 0.00, five 2.00")
-    assert (claim_per_five["verdict"], claim_per_five["ours"]) == (
+    assert (per_five["verdict"], per_five["ours"]) == (
         "not confirmed", "M 5→10: -6.7 %; M 10→15: -25.0 %; M 15→20: -20.0 %")
     for figure in ("fig5_actions.png", "scalability.png"):
         assert (grid_dir / figure).stat().st_size > 10_000, figure
+    one_panel = (grid_dir / "fig5_actions.png").stat().st_size
+
+    # train.csv (the paper's Fig. 5 plots the training return): five falls 5.0 below its best, nine 0.5;
+    # nine seed 0 has none from its first update (as a run trained before train.py wrote it), and an
+    # update that ended no episode is left out
+    def training_log(spec, returns, first_update=1):
+        for update, value in enumerate(returns, start=first_update):
+            checkpoint.append_row(grid_dir / "runs" / spec.name / "train.csv", checkpoint.TRAIN_FIELDS,
+                                  {"global_step": 25_344 * update, "update": update, "return_mean": value})
+    training_log(grid.RunSpec("highway", "decision_perceiver", seed=0), [1.0, 2.0], first_update=3)
+    for seed in (1, 2):
+        training_log(grid.RunSpec("highway", "decision_perceiver", seed=seed), [10.0, 12.0, 11.5 + seed, "", 14.0])
+    for seed in (0, 1, 2):
+        training_log(grid.RunSpec("highway", "decision_perceiver", actions="five", seed=seed),
+                     [10.0, 14.0, 9.0, 9.0, 15.0])
+    curve = comparison.mean_training_curve([grid_dir / "runs" / grid.RunSpec("highway", "decision_perceiver",
+                                                                             seed=s).name for s in (0, 1, 2)])
+    steps, mean, std, seeds = curve
+    assert steps.tolist() == [25_344, 50_688, 76_032, 126_720] and seeds == 2
+    assert mean.tolist() == [10.0, 12.0, 13.0, 14.0] and std.tolist() == [0.0, 0.0, 0.5, 0.0]
+    result = _run_script("bench/comparison.py", "--grid", grid_dir, timeout=120)
+    assert result.returncode == 0, result.stderr
+    steadier = json.loads((grid_dir / "comparison.json").read_text())["claims"][-2]
+    assert (steadier["verdict"], steadier["ours"]) == ("confirmed", (
+        "largest fall of the seed-mean training return below its best so far: nine 0.00, five 5.00 "
+        "(2 and 3 seeds logged it)"))
+    assert (grid_dir / "fig5_actions.png").stat().st_size > one_panel  # the training-return panel beside it
 
 
 def test_cpu_kernels_tells_weights_one_ulp_apart_and_its_simulator_digest_repeats():

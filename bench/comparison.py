@@ -16,7 +16,8 @@ writes to OUT (default: the grid folder):
                     one plot per scenario, the line the mean over seeds and the band ± its std
   ablations.md      Fig. 5's nine against five actions and the input scalability (M = 5 ... 20 observed
                     vehicles): test tables, mean ± std across seeds
-  fig5_actions.png  evaluation return against training steps, nine and five actions, band over seeds
+  fig5_actions.png  nine and five actions against training steps, band over seeds: the training return
+                    (train.csv, as the paper's Fig. 5) of the runs that logged it, and the evaluation return
   scalability.png   test velocity and early termination against M, ± std across seeds
   claims.md         each claim the paper makes about the comparison, its number, ours, and a verdict:
                     confirmed, not confirmed, not testable at this budget (with why), or not testable
@@ -106,6 +107,28 @@ def _mean_curve(run_dirs: list[Path], column: str) -> tuple[np.ndarray, np.ndarr
     steps = np.array([float(r["global_step"]) for r in curves[0][:length]])
     values = np.array([[float(r[column]) for r in c[:length]] for c in curves])  # (seeds, evals)
     return steps, values.mean(axis=0), values.std(axis=0)
+
+
+def training_curve(run_dir: Path) -> tuple[np.ndarray, np.ndarray] | None:
+    """(steps, return) from a run's train.csv: the mean return of the training episodes each update's
+    rollout ended, updates that ended none left out. None for a run without train.csv from its first
+    update on (trained before train.py wrote one, or resumed into the code that does)."""
+    rows = checkpoint.read_rows(run_dir / "train.csv")
+    if not rows or rows[0]["update"] != "1":
+        return None
+    rows = [r for r in rows if r["return_mean"] != ""]
+    return np.array([float(r["global_step"]) for r in rows]), np.array([float(r["return_mean"]) for r in rows])
+
+
+def mean_training_curve(run_dirs: list[Path]) -> tuple[np.ndarray, np.ndarray, np.ndarray, int] | None:
+    """(steps, mean, std, seeds) over the runs that have a training curve, on the updates all of them
+    logged; None when none has one."""
+    curves = [c for c in map(training_curve, run_dirs) if c is not None]
+    if not curves:
+        return None
+    steps = sorted(set.intersection(*(set(c[0].tolist()) for c in curves)))
+    values = np.array([[dict(zip(c[0].tolist(), c[1].tolist()))[step] for step in steps] for c in curves])
+    return np.array(steps), values.mean(axis=0), values.std(axis=0), len(curves)  # values: (seeds, updates)
 
 
 def comparison_tables(cells: dict) -> tuple[str, dict]:
@@ -207,24 +230,38 @@ def ablation_tables(cells: dict, budget: grid.Budget) -> tuple[str, dict]:
 
 
 def plot_ablations(cells: dict, numbers: dict, budget: grid.Budget, out: Path) -> list[Path]:
-    """fig5_actions.png (evaluation return during training) and scalability.png (test against M, from
-    ablation_tables' numbers)."""
+    """fig5_actions.png (the training return from train.csv where runs have one, as the paper's Fig. 5,
+    beside the evaluation return) and scalability.png (test against M, from ablation_tables' numbers)."""
     scenario, written = budget.ablation_scenario, []
     actions = [a for a in envs.ACTION_SETS if ("actions", scenario, a) in cells]
     scaling = [m for m in budget.max_vehicles_grid if ("scalability", scenario, m) in cells]
     plt = evaluate._pyplot() if actions or scaling else None
     if actions:
-        figure, axis = plt.subplots(figsize=(6.0, 3.8))
-        for a in actions:
-            run_dirs = cells[("actions", scenario, a)]
-            steps, mean, std = _mean_curve(run_dirs, "return_mean")
-            axis.plot(steps, mean, marker="o", markersize=3, label=f"{a} actions ({_seeds(len(run_dirs))})")
-            axis.fill_between(steps, mean - std, mean + std, alpha=0.2)
-        axis.xaxis.set_major_formatter(evaluate.format_steps)
-        axis.set(xlabel="training steps", ylabel="evaluation return (episode sum)",
-                 title=f"Fig. 5: {scenario}, DecisionPerceiver, nine against five actions")
-        axis.grid(alpha=0.3)
-        axis.legend(fontsize=8)
+        training = {a: mean_training_curve(cells[("actions", scenario, a)]) for a in actions}
+        with_training = any(curve is not None for curve in training.values())
+        figure, axes = plt.subplots(1, 2 if with_training else 1, figsize=(11.0 if with_training else 6.0, 3.8),
+                                    squeeze=False)
+        panels = [(axes[0][-1], "evaluation return (greedy, episode sum)", "evaluations")]
+        if with_training:  # the paper's Fig. 5 is this panel: the reward of the training episodes
+            panels.insert(0, (axes[0][0], "training return (episodes ended in each update)", "training"))
+        for axis, ylabel, kind in panels:
+            for a in actions:
+                run_dirs = cells[("actions", scenario, a)]
+                if kind == "training":
+                    if training[a] is None:
+                        continue
+                    steps, mean, std, seeds = training[a]
+                    label = f"{a} actions (train.csv of {seeds} of {_seeds(len(run_dirs))})"
+                else:
+                    steps, mean, std = _mean_curve(run_dirs, "return_mean")
+                    label = f"{a} actions ({_seeds(len(run_dirs))})"
+                axis.plot(steps, mean, marker="o" if kind == "evaluations" else None, markersize=3, label=label)
+                axis.fill_between(steps, mean - std, mean + std, alpha=0.2)
+            axis.xaxis.set_major_formatter(evaluate.format_steps)
+            axis.set(xlabel="training steps", ylabel=ylabel)
+            axis.grid(alpha=0.3)
+            axis.legend(fontsize=8)
+        figure.suptitle(f"Fig. 5: {scenario}, DecisionPerceiver, nine against five actions (mean ± std over seeds)")
         figure.tight_layout()
         figure.savefig(out / "fig5_actions.png", dpi=120)
         plt.close(figure)
@@ -295,6 +332,12 @@ def largest_fall(run_dirs: list[Path]) -> float:
     """The largest drop of the seed-mean evaluation return from one evaluation to the next (0: none)."""
     _, mean, _ = _mean_curve(run_dirs, "return_mean")
     return float(np.max(-np.diff(mean), initial=0.0))
+
+
+def largest_drawdown(mean: np.ndarray) -> float:
+    """How far a curve falls, at most, below its best value so far (0: it never falls): a downward spike
+    of the training return shows here, whichever update it lands on."""
+    return float(np.max(np.maximum.accumulate(mean) - mean, initial=0.0))
 
 
 def claims(numbers: dict, cells: dict, budget: grid.Budget) -> list[dict]:
@@ -412,12 +455,22 @@ def claims(numbers: dict, cells: dict, budget: grid.Budget) -> list[dict]:
                     numbers.get("actions", {}), ["nine", "five"], seeds, lambda a: f"{a} actions", higher_return)
 
     def steadier(rows):
-        falls = {a: largest_fall(runs[a]) for a in runs}
-        ours = f"largest fall between evaluations: nine {falls['nine']:.2f}, five {falls['five']:.2f}"
+        training = {a: mean_training_curve(runs[a]) for a in runs}
+        if all(curve is not None and curve[3] >= 2 for curve in training.values()):
+            falls = {a: largest_drawdown(curve[1]) for a, curve in training.items()}
+            ours = (f"largest fall of the seed-mean training return below its best so far: nine "
+                    f"{falls['nine']:.2f}, five {falls['five']:.2f} ({training['nine'][3]} and "
+                    f"{training['five'][3]} seeds logged it)")
+            rule = ("steadier: the smaller largest fall of the seed-mean training return (train.csv) below its "
+                    "best so far")
+        else:  # runs trained before train.csv: their evaluations only
+            falls = {a: largest_fall(runs[a]) for a in runs}
+            ours = f"largest fall between evaluations: nine {falls['nine']:.2f}, five {falls['five']:.2f}"
+            rule = ("steadier: a smaller largest fall of the seed-mean evaluation return between successive "
+                    "evaluations (fewer than 2 seeds of each logged a training curve)")
         ok = falls["nine"] < falls["five"]
         return (ours, "confirmed" if ok else "not confirmed",
-                "steadier: a smaller largest fall of the seed-mean evaluation return between successive "
-                "evaluations; spikes 2e5 steps apart cannot show within 1e5 steps")
+                rule + "; spikes 2e5 steps apart cannot show within 1e5 steps")
     judge_when_full(scenario, "Nine actions train more steadily; five show downward spikes every 2e5 steps",
                     "Fig. 5", numbers.get("actions", {}), ["nine", "five"], seeds, lambda a: f"{a} actions",
                     steadier)
@@ -534,7 +587,7 @@ def readme_block(found: dict, budget: grid.Budget, figures: dict[str, str]) -> s
     figure("fig3_velocity.png", "Fig. 3: evaluation velocity against training steps")
     if ablations:
         lines.extend([ablations.strip(), ""])
-    figure("fig5_actions.png", "Fig. 5: evaluation return against training steps, nine and five actions")
+    figure("fig5_actions.png", "Fig. 5: training and evaluation return against training steps, nine and five actions")
     figure("scalability.png", "Input scalability: test velocity and early termination against M")
     lines += [*textwrap.wrap("The paper's claims, judged by the rule in each verdict (a claim waits until every "
                              "cell it needs has all its seeds):", 100), "", found["claims_md"].strip(), "", README_END]
