@@ -16,7 +16,7 @@ What it writes:
   RUN_DIR/videos/*.gif        with --video N (MP4 with --video-format mp4 when imageio-ffmpeg is installed)
   OUT/results.md|json|csv     the combined table of all runs (OUT: --out, default <runs' parent>/report)
   OUT/velocity_curves.png     average velocity against training steps per scenario (paper Fig. 3)
-  OUT/action_ablation_return.png   return curves, nine vs five actions (paper Fig. 5), when runs differ in actions
+  OUT/action_ablation_return.png   training return, nine vs five actions (paper Fig. 5), when runs differ in actions
   OUT/scalability_velocity.png     test velocity against max observed vehicles, when runs differ in it
 
 Contents, top-down:
@@ -519,6 +519,18 @@ def read_eval_csv(run: Run) -> dict[str, np.ndarray] | None:
     return {key: np.array([float(row[key]) for row in rows]) for key in rows[0] if key}
 
 
+def read_train_csv(run: Run) -> dict[str, np.ndarray] | None:
+    """A run's training curve (train.py's train.csv: per update, the mean return, length and early
+    termination of the training episodes its rollout ended) as columns, the updates that ended none left
+    out; None when it has none. return_std is 0: the file keeps the mean only."""
+    rows = [row for row in checkpoint.read_rows(run.directory / "train.csv") if row.get("return_mean")]
+    if not rows:
+        return None
+    columns = {key: np.array([float(row[key]) for row in rows])
+               for key in ("global_step", "return_mean", "length_mean", "early_termination_rate")}
+    return {**columns, "return_std": np.zeros(len(rows))}
+
+
 def format_steps(steps: float, _position=None) -> str:
     """A compact step count for axis labels, which plain integers would run into each other:
     0, 500, 20k, 1.5M (a matplotlib tick formatter)."""
@@ -544,7 +556,7 @@ def _plot_curves(panels: dict[str, list[tuple[str, dict]]], metric: str, ylabel:
     for axis, (scenario, lines) in zip(axes[0], panels.items()):
         for label, columns in lines:
             steps, mean, std = columns["global_step"], columns[f"{metric}_mean"], columns[f"{metric}_std"]
-            axis.plot(steps, mean, marker="o", markersize=3, label=label)
+            axis.plot(steps, mean, marker="o" if len(steps) <= 40 else None, markersize=3, label=label)
             axis.fill_between(steps, mean - std, mean + std, alpha=0.2)
         axis.set_title(scenario)
         axis.xaxis.set_major_formatter(format_steps)  # matplotlib wraps a function in a FuncFormatter
@@ -572,9 +584,11 @@ def plot_velocity_curves(runs: list[Run], out_dir: Path) -> Path | None:
     return path
 
 
-def plot_action_ablation(runs: list[Run], out_dir: Path) -> Path | None:
-    """Paper Fig. 5: return curves of nine- against five-action runs, per scenario, for the models
-    that were trained with both action sets (a model trained with one set is no part of the ablation)."""
+def action_ablation_panels(runs: list[Run]) -> dict[str, list[tuple[str, dict]]]:
+    """Paper Fig. 5's lines, per scenario: the return during training of nine- against five-action runs,
+    for the models trained with both action sets (a model trained with one set is no part of the
+    ablation). A run's line is its training return (train.csv), as in the paper, or, for a run without
+    one, its evaluations' return (eval.csv), labelled so."""
     action_set_names = {"nine": "A_new: nine actions", "five": "A: five actions"}  # the paper's names
     panels: dict[str, list] = {}
     for scenario in envs.SCENARIOS:
@@ -586,11 +600,21 @@ def plot_action_ablation(runs: list[Run], out_dir: Path) -> Path | None:
                 continue
             actions = run.args.get("actions", "nine")
             label = run.label.replace(f"{actions} actions", action_set_names.get(actions, f"{actions} actions"))
-            panels.setdefault(scenario, []).append((label, read_eval_csv(run)))
+            training = read_train_csv(run)
+            if training is None:
+                panels.setdefault(scenario, []).append((f"{label} (evaluations)", read_eval_csv(run)))
+            else:
+                panels.setdefault(scenario, []).append((label, training))
+    return panels
+
+
+def plot_action_ablation(runs: list[Run], out_dir: Path) -> Path | None:
+    """Paper Fig. 5: action_ablation_panels() drawn, one panel per scenario."""
+    panels = action_ablation_panels(runs)
     if not panels:
         return None
     path = out_dir / "action_ablation_return.png"
-    _plot_curves(panels, "return", "return", "Training return with and without the finer action set (± std)", path)
+    _plot_curves(panels, "return", "return", "Training return with and without the finer action set", path)
     return path
 
 

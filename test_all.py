@@ -2652,6 +2652,19 @@ def test_plots_are_written_from_the_runs_files(tmp_path):
                 "length_std": 1.0, "arrival_rate": 0.0}
         (run_dir / "test.json").write_text(json.dumps(test))
         runs.append(run_dir)
+    # dp9 logged its training curve: Fig. 5 draws that (an update that ended no episode left out), dp5's
+    # line is its evaluations, labelled so; ds9 has one action set, so it is no part of the ablation
+    for update, value in ((1, "3.0"), (2, ""), (3, "5.0")):
+        checkpoint.append_row(tmp_path / "dp9" / "train.csv", checkpoint.TRAIN_FIELDS,
+                              {"global_step": 32 * update, "update": update, "return_mean": value,
+                               "length_mean": value and 9.0, "early_termination_rate": value and 0.5})
+    loaded = [evaluate.load_run(r, with_model=False) for r in runs]
+    evaluate.label_runs(loaded)
+    lines = dict(evaluate.action_ablation_panels(loaded)["highway"])
+    assert len(lines) == 3 and not any("DeepSet" in label for label in lines), list(lines)
+    (dp9,) = [columns for label, columns in lines.items() if "A_new" in label and "M=5" in label]
+    assert dp9["global_step"].tolist() == [32, 96] and dp9["return_mean"].tolist() == [3.0, 5.0]
+    assert sum(label.endswith("(evaluations)") for label in lines) == 2
     out = tmp_path / "report"
     # --plots-only: no checkpoint needed, no episodes run; the table comes from the test.json files
     assert evaluate.main([str(r) for r in runs] + ["--plots-only", "--out", str(out)]) == 0
