@@ -59,6 +59,7 @@ import comparison  # noqa: E402
 import crash_causes  # noqa: E402
 import check_study_runs  # noqa: E402
 import cpu_kernels  # noqa: E402
+import floors  # noqa: E402
 import learning_study  # noqa: E402
 
 torch.set_num_threads(1)  # tests run beside env worker processes on 2 cores
@@ -3851,7 +3852,7 @@ def _fake_tested_run(grid_dir: Path, spec, velocity: float, crashes: int, steps=
     """A finished grid run as its files leave it: test.json of 200 episodes and a two-row eval.csv."""
     run_dir = grid_dir / "runs" / spec.name
     run_dir.mkdir(parents=True)
-    per_episode = {"velocity": [velocity] * 200, "return": [velocity / 2] * 200,
+    per_episode = {"velocity": [velocity] * 200, "return": [velocity / 2] * 200, "length": [10] * 200,
                    "early_termination": [True] * crashes + [False] * (200 - crashes)}
     (run_dir / "test.json").write_text(json.dumps({"global_step": steps, "episodes": 200, "train_seed": spec.seed,
                                                    "per_episode": per_episode}))
@@ -3872,11 +3873,46 @@ def test_the_comparison_states_the_fixed_policies_for_scale_from_floors_json(tmp
     (tmp_path / "floors.json").write_text(json.dumps({"rows": rows}))
     assert comparison.floors_sentence(tmp_path / "floors.json") == (
         "For scale, fixed policies (`bench/results/floors.json`, test seeds from 20000): intersection keep lane "
-        "8.72 m/s at 49.5 %, always faster 8.72 m/s at 49.5 %; roundabout keep lane 7.87 m/s at 20.5 %.")
+        "and always faster 8.72 m/s at 49.5 %; roundabout keep lane 7.87 m/s at 20.5 %.")
     assert comparison.floors_sentence(tmp_path / "none.json") == ""
     readme = (ROOT / "README.md").read_text()
     committed = comparison.floors_sentence()
     assert "always faster 8.72 m/s at 49.5 %" in committed and " ".join(readme.split()).count(committed) == 1
+
+
+def test_the_comparison_names_the_runs_whose_test_is_a_fixed_policys_episode_for_episode(tmp_path):
+    """A network that learned only full throttle plays exactly what bench/floors.py's fixed policy plays
+    on the same test seeds: comparison.py finds such runs by the digest of their test episodes."""
+    grid_dir = tmp_path / "tables"
+    throttle = grid.RunSpec("intersection", "ego_attention", seed=1)
+    steps = dict(steps=201_216)  # the intersection's 2e5
+    _fake_tested_run(grid_dir, throttle, velocity=8.7, crashes=100, **steps)
+    _fake_tested_run(grid_dir, grid.RunSpec("intersection", "deepset", seed=1), velocity=8.7, crashes=99, **steps)
+    _fake_tested_run(grid_dir, grid.RunSpec("intersection", "lffds", seed=0), velocity=8.7, crashes=100, **steps)
+    _fake_tested_run(grid_dir, grid.RunSpec("roundabout", "lffds", seed=1, preset="paper"), velocity=0.2, crashes=0)
+    digest = lambda spec: floors.episodes_digest(  # noqa: E731
+        json.loads((grid_dir / "runs" / spec.name / "test.json").read_text())["per_episode"])
+    rows = [{"env": "intersection", "policy": policy, "train_seed": 1, "episodes": 200, "digest": digest(throttle)}
+            for policy in ("keep lane", "always faster")]  # the same episodes, at the intersection
+    paper = grid.RunSpec("roundabout", "lffds", seed=1, preset="paper")
+    rows += [{"env": "roundabout", "policy": "stop and wait", "train_seed": 1, "episodes": 200, "digest": digest(paper)}]
+    (tmp_path / "floors_by_seed.json").write_text(json.dumps({"rows": rows}))
+    cells = comparison.finished_runs(grid_dir, grid.BUDGETS["tables"])
+    found = comparison.fixed_policy_runs(cells, tmp_path / "floors_by_seed.json")
+    # DeepSet differs in one episode; LFFDS seed 0 has the same outcomes but seed 1's test seeds are not its own
+    assert [(r["env"], r["model"], r["seed"]) for r in found["runs"]] == [
+        ("intersection", "ego_attention", 1), ("roundabout", "lffds", 1)]
+    assert comparison.fixed_policy_sentence(found) == (
+        "Runs whose test is a fixed policy's, episode for episode (`bench/results/floors_by_seed.json`, "
+        "checked on intersection, roundabout): intersection Ego-attention seed 1 (keep lane, always faster); "
+        "roundabout at the paper's settings LFFDS seed 1 (stop and wait).")
+    assert comparison.fixed_policy_runs(cells, tmp_path / "none.json") == {}
+    assert comparison.fixed_policy_sentence({"checked": ["highway"], "runs": []}).endswith("checked on highway): none.")
+    # a digest tells one changed bit
+    episodes = {"velocity": [8.7, 8.8], "return": [1.0, 2.0], "length": [10, 12], "early_termination": [True, False]}
+    nudged = {**episodes, "velocity": [8.7, float(np.nextafter(8.8, 9.0))]}
+    assert floors.episodes_digest(episodes) == floors.episodes_digest(
+        {k: np.array(v) for k, v in episodes.items()}) != floors.episodes_digest(nudged)
 
 
 def test_comparison_tables_give_seed_means_and_stds_beside_the_papers_values(tmp_path):

@@ -40,6 +40,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 import checkpoint  # noqa: E402
 import envs  # noqa: E402
 import evaluate  # noqa: E402
+import floors  # noqa: E402  (bench/floors.py, beside this script)
 import grid  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -520,14 +521,62 @@ def floors_sentence(path: Path = FLOORS) -> str:
     parts = []
     for scenario in ("highway", "intersection", "roundabout"):
         found = {r["policy"]: r for r in rows if r.get("env") == scenario and r.get("policy") in FLOOR_POLICIES}
-        text = [f"{policy} {found[policy]['velocity_mean']:.2f} m/s at {100 * found[policy]['early_termination_rate']:.1f} %"
-                for policy in FLOOR_POLICIES if policy in found]
-        if text:
-            parts.append(f"{scenario} " + ", ".join(text))
+        scores: dict[str, list[str]] = {}  # "v m/s at e %" -> the policies that score it
+        for policy in (p for p in FLOOR_POLICIES if p in found):
+            score = f"{found[policy]['velocity_mean']:.2f} m/s at {100 * found[policy]['early_termination_rate']:.1f} %"
+            scores.setdefault(score, []).append(policy)
+        if scores:
+            parts.append(f"{scenario} " + ", ".join(f"{' and '.join(policies)} {score}"
+                                                    for score, policies in scores.items()))
     if not parts:
         return ""
     return (f"For scale, fixed policies (`bench/results/floors.json`, test seeds from {evaluate.TEST_SEED_OFFSET}): "
             + "; ".join(parts) + ".")
+
+
+FLOORS_BY_SEED = ROOT / "bench" / "results" / "floors_by_seed.json"
+
+
+def fixed_policy_runs(cells: dict, path: Path = FLOORS_BY_SEED) -> dict:
+    """The comparison's runs whose test episodes are, episode for episode, a fixed policy's on the same
+    test seeds (bench/floors.py --by-seed): {"checked": scenarios the file covers, "runs": [{group, env,
+    model, seed, policies}]}; {} without the file. Such a run learned nothing a fixed policy does not do."""
+    try:
+        rows = json.loads(Path(path).read_text())["rows"]
+    except (OSError, ValueError, KeyError):
+        return {}
+    found = []
+    for (group, env, model), run_dirs in sorted(cells.items()):
+        if group not in ("main", "paper-settings"):
+            continue
+        for run_dir in run_dirs:
+            test = json.loads((run_dir / "test.json").read_text())
+            if test.get("actions", "nine") != "nine":
+                continue
+            digest = floors.episodes_digest(test["per_episode"])
+            policies = [r["policy"] for r in rows
+                        if (r["env"], r["train_seed"], r["episodes"], r["digest"]) == (env, test["train_seed"],
+                                                                                       test["episodes"], digest)]
+            if policies:
+                found.append({"group": group, "env": env, "model": model, "seed": test["train_seed"],
+                              "policies": policies})
+    return {"checked": sorted({r["env"] for r in rows}), "runs": found}
+
+
+def fixed_policy_sentence(found: dict) -> str:
+    """One sentence of fixed_policy_runs() for the README ("" without floors_by_seed.json)."""
+    if not found:
+        return ""
+    groups: dict[tuple, dict[str, list[int]]] = {}  # (scenario, policies) -> model -> seeds
+    for run in found["runs"]:
+        where = run["env"] + (" at the paper's settings" if run["group"] == "paper-settings" else "")
+        models = groups.setdefault((where, ", ".join(run["policies"])), {})
+        models.setdefault(_name(run["model"]), []).append(run["seed"])
+    named = [f"{where} " + ", ".join(f"{model} seed{'s' if len(seeds) > 1 else ''} {', '.join(map(str, sorted(seeds)))}"
+                                     for model, seeds in models.items()) + f" ({policies})"
+             for (where, policies), models in groups.items()]
+    return (f"Runs whose test is a fixed policy's, episode for episode (`bench/results/floors_by_seed.json`, "
+            f"checked on {', '.join(found['checked'])}): " + ("; ".join(named) if named else "none") + ".")
 
 
 def finished_count(cells: dict) -> int:
@@ -559,8 +608,8 @@ def training_times_sentence(times: dict) -> str:
             f"{t['min']:.0f}-{t['max']:.0f} min (median {t['median']:.0f})"
         parts.append(f"{env} {runs}, {each}, {t['total_h']:.1f} h")
     total = sum(t["total_h"] for t in times.values())
-    return ("Training wall time (each eval.csv's last `wall_time_s`, evaluations included; one run at a time "
-            "on the 2-core machine, many beside other jobs): " + "; ".join(parts) + f"; {total:.1f} h in all.")
+    return ("Training wall time (eval.csv's last `wall_time_s`, evaluations included; one run at a time on 2 "
+            "cores, many beside other jobs): " + "; ".join(parts) + f"; {total:.1f} h in all.")
 
 
 def readme_block(found: dict, budget: grid.Budget, figures: dict[str, str]) -> str:
@@ -574,11 +623,9 @@ def readme_block(found: dict, budget: grid.Budget, figures: dict[str, str]) -> s
              f"across seeds of each seed's test mean ({episodes} greedy episodes, their env seeds from "
              f"{evaluate.TEST_SEED_OFFSET} + the training seed on); best bold, second "
              f"underlined, among ours; the paper's value (500 episodes after 1e6 steps, 3e6 on the roundabout) "
-             f"beside it. " + floors_sentence())
-    lines = [README_BEGIN, "", *textwrap.wrap(intro, 100), ""]
-    if found["times"]:
-        lines += [*textwrap.wrap(training_times_sentence(found["times"]), 100), ""]
-    lines += [(table or "No comparison run has finished yet.").strip(), ""]
+             f"beside it. " + floors_sentence() + " " + fixed_policy_sentence(found["fixed"]))
+    intro += " " + training_times_sentence(found["times"])
+    lines = [README_BEGIN, "", *textwrap.wrap(intro, 100), "", (table or "No comparison run has finished yet.").strip(), ""]
 
     def figure(name: str, caption: str) -> None:
         if name in figures:
@@ -602,7 +649,7 @@ def results(grid_dir: Path, budget: grid.Budget) -> dict:
     judged = claims({**numbers, **ablation_numbers}, cells, budget)
     return {"cells": cells, "table": table, "numbers": numbers, "ablations": ablations,
             "ablation_numbers": ablation_numbers, "claims": judged, "claims_md": claims_table(judged),
-            "times": training_times(cells)}
+            "times": training_times(cells), "fixed": fixed_policy_runs(cells)}
 
 
 def readme_figures(out: Path) -> dict[str, str]:
@@ -643,7 +690,7 @@ def main(argv=None) -> int:
                                       + "\n")
     (out / "comparison.json").write_text(
         json.dumps({**found["numbers"], **ablation_numbers, "claims": found["claims"],
-                    "training_minutes": found["times"]}, indent=2) + "\n")
+                    "training_minutes": found["times"], "fixed_policy_runs": found["fixed"]}, indent=2) + "\n")
     (out / "claims.md").write_text(found["claims_md"] + "\n")
     plot_ablations(cells, ablation_numbers, budget, out)
     figure = plot_fig3(cells, out / "fig3_velocity.png")

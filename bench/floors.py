@@ -2,6 +2,7 @@
 
     python bench/floors.py                                   # all four scenarios, 200 episodes each
     python bench/floors.py --envs roundabout --episodes 50
+    python bench/floors.py --envs intersection roundabout --by-seed 0 1 2   # per training seed's test seeds
 
 A trained policy is only worth reporting next to these. Each floor is played by evaluate.py's own
 `evaluate_policy` on the same test seeds (20_000 onwards) as a trained run's test, so the numbers are
@@ -14,12 +15,18 @@ directly comparable with evaluate.py's table:
   random          uniform over the scenario's actions (sampled, one generator per episode)
 
 Writes bench/results/floors.json (and .csv): one row per scenario and policy.
+
+With --by-seed S ..., the deterministic policies (all but random) play instead the test episodes of a
+run of each training seed S (seeds 20_000 + S onwards) and bench/results/floors_by_seed.json keeps a
+digest of their episodes: bench/comparison.py names the grid's runs whose test is, episode for
+episode, a fixed policy's (a network that learned nothing but full throttle, say).
 """
 
 from __future__ import annotations
 
 import argparse
 import csv
+import hashlib
 import json
 import sys
 import time
@@ -54,6 +61,27 @@ class FixedPolicy(nn.Module):
         return self.logits.expand(batch, -1), torch.zeros(batch)
 
 
+def episodes_digest(per_episode: dict) -> str:
+    """A fingerprint of a test's episodes (evaluate_policy's arrays, or test.json's lists): equal
+    digests, equal velocity, return, length and early termination in every episode, to the last bit."""
+    outcome = {key: [v.item() if hasattr(v, "item") else v for v in per_episode[key]]
+               for key in ("velocity", "return", "length", "early_termination")}
+    return hashlib.sha256(json.dumps(outcome, sort_keys=True).encode()).hexdigest()
+
+
+def measure_by_seed(env_name: str, policy: str, train_seed: int, episodes: int, n_envs: int) -> dict:
+    """A deterministic fixed policy on the test episodes of a run trained with train_seed."""
+    names = envs.action_names(env_name, "nine")
+    model = FixedPolicy(len(names), names.index(POLICIES[policy]))
+    first = TEST_SEED + train_seed
+    per_episode = evaluate.evaluate_policy(model, env_name, episodes=episodes, seed=first, n_envs=n_envs,
+                                           greedy=True)
+    summary = evaluate.summarize(per_episode)
+    return {"env": env_name, "policy": policy, "actions": "nine", "train_seed": train_seed, "episodes": episodes,
+            "test_seeds": [first, first + episodes - 1], "velocity_mean": summary["velocity_mean"],
+            "early_termination_rate": summary["early_termination_rate"], "digest": episodes_digest(per_episode)}
+
+
 def measure(env_name: str, policy: str, episodes: int, n_envs: int) -> dict:
     names = envs.action_names(env_name, "nine")
     action = POLICIES[policy]
@@ -70,14 +98,22 @@ def main(argv=None) -> int:
     parser.add_argument("--envs", nargs="+", default=list(envs.SCENARIOS), choices=envs.SCENARIOS)
     parser.add_argument("--episodes", type=int, default=200, help="test episodes per scenario and policy")
     parser.add_argument("--n-envs", type=int, default=2, help="worker processes")
-    parser.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "floors.json")
+    parser.add_argument("--by-seed", type=int, nargs="+", metavar="SEED",
+                        help="play the test episodes of these training seeds instead (default --out: "
+                             "bench/results/floors_by_seed.json)")
+    parser.add_argument("--out", type=Path, default=None,
+                        help="results file (default: bench/results/floors.json)")
     args = parser.parse_args(argv)
+    command = "python bench/floors.py " + " ".join(sys.argv[1:] if argv is None else argv)
+    if args.by_seed:
+        return main_by_seed(args, command)
+    args.out = args.out or ROOT / "bench" / "results" / "floors.json"
 
     rows = json.loads(args.out.read_text())["rows"] if args.out.exists() else []
     for env_name in args.envs:
         for policy in POLICIES:
             row = measure(env_name, policy, args.episodes, args.n_envs)
-            row["command"] = "python bench/floors.py " + " ".join(sys.argv[1:] if argv is None else argv)
+            row["command"] = command
             rows = [r for r in rows if (r["env"], r["policy"]) != (env_name, policy)] + [row]
             print(f"{env_name:13s} {policy:14s} {row['velocity_mean']:6.2f} ± {row['velocity_std']:5.2f} m/s  "
                   f"return {row['return_mean']:6.2f}  early termination {100 * row['early_termination_rate']:5.1f} %"
@@ -92,6 +128,22 @@ def main(argv=None) -> int:
         writer = csv.DictWriter(handle, fieldnames=fields, extrasaction="ignore")
         writer.writeheader()
         writer.writerows(rows)
+    return 0
+
+
+def main_by_seed(args, command: str) -> int:
+    out = args.out or ROOT / "bench" / "results" / "floors_by_seed.json"
+    rows = json.loads(out.read_text())["rows"] if out.exists() else []
+    for env_name in args.envs:
+        for policy in (p for p, action in POLICIES.items() if action is not None):
+            for seed in args.by_seed:
+                row = {**measure_by_seed(env_name, policy, seed, args.episodes, args.n_envs), "command": command}
+                rows = [r for r in rows if (r["env"], r["policy"], r["train_seed"]) != (env_name, policy, seed)] + [row]
+                print(f"{env_name:13s} {policy:14s} seed {seed}  {row['velocity_mean']:6.2f} m/s  early termination "
+                      f"{100 * row['early_termination_rate']:5.1f} %", flush=True)
+                temporary = out.with_name(out.name + ".tmp")
+                temporary.write_text(json.dumps({"rows": rows}, indent=2) + "\n")
+                temporary.replace(out)
     return 0
 
 
