@@ -11,7 +11,8 @@ writes to OUT (default: the grid folder):
   comparison.md     one table per scenario in the paper's layout: mean ± std across seeds of each seed's
                     test mean, the best bold and the second underlined (ours ranked among ours), the
                     paper's value beside each; the roundabout also at the paper's settings
-  comparison.json   the same numbers, the claims below, and each scenario's training wall time
+  comparison.json   the same numbers, the claims below, each scenario's training wall time, and the runs
+                    whose test is, episode for episode, a fixed policy's (bench/floors.py --by-seed)
   fig3_velocity.png velocity of the periodic evaluations against training steps, the four networks on
                     one plot per scenario, the line the mean over seeds and the band ± its std
   ablations.md      Fig. 5's nine against five actions and the input scalability (M = 5 ... 20 observed
