@@ -4008,6 +4008,13 @@ def test_a_failed_rank_claim_shows_how_far_apart_the_networks_are():
                             "seeds 0.5-0.7 %)")
     rows["decision_perceiver"] = row(9.62, 0.16, 1.0, 0.7)
     assert (safest_claim()["verdict"], safest_claim()["why"]) == ("confirmed", "")
+    # a verdict on cells that hold runs playing a fixed policy names them (only those of its cells)
+    fixed = {"checked": ["roundabout"], "runs": [
+        {"group": "main", "env": "roundabout", "model": "lffds", "seed": s, "policies": ["always faster"]} for s in (0, 2)]
+        + [{"group": "paper-settings", "env": "roundabout", "model": "deepset", "seed": 1, "policies": ["keep lane"]}]}
+    claim = next(c for c in comparison.claims({"main/roundabout": rows}, {}, budget, fixed) if "safest" in c["claim"])
+    assert (claim["verdict"], claim["why"]) == ("confirmed", "among the runs, LFFDS seeds 0, 2 (always faster) play a "
+                                                             "fixed policy, episode for episode")
 
 
 def test_the_ablations_tables_plots_and_claims_from_the_grids_action_set_and_scalability_runs(tmp_path):

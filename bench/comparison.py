@@ -342,10 +342,10 @@ def largest_drawdown(mean: np.ndarray) -> float:
     return float(np.max(np.maximum.accumulate(mean) - mean, initial=0.0))
 
 
-def claims(numbers: dict, cells: dict, budget: grid.Budget) -> list[dict]:
+def claims(numbers: dict, cells: dict, budget: grid.Budget, fixed: dict | None = None) -> list[dict]:
     """Every claim of the paper about the comparison and the ablations, judged on cells that have all the
     budget's seeds (scalability: its scalability seeds). Each: scenario, claim, paper (its number), ours,
-    verdict, why."""
+    verdict, why. fixed: fixed_policy_runs(); a verdict on cells holding such runs names them."""
     rows_out = []
     seeds, scalability_seeds = len(budget.seeds), budget.scalability_seeds or len(budget.seeds)
 
@@ -364,7 +364,17 @@ def claims(numbers: dict, cells: dict, budget: grid.Budget) -> list[dict]:
         rows_out.append(dict(scenario=scenario, claim=claim, paper=paper, ours=ours, verdict=verdict, why=why))
 
     def add(scenario, claim, paper, group, models, judge):
-        judge_when_full(scenario, claim, paper, numbers.get(f"{group}/{scenario}", {}), models, seeds, _name, judge)
+        playing = [run for run in (fixed or {}).get("runs", [])
+                   if (run["group"], run["env"]) == (group, scenario) and run["model"] in models]
+
+        def judge_and_name_fixed_runs(rows):
+            ours, verdict, why = judge(rows)
+            if playing:  # they count as they are: a network that learned only full throttle is a result too
+                why += ("; " if why else "") + "among the runs, " + _fixed_runs_named(playing) + \
+                    " play a fixed policy, episode for episode"
+            return ours, verdict, why
+        judge_when_full(scenario, claim, paper, numbers.get(f"{group}/{scenario}", {}), models, seeds, _name,
+                        judge_and_name_fixed_runs)
 
     dp, ego, ds, lf = "decision_perceiver", "ego_attention", "deepset", "lffds"
     v, r, et = ("velocity", "higher", 2), ("return", "higher", 2), ("early_termination", "lower", 1)
@@ -568,16 +578,26 @@ def fixed_policy_sentence(found: dict) -> str:
     """One sentence of fixed_policy_runs() for the README ("" without floors_by_seed.json)."""
     if not found:
         return ""
-    groups: dict[tuple, dict[str, list[int]]] = {}  # (scenario, policies) -> model -> seeds
-    for run in found["runs"]:
-        where = run["env"] + (" at the paper's settings" if run["group"] == "paper-settings" else "")
-        models = groups.setdefault((where, ", ".join(run["policies"])), {})
-        models.setdefault(_name(run["model"]), []).append(run["seed"])
-    named = [f"{where} " + ", ".join(f"{model} seed{'s' if len(seeds) > 1 else ''} {', '.join(map(str, sorted(seeds)))}"
-                                     for model, seeds in models.items()) + f" ({policies})"
-             for (where, policies), models in groups.items()]
+    named = []
+    for where in dict.fromkeys(_where(run) for run in found["runs"]):
+        named.append(f"{where} " + _fixed_runs_named([run for run in found["runs"] if _where(run) == where]))
     return (f"Runs whose test is a fixed policy's, episode for episode (`bench/results/floors_by_seed.json`, "
             f"checked on {', '.join(found['checked'])}): " + ("; ".join(named) if named else "none") + ".")
+
+
+def _where(run: dict) -> str:
+    return run["env"] + (" at the paper's settings" if run["group"] == "paper-settings" else "")
+
+
+def _fixed_runs_named(runs: list[dict]) -> str:
+    """"Ego-attention seeds 0, 1, DeepSet seed 1 (keep lane, always faster)" for fixed_policy_runs()'
+    runs of one scenario, grouped by the policies they play."""
+    groups: dict[str, dict[str, list[int]]] = {}  # policies -> model -> seeds
+    for run in runs:
+        groups.setdefault(", ".join(run["policies"]), {}).setdefault(_name(run["model"]), []).append(run["seed"])
+    return "; ".join(", ".join(f"{model} seed{'s' if len(seeds) > 1 else ''} {', '.join(map(str, sorted(seeds)))}"
+                               for model, seeds in models.items()) + f" ({policies})"
+                     for policies, models in groups.items())
 
 
 def finished_count(cells: dict) -> int:
@@ -647,10 +667,11 @@ def results(grid_dir: Path, budget: grid.Budget) -> dict:
     cells = finished_runs(grid_dir, budget)
     table, numbers = comparison_tables(cells)
     ablations, ablation_numbers = ablation_tables(cells, budget)
-    judged = claims({**numbers, **ablation_numbers}, cells, budget)
+    fixed = fixed_policy_runs(cells)
+    judged = claims({**numbers, **ablation_numbers}, cells, budget, fixed)
     return {"cells": cells, "table": table, "numbers": numbers, "ablations": ablations,
             "ablation_numbers": ablation_numbers, "claims": judged, "claims_md": claims_table(judged),
-            "times": training_times(cells), "fixed": fixed_policy_runs(cells)}
+            "times": training_times(cells), "fixed": fixed}
 
 
 def readme_figures(out: Path) -> dict[str, str]:
