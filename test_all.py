@@ -61,6 +61,7 @@ import check_study_runs  # noqa: E402
 import cpu_kernels  # noqa: E402
 import floors  # noqa: E402
 import learning_study  # noqa: E402
+import main_command  # noqa: E402
 
 torch.set_num_threads(1)  # tests run beside env worker processes on 2 cores
 os.environ.setdefault("SDL_VIDEODRIVER", "offscreen")  # headless rendering (dummy gives black frames)
@@ -4203,6 +4204,80 @@ def test_the_readme_shows_what_the_committed_runs_give(tmp_path):
     result = _run_script("bench/comparison.py", "--grid", tmp_path, "--readme", timeout=120)
     assert result.returncode == 2 and "is outside the repository" in result.stderr.strip().splitlines()[-1]
     assert (ROOT / "README.md").read_text() == readme
+
+
+def _main_command_run(run_dir: Path, evaluations, **changed) -> None:
+    """A run directory as `python train.py --env roundabout` leaves it part-way: args.json with every
+    default, eval.csv rows (step, velocity, early termination), a train.csv row per update, machine.json."""
+    run_dir.mkdir(parents=True)
+    args = {**dataclasses.asdict(train.Args(env="roundabout", total_timesteps=3_000_000)),
+            "run_dir": str(run_dir), **changed}
+    (run_dir / "args.json").write_text(json.dumps(args))
+    for step, velocity, early in evaluations:
+        checkpoint.append_row(run_dir / "eval.csv", checkpoint.EVAL_FIELDS, {
+            "global_step": step, "episodes": 200, "velocity_mean": velocity, "velocity_std": 1.0, "return_mean": 9.0,
+            "return_std": 0.5, "early_termination_rate": early, "crash_rate": early, "length_mean": 11.0,
+            "wall_time_s": step / 100})
+        checkpoint.append_row(run_dir / "train.csv", checkpoint.TRAIN_FIELDS,
+                              {"global_step": step, "update": step // 1536, "wall_time_s": step / 100})
+    (run_dir / "machine.json").write_text(json.dumps([{"from_step": 0, "cpu": "AMD EPYC"}]))
+
+
+def test_the_main_commands_report_says_how_far_its_run_is_and_refuses_another_run(tmp_path):
+    run_dir, out = tmp_path / "runs" / "roundabout__decision_perceiver__0__1", tmp_path / "main_command"
+    _main_command_run(run_dir, [(101_376, 2.5, 0.01), (201_216, 6.0, 0.02), (301_056, 5.5, 0.0)])
+    assert main_command.differences(json.loads((run_dir / "args.json").read_text())) == []
+    result = _run_script("bench/main_command.py", run_dir, "--out", out, timeout=120)
+    assert result.returncode == 0, result.stderr
+    assert sorted(p.name for p in out.iterdir()) == ["args.json", "curve.png", "eval.csv", "machine.json",
+                                                      "summary.json", "train.csv"]
+    text = " ".join(result.stdout.split())
+    assert ("Running here: 301,056 of 3,000,000 steps, 0.8 h of training on AMD EPYC (`bench/results/main_command/`). "
+            "Evaluations (200 greedy episodes each): 2.50 m/s at 101,376 steps, best 6.00 m/s (2.0 % early "
+            "termination) at 201,216, latest 5.50 m/s (0.0 %) at 301,056. The paper reports 9.95 m/s and 0 % "
+            "after 3e6 steps.") in text, text
+    assert (out / "curve.png").stat().st_size > 10_000
+
+    # finished and tested: the test, and, below the keep-lane floor, that the paper's settings stay stuck
+    for step, velocity, early in ((2_001_504, 6.0, 0.0), (3_001_344, 6.0, 0.0)):  # the last update's step
+        checkpoint.append_row(run_dir / "eval.csv", checkpoint.EVAL_FIELDS, {
+            "global_step": step, "episodes": 200, "velocity_mean": velocity, "velocity_std": 1.0, "return_mean": 9.0,
+            "return_std": 0.5, "early_termination_rate": early, "crash_rate": early, "length_mean": 11.0,
+            "wall_time_s": step / 100})
+    test = {"episodes": 500, "velocity_mean": 6.1, "early_termination_rate": 0.004, "return_mean": 9.8,
+            "test_seeds": [20000, 20499]}
+    (run_dir / "test.json").write_text(json.dumps(test))
+    main_command.copy_run(run_dir, out)
+    summary, block = main_command.report(out)
+    assert summary["steps"] == 3_001_344 and summary["test"]["early_termination"] == pytest.approx(0.4)
+    text = " ".join(block.split())
+    assert text.startswith(f"{main_command.README_BEGIN} Run here: 3,001,344 of 3,000,000 steps, 8.3 h"), text
+    assert ("Test (500 greedy episodes, seeds 20000-20499): 6.10 m/s, 0.4 % early termination, against the paper's "
+            "9.95 m/s and 0 %. That is slower than keeping the lane (7.87 m/s): the paper's settings stay stuck "
+            "here; for a policy that drives, use `--preset short-horizon`.") in text, text
+    (run_dir / "test.json").unlink()  # a file the run no longer has leaves the copy too
+    main_command.copy_run(run_dir, out)
+    assert not (out / "test.json").exists()
+
+    # another run is refused in one line naming what differs; nothing is copied
+    other = tmp_path / "runs" / "other"
+    _main_command_run(other, [(101_376, 9.0, 0.0)], seed=1, preset="short-horizon", gamma=0.8)
+    result = _run_script("bench/main_command.py", other, "--out", tmp_path / "elsewhere", timeout=120)
+    message = result.stderr.strip().splitlines()[-1]
+    assert result.returncode == 2 and "is not `python train.py --env roundabout`'s run" in message, message
+    assert "preset 'short-horizon' (the main command: 'paper')" in message and "seed 1 (the main command: 0)" in message
+    assert not (tmp_path / "elsewhere").exists()
+
+
+def test_the_readme_shows_the_main_commands_committed_run():
+    """README.md's block on the main command is bench/main_command.py's rendering of the committed files
+    (bench/results/main_command/), or says it has not been run."""
+    _, block = main_command.report(main_command.OUT)
+    readme = (ROOT / "README.md").read_text()
+    assert block in readme, "README.md's main-command block is stale: run python bench/main_command.py --readme"
+    assert readme.index(block) > readme.index("## The main job") and readme.index(block) < readme.index("## A reading path")
+    with pytest.raises(ValueError, match="README.md needs the line"):
+        main_command.replace_readme_block(readme.replace(main_command.README_END, ""), block)
 
 
 # ==================================================================================================

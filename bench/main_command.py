@@ -1,0 +1,224 @@
+"""The README's main job, `python train.py --env roundabout`, from its run's files: how far it got, what
+it reached and when, against the paper's 9.95 m/s and the fixed policies.
+
+    python bench/main_command.py RUN_DIR            # copy the run's files here, draw the curve, print
+    python bench/main_command.py RUN_DIR --readme   # and rewrite README.md's block from them
+    python bench/main_command.py --readme           # the block from the files already committed
+
+The run must be that command's: the roundabout with every setting at train.py's default (seed 0, the
+paper's settings, 3e6 steps, 200 evaluation episodes every 1e5 steps). Any other run is refused, naming
+the settings that differ. Its files may come at any point of the run (it takes hours; --resume
+continues it), so the block says how far it is.
+
+Writes to bench/results/main_command/ (--out):
+  args.json, eval.csv, train.csv, machine.json, test.json   the run's own (test.json once
+                                                            `python evaluate.py RUN_DIR` has run:
+                                                            500 greedy episodes, the paper's test)
+  curve.png      evaluation velocity and early termination against training steps, with the paper's
+                 final values and the fixed policies of bench/results/floors.json as lines
+  summary.json   what the README block says, as numbers
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+import textwrap
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+import checkpoint  # noqa: E402
+import evaluate  # noqa: E402
+import train  # noqa: E402
+
+OUT = ROOT / "bench" / "results" / "main_command"
+FLOORS = ROOT / "bench" / "results" / "floors.json"
+RUN_FILES = ("args.json", "eval.csv", "train.csv", "machine.json", "test.json")
+PAPER = {"velocity": 9.95, "early_termination": 0.0, "steps": 3_000_000}  # Table III, DecisionPerceiver
+# settings that only say where and how a run is shown, not what it trains
+NOT_SETTINGS = ("run_dir", "resume", "progress")
+FLOOR_POLICIES = ("keep lane", "always faster", "stop and wait")
+README_BEGIN = "<!-- main command: written by `python bench/main_command.py --readme`; not by hand -->"
+README_END = "<!-- end of main command -->"
+
+
+def main_command_args() -> dict:
+    """The settings `python train.py --env roundabout` resolves to (args.json's, but for NOT_SETTINGS)."""
+    args = train.Args(env="roundabout", total_timesteps=train.default_budget("roundabout"))
+    return {k: v for k, v in dataclasses.asdict(args).items() if k not in NOT_SETTINGS}
+
+
+def differences(run_args: dict) -> list[str]:
+    """The settings in which a run's args.json differs from the main command's, as 'name value (main
+    command: value)'; [] for the main command's run."""
+    expected = main_command_args()
+    return [f"{k} {run_args.get(k)!r} (the main command: {v!r})" for k, v in expected.items()
+            if run_args.get(k) != v and not (isinstance(v, tuple) and list(v) == run_args.get(k))]
+
+
+def copy_run(run_dir: Path, out: Path) -> None:
+    """The run's files to out (atomically each); a file the run lacks (train.csv before its first update,
+    test.json before the test) is removed from out, so out never mixes two runs' states."""
+    out.mkdir(parents=True, exist_ok=True)
+    for name in RUN_FILES:
+        if (run_dir / name).is_file():
+            checkpoint.write_atomic(out / name, (run_dir / name).read_bytes())
+        elif (out / name).exists():
+            (out / name).unlink()
+
+
+def floors(path: Path = FLOORS) -> dict:
+    """The roundabout's fixed policies: name -> (velocity [m/s], early termination [%])."""
+    try:
+        rows = json.loads(Path(path).read_text())["rows"]
+    except (OSError, ValueError, KeyError):
+        return {}
+    return {r["policy"]: (r["velocity_mean"], 100 * r["early_termination_rate"]) for r in rows
+            if r.get("env") == "roundabout" and r.get("policy") in FLOOR_POLICIES}
+
+
+def summarize(out: Path) -> dict:
+    """What the files in out say: steps, evaluations, best and latest, wall time, machine, test."""
+    evaluations = checkpoint.read_rows(out / "eval.csv")
+    updates = checkpoint.read_rows(out / "train.csv")
+    if not evaluations and not updates:
+        return {}
+    steps = max(int(float(rows[-1]["global_step"])) for rows in (evaluations, updates) if rows)
+    wall = max(float(rows[-1]["wall_time_s"]) for rows in (evaluations, updates) if rows)
+    summary = {"steps": steps, "total_timesteps": json.loads((out / "args.json").read_text())["total_timesteps"],
+               "wall_time_h": wall / 3600, "evaluations": len(evaluations)}
+    if evaluations:
+        velocity = [float(r["velocity_mean"]) for r in evaluations]
+        best = int(np.argmax(velocity))
+        summary["first"] = _evaluation(evaluations[0])
+        summary["best"] = _evaluation(evaluations[best])
+        summary["latest"] = _evaluation(evaluations[-1])
+    if (out / "machine.json").is_file():
+        summary["cpus"] = sorted({s["cpu"] for s in json.loads((out / "machine.json").read_text())})
+    if (out / "test.json").is_file():
+        test = json.loads((out / "test.json").read_text())
+        summary["test"] = {"episodes": test["episodes"], "velocity": test["velocity_mean"],
+                           "early_termination": 100 * test["early_termination_rate"],
+                           "return": test["return_mean"], "seeds": test["test_seeds"]}
+    return summary
+
+
+def _evaluation(row: dict) -> dict:
+    return {"step": int(float(row["global_step"])), "velocity": float(row["velocity_mean"]),
+            "early_termination": 100 * float(row["early_termination_rate"])}
+
+
+def plot(out: Path, floor: dict) -> Path | None:
+    """curve.png: evaluation velocity and early termination against steps, paper and floors as lines."""
+    rows = checkpoint.read_rows(out / "eval.csv")
+    if not rows:
+        return None
+    steps = np.array([float(r["global_step"]) for r in rows])
+    plt = evaluate._pyplot()
+    figure, axes = plt.subplots(1, 2, figsize=(11.0, 3.8))
+    velocity = np.array([float(r["velocity_mean"]) for r in rows])
+    spread = np.array([float(r["velocity_std"]) for r in rows])
+    axes[0].plot(steps, velocity, marker="o", markersize=3, label="python train.py --env roundabout")
+    axes[0].fill_between(steps, velocity - spread, velocity + spread, alpha=0.2)
+    axes[1].plot(steps, [100 * float(r["early_termination_rate"]) for r in rows], marker="o", markersize=3)
+    for axis, index, paper in ((axes[0], 0, PAPER["velocity"]), (axes[1], 1, PAPER["early_termination"])):
+        axis.axhline(paper, color="black", linestyle="--", linewidth=1, label="paper, after 3e6 steps")
+        for (policy, values), color in zip(floor.items(), ("tab:gray", "tab:red", "tab:green")):
+            axis.axhline(values[index], color=color, linestyle=":", linewidth=1.2, label=f"{policy} (fixed policy)")
+        axis.xaxis.set_major_formatter(evaluate.format_steps)
+        axis.set_xlabel("training steps")
+        axis.grid(alpha=0.3)
+    axes[0].set_ylabel("evaluation velocity [m/s] (± std over episodes)")
+    axes[1].set_ylabel("evaluation early termination [%]")
+    axes[0].legend(fontsize=7)
+    figure.suptitle(f"The main command: roundabout, the paper's settings ({len(rows)} evaluations of "
+                    f"{rows[0]['episodes']} episodes)")
+    figure.tight_layout()
+    figure.savefig(out / "curve.png", dpi=120)
+    plt.close(figure)
+    return out / "curve.png"
+
+
+def readme_block(summary: dict, floor: dict, figure: str | None) -> str:
+    """The README's paragraph on the main command's run, from summarize()."""
+    if not summary:
+        return "\n".join([README_BEGIN, "Not run to its end here yet.", README_END])
+    done = summary["steps"] >= summary["total_timesteps"]
+    machine = f" on {', '.join(summary['cpus'])}" if summary.get("cpus") else ""
+    text = (f"{'Run' if done else 'Running'} here: {summary['steps']:,} of {summary['total_timesteps']:,} steps, "
+            f"{summary['wall_time_h']:.1f} h of training{machine} (`bench/results/main_command/`).")
+    if summary["evaluations"]:
+        first, best, latest = summary["first"], summary["best"], summary["latest"]
+        text += (f" Evaluations (200 greedy episodes each): {first['velocity']:.2f} m/s at {first['step']:,} "
+                 f"steps, best {best['velocity']:.2f} m/s ({best['early_termination']:.1f} % early termination) at "
+                 f"{best['step']:,}, latest {latest['velocity']:.2f} m/s ({latest['early_termination']:.1f} %) at "
+                 f"{latest['step']:,}.")
+    if "test" in summary:
+        test = summary["test"]
+        text += (f" Test ({test['episodes']} greedy episodes, seeds {test['seeds'][0]}-{test['seeds'][1]}): "
+                 f"{test['velocity']:.2f} m/s, {test['early_termination']:.1f} % early termination, against the "
+                 f"paper's {PAPER['velocity']} m/s and {PAPER['early_termination']:.0f} %.")
+        if "keep lane" in floor and test["velocity"] < floor["keep lane"][0]:
+            text += (f" That is slower than keeping the lane ({floor['keep lane'][0]:.2f} m/s): the paper's "
+                     f"settings stay stuck here; for a policy that drives, use `--preset short-horizon`.")
+    elif not done:
+        text += f" The paper reports {PAPER['velocity']} m/s and {PAPER['early_termination']:.0f} % after 3e6 steps."
+    lines = [README_BEGIN, *textwrap.wrap(text, 100)]
+    if figure:
+        lines += ["", f"![The main command's evaluations against training steps]({figure})"]
+    return "\n".join(lines + [README_END])
+
+
+def replace_readme_block(readme: str, block: str) -> str:
+    if readme.count(README_BEGIN) != 1 or readme.count(README_END) != 1 or \
+            readme.index(README_BEGIN) > readme.index(README_END):
+        raise ValueError(f"README.md needs the line {README_BEGIN!r} and, after it, {README_END!r}, once each")
+    start, end = readme.index(README_BEGIN), readme.index(README_END) + len(README_END)
+    return readme[:start] + block + readme[end:]
+
+
+def report(out: Path = OUT) -> tuple[dict, str]:
+    """(summary, README block) from the files in out; draws curve.png and writes summary.json there."""
+    floor = floors()
+    summary = summarize(out)
+    figure = plot(out, floor) if summary else None
+    if summary:
+        checkpoint.write_atomic(out / "summary.json", json.dumps(summary, indent=2) + "\n")
+    shown = figure.resolve().relative_to(ROOT).as_posix() if figure and figure.resolve().is_relative_to(ROOT) else None
+    return summary, readme_block(summary, floor, shown)
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("run_dir", type=Path, nargs="?", help="the main command's run directory (train.py's)")
+    parser.add_argument("--out", type=Path, default=OUT, help="where its files and the curve go")
+    parser.add_argument("--readme", action="store_true", help="also rewrite README.md's block")
+    args = parser.parse_args(argv)
+    if args.run_dir is not None:
+        try:
+            run_args = json.loads((args.run_dir / "args.json").read_text())
+        except (OSError, ValueError) as error:
+            parser.error(f"{args.run_dir}: no readable args.json ({error})")
+        if wrong := differences(run_args):
+            parser.error(f"{args.run_dir} is not `python train.py --env roundabout`'s run: " + "; ".join(wrong))
+        copy_run(args.run_dir, args.out)
+    if args.readme and not args.out.resolve().is_relative_to(ROOT):
+        parser.error(f"--readme: --out {args.out} is outside the repository {ROOT}")
+    summary, block = report(args.out)
+    if args.readme:
+        readme = ROOT / "README.md"
+        try:
+            readme.write_text(replace_readme_block(readme.read_text(), block))
+        except ValueError as error:
+            parser.error(str(error))
+    print(block)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
