@@ -680,14 +680,12 @@ def readme_figures(out: Path) -> dict[str, str]:
     return {name: (out / name).resolve().relative_to(ROOT).as_posix() for name in names if (out / name).is_file()}
 
 
-def replace_readme_block(readme: str, block: str) -> str:
-    """The README text with its results block replaced; a clear error where the two marker lines are not
-    there once each, in order."""
-    if readme.count(README_BEGIN) != 1 or readme.count(README_END) != 1 or \
-            readme.index(README_BEGIN) > readme.index(README_END):
-        raise ValueError(f"README.md needs the line {README_BEGIN!r} and, after it, {README_END!r}, once each")
-    start, end = readme.index(README_BEGIN), readme.index(README_END) + len(README_END)
-    return readme[:start] + block + readme[end:]
+def replace_readme_block(readme: str, block: str, begin: str = README_BEGIN, end: str = README_END) -> str:
+    """The README text with the block between the marker lines begin and end replaced (the results block by
+    default); a clear error where the two are not there once each, in order."""
+    if readme.count(begin) != 1 or readme.count(end) != 1 or readme.index(begin) > readme.index(end):
+        raise ValueError(f"README.md needs the line {begin!r} and, after it, {end!r}, once each")
+    return readme[:readme.index(begin)] + block + readme[readme.index(end) + len(end):]
 
 
 def main(argv=None) -> int:

@@ -61,6 +61,12 @@ class FixedPolicy(nn.Module):
         return self.logits.expand(batch, -1), torch.zeros(batch)
 
 
+def fixed_policy(env_name: str, policy: str) -> FixedPolicy:
+    """One of POLICIES as a model over the scenario's nine actions."""
+    names, action = envs.action_names(env_name, "nine"), POLICIES[policy]
+    return FixedPolicy(len(names), None if action is None else names.index(action))
+
+
 def episodes_digest(per_episode: dict) -> str:
     """A fingerprint of a test's episodes (evaluate_policy's arrays, or test.json's lists): equal
     digests, equal velocity, return, length and early termination in every episode, to the last bit."""
@@ -71,8 +77,7 @@ def episodes_digest(per_episode: dict) -> str:
 
 def measure_by_seed(env_name: str, policy: str, train_seed: int, episodes: int, n_envs: int) -> dict:
     """A deterministic fixed policy on the test episodes of a run trained with train_seed."""
-    names = envs.action_names(env_name, "nine")
-    model = FixedPolicy(len(names), names.index(POLICIES[policy]))
+    model = fixed_policy(env_name, policy)
     first = TEST_SEED + train_seed
     per_episode = evaluate.evaluate_policy(model, env_name, episodes=episodes, seed=first, n_envs=n_envs,
                                            greedy=True)
@@ -83,9 +88,8 @@ def measure_by_seed(env_name: str, policy: str, train_seed: int, episodes: int, 
 
 
 def measure(env_name: str, policy: str, episodes: int, n_envs: int) -> dict:
-    names = envs.action_names(env_name, "nine")
     action = POLICIES[policy]
-    model = FixedPolicy(len(names), None if action is None else names.index(action))
+    model = fixed_policy(env_name, policy)
     start = time.perf_counter()
     per_episode = evaluate.evaluate_policy(model, env_name, episodes=episodes, seed=TEST_SEED, n_envs=n_envs,
                                            greedy=action is not None)

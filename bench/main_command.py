@@ -33,6 +33,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 import checkpoint  # noqa: E402
+import comparison  # noqa: E402  (bench/comparison.py, beside this script: its README block replacer)
 import evaluate  # noqa: E402
 import train  # noqa: E402
 
@@ -57,8 +58,7 @@ def differences(run_args: dict) -> list[str]:
     """The settings in which a run's args.json differs from the main command's, as 'name value (main
     command: value)'; [] for the main command's run."""
     expected = main_command_args()
-    return [f"{k} {run_args.get(k)!r} (the main command: {v!r})" for k, v in expected.items()
-            if run_args.get(k) != v and not (isinstance(v, tuple) and list(v) == run_args.get(k))]
+    return [f"{k} {run_args.get(k)!r} (the main command: {v!r})" for k, v in expected.items() if run_args.get(k) != v]
 
 
 def copy_run(run_dir: Path, out: Path) -> None:
@@ -175,11 +175,7 @@ def readme_block(summary: dict, floor: dict, figure: str | None) -> str:
 
 
 def replace_readme_block(readme: str, block: str) -> str:
-    if readme.count(README_BEGIN) != 1 or readme.count(README_END) != 1 or \
-            readme.index(README_BEGIN) > readme.index(README_END):
-        raise ValueError(f"README.md needs the line {README_BEGIN!r} and, after it, {README_END!r}, once each")
-    start, end = readme.index(README_BEGIN), readme.index(README_END) + len(README_END)
-    return readme[:start] + block + readme[end:]
+    return comparison.replace_readme_block(readme, block, README_BEGIN, README_END)
 
 
 def report(out: Path = OUT) -> tuple[dict, str]:
