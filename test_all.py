@@ -22,6 +22,7 @@ import pickle
 import random
 import re
 import shlex
+import shutil
 import signal
 import subprocess
 import sys
@@ -4267,6 +4268,37 @@ def test_the_main_commands_report_says_how_far_its_run_is_and_refuses_another_ru
     assert result.returncode == 2 and "is not `python train.py --env roundabout`'s run" in message, message
     assert "preset 'short-horizon' (the main command: 'paper')" in message and "seed 1 (the main command: 0)" in message
     assert not (tmp_path / "elsewhere").exists()
+
+
+def test_the_main_commands_committed_files_continue_an_unfinished_run_exactly(tmp_path, monkeypatch):
+    """While the run has steps to go, copy_run commits its checkpoint too, and train.py --resume on a copy
+    of those files alone (the README's command) ends as the uninterrupted run; once training is done the
+    checkpoint leaves the folder. A tiny run stands in for the 3e6-step one (copy_run checks no settings)."""
+    settings = dict(total_timesteps=160, eval_every=64, eval_episodes=1, seed=4)
+    _record_updates(monkeypatch, signal_after=3)  # stopped, with a checkpoint, at 96 of 160 steps
+    with pytest.raises(train.Interrupted):
+        train.train(_args(tmp_path / "stopped", **settings))
+    run_dir, out = tmp_path / "stopped" / "run", tmp_path / "committed"
+    main_command.copy_run(run_dir, out)
+    assert (out / "checkpoint.pt").read_bytes() == (run_dir / "checkpoint.pt").read_bytes()
+    assert main_command.summarize(out)["checkpoint_step"] == 96
+    assert "continues where it stopped" in main_command.report(out)[1]
+    assert main_command.RESUME_COMMAND.endswith("python train.py --resume runs/main")
+
+    elsewhere = tmp_path / "another machine" / "main"  # only the committed files travel
+    shutil.copytree(out, elsewhere)
+    _record_updates(monkeypatch)
+    resumed = Path(train.train(train.Args(resume=str(elsewhere), progress=False)))
+    assert resumed == elsewhere and main_command.unfinished_checkpoint_step(resumed) is None
+    straight = Path(train.train(_args(tmp_path / "straight", **settings)))
+    assert _same_weights(_weights(straight), _weights(resumed))
+    drop_time = lambda rows: [{k: v for k, v in row.items() if k != "wall_time_s"} for row in rows]  # noqa: E731
+    for name in ("eval.csv", "train.csv"):
+        assert drop_time(checkpoint.read_rows(resumed / name)) == drop_time(checkpoint.read_rows(straight / name))
+
+    main_command.copy_run(resumed, out)  # finished: its checkpoint has nothing left to continue
+    assert not (out / "checkpoint.pt").exists() and "checkpoint_step" not in main_command.summarize(out)
+    assert "continues where it stopped" not in main_command.report(out)[1]
 
 
 def test_the_readme_shows_the_main_commands_committed_run():

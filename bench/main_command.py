@@ -8,12 +8,15 @@ it reached and when, against the paper's 9.95 m/s and the fixed policies.
 The run must be that command's: the roundabout with every setting at train.py's default (seed 0, the
 paper's settings, 3e6 steps, 200 evaluation episodes every 1e5 steps). Any other run is refused, naming
 the settings that differ. Its files may come at any point of the run (it takes hours; --resume
-continues it), so the block says how far it is.
+continues it), so the block says how far it is. While the run is unfinished its checkpoint.pt is
+copied too, so the committed folder continues it exactly on another machine (of the same kind of CPU):
+`mkdir -p runs && cp -r bench/results/main_command runs/main && python train.py --resume runs/main`.
 
 Writes to bench/results/main_command/ (--out):
   args.json, eval.csv, train.csv, machine.json, test.json   the run's own (test.json once
                                                             `python evaluate.py RUN_DIR` has run:
                                                             500 greedy episodes, the paper's test)
+  checkpoint.pt  the run's, while it has steps to go (removed once training is done)
   curve.png      evaluation velocity and early termination against training steps, with the paper's
                  final values and the fixed policies of bench/results/floors.json as lines
   summary.json   what the README block says, as numbers
@@ -40,6 +43,8 @@ import train  # noqa: E402
 OUT = ROOT / "bench" / "results" / "main_command"
 FLOORS = ROOT / "bench" / "results" / "floors.json"
 RUN_FILES = ("args.json", "eval.csv", "train.csv", "machine.json", "test.json")
+RESUME_FILE = "checkpoint.pt"  # copied only while it can continue the run
+RESUME_COMMAND = "mkdir -p runs && cp -r bench/results/main_command runs/main && python train.py --resume runs/main"
 PAPER = {"velocity": 9.95, "early_termination": 0.0, "steps": 3_000_000}  # Table III, DecisionPerceiver
 # settings that only say where and how a run is shown, not what it trains
 NOT_SETTINGS = ("run_dir", "resume", "progress")
@@ -61,12 +66,24 @@ def differences(run_args: dict) -> list[str]:
     return [f"{k} {run_args.get(k)!r} (the main command: {v!r})" for k, v in expected.items() if run_args.get(k) != v]
 
 
+def unfinished_checkpoint_step(run_dir: Path) -> int | None:
+    """The step of run_dir's checkpoint.pt if it can still continue the run (it stopped short of the
+    run's total_timesteps), else None."""
+    path = run_dir / RESUME_FILE
+    if not path.is_file():
+        return None
+    saved = checkpoint.load_checkpoint(path)
+    return saved["global_step"] if saved["global_step"] < saved["args"]["total_timesteps"] else None
+
+
 def copy_run(run_dir: Path, out: Path) -> None:
-    """The run's files to out (atomically each); a file the run lacks (train.csv before its first update,
-    test.json before the test) is removed from out, so out never mixes two runs' states."""
+    """The run's files to out (atomically each), and its checkpoint.pt while the run is unfinished; a file
+    the run lacks (train.csv before its first update, test.json before the test, the checkpoint of a
+    finished run) is removed from out, so out never mixes two runs' states."""
     out.mkdir(parents=True, exist_ok=True)
-    for name in RUN_FILES:
-        if (run_dir / name).is_file():
+    names = RUN_FILES + ((RESUME_FILE,) if unfinished_checkpoint_step(run_dir) is not None else ())
+    for name in RUN_FILES + (RESUME_FILE,):
+        if name in names and (run_dir / name).is_file():
             checkpoint.write_atomic(out / name, (run_dir / name).read_bytes())
         elif (out / name).exists():
             (out / name).unlink()
@@ -98,6 +115,8 @@ def summarize(out: Path) -> dict:
         summary["first"] = _evaluation(evaluations[0])
         summary["best"] = _evaluation(evaluations[best])
         summary["latest"] = _evaluation(evaluations[-1])
+    if (resumable := unfinished_checkpoint_step(out)) is not None:
+        summary["checkpoint_step"] = resumable
     if (out / "machine.json").is_file():
         summary["cpus"] = sorted({s["cpu"] for s in json.loads((out / "machine.json").read_text())})
     if (out / "test.json").is_file():
@@ -168,6 +187,9 @@ def readme_block(summary: dict, floor: dict, figure: str | None) -> str:
                      f"settings stay stuck here; for a policy that drives, use `--preset short-horizon`.")
     elif not done:
         text += f" The paper reports {PAPER['velocity']} m/s and {PAPER['early_termination']:.0f} % after 3e6 steps."
+    if "checkpoint_step" in summary:
+        text += (f" Its checkpoint of {summary['checkpoint_step']:,} steps is committed with it, so the run "
+                 f"continues where it stopped (exactly, on the same kind of CPU): `{RESUME_COMMAND}`.")
     lines = [README_BEGIN, *textwrap.wrap(text, 100)]
     if figure:
         lines += ["", f"![The main command's evaluations against training steps]({figure})"]
