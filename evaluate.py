@@ -519,11 +519,16 @@ def read_eval_csv(run: Run) -> dict[str, np.ndarray] | None:
     return {key: np.array([float(row[key]) for row in rows]) for key in rows[0] if key}
 
 
-def read_train_csv(run: Run) -> dict[str, np.ndarray] | None:
+def read_train_csv(run_dir: Path, from_first_update: bool = False) -> dict[str, np.ndarray] | None:
     """A run's training curve (train.py's train.csv: per update, the mean return, length and early
     termination of the training episodes its rollout ended) as columns, the updates that ended none left
-    out; None when it has none. return_std is 0: the file keeps the mean only."""
-    rows = [row for row in checkpoint.read_rows(run.directory / "train.csv") if row.get("return_mean")]
+    out; None when it has none, or, with from_first_update, when the file starts later (a run trained
+    before train.py wrote one and resumed into the code that does). return_std is 0: the file keeps
+    the mean only."""
+    rows = checkpoint.read_rows(run_dir / "train.csv")
+    if from_first_update and (not rows or rows[0]["update"] != "1"):
+        return None
+    rows = [row for row in rows if row.get("return_mean")]
     if not rows:
         return None
     columns = {key: np.array([float(row[key]) for row in rows])
@@ -600,7 +605,7 @@ def action_ablation_panels(runs: list[Run]) -> dict[str, list[tuple[str, dict]]]
                 continue
             actions = run.args.get("actions", "nine")
             label = run.label.replace(f"{actions} actions", action_set_names.get(actions, f"{actions} actions"))
-            training = read_train_csv(run)
+            training = read_train_csv(run.directory)
             if training is None:
                 panels.setdefault(scenario, []).append((f"{label} (evaluations)", read_eval_csv(run)))
             else:

@@ -4056,7 +4056,8 @@ def test_the_ablations_tables_plots_and_claims_from_the_grids_action_set_and_sca
     def training_log(spec, returns, first_update=1):
         for update, value in enumerate(returns, start=first_update):
             checkpoint.append_row(grid_dir / "runs" / spec.name / "train.csv", checkpoint.TRAIN_FIELDS,
-                                  {"global_step": 25_344 * update, "update": update, "return_mean": value})
+                                  {"global_step": 25_344 * update, "update": update, "return_mean": value,
+                                   "length_mean": value and 30.0, "early_termination_rate": value and 0.1})
     training_log(grid.RunSpec("highway", "decision_perceiver", seed=0), [1.0, 2.0], first_update=3)
     for seed in (1, 2):
         training_log(grid.RunSpec("highway", "decision_perceiver", seed=seed), [10.0, 12.0, 11.5 + seed, "", 14.0])

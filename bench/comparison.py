@@ -112,14 +112,10 @@ def _mean_curve(run_dirs: list[Path], column: str) -> tuple[np.ndarray, np.ndarr
 
 
 def training_curve(run_dir: Path) -> tuple[np.ndarray, np.ndarray] | None:
-    """(steps, return) from a run's train.csv: the mean return of the training episodes each update's
-    rollout ended, updates that ended none left out. None for a run without train.csv from its first
-    update on (trained before train.py wrote one, or resumed into the code that does)."""
-    rows = checkpoint.read_rows(run_dir / "train.csv")
-    if not rows or rows[0]["update"] != "1":
-        return None
-    rows = [r for r in rows if r["return_mean"] != ""]
-    return np.array([float(r["global_step"]) for r in rows]), np.array([float(r["return_mean"]) for r in rows])
+    """(steps, return) from a run's train.csv (evaluate.read_train_csv), if it has one from its first
+    update on: the seeds' curves are averaged update by update."""
+    columns = evaluate.read_train_csv(run_dir, from_first_update=True)
+    return None if columns is None else (columns["global_step"], columns["return_mean"])
 
 
 def mean_training_curve(run_dirs: list[Path]) -> tuple[np.ndarray, np.ndarray, np.ndarray, int] | None:
