@@ -513,24 +513,20 @@ README_BEGIN = "<!-- results: written by `python bench/comparison.py --readme` f
 README_END = "<!-- end of results -->"
 
 
-FLOORS = ROOT / "bench" / "results" / "floors.json"
 FLOOR_POLICIES = ("keep lane", "always faster")
 
 
-def floors_sentence(path: Path = FLOORS) -> str:
+def floors_sentence(path: Path = floors.RESULTS) -> str:
     """For scale beside the tables: the fixed policies' test velocity and early termination per
     scenario, from bench/floors.py's results ("" without them). A network that learned nothing more
     than full throttle shows as exactly "always faster"."""
-    try:
-        rows = json.loads(Path(path).read_text())["rows"]
-    except (OSError, ValueError, KeyError):
-        return ""
+    rows = floors.read_results(path)
     parts = []
     for scenario in ("highway", "intersection", "roundabout"):
-        found = {r["policy"]: r for r in rows if r.get("env") == scenario and r.get("policy") in FLOOR_POLICIES}
+        found = {policy: rows[scenario, policy] for policy in FLOOR_POLICIES if (scenario, policy) in rows}
         scores: dict[str, list[str]] = {}  # "v m/s at e %" -> the policies that score it
-        for policy in (p for p in FLOOR_POLICIES if p in found):
-            score = f"{found[policy]['velocity_mean']:.2f} m/s at {100 * found[policy]['early_termination_rate']:.1f} %"
+        for policy, row in found.items():
+            score = f"{row['velocity_mean']:.2f} m/s at {100 * row['early_termination_rate']:.1f} %"
             scores.setdefault(score, []).append(policy)
         if scores:
             parts.append(f"{scenario} " + ", ".join(f"{' and '.join(policies)} {score}"

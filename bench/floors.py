@@ -42,6 +42,7 @@ import envs  # noqa: E402
 import evaluate  # noqa: E402
 
 TEST_SEED = 20_000  # evaluate.py's test seeds for a run of seed 0
+RESULTS = ROOT / "bench" / "results" / "floors.json"
 POLICIES = {"keep lane": "KEEP", "always faster": "FASTER_LARGE", "stop and wait": "SLOWER_LARGE",
             "random": None}
 
@@ -97,6 +98,15 @@ def measure(env_name: str, policy: str, episodes: int, n_envs: int) -> dict:
             **evaluate.summarize(per_episode), "wall_time_s": round(time.perf_counter() - start, 1)}
 
 
+def read_results(path: Path = RESULTS) -> dict[tuple[str, str], dict]:
+    """floors.json as {(scenario, policy): row}; {} when it is missing or unreadable."""
+    try:
+        rows = json.loads(Path(path).read_text())["rows"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return {}
+    return {(r["env"], r["policy"]): r for r in rows if "env" in r and "policy" in r}
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--envs", nargs="+", default=list(envs.SCENARIOS), choices=envs.SCENARIOS)
@@ -111,7 +121,7 @@ def main(argv=None) -> int:
     command = "python bench/floors.py " + " ".join(sys.argv[1:] if argv is None else argv)
     if args.by_seed:
         return main_by_seed(args, command)
-    args.out = args.out or ROOT / "bench" / "results" / "floors.json"
+    args.out = args.out or RESULTS
 
     rows = json.loads(args.out.read_text())["rows"] if args.out.exists() else []
     for env_name in args.envs:

@@ -38,10 +38,10 @@ sys.path.insert(0, str(ROOT))
 import checkpoint  # noqa: E402
 import comparison  # noqa: E402  (bench/comparison.py, beside this script: its README block replacer)
 import evaluate  # noqa: E402
+import floors  # noqa: E402  (bench/floors.py: the fixed policies' results)
 import train  # noqa: E402
 
 OUT = ROOT / "bench" / "results" / "main_command"
-FLOORS = ROOT / "bench" / "results" / "floors.json"
 RUN_FILES = ("args.json", "eval.csv", "train.csv", "machine.json", "test.json")
 RESUME_FILE = "checkpoint.pt"  # copied only while it can continue the run
 RESUME_COMMAND = "mkdir -p runs && cp -r bench/results/main_command runs/main && python train.py --resume runs/main"
@@ -89,14 +89,11 @@ def copy_run(run_dir: Path, out: Path) -> None:
             (out / name).unlink()
 
 
-def floors(path: Path = FLOORS) -> dict:
+def roundabout_floors(path: Path = floors.RESULTS) -> dict:
     """The roundabout's fixed policies: name -> (velocity [m/s], early termination [%])."""
-    try:
-        rows = json.loads(Path(path).read_text())["rows"]
-    except (OSError, ValueError, KeyError):
-        return {}
-    return {r["policy"]: (r["velocity_mean"], 100 * r["early_termination_rate"]) for r in rows
-            if r.get("env") == "roundabout" and r.get("policy") in FLOOR_POLICIES}
+    return {policy: (row["velocity_mean"], 100 * row["early_termination_rate"])
+            for (env, policy), row in floors.read_results(path).items()
+            if env == "roundabout" and policy in FLOOR_POLICIES}
 
 
 def summarize(out: Path) -> dict:
@@ -202,7 +199,7 @@ def replace_readme_block(readme: str, block: str) -> str:
 
 def report(out: Path = OUT) -> tuple[dict, str]:
     """(summary, README block) from the files in out; draws curve.png and writes summary.json there."""
-    floor = floors()
+    floor = roundabout_floors()
     summary = summarize(out)
     figure = plot(out, floor) if summary else None
     if summary:
