@@ -4234,7 +4234,8 @@ def test_the_main_commands_report_says_how_far_its_run_is_and_refuses_another_ru
     assert sorted(p.name for p in out.iterdir()) == ["args.json", "curve.png", "eval.csv", "machine.json",
                                                       "summary.json", "train.csv"]
     text = " ".join(result.stdout.split())
-    assert ("Running here: 301,056 of 3,000,000 steps, 0.8 h of training on AMD EPYC (`bench/results/main_command/`). "
+    assert ("Running here: 301,056 of 3,000,000 steps, 0.8 h of training on AMD EPYC (`bench/results/main_command/`): "
+            "100 steps/s so far, about 8.3 h for all 3,000,000. "
             "Evaluations (200 greedy episodes each): 2.50 m/s at 101,376 steps, best 6.00 m/s (2.0 % early "
             "termination) at 201,216, latest 5.50 m/s (0.0 %) at 301,056. The paper reports 9.95 m/s and 0 % "
             "after 3e6 steps.") in text, text

@@ -168,6 +168,10 @@ def readme_block(summary: dict, floor: dict, figure: str | None) -> str:
     machine = f" on {', '.join(summary['cpus'])}" if summary.get("cpus") else ""
     text = (f"{'Run' if done else 'Running'} here: {summary['steps']:,} of {summary['total_timesteps']:,} steps, "
             f"{summary['wall_time_h']:.1f} h of training{machine} (`bench/results/main_command/`).")
+    if not done and summary["wall_time_h"] > 0:  # the rate so far, evaluations included
+        rate = summary["steps"] / (3600 * summary["wall_time_h"])
+        text = text[:-1] + (f": {rate:.0f} steps/s so far, about {summary['total_timesteps'] / rate / 3600:.1f} h "
+                            f"for all {summary['total_timesteps']:,}.")
     if summary["evaluations"]:
         first, best, latest = summary["first"], summary["best"], summary["latest"]
         text += (f" Evaluations (200 greedy episodes each): {first['velocity']:.2f} m/s at {first['step']:,} "
