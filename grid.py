@@ -46,6 +46,7 @@ What it writes under OUT (default grid/<budget>):
 from __future__ import annotations
 
 import argparse
+import collections
 import concurrent.futures
 import io
 import json
@@ -592,10 +593,14 @@ def run_grid(args) -> int:
     specs = build_grid(budget, seeds=args.seeds, scenarios=args.scenarios, models=args.models, ablations=args.ablations)
     extra = shlex.split(args.train_args)
     if args.dry_run:
+        states = collections.Counter()
         for spec in specs:
             run_dir = out_dir / "runs" / spec.name
-            print(f"# {spec.name} [{'+'.join(spec.groups)}]: {run_state(spec, budget, run_dir)}")
+            states[state := run_state(spec, budget, run_dir)] += 1
+            print(f"# {spec.name} [{'+'.join(spec.groups)}]: {state}")
             print(shlex.join(train_command(spec, budget, run_dir, extra)))
+        counts = ", ".join(f"{states[s]} {s}" for s in ("done", "untested", "interrupted", "new") if states[s])
+        print(f"{len(specs)} runs of budget {budget.name!r} in {out_dir}: {counts}", file=sys.stderr)
         return 0
     if args.report_only:
         done = sum(tested_in_full(spec, budget, out_dir / "runs" / spec.name) for spec in specs)

@@ -2869,8 +2869,10 @@ def _expected_grid(budget):
 def test_grid_dry_run_lists_exactly_the_budgets_runs_and_commands(budget, tmp_path, capsys):
     out = tmp_path / "grid"
     assert grid.main(["--budget", budget, "--dry-run", "--out", str(out)]) == 0
-    lines = capsys.readouterr().out.splitlines()
+    printed = capsys.readouterr()
+    lines = printed.out.splitlines()
     assert not out.exists()  # a dry run writes nothing
+    assert printed.err == f"{len(lines) // 2} runs of budget {budget!r} in {out}: {len(lines) // 2} new\n"
     headers, commands = lines[0::2], lines[1::2]
     expected = _expected_grid(budget)
     assert [h.split()[1] for h in headers] == [name for name, _ in expected]  # the runs, in the order they run
@@ -3007,17 +3009,23 @@ class _FakeCommands:
         return 0
 
 
-def test_grid_runs_new_resumes_interrupted_retests_untested_and_skips_done_runs(tmp_path, monkeypatch):
+def test_grid_runs_new_resumes_interrupted_retests_untested_and_skips_done_runs(tmp_path, monkeypatch, capsys):
     budget = grid.BUDGETS["tables"]
     spec = grid.RunSpec("roundabout", "lffds", seed=2)
     run_dir, log = tmp_path / "runs" / spec.name, tmp_path / "logs" / f"{spec.name}.log"
     execute = lambda: grid.execute_run(spec, budget, run_dir, log, cores=2)  # noqa: E731
+
+    def dry_run_counts() -> str:  # what --dry-run says of the whole grid's states
+        capsys.readouterr()
+        assert grid.main(["--budget", "tables", "--dry-run", "--out", str(tmp_path)]) == 0
+        return capsys.readouterr().err.strip().rsplit(": ", 1)[-1]
 
     fake = _FakeCommands(monkeypatch, steps=50_000)  # a run that stops half way
     result = execute()
     assert result["before"] == "new" and result["status"] == "ran"
     assert fake.commands == [grid.train_command(spec, budget, run_dir), grid.test_command(spec, budget, run_dir, 2)]
     assert grid.run_state(spec, budget, run_dir) == "interrupted"  # its test.json has too few steps
+    assert dry_run_counts() == "1 interrupted, 56 new"
 
     fake = _FakeCommands(monkeypatch, steps=101_376)
     assert execute()["before"] == "interrupted"
@@ -3028,7 +3036,9 @@ def test_grid_runs_new_resumes_interrupted_retests_untested_and_skips_done_runs(
 
     (run_dir / "test.json").unlink()  # a run trained to its budget but not tested: tested, not trained
     fake = _FakeCommands(monkeypatch, steps=101_376)
+    assert dry_run_counts() == "1 untested, 56 new"
     assert execute()["before"] == "untested" and fake.commands == [grid.test_command(spec, budget, run_dir, 2)]
+    assert dry_run_counts() == "1 done, 56 new"
 
     fake = _FakeCommands(monkeypatch, steps=101_376)
     assert execute() == {"name": spec.name, "before": "done", "status": "skipped"} and fake.commands == []
