@@ -81,9 +81,9 @@ def copy_run(run_dir: Path, out: Path) -> None:
     the run lacks (train.csv before its first update, test.json before the test, the checkpoint of a
     finished run) is removed from out, so out never mixes two runs' states."""
     out.mkdir(parents=True, exist_ok=True)
-    names = RUN_FILES + ((RESUME_FILE,) if unfinished_checkpoint_step(run_dir) is not None else ())
+    resumable = unfinished_checkpoint_step(run_dir) is not None
     for name in RUN_FILES + (RESUME_FILE,):
-        if name in names and (run_dir / name).is_file():
+        if (run_dir / name).is_file() and (name != RESUME_FILE or resumable):
             checkpoint.write_atomic(out / name, (run_dir / name).read_bytes())
         elif (out / name).exists():
             (out / name).unlink()
@@ -167,11 +167,12 @@ def readme_block(summary: dict, floor: dict, figure: str | None) -> str:
     done = summary["steps"] >= summary["total_timesteps"]
     machine = f" on {', '.join(summary['cpus'])}" if summary.get("cpus") else ""
     text = (f"{'Run' if done else 'Running'} here: {summary['steps']:,} of {summary['total_timesteps']:,} steps, "
-            f"{summary['wall_time_h']:.1f} h of training{machine} (`bench/results/main_command/`).")
+            f"{summary['wall_time_h']:.1f} h of training{machine} (`bench/results/main_command/`)")
     if not done and summary["wall_time_h"] > 0:  # the rate so far, evaluations included
         rate = summary["steps"] / (3600 * summary["wall_time_h"])
-        text = text[:-1] + (f": {rate:.0f} steps/s so far, about {summary['total_timesteps'] / rate / 3600:.1f} h "
-                            f"for all {summary['total_timesteps']:,}.")
+        text += (f": {rate:.0f} steps/s so far, about {summary['total_timesteps'] / rate / 3600:.1f} h "
+                 f"for all {summary['total_timesteps']:,}")
+    text += "."
     if summary["evaluations"]:
         first, best, latest = summary["first"], summary["best"], summary["latest"]
         text += (f" Evaluations (200 greedy episodes each): {first['velocity']:.2f} m/s at {first['step']:,} "
