@@ -4265,9 +4265,29 @@ def test_the_main_commands_report_says_how_far_its_run_is_and_refuses_another_ru
     assert summary["steps"] == 3_001_344 and summary["test"]["early_termination"] == pytest.approx(0.4)
     text = " ".join(block.split())
     assert text.startswith(f"{main_command.README_BEGIN} Run here: 3,001,344 of 3,000,000 steps, 8.3 h"), text
+    # the alternative is the comparison grid's short-horizon DecisionPerceiver on the roundabout
+    (row,) = [r for r in json.loads(main_command.TABLES_SUMMARY.read_text()) if r["env"] == "roundabout"
+              and r["model"] == "decision_perceiver" and r["preset"] == "short-horizon"]
+    preset = (f"`--preset short-horizon` ({row['velocity_seed_mean']:.2f} m/s, "
+              f"{row['early_termination_seed_mean']:.1f} % after {row['global_step']:,} steps, {row['seeds']} seeds "
+              f"of {row['episodes']} test episodes in the comparison grid)")
     assert ("Test (500 greedy episodes, seeds 20000-20499): 6.10 m/s, 0.4 % early termination, against the paper's "
             "9.95 m/s and 0 %. That is slower than keeping the lane (7.87 m/s): the paper's settings stay stuck "
-            "here; for a policy that drives, use `--preset short-horizon`.") in text, text
+            f"here; for a policy that drives, use {preset}.") in text, text
+    assert "faster than keeping the lane (7.87 m/s), the first" not in text  # no evaluation was
+    # faster than keeping the lane, slower than the preset: it drives, and the preset is still the one to run
+    checkpoint.append_row(run_dir / "eval.csv", checkpoint.EVAL_FIELDS, {
+        "global_step": 3_001_345, "episodes": 200, "velocity_mean": 8.0, "velocity_std": 1.0, "return_mean": 9.0,
+        "return_std": 0.5, "early_termination_rate": 0.0, "crash_rate": 0.0, "length_mean": 11.0,
+        "wall_time_s": 30_013})
+    for velocity, verdict in ((8.5, f"It drives, faster than keeping the lane, but slower than {preset}, which a "
+                                    "user should run instead."),
+                              (row["velocity_seed_mean"], f"That is at least as fast as {preset}.")):
+        (run_dir / "test.json").write_text(json.dumps({**test, "velocity_mean": velocity}))
+        main_command.copy_run(run_dir, out)
+        text = " ".join(main_command.report(out)[1].split())
+        assert verdict in text and "stay stuck" not in text, text
+        assert "1 of the 6 were faster than keeping the lane (7.87 m/s), the first at 3,001,345 steps." in text, text
     (run_dir / "test.json").unlink()  # a file the run no longer has leaves the copy too
     main_command.copy_run(run_dir, out)
     assert not (out / "test.json").exists()
@@ -4282,6 +4302,21 @@ def test_the_main_commands_report_says_how_far_its_run_is_and_refuses_another_ru
     assert not (tmp_path / "elsewhere").exists()
 
 
+def test_the_main_commands_alternative_is_the_grids_short_horizon_roundabout_decision_perceiver(tmp_path):
+    row = {"groups": "main", "env": "roundabout", "model": "decision_perceiver", "preset": "short-horizon",
+           "actions": "nine", "max_vehicles": None, "seeds": 3, "global_step": 101_376, "episodes": 200,
+           "velocity_seed_mean": 9.5, "early_termination_seed_mean": 1.5}
+    decoys = [{**row, "preset": "paper", "velocity_seed_mean": 1.0}, {**row, "model": "lffds"},
+              {**row, "env": "highway", "preset": "highway"}, {**row, "max_vehicles": 5}, {**row, "actions": "five"}]
+    path = tmp_path / "summary.json"
+    path.write_text(json.dumps(decoys + [row]))
+    assert main_command.short_horizon_result(path) == {"velocity": 9.5, "early_termination": 1.5, "seeds": 3,
+                                                       "steps": 101_376, "episodes": 200}
+    path.write_text(json.dumps(decoys))
+    assert main_command.short_horizon_result(path) is None
+    assert main_command.short_horizon_result(tmp_path / "absent.json") is None
+
+
 def test_the_main_commands_committed_files_continue_an_unfinished_run_exactly(tmp_path, monkeypatch):
     """While the run has steps to go, copy_run commits its checkpoint too, and train.py --resume on a copy
     of those files alone (the README's command) ends as the uninterrupted run; once training is done the
@@ -4294,7 +4329,7 @@ def test_the_main_commands_committed_files_continue_an_unfinished_run_exactly(tm
     main_command.copy_run(run_dir, out)
     assert (out / "checkpoint.pt").read_bytes() == (run_dir / "checkpoint.pt").read_bytes()
     assert main_command.summarize(out)["checkpoint_step"] == 96
-    assert "continues where it stopped" in main_command.report(out)[1]
+    assert "continues where it stopped" in " ".join(main_command.report(out)[1].split())
     assert main_command.RESUME_COMMAND.endswith("python train.py --resume runs/main")
 
     elsewhere = tmp_path / "another machine" / "main"  # only the committed files travel
@@ -4310,7 +4345,7 @@ def test_the_main_commands_committed_files_continue_an_unfinished_run_exactly(tm
 
     main_command.copy_run(resumed, out)  # finished: its checkpoint has nothing left to continue
     assert not (out / "checkpoint.pt").exists() and "checkpoint_step" not in main_command.summarize(out)
-    assert "continues where it stopped" not in main_command.report(out)[1]
+    assert "continues where it stopped" not in " ".join(main_command.report(out)[1].split())
 
 
 def test_the_readme_shows_the_main_commands_committed_run():

@@ -20,6 +20,9 @@ Writes to bench/results/main_command/ (--out):
   curve.png      evaluation velocity and early termination against training steps, with the paper's
                  final values and the fixed policies of bench/results/floors.json as lines
   summary.json   what the README block says, as numbers
+
+Beside its test the block sets what a user would run instead: the `short-horizon` preset's roundabout
+DecisionPerceiver from the comparison grid (bench/results/tables/summary.json, 3 seeds of 1e5 steps).
 """
 
 from __future__ import annotations
@@ -49,6 +52,7 @@ PAPER = {"velocity": 9.95, "early_termination": 0.0, "steps": 3_000_000}  # Tabl
 # settings that only say where and how a run is shown, not what it trains
 NOT_SETTINGS = ("run_dir", "resume", "progress")
 FLOOR_POLICIES = ("keep lane", "always faster", "stop and wait")
+TABLES_SUMMARY = ROOT / "bench" / "results" / "tables" / "summary.json"  # grid.py --budget tables
 README_BEGIN = "<!-- main command: written by `python bench/main_command.py --readme`; not by hand -->"
 README_END = "<!-- end of main command -->"
 
@@ -96,8 +100,23 @@ def roundabout_floors(path: Path = floors.RESULTS) -> dict:
             if env == "roundabout" and policy in FLOOR_POLICIES}
 
 
-def summarize(out: Path) -> dict:
-    """What the files in out say: steps, evaluations, best and latest, wall time, machine, test."""
+def short_horizon_result(path: Path = TABLES_SUMMARY) -> dict | None:
+    """The alternative a user of the main command has: DecisionPerceiver on the roundabout with `--preset
+    short-horizon` in the comparison grid (seed-mean test velocity [m/s] and early termination [%], seeds,
+    steps, test episodes per seed), or None before the grid has it."""
+    if not path.is_file():
+        return None
+    for row in json.loads(path.read_text()):
+        if (row["env"], row["model"], row["preset"], row["actions"], row["max_vehicles"]) == (
+                "roundabout", "decision_perceiver", "short-horizon", "nine", None):
+            return {"velocity": row["velocity_seed_mean"], "early_termination": row["early_termination_seed_mean"],
+                    "seeds": row["seeds"], "steps": row["global_step"], "episodes": row["episodes"]}
+    return None
+
+
+def summarize(out: Path, floor: dict | None = None) -> dict:
+    """What the files in out say: steps, evaluations, best and latest (and those faster than floor's keep
+    lane), wall time, machine, test."""
     evaluations = checkpoint.read_rows(out / "eval.csv")
     updates = checkpoint.read_rows(out / "train.csv")
     if not evaluations and not updates:
@@ -112,6 +131,9 @@ def summarize(out: Path) -> dict:
         summary["first"] = _evaluation(evaluations[0])
         summary["best"] = _evaluation(evaluations[best])
         summary["latest"] = _evaluation(evaluations[-1])
+        if floor and "keep lane" in floor and (
+                above := above_keep_lane([_evaluation(r) for r in evaluations], floor["keep lane"][0])):
+            summary["above_keep_lane"] = above
     if (resumable := unfinished_checkpoint_step(out)) is not None:
         summary["checkpoint_step"] = resumable
     if (out / "machine.json").is_file():
@@ -122,6 +144,12 @@ def summarize(out: Path) -> dict:
                            "early_termination": 100 * test["early_termination_rate"],
                            "return": test["return_mean"], "seeds": test["test_seeds"]}
     return summary
+
+
+def above_keep_lane(evaluations: list[dict], keep_lane_velocity: float) -> dict | None:
+    """How many evaluations were faster than keeping the lane, and the step of the first; None if none."""
+    faster = [e["step"] for e in evaluations if e["velocity"] > keep_lane_velocity]
+    return {"count": len(faster), "first_step": faster[0]} if faster else None
 
 
 def _evaluation(row: dict) -> dict:
@@ -160,8 +188,9 @@ def plot(out: Path, floor: dict) -> Path | None:
     return out / "curve.png"
 
 
-def readme_block(summary: dict, floor: dict, figure: str | None) -> str:
-    """The README's paragraph on the main command's run, from summarize()."""
+def readme_block(summary: dict, floor: dict, figure: str | None, instead: dict | None = None) -> str:
+    """The README's paragraph on the main command's run, from summarize(); floor: the fixed policies
+    (roundabout_floors()); instead: the preset a user could run in its place (short_horizon_result())."""
     if not summary:
         return "\n".join([README_BEGIN, "Not run to its end here yet.", README_END])
     done = summary["steps"] >= summary["total_timesteps"]
@@ -179,14 +208,25 @@ def readme_block(summary: dict, floor: dict, figure: str | None) -> str:
                  f"steps, best {best['velocity']:.2f} m/s ({best['early_termination']:.1f} % early termination) at "
                  f"{best['step']:,}, latest {latest['velocity']:.2f} m/s ({latest['early_termination']:.1f} %) at "
                  f"{latest['step']:,}.")
+        if above := summary.get("above_keep_lane"):
+            text += (f" {above['count']} of the {summary['evaluations']} were faster than keeping the lane "
+                     f"({floor['keep lane'][0]:.2f} m/s), the first at {above['first_step']:,} steps.")
     if "test" in summary:
         test = summary["test"]
         text += (f" Test ({test['episodes']} greedy episodes, seeds {test['seeds'][0]}-{test['seeds'][1]}): "
                  f"{test['velocity']:.2f} m/s, {test['early_termination']:.1f} % early termination, against the "
                  f"paper's {PAPER['velocity']} m/s and {PAPER['early_termination']:.0f} %.")
+        preset = (f"`--preset short-horizon` ({instead['velocity']:.2f} m/s, {instead['early_termination']:.1f} % "
+                  f"after {instead['steps']:,} steps, {instead['seeds']} seeds of {instead['episodes']} test episodes "
+                  f"in the comparison grid)" if instead else "`--preset short-horizon`")
         if "keep lane" in floor and test["velocity"] < floor["keep lane"][0]:
             text += (f" That is slower than keeping the lane ({floor['keep lane'][0]:.2f} m/s): the paper's "
-                     f"settings stay stuck here; for a policy that drives, use `--preset short-horizon`.")
+                     f"settings stay stuck here; for a policy that drives, use {preset}.")
+        elif instead and test["velocity"] < instead["velocity"]:
+            text += (f" It drives, faster than keeping the lane, but slower than {preset}, which a user "
+                     f"should run instead.")
+        elif instead:
+            text += f" That is at least as fast as {preset}."
     elif not done:
         text += f" The paper reports {PAPER['velocity']} m/s and {PAPER['early_termination']:.0f} % after 3e6 steps."
     if "checkpoint_step" in summary:
@@ -205,12 +245,12 @@ def replace_readme_block(readme: str, block: str) -> str:
 def report(out: Path = OUT) -> tuple[dict, str]:
     """(summary, README block) from the files in out; draws curve.png and writes summary.json there."""
     floor = roundabout_floors()
-    summary = summarize(out)
+    summary = summarize(out, floor)
     figure = plot(out, floor) if summary else None
     if summary:
         checkpoint.write_atomic(out / "summary.json", json.dumps(summary, indent=2) + "\n")
     shown = figure.resolve().relative_to(ROOT).as_posix() if figure and figure.resolve().is_relative_to(ROOT) else None
-    return summary, readme_block(summary, floor, shown)
+    return summary, readme_block(summary, floor, shown, short_horizon_result())
 
 
 def main(argv=None) -> int:
