@@ -4218,6 +4218,14 @@ def test_the_readme_shows_what_the_committed_runs_give(tmp_path):
     assert (ROOT / "README.md").read_text() == readme
 
 
+def _main_command_evaluation(run_dir: Path, step: int, velocity: float, early: float) -> None:
+    """One eval.csv row of 200 episodes, at 100 steps/s."""
+    checkpoint.append_row(run_dir / "eval.csv", checkpoint.EVAL_FIELDS, {
+        "global_step": step, "episodes": 200, "velocity_mean": velocity, "velocity_std": 1.0, "return_mean": 9.0,
+        "return_std": 0.5, "early_termination_rate": early, "crash_rate": early, "length_mean": 11.0,
+        "wall_time_s": step / 100})
+
+
 def _main_command_run(run_dir: Path, evaluations, **changed) -> None:
     """A run directory as `python train.py --env roundabout` leaves it part-way: args.json with every
     default, eval.csv rows (step, velocity, early termination), a train.csv row per update, machine.json."""
@@ -4226,10 +4234,7 @@ def _main_command_run(run_dir: Path, evaluations, **changed) -> None:
             "run_dir": str(run_dir), **changed}
     (run_dir / "args.json").write_text(json.dumps(args))
     for step, velocity, early in evaluations:
-        checkpoint.append_row(run_dir / "eval.csv", checkpoint.EVAL_FIELDS, {
-            "global_step": step, "episodes": 200, "velocity_mean": velocity, "velocity_std": 1.0, "return_mean": 9.0,
-            "return_std": 0.5, "early_termination_rate": early, "crash_rate": early, "length_mean": 11.0,
-            "wall_time_s": step / 100})
+        _main_command_evaluation(run_dir, step, velocity, early)
         checkpoint.append_row(run_dir / "train.csv", checkpoint.TRAIN_FIELDS,
                               {"global_step": step, "update": step // 1536, "wall_time_s": step / 100})
     (run_dir / "machine.json").write_text(json.dumps([{"from_step": 0, "cpu": "AMD EPYC"}]))
@@ -4252,11 +4257,8 @@ def test_the_main_commands_report_says_how_far_its_run_is_and_refuses_another_ru
     assert (out / "curve.png").stat().st_size > 10_000
 
     # finished and tested: the test, and, below the keep-lane floor, that the paper's settings stay stuck
-    for step, velocity, early in ((2_001_504, 6.0, 0.0), (3_001_344, 6.0, 0.0)):  # the last update's step
-        checkpoint.append_row(run_dir / "eval.csv", checkpoint.EVAL_FIELDS, {
-            "global_step": step, "episodes": 200, "velocity_mean": velocity, "velocity_std": 1.0, "return_mean": 9.0,
-            "return_std": 0.5, "early_termination_rate": early, "crash_rate": early, "length_mean": 11.0,
-            "wall_time_s": step / 100})
+    for step in (2_001_504, 3_001_344):  # the last update's step
+        _main_command_evaluation(run_dir, step, 6.0, 0.0)
     test = {"episodes": 500, "velocity_mean": 6.1, "early_termination_rate": 0.004, "return_mean": 9.8,
             "test_seeds": [20000, 20499]}
     (run_dir / "test.json").write_text(json.dumps(test))
@@ -4276,10 +4278,7 @@ def test_the_main_commands_report_says_how_far_its_run_is_and_refuses_another_ru
             f"here; for a policy that drives, use {preset}.") in text, text
     assert "faster than keeping the lane (7.87 m/s), the first" not in text  # no evaluation was
     # faster than keeping the lane, slower than the preset: it drives, and the preset is still the one to run
-    checkpoint.append_row(run_dir / "eval.csv", checkpoint.EVAL_FIELDS, {
-        "global_step": 3_001_345, "episodes": 200, "velocity_mean": 8.0, "velocity_std": 1.0, "return_mean": 9.0,
-        "return_std": 0.5, "early_termination_rate": 0.0, "crash_rate": 0.0, "length_mean": 11.0,
-        "wall_time_s": 30_013})
+    _main_command_evaluation(run_dir, 3_001_345, 8.0, 0.0)
     for velocity, verdict in ((8.5, f"It drives, faster than keeping the lane, but slower than {preset}, which a "
                                     "user should run instead."),
                               (row["velocity_seed_mean"], f"That is at least as fast as {preset}.")):
