@@ -4328,6 +4328,7 @@ def test_the_main_commands_committed_files_continue_an_unfinished_run_exactly(tm
     main_command.copy_run(run_dir, out)
     assert (out / "checkpoint.pt").read_bytes() == (run_dir / "checkpoint.pt").read_bytes()
     assert main_command.summarize(out)["checkpoint_step"] == 96
+    assert (run_dir / "policy.pt").is_file() and not (out / "policy.pt").exists()  # not yet the trained network
     assert "continues where it stopped" in " ".join(main_command.report(out)[1].split())
     assert main_command.RESUME_COMMAND.endswith("python train.py --resume runs/main")
 
@@ -4344,7 +4345,12 @@ def test_the_main_commands_committed_files_continue_an_unfinished_run_exactly(tm
 
     main_command.copy_run(resumed, out)  # finished: its checkpoint has nothing left to continue
     assert not (out / "checkpoint.pt").exists() and "checkpoint_step" not in main_command.summarize(out)
-    assert "continues where it stopped" not in " ".join(main_command.report(out)[1].split())
+    block = " ".join(main_command.report(out)[1].split())
+    assert "continues where it stopped" not in block
+    # and its trained network comes with it, so the committed folder plays the policy
+    assert (out / "policy.pt").read_bytes() == (resumed / "policy.pt").read_bytes()
+    assert f"`{main_command.PLAY_COMMAND}` plays it" in block
+    assert _same_weights(evaluate.load_run(out).model.state_dict(), _weights(straight))
 
 
 def test_the_readme_shows_the_main_commands_committed_run():

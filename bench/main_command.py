@@ -17,6 +17,8 @@ Writes to bench/results/main_command/ (--out):
                                                             `python evaluate.py RUN_DIR` has run:
                                                             500 greedy episodes, the paper's test)
   checkpoint.pt  the run's, while it has steps to go (removed once training is done)
+  policy.pt      the trained network, once training is done (1 MB): `python evaluate.py
+                 bench/results/main_command --episodes 20 --video 1` plays it
   curve.png      evaluation velocity and early termination against training steps, with the paper's
                  final values and the fixed policies of bench/results/floors.json as lines
   summary.json   what the README block says, as numbers
@@ -47,6 +49,8 @@ import train  # noqa: E402
 OUT = ROOT / "bench" / "results" / "main_command"
 RUN_FILES = ("args.json", "eval.csv", "train.csv", "machine.json", "test.json")
 RESUME_FILE = "checkpoint.pt"  # copied only while it can continue the run
+POLICY_FILE = "policy.pt"  # copied only once it is the trained network (training done)
+PLAY_COMMAND = "python evaluate.py bench/results/main_command --episodes 20 --video 1"
 RESUME_COMMAND = "mkdir -p runs && cp -r bench/results/main_command runs/main && python train.py --resume runs/main"
 PAPER = {"velocity": 9.95, "early_termination": 0.0, "steps": 3_000_000}  # Table III, DecisionPerceiver
 # settings that only say where and how a run is shown, not what it trains
@@ -80,14 +84,24 @@ def unfinished_checkpoint_step(run_dir: Path) -> int | None:
     return saved["global_step"] if saved["global_step"] < saved["args"]["total_timesteps"] else None
 
 
+def trained_policy(run_dir: Path) -> bool:
+    """Whether run_dir's policy.pt is the finished run's network (trained to total_timesteps)."""
+    path = run_dir / POLICY_FILE
+    if not path.is_file():
+        return False
+    _, state = checkpoint.load_policy(path)
+    return state["global_step"] >= state["args"]["total_timesteps"]
+
+
 def copy_run(run_dir: Path, out: Path) -> None:
-    """The run's files to out (atomically each), and its checkpoint.pt while the run is unfinished; a file
-    the run lacks (train.csv before its first update, test.json before the test, the checkpoint of a
-    finished run) is removed from out, so out never mixes two runs' states."""
+    """The run's files to out (atomically each): its checkpoint.pt while the run is unfinished, its
+    policy.pt once it is done. A file the run lacks (train.csv before its first update, test.json before
+    the test, the checkpoint of a finished run, the policy of an unfinished one) is removed from out, so
+    out never mixes two runs' states."""
     out.mkdir(parents=True, exist_ok=True)
-    resumable = unfinished_checkpoint_step(run_dir) is not None
-    for name in RUN_FILES + (RESUME_FILE,):
-        if (run_dir / name).is_file() and (name != RESUME_FILE or resumable):
+    wanted = {RESUME_FILE: unfinished_checkpoint_step(run_dir) is not None, POLICY_FILE: trained_policy(run_dir)}
+    for name in RUN_FILES + (RESUME_FILE, POLICY_FILE):
+        if (run_dir / name).is_file() and wanted.get(name, True):
             checkpoint.write_atomic(out / name, (run_dir / name).read_bytes())
         elif (out / name).exists():
             (out / name).unlink()
@@ -136,6 +150,7 @@ def summarize(out: Path, floor: dict | None = None) -> dict:
             summary["above_keep_lane"] = above
     if (resumable := unfinished_checkpoint_step(out)) is not None:
         summary["checkpoint_step"] = resumable
+    summary["trained_policy"] = trained_policy(out)
     if (out / "machine.json").is_file():
         summary["cpus"] = sorted({s["cpu"] for s in json.loads((out / "machine.json").read_text())})
     if (out / "test.json").is_file():
@@ -229,6 +244,8 @@ def readme_block(summary: dict, floor: dict, figure: str | None, instead: dict |
             text += f" That is at least as fast as {preset}."
     elif not done:
         text += f" The paper reports {PAPER['velocity']} m/s and {PAPER['early_termination']:.0f} % after 3e6 steps."
+    if summary.get("trained_policy"):
+        text += f" Its trained network is committed with it: `{PLAY_COMMAND}` plays it and draws an episode."
     if "checkpoint_step" in summary:
         text += (f" Its checkpoint of {summary['checkpoint_step']:,} steps is committed with it, so the run "
                  f"continues where it stopped (exactly, on the same kind of CPU): `{RESUME_COMMAND}`.")
