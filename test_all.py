@@ -1517,6 +1517,10 @@ def test_advantages_are_normalised_per_minibatch_or_once_per_batch():
              for scope in ppo.NORM_ADV_SCOPES]
     assert all(torch.allclose(a, b, rtol=0, atol=1e-5) for a, b in zip(*whole))
     assert torch.equal(batch["b_advantages"], advantages)  # the caller's batch is left as it was
+    # a last minibatch of one sample (25 = 3 * 8 + 1) keeps its advantage as it is (Stable-Baselines3's
+    # rule) rather than 0/0 = NaN, which would stop the update with NonFiniteError
+    assert torch.equal(ppo.normalise(torch.tensor([3.0])), torch.tensor([3.0]))
+    _updated_weights({k: torch.cat([v, v[:1]]) for k, v in batch.items()}, minibatch_size=8, norm_adv=True)
     with pytest.raises(ValueError, match="norm_adv_scope must be one of \\('minibatch', 'batch'\\), got 'epoch'"):
         _updated_weights(batch, minibatch_size=8, norm_adv=True, norm_adv_scope="epoch")
 
