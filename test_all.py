@@ -179,6 +179,35 @@ def test_speed_actions_are_clipped_at_both_ends_of_the_grid():
     assert core.vehicle.target_speed == 20.0
 
 
+def test_speed_actions_step_from_the_current_speed_not_the_last_target():
+    """As highway-env's FASTER/SLOWER: the new target is a grid step from the grid speed nearest the
+    current speed, so an action while the ego is still accelerating counts from where it is."""
+    env, core = _empty_highway(1)
+    index = {name: i for i, name in core.action_type.actions.items()}
+    env.step(index["KEEP"])
+    env.step(index["FASTER_LARGE"])  # target 30 m/s (grid index 4)
+    ego = core.vehicle
+    ego.speed = 26.0  # as if still accelerating: the grid speed nearest it is 25 m/s (index 2)
+    expected = ego.index_to_speed(ego.speed_to_index(ego.speed) - 1)
+    assert (ego.speed_index, expected) == (4, 22.5)
+    env.step(index["SLOWER_SMALL"])
+    assert ego.target_speed == expected
+
+
+def test_available_actions_leave_out_moves_off_the_road_and_off_the_speed_grid():
+    env, core = _empty_highway(0)  # the leftmost lane of 3
+    index = {name: i for i, name in core.action_type.actions.items()}
+    available = lambda: {core.action_type.actions[i] for i in core.action_type.get_available_actions()}  # noqa: E731
+    for _ in range(6):  # to the top of the grid (30 m/s, index 4 of 5)
+        env.step(index["FASTER_LARGE"])
+    assert core.vehicle.speed_to_index(core.vehicle.speed) == 4
+    assert available() == set(envs.NINE_ACTIONS) - {"LEFT_HALF", "LEFT_FULL", "FASTER_SMALL", "FASTER_LARGE"}
+    env.step(index["RIGHT_HALF"])  # half a lane right of lane 0: half a lane left is on the road again
+    env.step(index["SLOWER_SMALL"])
+    assert core.vehicle.speed_to_index(core.vehicle.speed) == 3
+    assert available() == set(envs.NINE_ACTIONS) - {"LEFT_FULL", "FASTER_LARGE"}
+
+
 def test_large_speed_step_equals_the_stock_faster_action():
     speeds = {}
     for actions, name in [("nine", "FASTER_LARGE"), ("five", "FASTER")]:
@@ -189,9 +218,9 @@ def test_large_speed_step_equals_the_stock_faster_action():
     assert speeds["nine"] == speeds["five"]
 
 
-def _ring_vehicle(lane_id: int, destination: str):
+def _ring_vehicle(lane_id: int, destination: str, accelerate: bool = True):
     """The roundabout emptied of traffic, the ego re-placed on the ring's (ee, nx, lane_id) lane."""
-    env = envs.make_env("roundabout", seed=0)
+    env = envs.make_env("roundabout", seed=0, accelerate=accelerate)
     core = env.unwrapped
     lane = core.road.network.get_lane(("ee", "nx", lane_id))
     ego = core.action_type.vehicle_class(core.road, lane.position(2.0, 0.0), heading=lane.heading_at(2.0), speed=8.0)
@@ -222,8 +251,9 @@ def test_half_lane_offset_holds_on_the_curved_ring_and_across_segments():
     assert ego.lateral_offset == pytest.approx(-LANE_WIDTH / 2)
 
 
-def test_lateral_offset_is_dropped_where_the_road_narrows():
-    env, core = _ring_vehicle(lane_id=0, destination="nxs")  # inner lane, then the single-lane exit
+@pytest.mark.parametrize("accelerate", [True, False])  # fastsim's copy of follow_road, and the stock one
+def test_lateral_offset_is_dropped_where_the_road_narrows(accelerate):
+    env, core = _ring_vehicle(lane_id=0, destination="nxs", accelerate=accelerate)  # inner lane, then the exit
     index = {n: i for i, n in core.action_type.actions.items()}
     env.step(index["RIGHT_HALF"])
     assert core.vehicle.lateral_offset == pytest.approx(LANE_WIDTH / 2)
