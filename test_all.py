@@ -2120,6 +2120,25 @@ def _same_weights(a: dict, b: dict) -> bool:
     return a.keys() == b.keys() and all(torch.equal(a[key], b[key]) for key in a)
 
 
+def test_training_env_i_starts_from_the_reset_of_seed_plus_i(tmp_path, monkeypatch):
+    """The seeding block's contract: train.py's env i begins with the episode of reset(seed=args.seed + i)."""
+    first_obs = []
+    real_collect = ppo.collect_rollout
+
+    def recording(envs_, model, buffer, next_obs, *rest, **kwargs):
+        first_obs.append({k: v.copy() for k, v in next_obs.items()})
+        return real_collect(envs_, model, buffer, next_obs, *rest, **kwargs)
+
+    monkeypatch.setattr(ppo, "collect_rollout", recording)
+    train.train(_args(tmp_path, env="roundabout", seed=3, total_timesteps=32, num_steps=16))
+    for i in range(2):
+        expected, _ = envs.make_env("roundabout").reset(seed=3 + i)
+        for key in ppo.OBS_KEYS:
+            assert np.array_equal(first_obs[0][key][i], expected[key]), (i, key)
+    other, _ = envs.make_env("roundabout").reset(seed=0)
+    assert not np.array_equal(first_obs[0]["others"][0], other["others"]), "the check needs seeds that differ"
+
+
 def test_annealed_learning_rate_falls_linearly_per_update_and_continues_after_a_resume(tmp_path, monkeypatch):
     settings = dict(anneal_lr=True, learning_rate=1e-3, total_timesteps=128)  # 4 updates of 2 x 16 steps
     expected = [1e-3 * (1 - update / 4) for update in range(4)]  # 1e-3, 7.5e-4, 5e-4, 2.5e-4
