@@ -4082,6 +4082,68 @@ def test_a_failed_rank_claim_shows_how_far_apart_the_networks_are():
                                                              "fixed policy, episode for episode")
 
 
+def _claim_row(velocity, velocity_std=0.0, early=0.0, ret=1.0, seeds=3):
+    """A cell's numbers as comparison.cell_numbers gives them (early termination in %)."""
+    return {"seeds": seeds, "velocity": {"mean": velocity, "std": velocity_std}, "return": {"mean": ret, "std": 0.0},
+            "early_termination": {"mean": early, "std": 0.0}}
+
+
+def _claim_verdict(numbers: dict, claim_start: str, cells=None, budget=None) -> str:
+    judged = comparison.claims(numbers, cells or {}, budget or grid.BUDGETS["tables"])
+    return next(c["verdict"] for c in judged if c["claim"].startswith(claim_start))
+
+
+def test_each_claims_rule_decides_at_its_boundary(tmp_path):
+    """Every claim's stated rule, on hand-made cells either side of its line: ties, a mean within or
+    beyond a std, a part of a claim that fails alone, a cell one seed short."""
+    R, dp, ego, ds, lf = _claim_row, "decision_perceiver", "ego_attention", "deepset", "lffds"
+    first = "DecisionPerceiver drives at 28.5 m/s"  # highway: 28.5 within our mean + its std across seeds
+    assert _claim_verdict({"main/highway": {dp: R(28.0, 0.6)}}, first) == "confirmed"
+    assert _claim_verdict({"main/highway": {dp: R(28.0, 0.4)}}, first) == "not confirmed"
+    later = "Ego-attention needs 5e5 steps"  # Ego-attention within its std of DecisionPerceiver already
+    assert _claim_verdict({"main/highway": {dp: R(28.0), ego: R(27.5, 0.6)}}, later) == "not confirmed"
+    assert _claim_verdict({"main/highway": {dp: R(28.0), ego: R(27.5, 0.4)}}, later) == "not testable at this budget"
+    top = "DecisionPerceiver and Ego-attention rank first and second"  # on every metric
+    ranked = {ds: R(27.0, early=3.0, ret=28.0), lf: R(26.0, early=4.0, ret=27.0),
+              ego: R(27.9, early=2.0, ret=29.0), dp: R(28.0, early=1.0, ret=30.0)}
+    assert _claim_verdict({"main/highway": ranked}, top) == "confirmed"
+    assert _claim_verdict({"main/highway": {**ranked, ds: R(27.95, early=3.0, ret=28.0)}}, top) == "not confirmed"
+    gains = "DecisionPerceiver gains 6.2 %"  # faster than both set-based networks and safer than both
+    assert _claim_verdict({"main/highway": {**ranked, lf: R(26.0, early=1.5)}}, gains) == "confirmed"
+    assert _claim_verdict({"main/highway": {**ranked, lf: R(26.0, early=0.5)}}, gains) == "not confirmed"
+
+    crossing = "DecisionPerceiver fastest, LFFDS second"  # strictly, at the table's rounding
+    rows = {lf: R(7.0, early=25.0), ds: R(6.9, early=25.0), ego: R(6.0, early=20.0), dp: R(8.0, early=30.0)}
+    assert _claim_verdict({"main/intersection": rows}, crossing) == "confirmed"
+    assert _claim_verdict({"main/intersection": {**rows, ds: R(7.001, early=25.0)}}, crossing) == "not confirmed"
+    assert _claim_verdict({"main/intersection": {**rows, lf: R(8.0, early=25.0)}}, crossing) == "not confirmed"
+    safest = "DecisionPerceiver safest"  # the lowest early termination, and both set-based networks faster
+    rows = {ds: R(10.0, early=5.0), lf: R(10.1, early=5.0), ego: R(9.0, early=4.0), dp: R(9.9, early=0.0)}
+    assert _claim_verdict({"main/roundabout": rows}, safest) == "confirmed"
+    assert _claim_verdict({"main/roundabout": {**rows, ds: R(9.9, early=5.0)}}, safest) == "not confirmed"
+    assert _claim_verdict({"main/roundabout": {**rows, ego: R(9.0, early=0.0)}}, safest) == "not confirmed"
+    assert _claim_verdict({"main/roundabout": {**rows, ds: R(10.0, early=5.0, seeds=2)}}, safest) == "not testable yet"
+
+    # the ablations read the runs' curves too: three seeds of each action set, the same evaluation returns
+    grid_dir = tmp_path / "tables"
+    for seed in (0, 1, 2):
+        for actions in ("nine", "five"):
+            _fake_tested_run(grid_dir, grid.RunSpec("highway", dp, actions=actions, seed=seed), velocity=28.0,
+                             crashes=0, eval_returns=(30.0, 29.0))
+    cells = comparison.finished_runs(grid_dir, grid.BUDGETS["tables"])
+    for nine, five, verdict in ((14.0, 13.99, "confirmed"), (14.0, 14.0, "not confirmed")):
+        numbers = {"actions": {"nine": R(28.0, ret=nine), "five": R(26.0, ret=five)}}
+        assert _claim_verdict(numbers, "Nine actions give a higher", cells) == verdict
+    assert _claim_verdict(numbers, "Nine actions train more steadily", cells) == "not confirmed"  # equal falls
+    # scalability: only steps of +5 vehicles count; a grid without one cannot test the claim
+    per_five = "Each +5 observed vehicles"
+    budget = dataclasses.replace(grid.BUDGETS["tables"], max_vehicles_grid=(5, 10, 20))
+    numbers = {"scalability": {"5": R(30.0, seeds=2), "10": R(25.0, seeds=2), "20": R(24.0, seeds=2)}}
+    assert _claim_verdict(numbers, per_five, budget=budget) == "confirmed"  # 5 -> 10: -16.7 %; 10 -> 20 is +10
+    budget = dataclasses.replace(budget, max_vehicles_grid=(5, 20))
+    assert _claim_verdict(numbers, per_five, budget=budget) == "not testable at this budget"
+
+
 def test_the_ablations_tables_plots_and_claims_from_the_grids_action_set_and_scalability_runs(tmp_path):
     grid_dir = tmp_path / "tables"
     for seed in (0, 1, 2):  # nine actions at the default M = 10: the main comparison's runs, shared

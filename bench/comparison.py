@@ -488,8 +488,10 @@ def claims(numbers: dict, cells: dict, budget: grid.Budget, fixed: dict | None =
     def speed_per_five(rows):
         changes = {f"{a}→{b}": 100 * (rows[b]["velocity"]["mean"] / rows[a]["velocity"]["mean"] - 1)
                    for a, b in zip(ms, ms[1:]) if int(b) - int(a) == 5}
+        if not changes:
+            return "", "not testable at this budget", f"no two of its M ({', '.join(ms)}) are 5 apart"
         ours = "; ".join(f"M {k}: {v:+.1f} %" for k, v in changes.items())
-        ok = bool(changes) and all(-30 <= v <= -15 for v in changes.values())
+        ok = all(-30 <= v <= -15 for v in changes.values())
         return (ours, "confirmed" if ok else "not confirmed",
                 "confirmed when every +5 lowers the seed-mean test velocity by 15-30 %; the paper also raised "
                 "the traffic density by an amount it does not give, here highway-env's traffic stays for every M")
