@@ -2468,6 +2468,23 @@ def parse_markdown_table(text: str) -> list[list[str]]:
     return [rows[0]] + rows[2:]
 
 
+def test_a_longer_test_record_covers_a_shorter_one_of_the_same_test_only():
+    """evaluate.py keeps an earlier test.json rather than replace it with fewer episodes of the same
+    test: the same network (env, model, actions, M, step), greedy or not, the same first seed."""
+    record = {"env": "roundabout", "model": "decision_perceiver", "actions": "nine", "max_vehicles": 10,
+              "global_step": 101_376, "greedy": True, "episodes": 200, "test_seeds": [20000, 20199],
+              "per_episode": {"velocity": [9.0] * 200, "return": [10.0] * 200}}
+    shorter = {**record, "episodes": 20, "test_seeds": [20000, 20019],
+               "per_episode": {k: v[:20] for k, v in record["per_episode"].items()}}
+    assert evaluate.covers(record, shorter)
+    assert not evaluate.covers(shorter, record) and not evaluate.covers(record, record)  # not more episodes
+    for key, other in (("env", "highway"), ("model", "lffds"), ("actions", "five"), ("max_vehicles", 5),
+                       ("global_step", 201_216), ("greedy", False), ("test_seeds", [20001, 20020])):
+        assert not evaluate.covers({**record, key: other}, shorter), key
+    assert not evaluate.covers({**record, "per_episode": {"velocity": [9.0] * 200}}, shorter)  # a metric missing
+    assert not evaluate.covers(None, shorter) and not evaluate.covers({"episodes": 500}, shorter)
+
+
 def test_fresh_models_give_valid_metrics_table_json_and_csv(tmp_path, capsys):
     runs = [make_run_dir(tmp_path, "dp", tiny_args("decision_perceiver")),
             make_run_dir(tmp_path, "ds", tiny_args("deepset"))]
