@@ -2871,6 +2871,11 @@ def test_grid_lists_the_papers_runs_once_each():
     assert len(specs) == 2 * per_seed
     shared = next(s for s in specs if s.name == "highway__decision_perceiver__nine__mdefault__s0")
     assert shared.groups == ("main", "actions", "scalability")
+    # the paper's settings as a group of their own, where the budget's preset already is the paper's: the
+    # main runs, not a second copy of each
+    budget = dataclasses.replace(grid.BUDGETS["paper"], paper_settings_scenarios=("roundabout",))
+    roundabout = [s for s in grid.build_grid(budget, seeds=(0,)) if s.env == "roundabout"]
+    assert [(s.model, s.groups, s.preset) for s in roundabout] == [(m, ("main", "paper-settings"), None) for m in grid.MODELS]
 
 
 def test_grid_budgets_train_with_train_pys_presets():
