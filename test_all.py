@@ -63,6 +63,7 @@ import cpu_kernels  # noqa: E402
 import floors  # noqa: E402
 import learning_study  # noqa: E402
 import main_command  # noqa: E402
+import mutation_sweep  # noqa: E402
 
 torch.set_num_threads(1)  # tests run beside env worker processes on 2 cores
 os.environ.setdefault("SDL_VIDEODRIVER", "offscreen")  # headless rendering (dummy gives black frames)
@@ -4499,6 +4500,35 @@ def test_the_readme_shows_the_main_commands_committed_run():
     assert readme.index(block) > readme.index("## The main job") and readme.index(block) < readme.index("## A reading path")
     with pytest.raises(ValueError, match="README.md needs the line"):
         main_command.replace_readme_block(readme.replace(main_command.README_END, ""), block)
+
+
+# ==================================================================================================
+# bench/mutation_sweep.py: the faults the tests must catch
+# ==================================================================================================
+
+
+def test_every_fault_of_the_sweep_still_finds_its_code():
+    """A fault whose code has moved would sweep nothing: each must match exactly one place, change it, and
+    select tests by a -k expression that names some."""
+    names = re.findall(r"^def (test_\w+)", (ROOT / "test_all.py").read_text(), re.M)
+    for fault in mutation_sweep.FAULTS:
+        text = (ROOT / fault.file).read_text()
+        assert text.count(fault.find) == 1 and fault.find != fault.replace, (fault.file, fault.find)
+        words = [w for w in re.split(r"\s+(?:or|and|not)\s+|\s+", fault.tests) if w]
+        assert any(w in name for w in words for name in names), fault.tests
+
+
+def test_the_sweep_tells_a_caught_fault_from_a_missed_and_an_equivalent_one(tmp_path):
+    (tmp_path / "mod.py").write_text("def f(x):\n    return 2 * x\n\n\ndef g(x):\n    return x - 1\n")
+    (tmp_path / "test_all.py").write_text("from mod import f\n\n\ndef test_f():\n    assert f(3) == 6\n")
+    cases = [(mutation_sweep.Fault("mod.py", "return 2 * x", "return 3 * x", tests="test_f"), "caught"),
+             (mutation_sweep.Fault("mod.py", "return x - 1", "return x + 1", tests="test_f"), "missed"),
+             (mutation_sweep.Fault("mod.py", "return 2 * x", "return x * 2", tests="test_f", equivalent="commutes"),
+              "equivalent"),
+             (mutation_sweep.Fault("mod.py", "return 4 * x", "return 5 * x", tests="test_f"), "not found")]
+    for fault, verdict in cases:
+        assert mutation_sweep.run_fault(fault, tmp_path, timeout=120)["verdict"] == verdict, fault
+    assert "return 2 * x" in (tmp_path / "mod.py").read_text()  # each file restored
 
 
 # ==================================================================================================
