@@ -4518,6 +4518,14 @@ def test_every_fault_of_the_sweep_still_finds_its_code():
         assert any(w in name for w in words for name in names), fault.tests
 
 
+def test_the_readme_states_the_committed_sweep():
+    sweep = json.loads((ROOT / "bench/results/mutations.json").read_text())
+    readme = " ".join((ROOT / "README.md").read_text().split())
+    assert sweep["faults"] == len(mutation_sweep.FAULTS) and set(sweep["verdicts"]) <= {"caught", "equivalent"}
+    assert (f"puts {sweep['faults']} deliberate faults" in readme and f"{sweep['verdicts']['caught']} are caught, and "
+            f"{sweep['verdicts'].get('equivalent', 0)} change no result" in readme)
+
+
 def test_the_sweep_tells_a_caught_fault_from_a_missed_and_an_equivalent_one(tmp_path):
     (tmp_path / "mod.py").write_text("def f(x):\n    return 2 * x\n\n\ndef g(x):\n    return x - 1\n")
     (tmp_path / "test_all.py").write_text("from mod import f\n\n\ndef test_f():\n    assert f(3) == 6\n")
