@@ -23,7 +23,7 @@ Writes to bench/results/main_command/ (--out):
                  final values and the fixed policies of bench/results/floors.json as lines
   summary.json   what the README block says, as numbers
 
-Beside its test the block sets what a user would run instead: the `short-horizon` preset's roundabout
+Beside its test the block names what a user would run instead: the `short-horizon` preset's roundabout
 DecisionPerceiver from the comparison grid (bench/results/tables/summary.json, 3 seeds of 1e5 steps).
 """
 
