@@ -140,13 +140,10 @@ def summarize(out: Path, floor: dict | None = None) -> dict:
     summary = {"steps": steps, "total_timesteps": json.loads((out / "args.json").read_text())["total_timesteps"],
                "wall_time_h": wall / 3600, "evaluations": len(evaluations)}
     if evaluations:
-        velocity = [float(r["velocity_mean"]) for r in evaluations]
-        best = int(np.argmax(velocity))
-        summary["first"] = _evaluation(evaluations[0])
-        summary["best"] = _evaluation(evaluations[best])
-        summary["latest"] = _evaluation(evaluations[-1])
-        if floor and "keep lane" in floor and (
-                above := above_keep_lane([_evaluation(r) for r in evaluations], floor["keep lane"][0])):
+        evaluated = [_evaluation(row) for row in evaluations]
+        summary["first"], summary["latest"] = evaluated[0], evaluated[-1]
+        summary["best"] = evaluated[int(np.argmax([e["velocity"] for e in evaluated]))]
+        if floor and "keep lane" in floor and (above := above_keep_lane(evaluated, floor["keep lane"][0])):
             summary["above_keep_lane"] = above
     if (resumable := unfinished_checkpoint_step(out)) is not None:
         summary["checkpoint_step"] = resumable
