@@ -331,7 +331,7 @@ def update(model: nn.Module, optimizer: torch.optim.Optimizer, batch: dict, *, u
                 break
             if not torch.isfinite(loss):
                 raise NonFiniteError(f"the PPO loss is {loss.item()} (policy {pg_loss.item()}, "
-                                         f"value {v_loss.item()}, entropy {ent.item()})")
+                                     f"value {v_loss.item()}, entropy {ent.item()})")
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             grad_norm = nn.utils.clip_grad_norm_(params, max_grad_norm)  # the norm before clipping, a scalar

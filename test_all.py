@@ -4394,7 +4394,7 @@ def test_the_main_commands_report_says_how_far_its_run_is_and_refuses_another_ru
             "after 3e6 steps.") in text, text
     assert (out / "curve.png").stat().st_size > 10_000
 
-    # finished and tested: the test, and, below the keep-lane floor, that the paper's settings stay stuck
+    # finished and tested: the test, and, below the keep-lane floor, that the paper's settings stay below it
     for step in (2_001_504, 3_001_344):  # the last update's step
         _main_command_evaluation(run_dir, step, 6.0, 0.0)
     test = {"episodes": 500, "velocity_mean": 6.1, "early_termination_rate": 0.004, "return_mean": 9.8,
@@ -4404,17 +4404,20 @@ def test_the_main_commands_report_says_how_far_its_run_is_and_refuses_another_ru
     summary, block = main_command.report(out)
     assert summary["steps"] == 3_001_344 and summary["test"]["early_termination"] == pytest.approx(0.4)
     text = " ".join(block.split())
-    assert text.startswith(f"{main_command.README_BEGIN} Run here: 3,001,344 of 3,000,000 steps, 8.3 h"), text
+    assert text.startswith(f"{main_command.README_BEGIN} Run here to its end, 3,001,344 steps, 8.3 h"), text
     # the alternative is the comparison grid's short-horizon DecisionPerceiver on the roundabout
     (row,) = [r for r in json.loads(main_command.TABLES_SUMMARY.read_text()) if r["env"] == "roundabout"
               and r["model"] == "decision_perceiver" and r["preset"] == "short-horizon"]
     preset = (f"`--preset short-horizon` ({row['velocity_seed_mean']:.2f} m/s, "
-              f"{row['early_termination_seed_mean']:.1f} % after {row['global_step']:,} steps, {row['seeds']} seeds "
-              f"of {row['episodes']} test episodes in the comparison grid)")
+              f"{row['early_termination_seed_mean']:.1f} % after {row['global_step']:,} steps, {row['seeds']} seeds, "
+              f"{row['episodes']} test episodes in the comparison grid)")
     assert ("Test (500 greedy episodes, seeds 20000-20499): 6.10 m/s, 0.4 % early termination, against the paper's "
-            "9.95 m/s and 0 %. That is slower than keeping the lane (7.87 m/s): the paper's settings stay stuck "
-            f"here; for a policy that drives, use {preset}.") in text, text
+            "9.95 m/s and 0 %. That is slower than keeping the lane (7.87 m/s): the paper's settings stay below "
+            f"that floor here; for a policy that drives, use {preset}.") in text, text
     assert "faster than keeping the lane (7.87 m/s), the first" not in text  # no evaluation was
+    # the evaluations from the paper's steady state on (1.5e6 steps): the two at 2,001,504 and 3,001,344
+    assert ("From 1.5e6 steps on, where the paper's attention networks are steady, its 2 evaluations ranged over "
+            "6.00-6.00 m/s (mean 6.00).") in text, text
     # faster than keeping the lane, slower than the preset: it drives, and the preset is still the one to run
     _main_command_evaluation(run_dir, 3_001_345, 8.0, 0.0)
     for velocity, verdict in ((8.5, f"It drives, faster than keeping the lane, but slower than {preset}, which a "
@@ -4423,7 +4426,7 @@ def test_the_main_commands_report_says_how_far_its_run_is_and_refuses_another_ru
         (run_dir / "test.json").write_text(json.dumps({**test, "velocity_mean": velocity}))
         main_command.copy_run(run_dir, out)
         text = " ".join(main_command.report(out)[1].split())
-        assert verdict in text and "stay stuck" not in text, text
+        assert verdict in text and "stay below that floor" not in text, text
         assert "1 of the 6 were faster than keeping the lane (7.87 m/s), the first at 3,001,345 steps." in text, text
     (run_dir / "test.json").unlink()  # a file the run no longer has leaves the copy too
     main_command.copy_run(run_dir, out)

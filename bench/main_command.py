@@ -53,6 +53,7 @@ POLICY_FILE = "policy.pt"  # copied only once it is the trained network (trainin
 PLAY_COMMAND = "python evaluate.py bench/results/main_command --episodes 20 --video 1"
 RESUME_COMMAND = "mkdir -p runs && cp -r bench/results/main_command runs/main && python train.py --resume runs/main"
 PAPER = {"velocity": 9.95, "early_termination": 0.0, "steps": 3_000_000}  # Table III, DecisionPerceiver
+PAPER_STEADY_STEP = 1_500_000  # paper §III-B: the attention networks reach their steady state at 1.5e6 steps
 # settings that only say where and how a run is shown, not what it trains
 NOT_SETTINGS = ("run_dir", "resume", "progress")
 FLOOR_POLICIES = ("keep lane", "always faster", "stop and wait")
@@ -145,6 +146,9 @@ def summarize(out: Path, floor: dict | None = None) -> dict:
         summary["best"] = evaluated[int(np.argmax([e["velocity"] for e in evaluated]))]
         if floor and "keep lane" in floor and (above := above_keep_lane(evaluated, floor["keep lane"][0])):
             summary["above_keep_lane"] = above
+        if steady := [e["velocity"] for e in evaluated if e["step"] >= PAPER_STEADY_STEP]:
+            summary["steady"] = {"count": len(steady), "min": min(steady), "max": max(steady),
+                                 "mean": float(np.mean(steady))}
     if (resumable := unfinished_checkpoint_step(out)) is not None:
         summary["checkpoint_step"] = resumable
     summary["trained_policy"] = trained_policy(out)
@@ -207,8 +211,11 @@ def readme_block(summary: dict, floor: dict, figure: str | None, instead: dict |
         return "\n".join([README_BEGIN, "Not run to its end here yet.", README_END])
     done = summary["steps"] >= summary["total_timesteps"]
     machine = f" on {', '.join(summary['cpus'])}" if summary.get("cpus") else ""
-    text = (f"{'Run' if done else 'Running'} here: {summary['steps']:,} of {summary['total_timesteps']:,} steps, "
-            f"{summary['wall_time_h']:.1f} h of training{machine} (`bench/results/main_command/`)")
+    if done:  # train.py runs whole updates, so it ends at the first update at or past total_timesteps
+        text = f"Run here to its end, {summary['steps']:,} steps"
+    else:
+        text = f"Running here: {summary['steps']:,} of {summary['total_timesteps']:,} steps"
+    text += f", {summary['wall_time_h']:.1f} h of training{machine} (`bench/results/main_command/`)"
     if not done and summary["wall_time_h"] > 0:  # the rate so far, evaluations included
         rate = summary["steps"] / (3600 * summary["wall_time_h"])
         text += (f": {rate:.0f} steps/s so far, about {summary['total_timesteps'] / rate / 3600:.1f} h "
@@ -223,17 +230,21 @@ def readme_block(summary: dict, floor: dict, figure: str | None, instead: dict |
         if above := summary.get("above_keep_lane"):
             text += (f" {above['count']} of the {summary['evaluations']} were faster than keeping the lane "
                      f"({floor['keep lane'][0]:.2f} m/s), the first at {above['first_step']:,} steps.")
+        if steady := summary.get("steady"):
+            text += (f" From {PAPER_STEADY_STEP:.1e} steps on, where the paper's attention networks are steady, "
+                     f"its {steady['count']} evaluations ranged over {steady['min']:.2f}-{steady['max']:.2f} m/s "
+                     f"(mean {steady['mean']:.2f}).").replace("1.5e+06", "1.5e6")
     if "test" in summary:
         test = summary["test"]
         text += (f" Test ({test['episodes']} greedy episodes, seeds {test['seeds'][0]}-{test['seeds'][1]}): "
                  f"{test['velocity']:.2f} m/s, {test['early_termination']:.1f} % early termination, against the "
                  f"paper's {PAPER['velocity']} m/s and {PAPER['early_termination']:.0f} %.")
         preset = (f"`--preset short-horizon` ({instead['velocity']:.2f} m/s, {instead['early_termination']:.1f} % "
-                  f"after {instead['steps']:,} steps, {instead['seeds']} seeds of {instead['episodes']} test episodes "
+                  f"after {instead['steps']:,} steps, {instead['seeds']} seeds, {instead['episodes']} test episodes "
                   f"in the comparison grid)" if instead else "`--preset short-horizon`")
         if "keep lane" in floor and test["velocity"] < floor["keep lane"][0]:
             text += (f" That is slower than keeping the lane ({floor['keep lane'][0]:.2f} m/s): the paper's "
-                     f"settings stay stuck here; for a policy that drives, use {preset}.")
+                     f"settings stay below that floor here; for a policy that drives, use {preset}.")
         elif instead and test["velocity"] < instead["velocity"]:
             text += (f" It drives, faster than keeping the lane, but slower than {preset}, which a user "
                      f"should run instead.")
@@ -242,7 +253,7 @@ def readme_block(summary: dict, floor: dict, figure: str | None, instead: dict |
     elif not done:
         text += f" The paper reports {PAPER['velocity']} m/s and {PAPER['early_termination']:.0f} % after 3e6 steps."
     if summary.get("trained_policy"):
-        text += f" Its trained network is committed with it: `{PLAY_COMMAND}` plays it and draws an episode."
+        text += f" `{PLAY_COMMAND}` plays its committed network and draws an episode."
     if "checkpoint_step" in summary:
         text += (f" Its checkpoint of {summary['checkpoint_step']:,} steps is committed with it, so the run "
                  f"continues where it stopped (exactly, on the same kind of CPU): `{RESUME_COMMAND}`.")
