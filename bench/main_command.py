@@ -231,9 +231,9 @@ def readme_block(summary: dict, floor: dict, figure: str | None, instead: dict |
             text += (f" {above['count']} of the {summary['evaluations']} were faster than keeping the lane "
                      f"({floor['keep lane'][0]:.2f} m/s), the first at {above['first_step']:,} steps.")
         if steady := summary.get("steady"):
-            text += (f" From {PAPER_STEADY_STEP:.1e} steps on, where the paper's attention networks are steady, "
-                     f"its {steady['count']} evaluations ranged over {steady['min']:.2f}-{steady['max']:.2f} m/s "
-                     f"(mean {steady['mean']:.2f}).").replace("1.5e+06", "1.5e6")
+            text += (f" From {PAPER_STEADY_STEP / 1e6:g}e6 steps on, where the paper's attention networks are "
+                     f"steady, its {steady['count']} evaluations ranged over {steady['min']:.2f}-"
+                     f"{steady['max']:.2f} m/s (mean {steady['mean']:.2f}).")
     if "test" in summary:
         test = summary["test"]
         text += (f" Test ({test['episodes']} greedy episodes, seeds {test['seeds'][0]}-{test['seeds'][1]}): "
