@@ -4428,6 +4428,8 @@ def test_the_main_commands_report_says_how_far_its_run_is_and_refuses_another_ru
         text = " ".join(main_command.report(out)[1].split())
         assert verdict in text and "stay below that floor" not in text, text
         assert "1 of the 6 were faster than keeping the lane (7.87 m/s), the first at 3,001,345 steps." in text, text
+        # the steady-state range now spans two values: 6.0, 6.0 and the 8.0 at 3,001,345
+        assert "its 3 evaluations ranged over 6.00-8.00 m/s (mean 6.67)." in text, text
     (run_dir / "test.json").unlink()  # a file the run no longer has leaves the copy too
     main_command.copy_run(run_dir, out)
     assert not (out / "test.json").exists()
