@@ -4037,8 +4037,10 @@ def test_comparison_tables_give_seed_means_and_stds_beside_the_papers_values(tmp
     # the paper's value beside each
     assert "| DeepSet | 2 | <u>9.00</u> ± 1.00 | 9.77 ± 3.06 | <u>4.50</u> ± 0.50 | 17.90 ± 2.62 | " \
            "<u>2.5</u> ± 2.5 | 5.4 ± 2.3 |" in table, table
-    assert "| DecisionPerceiver | 1 | **9.50** ± 0.00 | 9.95 ± 2.92 |" in table, table
+    assert "| DecisionPerceiver | 1 | **9.50** | 9.95 ± 2.92 |" in table, table  # one seed: no spread shown
     assert "**roundabout at the paper's settings**" in table
+    ablations = (grid_dir / "ablations.md").read_text()  # the highway run is also nine actions' and M = 10's one seed
+    assert "| nine | 1 | 28.00 | 14.00 | 0.0 |" in ablations and "| 10 | 1 | 28.00 |  | 0.0 |" in ablations, ablations
     assert (grid_dir / "fig3_velocity.png").stat().st_size > 10_000
 
 

@@ -102,6 +102,12 @@ def _seeds(count: int) -> str:
     return f"{count} seed" if count == 1 else f"{count} seeds"
 
 
+def _with_std(text: str, row: dict, key: str, digits: int) -> str:
+    """`text ± std` across seeds; a cell of one seed has no spread to show, so its mean stands alone
+    (a "± 0.00" would read as seeds that agree)."""
+    return f"{text} ± {row[key]['std']:.{digits}f}" if row["seeds"] > 1 else text
+
+
 def _mean_curve(run_dirs: list[Path], column: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(steps, mean, std) over seeds of one eval.csv column, on the evaluations all seeds have."""
     curves = [checkpoint.read_rows(d / "eval.csv") for d in run_dirs]
@@ -151,7 +157,7 @@ def comparison_tables(cells: dict) -> tuple[str, dict]:
                 mark = marks[key][index]
                 text = f"**{text}**" if mark == "best" else f"<u>{text}</u>" if mark == "second" else text
                 paper = PAPER[scenario][model]
-                cells_text += [f"{text} ± {row[key]['std']:.{digits}f}",
+                cells_text += [_with_std(text, row, key, digits),
                                f"{paper[paper_index]:.{digits}f} ± {paper[paper_index + 1]:.{digits}f}"]
             name = evaluate.MODEL_DISPLAY_NAMES[model]
             lines.append(f"| {name} | {row['seeds']} | " + " | ".join(cells_text) + " |")
@@ -198,7 +204,7 @@ def ablation_tables(cells: dict, budget: grid.Budget) -> tuple[str, dict]:
 
     def cell_text(row, key):
         digits = digits_of[key]
-        return f"{row[key]['mean']:.{digits}f} ± {row[key]['std']:.{digits}f}"
+        return _with_std(f"{row[key]['mean']:.{digits}f}", row, key, digits)
 
     actions = {a: cell_numbers(cells[("actions", scenario, a)]) for a in envs.ACTION_SETS
                if ("actions", scenario, a) in cells}
@@ -635,8 +641,8 @@ def readme_block(found: dict, budget: grid.Budget, figures: dict[str, str]) -> s
     specs = grid.build_grid(budget)
     episodes = "/".join(str(n) for n in sorted({grid.test_episodes_for(spec, budget) for spec in specs}))
     intro = (f"Finished so far: {done} of the `{budget.name}` budget's {len(specs)} runs. Each row: mean ± std "
-             f"across seeds of each seed's test mean ({episodes} greedy episodes, their env seeds from "
-             f"{evaluate.TEST_SEED_OFFSET} + the training seed on); best bold, second "
+             f"across seeds (one seed: its mean alone) of each seed's test mean ({episodes} greedy episodes, "
+             f"their env seeds from {evaluate.TEST_SEED_OFFSET} + the training seed on); best bold, second "
              f"underlined, among ours; the paper's value (500 episodes after 1e6 steps, 3e6 on the roundabout) "
              f"beside it. " + floors_sentence() + " " + fixed_policy_sentence(found["fixed"]))
     intro += " " + training_times_sentence(found["times"])
