@@ -4,7 +4,7 @@
     python grid.py --budget tables                     # the paper's comparison and ablations at 1e5 steps (about a day)
     python grid.py --budget paper --seeds 0 1 2        # the paper's budgets (days on one machine)
     python grid.py --budget paper --ray --address auto # the same grid as Ray tasks on a cluster
-    python grid.py --budget small --dry-run            # list the runs and their commands, run nothing
+    python grid.py --budget small --dry-run            # list the runs, their commands and the time left, run nothing
     python grid.py --budget tables --report-only       # tables and curves of the runs finished so far
 
 The grid (paper §III):
@@ -250,6 +250,56 @@ def tested_in_full(spec: RunSpec, budget: Budget, run_dir: Path) -> bool:
         return False
     return (test.get("global_step", 0) >= budget.steps[spec.env]
             and test.get("episodes") == test_episodes_for(spec, budget))
+
+
+def trained_steps(run_dir: Path) -> int:
+    """How far a run's checkpoint got (0 without a readable one)."""
+    try:
+        return checkpoint.load_checkpoint(run_dir / "checkpoint.pt")["global_step"]
+    except (OSError, ValueError):
+        return 0
+
+
+def training_minutes(run_dir: Path) -> float | None:
+    """A run's training wall time: the last `wall_time_s` of its eval.csv (train.py's clock, summed over a
+    resumed run's sessions, evaluations included, the test not), in minutes; None without one."""
+    rows = checkpoint.read_rows(run_dir / "eval.csv")
+    try:
+        return float(rows[-1]["wall_time_s"]) / 60
+    except (IndexError, KeyError, TypeError, ValueError):
+        return None
+
+
+def time_left(specs, budget: Budget, out_dir: Path, states: dict) -> str:
+    """The dry run's estimate of the training still to do, one run at a time, at this grid's own pace:
+    per scenario the median training minutes of its runs trained to the budget, times the runs' worth of
+    steps left (an interrupted run counts for the share of its steps it lacks). Tests not included."""
+    minutes, runs_left = {}, {}
+    for spec in specs:
+        run_dir, state = out_dir / "runs" / spec.name, states[spec.name]
+        if state in ("done", "untested"):
+            if (m := training_minutes(run_dir)) is not None:
+                minutes.setdefault(spec.env, []).append(m)
+        else:
+            steps = budget.steps[spec.env]
+            share = 1.0 if state == "new" else max(0.0, 1.0 - trained_steps(run_dir) / steps)
+            runs_left[spec.env] = runs_left.get(spec.env, 0.0) + share
+    head = ("training time left (one run at a time, at the median pace of this grid's finished runs, "
+            "tests not included)")
+    if not runs_left:
+        return f"{head}: none"
+    timed = {env: (share, float(np.median(minutes[env]))) for env, share in runs_left.items() if env in minutes}
+    untimed = {env: share for env, share in runs_left.items() if env not in minutes}
+    parts = []
+    if timed:
+        hours = {env: share * median / 60 for env, (share, median) in timed.items()}
+        parts.append(f"about {sum(hours.values()):.1f} h: " + ", ".join(
+            f"{env} {hours[env]:.1f} h ({share:.1f} runs' worth of steps at {median:.0f} min a run)"
+            for env, (share, median) in timed.items()))
+    if untimed:
+        parts.append("not timed (no finished run of the scenario yet): " + ", ".join(
+            f"{env} {share:.1f} runs' worth of steps" for env, share in untimed.items()))
+    return f"{head}: " + "; ".join(parts)
 
 
 def execute_run(spec: RunSpec, budget: Budget, run_dir: Path, log_path: Path, cores: int,
@@ -539,7 +589,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--address", default="auto",
                         help="with --ray: 'auto' (the cluster this machine belongs to), 'local' (start one "
                              "here), or ray://HOST:10001 / HOST:6379")
-    parser.add_argument("--dry-run", action="store_true", help="list the runs and their commands, run nothing")
+    parser.add_argument("--dry-run", action="store_true",
+                        help="list the runs and their commands, estimate the training time left, run nothing")
     parser.add_argument("--report-only", action="store_true",
                         help="write summary.md/.json and the report from the runs tested so far, run nothing")
     parser.add_argument("--no-progress", dest="progress", action="store_false", help="no progress bar")
@@ -593,14 +644,16 @@ def run_grid(args) -> int:
     specs = build_grid(budget, seeds=args.seeds, scenarios=args.scenarios, models=args.models, ablations=args.ablations)
     extra = shlex.split(args.train_args)
     if args.dry_run:
-        states = collections.Counter()
+        states = {}  # run name -> state
         for spec in specs:
             run_dir = out_dir / "runs" / spec.name
-            states[state := run_state(spec, budget, run_dir)] += 1
+            states[spec.name] = state = run_state(spec, budget, run_dir)
             print(f"# {spec.name} [{'+'.join(spec.groups)}]: {state}")
             print(shlex.join(train_command(spec, budget, run_dir, extra)))
-        counts = ", ".join(f"{states[s]} {s}" for s in ("done", "untested", "interrupted", "new") if states[s])
+        tally = collections.Counter(states.values())
+        counts = ", ".join(f"{tally[s]} {s}" for s in ("done", "untested", "interrupted", "new") if tally[s])
         print(f"{len(specs)} runs of budget {budget.name!r} in {out_dir}: {counts}", file=sys.stderr)
+        print(time_left(specs, budget, out_dir, states), file=sys.stderr)
         return 0
     if args.report_only:
         done = sum(tested_in_full(spec, budget, out_dir / "runs" / spec.name) for spec in specs)

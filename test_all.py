@@ -2948,9 +2948,13 @@ def test_grid_dry_run_lists_exactly_the_budgets_runs_and_commands(budget, tmp_pa
     printed = capsys.readouterr()
     lines = printed.out.splitlines()
     assert not out.exists()  # a dry run writes nothing
-    assert printed.err == f"{len(lines) // 2} runs of budget {budget!r} in {out}: {len(lines) // 2} new\n"
+    counts, left = printed.err.splitlines()
+    assert counts == f"{len(lines) // 2} runs of budget {budget!r} in {out}: {len(lines) // 2} new"
     headers, commands = lines[0::2], lines[1::2]
     expected = _expected_grid(budget)
+    runs_per_scenario = collections.Counter(name.split("__")[0] for name, _ in expected)  # in the order they run
+    assert left.endswith("): not timed (no finished run of the scenario yet): " + ", ".join(
+        f"{env} {count:.1f} runs' worth of steps" for env, count in runs_per_scenario.items())), left
     assert [h.split()[1] for h in headers] == [name for name, _ in expected]  # the runs, in the order they run
     assert all(h.endswith(": new") for h in headers)
     defaults = train.Args()
@@ -3085,6 +3089,33 @@ class _FakeCommands:
         return 0
 
 
+def test_grid_dry_run_estimates_the_training_left_from_its_own_finished_runs(tmp_path, monkeypatch, capsys):
+    """Per scenario: the median training minutes of its finished runs (eval.csv's last wall_time_s) times
+    the runs' worth of steps left, an interrupted run counting for the steps it lacks; a scenario with no
+    finished run is not timed."""
+    for model, seed, minutes in (("deepset", 0, 10.0), ("deepset", 1, 24.0), ("lffds", 0, 60.0)):
+        _fake_tested_run(tmp_path, grid.RunSpec("roundabout", model, seed=seed), velocity=9.0, crashes=0,
+                         minutes=minutes)  # roundabout: median 24 min (mean 31.3)
+    _fake_tested_run(tmp_path, grid.RunSpec("intersection", "lffds", seed=0), velocity=7.0, crashes=0,
+                     steps=201_216, minutes=40.0)
+    _fake_tested_run(tmp_path, grid.RunSpec("intersection", "lffds", seed=1), velocity=7.0, crashes=0,
+                     steps=100_000, minutes=999.0)  # tested short of the budget: interrupted, not a pace
+    interrupted = tmp_path / "runs" / grid.RunSpec("roundabout", "deepset", seed=2).name
+    interrupted.mkdir(parents=True)
+    (interrupted / "checkpoint.pt").write_text(json.dumps({"global_step": 20_000}))  # a fifth done
+    monkeypatch.setattr(grid.checkpoint, "load_checkpoint", lambda path: json.loads(Path(path).read_text()))
+    assert grid.main(["--budget", "tables", "--dry-run", "--out", str(tmp_path)]) == 0
+    counts, left = capsys.readouterr().err.splitlines()
+    assert counts.endswith(": 4 done, 1 interrupted, 52 new")
+    # roundabout: 24 runs, 3 done, 0.8 + 20 left at 24 min; intersection: 12 runs, 1 done, 11 left at 40 min
+    # (the other seed's run has no checkpoint: all of it left); highway: 21 runs, none finished
+    assert left == ("training time left (one run at a time, at the median pace of this grid's finished runs, "
+                    "tests not included): about 15.7 h: roundabout 8.3 h (20.8 runs' worth of steps at 24 min a "
+                    "run), intersection 7.3 h (11.0 runs' worth of steps at 40 min a run); not timed (no finished "
+                    "run of the scenario yet): highway 21.0 runs' worth of steps"), left
+    assert grid.time_left([], grid.BUDGETS["tables"], tmp_path, {}).endswith("tests not included): none")
+
+
 def test_grid_runs_new_resumes_interrupted_retests_untested_and_skips_done_runs(tmp_path, monkeypatch, capsys):
     budget = grid.BUDGETS["tables"]
     spec = grid.RunSpec("roundabout", "lffds", seed=2)
@@ -3094,7 +3125,7 @@ def test_grid_runs_new_resumes_interrupted_retests_untested_and_skips_done_runs(
     def dry_run_counts() -> str:  # what --dry-run says of the whole grid's states
         capsys.readouterr()
         assert grid.main(["--budget", "tables", "--dry-run", "--out", str(tmp_path)]) == 0
-        return capsys.readouterr().err.strip().rsplit(": ", 1)[-1]
+        return capsys.readouterr().err.splitlines()[0].rsplit(": ", 1)[-1]
 
     fake = _FakeCommands(monkeypatch, steps=50_000)  # a run that stops half way
     result = execute()
