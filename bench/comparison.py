@@ -612,8 +612,7 @@ def training_times(cells: dict) -> dict:
     envs_of = {d: env for (_, env, _), run_dirs in cells.items() for d in run_dirs}  # run dir -> scenario
     minutes: dict[str, list[float]] = {}
     for run_dir, env in sorted(envs_of.items()):
-        last = checkpoint.read_rows(run_dir / "eval.csv")[-1]
-        minutes.setdefault(env, []).append(float(last["wall_time_s"]) / 60)
+        minutes.setdefault(env, []).append(grid.training_minutes(run_dir))
     return {env: {"runs": len(m), "min": min(m), "median": float(np.median(m)), "max": max(m),
                   "total_h": sum(m) / 60} for env, m in sorted(minutes.items())}
 
