@@ -535,11 +535,12 @@ def summarize_grid(done, budget: Budget, out_dir: Path) -> tuple[str, list[dict]
               + " | ".join(label for _, label in SUMMARY_METRICS) + " |")
     lines = [header, "|" + "---|" * (8 + len(SUMMARY_METRICS))]
     for r in rows:
-        cells = [f"{r[f'{key}_seed_mean']:.2f} ± {r[f'{key}_seed_std']:.2f} (ep. ± {r[f'{key}_episode_std']:.2f})"
-                 for key, _ in SUMMARY_METRICS]
+        # one seed has no spread across seeds to show: its mean and the episodes' std only
+        cells = [f"{r[f'{key}_seed_mean']:.2f}" + (f" ± {r[f'{key}_seed_std']:.2f}" if r["seeds"] > 1 else "")
+                 + f" (ep. ± {r[f'{key}_episode_std']:.2f})" for key, _ in SUMMARY_METRICS]
         lines.append(f"| {r['env']} | {r['groups']} | {r['model']} | {r['preset']} | {r['actions']} | "
                      f"{r['max_vehicles'] or 'default'} | {r['seeds']} | {r['global_step']:,} | " + " | ".join(cells) + " |")
-    note = ("\nEach cell: mean over seeds of the per-seed test mean ± its std across seeds "
+    note = ("\nEach cell: mean over seeds of the per-seed test mean ± its std across seeds (none for one seed) "
             "(ep.: the std across all test episodes of all seeds). Early termination in %.\n")
     return "\n".join(lines) + "\n" + note, rows
 

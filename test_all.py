@@ -2985,6 +2985,27 @@ def test_grid_skips_runs_whose_test_is_committed_without_a_checkpoint(tmp_path):
     assert grid.run_state(spec, budget, run_dir) == "new"  # the wrong test, and nothing to test again
 
 
+def test_grid_summary_gives_seed_means_stds_and_the_episodes_std(tmp_path):
+    budget = grid.BUDGETS["tables"]
+    velocities = {grid.RunSpec("roundabout", "deepset", seed=0): [8.0, 10.0],
+                  grid.RunSpec("roundabout", "deepset", seed=1): [12.0, 14.0],
+                  grid.RunSpec("roundabout", "lffds", seed=0): [9.0, 11.0]}
+    for spec, velocity in velocities.items():
+        (tmp_path / "runs" / spec.name).mkdir(parents=True)
+        per_episode = {"velocity": velocity, "return": [1.0, 3.0], "early_termination": [True, False]}
+        (tmp_path / "runs" / spec.name / "test.json").write_text(json.dumps(
+            {"global_step": 101_376, "episodes": 2, "per_episode": per_episode}))
+    table, rows = grid.summarize_grid(list(velocities), budget, tmp_path)
+    table, note = table.split("\n\n")
+    assert note.startswith("Each cell: mean over seeds")
+    deepset, lffds = parse_markdown_table(table)[1:]
+    # DeepSet: seed means 9 and 13 -> 11 ± 2, the four episodes' std sqrt(5); LFFDS: one seed, no spread shown
+    assert deepset[2:] == ["deepset", "short-horizon", "nine", "default", "2", "101,376", "11.00 ± 2.00 (ep. ± 2.24)",
+                           "2.00 ± 0.00 (ep. ± 1.00)", "50.00 ± 0.00 (ep. ± 50.00)"], deepset
+    assert lffds[6:9] == ["1", "101,376", "10.00 (ep. ± 1.00)"], lffds
+    assert rows[0]["velocity_seed_std"] == 2.0 and rows[1]["velocity_seed_std"] == 0.0
+
+
 def test_tiny_grid_on_a_local_ray_cluster_then_skips_finished_runs(tmp_path, capsys):
     pytest.importorskip("ray")
     out = tmp_path / "grid"
