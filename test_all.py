@@ -61,6 +61,7 @@ import crash_causes  # noqa: E402
 import check_study_runs  # noqa: E402
 import cpu_kernels  # noqa: E402
 import floors  # noqa: E402
+import glance  # noqa: E402
 import learning_study  # noqa: E402
 import main_command  # noqa: E402
 import mutation_sweep  # noqa: E402
@@ -4408,6 +4409,45 @@ def test_the_readme_shows_what_the_committed_runs_give(tmp_path):
     result = _run_script("bench/comparison.py", "--grid", tmp_path, "--readme", timeout=120)
     assert result.returncode == 2 and "is outside the repository" in result.stderr.strip().splitlines()[-1]
     assert (ROOT / "README.md").read_text() == readme
+
+
+def test_the_readme_glance_tables_are_the_committed_files():
+    """README.md's "Results at a glance" is bench/glance.py's rendering of the committed test.json and
+    floors.json files: a number typed or edited by hand fails here."""
+    readme = (ROOT / "README.md").read_text()
+    block = glance.readme_block()
+    assert block in readme, "README.md's glance block is stale: run python bench/glance.py --readme"
+    assert glance.README_BEGIN in block and block.count("\n| floor: ") == 4
+    # the main command's row is its 500-episode test, whatever the grid holds
+    main = json.loads((glance.MAIN_COMMAND / "test.json").read_text())
+    assert main["episodes"] == 500 and (f"| paper settings, the main command (seed 0, 500 test episodes) | 3e6 | "
+                                        f"{main['velocity_mean']:.2f} | {100 * main['early_termination_rate']:.1f} | "
+                                        f"{main['return_mean']:.2f} |") in block
+
+
+def test_the_glance_shows_the_study_until_the_grid_has_every_seed(tmp_path):
+    """The highway row averages the study's three runs, marked †, until the grid's DecisionPerceiver cell
+    has all three seeds; then the grid's. A row of fewer seeds than the budget's says so."""
+    grid_dir = tmp_path / "tables"
+    for seed, velocity in ((0, 26.0), (1, 27.0)):
+        _fake_tested_run(grid_dir, grid.RunSpec("highway", "decision_perceiver", seed=seed), velocity=velocity,
+                         crashes=2 * seed)
+    _fake_tested_run(grid_dir, grid.RunSpec("intersection", "decision_perceiver", seed=0), velocity=7.0, crashes=20,
+                     steps=201_216)
+    study = [json.loads((glance.STUDY / name / "test.json").read_text())
+             for name in glance.SCENARIOS["highway"]["rows"][0].study]
+    velocity = np.mean([t["velocity_mean"] for t in study])
+    early = 100 * np.mean([t["early_termination_rate"] for t in study])
+    block = glance.readme_block(grid_dir)
+    assert f"| **`--preset highway`** † | 1e5 | **{velocity:.2f}** | **{early:.1f}** |" in block, block
+    assert "†: the study's runs until the grid's 3 seeds are tested" in block
+    # a grid cell with one seed and no study runs to stand in: shown, with its seed count
+    assert "| **`--preset short-horizon`** | 2e5 | **7.00** (1 seed) | **10.0** |  | 3.50 |" in block, block
+    assert "roundabout-v0" in block and "| **`--preset short-horizon`** | 1e5 |" not in block  # no roundabout run
+    _fake_tested_run(grid_dir, grid.RunSpec("highway", "decision_perceiver", seed=2), velocity=28.0, crashes=8)  # 0, 1, 4 %
+    block = glance.readme_block(grid_dir)
+    assert "| **`--preset highway`** | 1e5 | **27.00** | **1.7** | 13.50 |" in block, block
+    assert "†" not in block
 
 
 def _main_command_evaluation(run_dir: Path, step: int, velocity: float, early: float) -> None:
