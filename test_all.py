@@ -4723,7 +4723,7 @@ def _committed_policies():
 
 
 def test_the_committed_policies_are_the_presets_runs_and_give_the_studys_test_again():
-    names = _committed_policies()
+    names, readme = _committed_policies(), (ROOT / "README.md").read_text()
     assert "roundabout" in names, names
     for name in names:
         folder = POLICIES / name
@@ -4736,6 +4736,12 @@ def test_the_committed_policies_are_the_presets_runs_and_give_the_studys_test_ag
         assert f"policies/{name}/checkpoint.pt" not in _tracked_files()  # the weights alone, no checkpoint
         study = json.loads((ROOT / "bench/results/study" / STUDY_TWINS[name] / "test.json").read_text())
         assert test["per_episode"] == study["per_episode"], name  # bit-reproducible: the same 200 episodes
+        # the README's table of policies shows this test, not a number typed once and left
+        row = next(line for line in readme.splitlines() if line.startswith(f"| `policies/{name}` |"))
+        shown = f"| {test['global_step']:,} | {test['velocity_mean']:.2f} m/s, {100 * test['early_termination_rate']:.1f} %"
+        assert shown in row, (name, row)
+        if name == "intersection":
+            assert f"({100 * test['arrival_rate']:.1f} % arrived)" in row, row
 
 
 def _tracked_files() -> str:
