@@ -1,4 +1,4 @@
-"""The README's "Results at a glance": DecisionPerceiver's headline rows per scenario, from the committed files.
+"""The README's "Results at a glance": DecisionPerceiver's headline rows, from the committed results files.
 
     python bench/glance.py            # print the tables
     python bench/glance.py --readme   # and rewrite README.md's block between README_BEGIN and README_END
