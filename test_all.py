@@ -4434,8 +4434,8 @@ def test_the_glance_shows_the_study_until_the_grid_has_every_seed(tmp_path):
                          crashes=2 * seed)
     _fake_tested_run(grid_dir, grid.RunSpec("intersection", "decision_perceiver", seed=0), velocity=7.0, crashes=20,
                      steps=201_216)
-    study = [json.loads((glance.STUDY / name / "test.json").read_text())
-             for name in glance.SCENARIOS["highway"]["rows"][0].study]
+    study = [json.loads((glance.RESULTS / name / "test.json").read_text())
+             for name in glance.SCENARIOS["highway"]["rows"][0].runs]
     velocity = np.mean([t["velocity_mean"] for t in study])
     early = 100 * np.mean([t["early_termination_rate"] for t in study])
     block = glance.readme_block(grid_dir)

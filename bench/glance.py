@@ -32,23 +32,22 @@ import comparison  # noqa: E402  (bench/comparison.py and bench/floors.py, besid
 import floors  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
-GRID = ROOT / "bench" / "results" / "tables"
-STUDY = ROOT / "bench" / "results" / "study"
-MAIN_COMMAND = ROOT / "bench" / "results" / "main_command"
+RESULTS = ROOT / "bench" / "results"
+GRID = RESULTS / "tables"
+MAIN_COMMAND = RESULTS / "main_command"
 README_BEGIN = "<!-- glance: written by `python bench/glance.py --readme`; not by hand -->"
 README_END = "<!-- end of glance -->"
 
 
 @dataclass(frozen=True)
 class Row:
-    """One trained policy's row. grid: a cell of the `tables` grid, (group, env, model); study: run
-    folders under bench/results/study (used where there is no grid cell, or until it is complete)."""
+    """One trained policy's row. grid: a cell of the `tables` grid, (group, env, model); runs: run folders
+    under bench/results (used where there is no grid cell, or, marked †, until it is complete)."""
 
     label: str
     steps: str
     grid: tuple | None = None
-    study: tuple[str, ...] = ()
-    main_command: bool = False
+    runs: tuple[str, ...] = ()
     headline: bool = False  # the scenario's preset: its velocity and early termination in bold
     count_seeds: bool = True  # say "(n seeds)" when n is not the budget's (a row naming its seed does not)
 
@@ -61,7 +60,7 @@ SCENARIOS = {
                      headline=True),
                  Row("paper settings (this project, the `tables` grid's runs)", "1e5",
                      grid=("paper-settings", "roundabout", "decision_perceiver")),
-                 Row("paper settings, the main command (seed 0, 500 test episodes)", "3e6", main_command=True,
+                 Row("paper settings, the main command (seed 0, 500 test episodes)", "3e6", runs=("main_command",),
                      count_seeds=False)),
         "paper": ("3e6", "(other reward scale)"),
         "floors": ("stop and wait", "keep lane", "always faster", "random"),
@@ -69,7 +68,7 @@ SCENARIOS = {
     "highway": {
         "heading": "**Highway** (highway-v0, the paper's Highway: 40 s, 4 lanes, 50 vehicles, target speeds 20-30 m/s)",
         "rows": (Row("**`--preset highway`**", "1e5", grid=("main", "highway", "decision_perceiver"),
-                     study=tuple(f"highway-confirm/gamma0.9_lanes10_anneal__s{s}" for s in (0, 1, 2)),
+                     runs=tuple(f"study/highway-confirm/gamma0.9_lanes10_anneal__s{s}" for s in (0, 1, 2)),
                      headline=True),),
         "paper": ("1e6", ""),
         "floors": ("stop and wait", "keep lane", "always faster", "random"),
@@ -78,10 +77,10 @@ SCENARIOS = {
         "heading": ("**Highway-fast** (highway-fast-v0: highway-env's cheaper variant, 30 s, 3 lanes, 20 vehicles; "
                     "not in the paper)"),
         "rows": (Row("**`--preset highway`**", "1e5",
-                     study=tuple(f"highway-fast-screen/gamma0.9_lanes10_anneal__s{s}" for s in (0, 1, 2)),
+                     runs=tuple(f"study/highway-fast-screen/gamma0.9_lanes10_anneal__s{s}" for s in (0, 1, 2)),
                      headline=True),
                  Row("paper settings (this project)", "1e5",
-                     study=tuple(f"highway-fast-screen/paper__s{s}" for s in (0, 1)))),
+                     runs=tuple(f"study/highway-fast-screen/paper__s{s}" for s in (0, 1)))),
         "paper": None,
         "floors": ("stop and wait", "keep lane", "always faster", "random"),
     },
@@ -89,7 +88,7 @@ SCENARIOS = {
         "heading": "**Intersection** (intersection-v0: 13 s, an unprotected left turn; the episode ends on arrival)",
         "rows": (Row("**`--preset short-horizon`**", "2e5", grid=("main", "intersection", "decision_perceiver"),
                      headline=True),
-                 Row("paper settings (this project)", "2e5", study=("intersection-screen/paper__s0",))),
+                 Row("paper settings (this project)", "2e5", runs=("study/intersection-screen/paper__s0",))),
         "paper": ("1e6", ""),
         # no "always faster": it is keep lane here, the ego starting at its top target speed
         "floors": ("stop and wait", "keep lane", "random"),
@@ -98,24 +97,23 @@ SCENARIOS = {
 
 
 def row_runs(row: Row, cells: dict, budget: grid.Budget) -> tuple[list[Path], bool]:
-    """The run folders a row averages, and whether they are the study's standing in for the grid's (†)."""
-    if row.main_command:
-        return [MAIN_COMMAND], False
+    """The run folders a row averages, and whether they stand in for an incomplete grid cell (†)."""
     if row.grid is not None and len(cells.get(row.grid, [])) == len(budget.seeds):
         return cells[row.grid], False
-    if row.study:
-        return [STUDY / name for name in row.study], row.grid is not None
+    if row.runs:
+        return [RESULTS / name for name in row.runs], row.grid is not None
     return cells.get(row.grid, []), False
 
 
 def seed_means(run_dirs: list[Path]) -> dict:
-    """Mean over the runs of each run's test mean: velocity, return, early termination and arrival (the
-    last two in %; arrival where every test recorded it)."""
-    tests = [json.loads((d / "test.json").read_text()) for d in run_dirs]
-    keys = [("velocity", 1), ("return", 1), ("early_termination", 100)]
-    keys += [("arrived", 100)] if all("arrived" in t["per_episode"] for t in tests) else []
-    means = {key: float(np.mean([np.mean(t["per_episode"][key]) for t in tests])) * scale for key, scale in keys}
-    return {**means, "seeds": len(tests)}
+    """comparison.cell_numbers' seed means (velocity, return, early termination in %), and the arrival in %
+    where every test recorded it."""
+    numbers = comparison.cell_numbers(run_dirs)
+    means = {key: numbers[key]["mean"] for key in ("velocity", "return", "early_termination")}
+    tests = [json.loads((d / "test.json").read_text())["per_episode"] for d in run_dirs]
+    if all("arrived" in t for t in tests):
+        means["arrived"] = 100.0 * float(np.mean([np.mean(t["arrived"]) for t in tests]))
+    return {**means, "seeds": numbers["seeds"]}
 
 
 def _bold(values: list[str], bold: bool) -> list[str]:
