@@ -4411,6 +4411,28 @@ def test_the_readme_shows_what_the_committed_runs_give(tmp_path):
     assert (ROOT / "README.md").read_text() == readme
 
 
+def test_the_readme_status_bullets_quote_the_complete_cells():
+    """The Status bullets of "Reproducing the paper" are prose, written by hand once a scenario's cells are
+    all tested. Each decimal number in a scenario's bullet must be one of that scenario's cell means in the
+    committed comparison.json (velocity and return to 2 decimals, early termination to 1), and a bullet
+    calls a scenario complete only when every cell has all the budget's seeds."""
+    readme = (ROOT / "README.md").read_text()
+    status = readme.split("**Status.**", 1)[1].split(comparison.README_BEGIN, 1)[0]
+    found = json.loads((ROOT / "bench" / "results" / "tables" / "comparison.json").read_text())
+    seeds = len(grid.BUDGETS["tables"].seeds)
+    bullets = {m.group(1).lower(): m.group(2) for m in re.finditer(r"^- (\w+) \(complete\): (.*?)(?=^- |\Z)",
+                                                                     status, re.M | re.S)}
+    assert {"roundabout", "intersection"} <= set(bullets)
+    for scenario, text in bullets.items():
+        cells = found[f"main/{scenario}"]
+        assert all(cell["seeds"] == seeds for cell in cells.values()), f"{scenario} is not complete"
+        allowed = {f"{cell[metric]['mean']:.{digits}f}" for cell in cells.values()
+                   for metric, digits in (("velocity", 2), ("return", 2), ("early_termination", 1))}
+        numbers = re.findall(r"(?<![\w.])\d+\.\d+(?![\w.])", text)
+        assert numbers, scenario
+        assert set(numbers) <= allowed, f"{scenario}: {sorted(set(numbers) - allowed)} are no cell's mean"
+
+
 def test_the_readme_glance_tables_are_the_committed_files():
     """README.md's "Results at a glance" is bench/glance.py's rendering of the committed test.json and
     floors.json files: a number typed or edited by hand fails here."""
