@@ -4462,7 +4462,7 @@ def test_the_glance_shows_the_study_until_the_grid_has_every_seed(tmp_path):
     early = 100 * np.mean([t["early_termination_rate"] for t in study])
     block = glance.readme_block(grid_dir)
     assert f"| **`--preset highway`** † | 1e5 | **{velocity:.2f}** | **{early:.1f}** |" in block, block
-    assert "†: the study's runs until the grid's 3 seeds are tested" in block
+    assert "†: the study's runs until the grid's 3 seeds are tested" in " ".join(block.split())  # wrapped text
     # a grid cell with one seed and no study runs to stand in: shown, with its seed count
     assert "| **`--preset short-horizon`** | 2e5 | **7.00** (1 seed) | **10.0** |  | 3.50 |" in block, block
     assert "roundabout-v0" in block and "| **`--preset short-horizon`** | 1e5 |" not in block  # no roundabout run
