@@ -4189,6 +4189,9 @@ def test_each_claims_rule_decides_at_its_boundary(tmp_path):
     gains = "DecisionPerceiver gains 6.2 %"  # faster than both set-based networks and safer than both
     assert _claim_verdict({"main/highway": {**ranked, lf: R(26.0, early=1.5)}}, gains) == "confirmed"
     assert _claim_verdict({"main/highway": {**ranked, lf: R(26.0, early=0.5)}}, gains) == "not confirmed"
+    judged = comparison.claims({"main/highway": {**ranked, lf: R(28.5, early=1.5)}}, {}, grid.BUDGETS["tables"])
+    assert next(c for c in judged if c["claim"].startswith(gains))["why"] == (
+        "faster than both: no; terminates early less often than both: yes (confirmed when both hold)")
 
     crossing = "DecisionPerceiver fastest, LFFDS second"  # strictly, at the table's rounding
     rows = {lf: R(7.0, early=25.0), ds: R(6.9, early=25.0), ego: R(6.0, early=20.0), dp: R(8.0, early=30.0)}

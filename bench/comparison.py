@@ -415,10 +415,11 @@ def claims(numbers: dict, cells: dict, budget: grid.Budget, fixed: dict | None =
         ours = (f"velocity {velocity[ds]:+.1f} % against DeepSet, {velocity[lf]:+.1f} % against LFFDS; early "
                 f"termination {d['early_termination']['mean']:.1f} against {rows[ds]['early_termination']['mean']:.1f}"
                 f" and {rows[lf]['early_termination']['mean']:.1f} %")
-        ok = all(velocity[m] > 0 and d["early_termination"]["mean"] < rows[m]["early_termination"]["mean"]
-                 for m in (ds, lf))
-        return ours, "confirmed" if ok else "not confirmed", \
-            "confirmed when DecisionPerceiver is faster than both and terminates early less often than both"
+        faster = all(velocity[m] > 0 for m in (ds, lf))
+        safer = all(d["early_termination"]["mean"] < rows[m]["early_termination"]["mean"] for m in (ds, lf))
+        why = (f"faster than both: {'yes' if faster else 'no'}; terminates early less often than both: "
+               f"{'yes' if safer else 'no'} (confirmed when both hold)")
+        return ours, "confirmed" if faster and safer else "not confirmed", why
     add("highway", "DecisionPerceiver gains 6.2 % velocity and 24.1 % early termination over DeepSet and LFFDS",
         "+6.2 % (29.25 against 27.53 m/s); 0.0 against 8.8 and 18.0 %", "main", [dp, ds, lf], gains)
 
