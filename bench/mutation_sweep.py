@@ -360,9 +360,9 @@ FAULTS = (
           "ok = all(dp in t for t in tops.values())",
           tests="claim or comparison"),
     Fault("bench/comparison.py",
-          "ok = all(velocity[m] > 0 and d[\"early_termination\"][\"mean\"] < "
-          "rows[m][\"early_termination\"][\"mean\"]",
-          "ok = all(velocity[m] > 0 and True",
+          "safer = all(d[\"early_termination\"][\"mean\"] < rows[m][\"early_termination\"][\"mean\"] "
+          "for m in (ds, lf))",
+          "safer = True",
           tests="claim or comparison"),
     Fault("bench/comparison.py",
           "\"LFFDS second\": fastest[1] == lf and _strictly_first({m: rows[m] for m in rows if m != dp}, lf, "
