@@ -655,8 +655,12 @@ def readme_block(found: dict, budget: grid.Budget, figures: dict[str, str]) -> s
     figure("fig3_velocity.png", "Fig. 3: evaluation velocity against training steps")
     if ablations:
         lines.extend([ablations.strip(), ""])
-    figure("fig5_actions.png", "Fig. 5: training and evaluation return against training steps, nine and five actions")
-    figure("scalability.png", "Input scalability: test velocity and early termination against M")
+    # the two ablation figures side by side, on one line
+    pair = [f"![{caption}]({figures[name]})" for name, caption in (
+        ("fig5_actions.png", "Fig. 5: training and evaluation return against training steps, nine and five actions"),
+        ("scalability.png", "Input scalability: test velocity and early termination against M")) if name in figures]
+    if pair:
+        lines.extend([" ".join(pair), ""])
     lines += [*textwrap.wrap("The paper's claims, judged by the rule in each verdict (a claim waits until every "
                              "cell it needs has all its seeds):", 100), "", found["claims_md"].strip(), "", README_END]
     return "\n".join(lines)
