@@ -89,6 +89,14 @@ give a lone float (checked at import), np.dot's fused multiply-add is emulated e
 an axis get their coordinates and closest lanes from exact float formulas. The section's comment says
 what is reordered and why that is safe. `fastsim.BATCH = False` turns the batched frames off.
 
+5. Compiled frames: on such a frame whose lanes all lie along the axes on one road segment (highway-v0,
+highway-fast), the IDM vehicles' whole act(), every vehicle's motion and closest lane, and the collision
+filter run as numba kernels, vehicle by vehicle in the stock order: section 2's statements on the same
+doubles (numba without fastmath fuses and reorders nothing; its C-library arcsin, arctan, tan, sin, cos
+and pow are checked against numpy's at import, and the kernels are off where one differs). The
+section's comment lists what they take and what they leave to section 4. `fastsim.KERNELS = False`
+turns them off.
+
 Assumptions (all hold in highway-env 1.12.1): Vehicle.act() changes no vehicle's position, speed,
 heading or lane; lanes never move; a network's lanes change only through RoadNetwork.add_lane.
 """
@@ -102,6 +110,11 @@ import operator
 
 import numpy as np
 from highway_env import utils
+
+try:
+    import numba
+except ImportError:  # pragma: no cover - in requirements.txt; without it section 5 is off
+    numba = None
 from highway_env.road.lane import CircularLane, SineLane, StraightLane
 from highway_env.road.regulation import RegulatedRoad
 from highway_env.road.road import Road, RoadNetwork
@@ -1474,6 +1487,590 @@ def _batched_closest_lanes(x: np.ndarray, y: np.ndarray, heading: np.ndarray, fr
 
 
 # --------------------------------------------------------------------------------------------------
+# 5. Compiled frames: the IDM vehicles' act() and every vehicle's motion as numba kernels
+# --------------------------------------------------------------------------------------------------
+# After section 4 a highway-v0 frame is still per-vehicle Python: MOBIL's lane decisions, the neighbour
+# searches, gathering the batch, storing the motion. Where a frame's lanes all lie along the axes (so
+# every lane coordinate is float arithmetic, see _axis_aligned), the vehicles that run other copies (the
+# ego) come before all IDM vehicles, and nothing odd is on the road, the IDM vehicles' whole act() runs
+# compiled, vehicle by vehicle in the stock order, on arrays gathered once; Road.step()'s motion and
+# closest lanes likewise. The kernels are the copies of section 2, statement for statement, on the same
+# doubles (the comments name the copy each block follows). What makes that exact:
+# * numba compiles without fastmath: + - * / and comparisons are the IEEE operations Python does, none
+#   fused or reordered, and float % is Python's.
+# * arcsin, arctan, tan, sin, cos and pow come from the C library in compiled code, where numpy may use
+#   its own SIMD versions; np.power(x, 2) is x * x in numpy. _kernels_exact() checks all of it at import
+#   on sampled doubles, and the compiled frames are off where any differs (the Intel VM of
+#   bench/results/exactness_probe.json: libm's tan, arcsin, arctan and pow differ from numpy's there).
+# * desired_gap's np.dot must be the unfused rule (_DOT_RULE): no fused multiply-add to emulate.
+# Anything a kernel cannot take (a lane's end, a number that is not finite, an impact to apply) returns
+# "no" before anything is stored, and the frame runs section 4's path instead.
+
+KERNELS = True  # False: no compiled frames (the tests compare both)
+
+if numba is not None:
+    _jit = numba.njit(cache=True, nogil=True)
+else:  # pragma: no cover - numba is in requirements.txt; without it the compiled frames are off
+    def _jit(function):
+        return function
+
+# Columns of the lane table (one row per lane, in the network's order) and of the vehicle table.
+(L_SX, L_SY, L_C0, L_C1, L_L0, L_L1, L_LENGTH, L_HEADING, L_WIDTH, L_LIMIT, L_HAS_LIMIT, L_FORBIDDEN,
+ L_VEHICLE_LENGTH, L_LEFT, L_RIGHT, L_COLUMNS) = range(16)
+(V_X, V_Y, V_SPEED, V_HEADING, V_TARGET_SPEED, V_TIMER, V_DELTA, V_LANE, V_TARGET, V_IDM, V_LANE_CHANGE,
+ V_COMFORT_ACC_MAX, V_COMFORT_ACC_MIN, V_DISTANCE_WANTED, V_TIME_WANTED, V_POLITENESS, V_MIN_ACC_GAIN,
+ V_MAX_BRAKING_IMPOSED, V_LANE_CHANGE_DELAY, V_ACC_MAX, V_TAU_PURSUIT, V_KP_LATERAL, V_KP_HEADING,
+ V_LENGTH, V_MAX_STEERING, V_COLUMNS) = range(26)
+_IDM_COLUMNS = ("COMFORT_ACC_MAX", "COMFORT_ACC_MIN", "DISTANCE_WANTED", "TIME_WANTED", "POLITENESS",
+                "LANE_CHANGE_MIN_ACC_GAIN", "LANE_CHANGE_MAX_BRAKING_IMPOSED", "LANE_CHANGE_DELAY", "ACC_MAX",
+                "TAU_PURSUIT", "KP_LATERAL", "KP_HEADING", "LENGTH", "MAX_STEERING_ANGLE")
+
+
+@_jit
+def _k_not_zero(x):
+    # utils.not_zero
+    if abs(x) > _EPS:
+        return x
+    if x >= 0:
+        return _EPS
+    return -_EPS
+
+
+@_jit
+def _k_clip(x, lo, hi):
+    # np.clip for lo < hi and x not NaN (the callers' bounds; a zero bound only where its sign cannot
+    # matter: the target speed's, which only reaches not_zero)
+    if x < lo:
+        return lo
+    if x > hi:
+        return hi
+    return x
+
+
+@_jit
+def _k_wrap_to_pi(x):
+    return ((x + PI) % (2 * PI)) - PI  # utils.wrap_to_pi
+
+
+@_jit
+def _k_coords(lanes, lane, x, y):
+    # _axis_coordinates: StraightLane.local_coordinates on a lane along an axis
+    dx, dy = x - lanes[lane, L_SX], y - lanes[lane, L_SY]
+    return 0.0 + dx * lanes[lane, L_C0] + dy * lanes[lane, L_C1], 0.0 + dx * lanes[lane, L_L0] + dy * lanes[lane, L_L1]
+
+
+@_jit
+def _k_neighbours(s_all, on_all, vehicle, lane):
+    # _Frame.neighbours_and_gap's loop: (front, rear, s_front - s) on `lane`, -1 for none; the
+    # candidates are every vehicle on the lane (AbstractLane.on_lane with margin 1), in road order
+    s = s_all[lane, vehicle]
+    front = rear = -1
+    s_front = s_rear = 0.0
+    for v in range(s_all.shape[1]):
+        if v == vehicle or not on_all[lane, v]:
+            continue
+        s_v = s_all[lane, v]
+        if s <= s_v and (front < 0 or s_v <= s_front):
+            s_front, front = s_v, v
+        if s_v < s and (rear < 0 or s_v > s_rear):
+            s_rear, rear = s_v, v
+    return front, rear, s_front - s
+
+
+@_jit
+def _k_desired_gap(table, owner, ego, front):
+    # _desired_gap: d0 + speed * tau + speed * np.dot(ego.velocity - front.velocity, ego.direction) / (2 * np.sqrt(ab))
+    d0, tau = table[owner, V_DISTANCE_WANTED], table[owner, V_TIME_WANTED]
+    ab = -table[owner, V_COMFORT_ACC_MAX] * table[owner, V_COMFORT_ACC_MIN]
+    speed, heading = table[ego, V_SPEED], table[ego, V_HEADING]
+    cos_e, sin_e = np.cos(heading), np.sin(heading)
+    speed_f, heading_f = table[front, V_SPEED], table[front, V_HEADING]
+    dv_x = speed * cos_e - speed_f * np.cos(heading_f)
+    dv_y = speed * sin_e - speed_f * np.sin(heading_f)
+    dv = (0.0 + dv_x * cos_e) + dv_y * sin_e  # np.dot, the unfused rule
+    return d0 + speed * tau + speed * dv / (2 * math.sqrt(ab))
+
+
+@_jit
+def _k_acceleration(table, lanes, s_all, owner, ego, front):
+    # _acceleration(owner, ego, front); stock returns 0 without an ego
+    if ego < 0:
+        return 0.0
+    target = table[ego, V_TARGET_SPEED]
+    lane = int(table[ego, V_LANE])
+    if lanes[lane, L_HAS_LIMIT]:
+        target = _k_clip(target, 0.0, lanes[lane, L_LIMIT])
+    speed = table[ego, V_SPEED]
+    if 0 > speed:
+        speed = 0.0  # max(speed, 0)
+    acceleration = table[owner, V_COMFORT_ACC_MAX] * (1 - (speed / abs(_k_not_zero(target))) ** table[owner, V_DELTA])
+    if front >= 0:
+        d = s_all[lane, front] - s_all[lane, ego]  # ego.lane_distance_to(front), on ego.lane
+        ratio = _k_desired_gap(table, owner, ego, front) / _k_not_zero(d)
+        acceleration -= table[owner, V_COMFORT_ACC_MAX] * (ratio * ratio)  # np.power(ratio, 2)
+    return acceleration
+
+
+@_jit
+def _k_mobil(table, lanes, s_all, on_all, i, lane_index):
+    # _mobil, without a route (the gathering leaves a vehicle with a route to section 4)
+    new_preceding, new_following, _ = _k_neighbours(s_all, on_all, i, lane_index)
+    new_following_a = _k_acceleration(table, lanes, s_all, i, new_following, new_preceding)
+    new_following_pred_a = _k_acceleration(table, lanes, s_all, i, new_following, i)
+    if new_following_pred_a < -table[i, V_MAX_BRAKING_IMPOSED]:
+        return False
+    old_preceding, old_following, _ = _k_neighbours(s_all, on_all, i, int(table[i, V_LANE]))
+    self_pred_a = _k_acceleration(table, lanes, s_all, i, i, new_preceding)
+    self_a = _k_acceleration(table, lanes, s_all, i, i, old_preceding)
+    old_following_a = _k_acceleration(table, lanes, s_all, i, old_following, i)
+    old_following_pred_a = _k_acceleration(table, lanes, s_all, i, old_following, old_preceding)
+    jerk = (self_pred_a - self_a + table[i, V_POLITENESS] * (
+        new_following_pred_a - new_following_a + old_following_pred_a - old_following_a))
+    return not jerk < table[i, V_MIN_ACC_GAIN]
+
+
+@_jit
+def _k_steering(table, lanes, i, target_lane, s_t, r_t):
+    # steering_control (lateral_offset 0) and IDMVehicle.act's np.clip of it
+    speed, heading = table[i, V_SPEED], table[i, V_HEADING]
+    lane_future_heading = lanes[target_lane, L_HEADING]  # StraightLane.heading_at
+    lateral_speed_command = -table[i, V_KP_LATERAL] * r_t
+    speed = _k_not_zero(speed)
+    heading_command = np.arcsin(_k_clip(lateral_speed_command / speed, -1.0, 1.0))
+    heading_ref = lane_future_heading + _k_clip(heading_command, -PI / 4, PI / 4)
+    heading_rate_command = table[i, V_KP_HEADING] * _k_wrap_to_pi(heading_ref - heading)
+    slip_angle = np.arcsin(_k_clip(table[i, V_LENGTH] / 2 / speed * heading_rate_command, -1.0, 1.0))
+    steering_angle = np.arctan(2 * np.tan(slip_angle))
+    limit = table[i, V_MAX_STEERING]
+    return _k_clip(_k_clip(steering_angle, -limit, limit), -limit, limit)
+
+
+@_jit
+def _k_idm_acts(table, lanes, n_vehicles):
+    """The act() of every IDM vehicle (table[:, V_IDM] == 1), in order: (ok, target lanes, timer reset,
+    steering, acceleration). ok is False, with nothing to store, where a lane ends or a number is odd."""
+    n = table.shape[0]
+    n_lanes = lanes.shape[0]
+    targets = np.empty(n, np.int64)
+    reset = np.zeros(n, np.bool_)
+    steering = np.zeros(n)
+    acceleration = np.zeros(n)
+    for v in range(n):
+        targets[v] = int(table[v, V_TARGET])
+    # Every vehicle's coordinates on every lane, and whether it is on the lane for the neighbour search.
+    s_all = np.empty((n_lanes, n))
+    r_all = np.empty((n_lanes, n))
+    on_all = np.zeros((n_lanes, n), np.bool_)
+    for lane in range(n_lanes):
+        half = lanes[lane, L_WIDTH] / 2 + 1.0  # width / 2 + margin
+        rear, front = -lanes[lane, L_VEHICLE_LENGTH], lanes[lane, L_LENGTH] + lanes[lane, L_VEHICLE_LENGTH]
+        for v in range(n):
+            s, r = _k_coords(lanes, lane, table[v, V_X], table[v, V_Y])
+            s_all[lane, v], r_all[lane, v] = s, r
+            on_all[lane, v] = abs(r) <= half and rear <= s < front
+    for i in range(n_vehicles):
+        if table[i, V_IDM] != 1.0:
+            continue
+        lane_i = int(table[i, V_LANE])
+        # follow_road: a target lane past its end needs network.next_lane: not here
+        target = targets[i]
+        if s_all[target, i] > lanes[target, L_LENGTH] - lanes[target, L_VEHICLE_LENGTH] / 2:
+            return False, targets, reset, steering, acceleration
+        # _change_lane_policy
+        if table[i, V_LANE_CHANGE] == 1.0:
+            if lane_i != target:
+                # (one road segment: lane_index[:2] == target_lane_index[:2]) abort if another vehicle
+                # changes into the same lane too close ahead
+                for v in range(n):
+                    if v != i and int(table[v, V_LANE]) != targets[i] and targets[v] == targets[i]:
+                        d = s_all[lane_i, v] - s_all[lane_i, i]
+                        d_star = _k_desired_gap(table, i, i, v)
+                        if 0 < d < d_star:
+                            targets[i] = lane_i
+                            break
+            elif table[i, V_LANE_CHANGE_DELAY] < table[i, V_TIMER]:  # utils.do_every
+                reset[i] = True  # self.timer = 0
+                for side in (L_LEFT, L_RIGHT):  # network.side_lanes: id - 1, then id + 1
+                    candidate = int(lanes[lane_i, side])
+                    if candidate < 0 or lanes[candidate, L_FORBIDDEN]:
+                        continue
+                    s, r = s_all[candidate, i], r_all[candidate, i]
+                    if not (abs(r) <= 2 * lanes[candidate, L_WIDTH]
+                            and 0 <= s < lanes[candidate, L_LENGTH] + lanes[candidate, L_VEHICLE_LENGTH]):
+                        continue
+                    if abs(table[i, V_SPEED]) < 1:
+                        continue
+                    if _k_mobil(table, lanes, s_all, on_all, i, candidate):
+                        targets[i] = candidate
+        # _idm_control: steering towards the target lane, IDM on the current and the target lane
+        target = targets[i]
+        steering[i] = _k_steering(table, lanes, i, target, s_all[target, i], r_all[target, i])
+        front, _, _ = _k_neighbours(s_all, on_all, i, lane_i)
+        a = _k_acceleration(table, lanes, s_all, i, i, front)
+        if lane_i != target:
+            front, _, _ = _k_neighbours(s_all, on_all, i, target)
+            target_a = _k_acceleration(table, lanes, s_all, i, i, front)
+            if target_a < a:
+                a = target_a  # min(acceleration, target_idm_acceleration)
+        acceleration[i] = _k_clip(a, -table[i, V_ACC_MAX], table[i, V_ACC_MAX])
+        if not (np.isfinite(steering[i]) and np.isfinite(acceleration[i])):
+            return False, targets, reset, steering, acceleration
+    return True, targets, reset, steering, acceleration
+
+
+@_jit
+def _k_motion(motion, lanes, dt):
+    """Vehicle.step's bicycle model after clip_actions, then on_state_update's closest lane, for rows of
+    (steering, acceleration, speed, heading, x, y, LENGTH / 2): (ok, x, y, heading, speed, lane)."""
+    n = motion.shape[0]
+    out = np.empty((n, 4))
+    closest = np.empty(n, np.int64)
+    for i in range(n):
+        steering, acceleration, speed, heading = motion[i, 0], motion[i, 1], motion[i, 2], motion[i, 3]
+        x, y, half_length = motion[i, 4], motion[i, 5], motion[i, 6]
+        beta = np.arctan(1 / 2 * np.tan(steering))
+        angle = heading + beta
+        new_x = x + speed * np.cos(angle) * dt
+        new_y = y + speed * np.sin(angle) * dt
+        new_heading = heading + speed * np.sin(beta) / half_length * dt
+        out[i, 0], out[i, 1], out[i, 2] = new_x, new_y, new_heading
+        out[i, 3] = speed + acceleration * dt
+        # RoadNetwork.get_closest_lane_index: the first lane of the smallest distance_with_heading
+        best, best_distance = -1, 0.0
+        for lane in range(lanes.shape[0]):
+            s, r = _k_coords(lanes, lane, new_x, new_y)
+            over, under = s - lanes[lane, L_LENGTH], 0 - s
+            if 0 > over:
+                over = 0.0
+            if 0 > under:
+                under = 0.0
+            distance = abs(r) + over + under
+            distance = distance + 1.0 * abs(_k_wrap_to_pi(new_heading - lanes[lane, L_HEADING]))
+            if not np.isfinite(distance):
+                return False, out, closest
+            if best < 0 or distance < best_distance:
+                best, best_distance = lane, distance
+        closest[i] = best
+        if not (np.isfinite(new_x) and np.isfinite(new_y) and np.isfinite(new_heading) and np.isfinite(out[i, 3])):
+            return False, out, closest
+    return True, out, closest
+
+
+@_jit
+def _k_polygons_apart(xa, ya, ca, sa, la, wa, dxa, dya, xb, yb, cb, sb, lb, wb, dxb, dyb):
+    # _polygons_apart, on the same formulas (a filter: its slack covers any rounding)
+    slack = 1e-6 + 1e-9 * (abs(xa) + abs(ya) + abs(xb) + abs(yb) + la + wa + lb + wb + abs(dxa) + abs(dya)
+                           + abs(dxb) + abs(dyb))
+    rx, ry = dxa - dxb, dya - dyb
+    for axis in range(4):
+        if axis == 0:
+            nx, ny = ca, sa
+        elif axis == 1:
+            nx, ny = -sa, ca
+        elif axis == 2:
+            nx, ny = cb, sb
+        else:
+            nx, ny = -sb, cb
+        pa, pb = xa * nx + ya * ny, xb * nx + yb * ny
+        ra = la * abs(ca * nx + sa * ny) + wa * abs(ca * ny - sa * nx)
+        rb = lb * abs(cb * nx + sb * ny) + wb * abs(cb * ny - sb * nx)
+        min_a, max_a, min_b, max_b = pa - ra, pa + ra, pb - rb, pb + rb
+        if not max(min_b - max_a, min_a - max_b) > slack:
+            continue
+        shift = rx * nx + ry * ny
+        if shift < 0:
+            min_a += shift
+        else:
+            max_a += shift
+        if max(min_b - max_a, min_a - max_b) > slack:
+            return True
+    return False
+
+
+@_jit
+def _k_collision_pairs(facts, dt, slack):
+    """_collisions' filter for vehicles only (no objects), every pair (i, j > i) in the stock order:
+    the pairs whose handle_collisions may do something, as rows (i, j). facts rows: (x, y, heading,
+    speed, diagonal / 2, LENGTH / 2, WIDTH / 2, check_collisions, collidable). A pair is dropped when
+    handle_collisions returns at once (neither checks collisions, or one is not collidable), when the
+    spherical pre-check of _is_colliding holds by more than `slack`, or when _polygons_apart proves it."""
+    n = facts.shape[0]
+    pairs = np.empty((n * (n - 1) // 2, 2), np.int64)
+    count = 0
+    cos, sin = np.cos(facts[:, 2]), np.sin(facts[:, 2])
+    for i in range(n):
+        xa, ya, speed_a, half_a = facts[i, 0], facts[i, 1], facts[i, 3], facts[i, 4]
+        for j in range(i + 1, n):
+            if not (facts[i, 7] or facts[j, 7]) or not (facts[i, 8] and facts[j, 8]):
+                continue
+            xb, yb = facts[j, 0], facts[j, 1]
+            if math.hypot(xb - xa, yb - ya) > half_a + facts[j, 4] + speed_a * dt + slack:
+                continue
+            if _k_polygons_apart(xa, ya, cos[i], sin[i], facts[i, 5], facts[i, 6], speed_a * cos[i] * dt,
+                                 speed_a * sin[i] * dt, xb, yb, cos[j], sin[j], facts[j, 5], facts[j, 6],
+                                 facts[j, 3] * cos[j] * dt, facts[j, 3] * sin[j] * dt):
+                continue
+            pairs[count, 0], pairs[count, 1] = i, j
+            count += 1
+    return pairs[:count]
+
+
+@_jit
+def _k_functions(x, exponent):
+    """arcsin, arctan, tan, sin, cos, pow, % and x * x as the kernels compute them, for _kernels_exact."""
+    out = np.empty((8, x.size))
+    for i in range(x.size):
+        v = x[i]
+        out[0, i] = np.arcsin(_k_clip(v, -1.0, 1.0))
+        out[1, i] = np.arctan(v)
+        out[2, i] = np.tan(v)
+        out[3, i] = np.sin(v)
+        out[4, i] = np.cos(v)
+        out[5, i] = (abs(v) + 1e-3) ** exponent[i]
+        out[6, i] = v % (2 * PI)
+        out[7, i] = v * v
+    return out
+
+
+def _kernels_exact() -> bool:
+    """Whether the kernels' functions give numpy's bits here (one float at a time, as the copies call
+    them), Python's % and np.power(x, 2); False also without numba, or when np.dot fuses."""
+    if numba is None or _DOT_RULE != "unfused" or not _ARRAYS_EXACT:
+        return False
+    rng = np.random.default_rng(2025)
+    x = np.concatenate([rng.uniform(-1, 1, 2000), rng.normal(0, 3, 2000), rng.uniform(-40, 40, 2000),
+                        [0.0, -0.0, 1.0, -1.0, 0.5, 1e-300, PI / 4, -PI / 4]])
+    exponent = np.concatenate([np.full(3000, 4.0), rng.uniform(3.5, 4.5, x.size - 3000)])
+    try:
+        out = _k_functions(x, exponent)
+    except Exception:  # pragma: no cover - a numba that cannot compile here: the frames of section 4
+        return False
+    xs = x.tolist()
+    expected = [np.arcsin(np.clip(x, -1, 1)), np.arctan(x), np.tan(x), np.sin(x), np.cos(x),
+                np.array([np.power(abs(v) + 1e-3, e) for v, e in zip(xs, exponent.tolist())]),
+                np.array([v % (2 * PI) for v in xs]), np.array([np.power(v, 2) for v in xs])]
+    return all(row.tobytes() == np.asarray(want, dtype=float).tobytes() for row, want in zip(out, expected))
+
+
+_KERNELS_EXACT = _kernels_exact()
+
+
+def _warm_up() -> None:
+    """Compile the kernels (or load them from numba's cache beside this file) now, in the importing
+    process: train.py's env workers then load what its main process compiled, rather than 24 compiling
+    at once."""
+    lanes = np.zeros((1, L_COLUMNS))
+    lanes[0, L_C0] = lanes[0, L_L1] = lanes[0, L_WIDTH] = 1.0
+    lanes[0, L_LENGTH], lanes[0, L_LEFT], lanes[0, L_RIGHT] = 100.0, -1.0, -1.0
+    table = np.ones((1, V_COLUMNS))
+    table[0, V_LANE] = table[0, V_TARGET] = 0.0
+    _k_idm_acts(table, lanes, 1)
+    _k_motion(np.zeros((1, 7)) + 1.0, lanes, 0.1)
+    _k_collision_pairs(np.ones((2, 9)), 0.1, 1e-6)
+
+
+if _KERNELS_EXACT:
+    _warm_up()
+
+
+def _lane_rows(network, frame: _Frame, attributes: bool):
+    """(lane indexes, lanes, the lane table, {lane index: row}) for a network of lanes along the axes on
+    one road segment, else None. The geometry and the side lanes are kept on the network until add_lane;
+    with `attributes`, the lanes' width, speed limit, forbidden flag and VEHICLE_LENGTH are read now."""
+    if StraightLane not in frame.lane_types or type(network).side_lanes is not RoadNetwork.side_lanes:
+        return None
+    cached = network.__dict__.get("_fastsim_kernel_lanes")
+    if cached is None or cached[0] is not network._fastsim_lanes:
+        table = network._axis_table(frame.lane_types)
+        found = None
+        if table is not None and len({index[:2] for index in table[0]}) == 1:  # one segment: see _k_idm_acts
+            indexes, lanes, sx, sy, c0, c1, l0, l1, length, heading = table
+            rows = np.zeros((len(lanes), L_COLUMNS))
+            rows[:, L_SX], rows[:, L_SY], rows[:, L_C0], rows[:, L_C1] = sx, sy, c0, c1
+            rows[:, L_L0], rows[:, L_L1], rows[:, L_LENGTH], rows[:, L_HEADING] = l0, l1, length, heading
+            row_of = {index: k for k, index in enumerate(indexes)}
+            for k, index in enumerate(indexes):
+                side = RoadNetwork.side_lanes(network, index)  # id - 1, then id + 1, on the same segment
+                left = [row_of[s] for s in side if s[2] == index[2] - 1]
+                right = [row_of[s] for s in side if s[2] == index[2] + 1]
+                rows[k, L_LEFT], rows[k, L_RIGHT] = (left or [-1])[0], (right or [-1])[0]
+            found = (indexes, lanes, rows, row_of)
+        cached = network.__dict__["_fastsim_kernel_lanes"] = (network._fastsim_lanes, found)
+    found = cached[1]
+    if found is None or not attributes:
+        return found
+    indexes, lanes, rows, row_of = found
+    rows = rows.copy()
+    for k, lane in enumerate(lanes):
+        limit, width, vehicle_length, forbidden = lane.speed_limit, lane.width, lane.VEHICLE_LENGTH, lane.forbidden
+        if (type(width) not in _NUMBER or type(vehicle_length) not in _NUMBER or type(forbidden) is not bool
+                or (limit is not None and (type(limit) not in _NUMBER or not limit > 0))):
+            return None
+        rows[k, L_WIDTH], rows[k, L_VEHICLE_LENGTH], rows[k, L_FORBIDDEN] = width, vehicle_length, forbidden
+        rows[k, L_HAS_LIMIT], rows[k, L_LIMIT] = limit is not None, 0.0 if limit is None else limit
+    if not np.isfinite(rows).all():
+        return None
+    return indexes, lanes, rows, row_of
+
+
+def _compiled_acts(road, frame: _Frame, acts: list) -> bool:
+    """Road.act() with the IDM vehicles' acts compiled (_k_idm_acts); False, with nothing changed, where
+    the frame does not qualify (then section 4's path runs). The other copies (the ego's) run first, in
+    order: they must all come before the first IDM vehicle."""
+    vehicles = road.vehicles
+    if not (KERNELS and _KERNELS_EXACT) or road.objects or not frame.fast_neighbours or frame.points is None:
+        return False
+    network = frame.network
+    if not isinstance(network, FastRoadNetwork):
+        return False
+    lanes = _lane_rows(network, frame, attributes=True)
+    if lanes is None:
+        return False
+    indexes, lane_objects, lane_table, row_of = lanes
+    first_idm = next((k for k, act in enumerate(acts) if act is _idm_act), len(acts))
+    if any(act is _idm_act for act in acts[:first_idm]) or any(act is not _idm_act for act in acts[first_idm:]):
+        return False
+    rows, constants = [], {}
+    no_constants = [1.0] * len(_IDM_COLUMNS)  # (read only as an IDM vehicle's own constants)
+    for v, act, (x, y) in zip(vehicles, acts, frame.points):
+        k = frame.kin(v)
+        lane, target = row_of.get(v.lane_index), row_of.get(v.target_lane_index)
+        if lane is None or target is None or v.lane is not lane_objects[lane] or not k:
+            return False
+        # V_X, V_Y, V_SPEED, V_HEADING, V_TARGET_SPEED (a number: act_of checked it for every copy), ...
+        row = [x, y, k.speed, k.heading, v.target_speed]
+        if act is _idm_act:
+            cls = type(v)
+            values = constants.get(cls)
+            if values is None:
+                values = constants[cls] = [getattr(cls, name) for name in _IDM_COLUMNS]
+            if type(v.enable_lane_change) is not bool or v.route:
+                return False
+            # ... V_TIMER, V_DELTA, V_LANE, V_TARGET, V_IDM (0: crashed, its act returns at once),
+            # V_LANE_CHANGE, then the class constants
+            row += [v.timer, v.DELTA, lane, target, 0.0 if v.crashed else 1.0, v.enable_lane_change]
+            row += values
+        else:
+            row += [0.0, 0.0, lane, target, 0.0, 0.0]
+            row += no_constants
+        rows.append(row)
+    table = np.array(rows, dtype=float)
+    idm = table[first_idm:]
+    if not (np.isfinite(table).all() and (idm[:, V_ACC_MAX] > 0).all() and (idm[:, V_MAX_STEERING] > 0).all()):
+        return False
+    # The copies of the leading vehicles (the ego), in order; the kernel then sees their target lanes.
+    for n in range(first_idm):
+        acts[n](vehicles[n], frame)
+        target = row_of.get(vehicles[n].target_lane_index)
+        if target is None:
+            _rest_of_frame(vehicles[first_idm:], frame)
+            return True
+        table[n, V_TARGET] = target
+    ok, targets, reset, steering, acceleration = _k_idm_acts(table, lane_table, len(vehicles))
+    if not ok:
+        _rest_of_frame(vehicles[first_idm:], frame)
+        return True
+    targets, reset, steering, acceleration = targets.tolist(), reset.tolist(), steering.tolist(), acceleration.tolist()
+    for n in range(first_idm, len(vehicles)):
+        row = rows[n]
+        if row[V_IDM] != 1.0:
+            continue  # crashed: IDMVehicle.act returns at once
+        v = vehicles[n]
+        if targets[n] != row[V_TARGET]:
+            v.target_lane_index = indexes[targets[n]]
+        if reset[n]:
+            v.timer = 0
+        v.action = {"steering": np.float64(steering[n]), "acceleration": np.float64(acceleration[n])}
+    return True
+
+
+def _rest_of_frame(idm_vehicles: list, frame: _Frame) -> None:
+    """Section 4's path for the IDM vehicles of a frame whose leading copies already ran."""
+    lateral_done = [(v, _idm_lateral(v, frame)) for v in idm_vehicles if not v.crashed]
+    _batched_idm_acts(lateral_done, frame)
+
+
+def _compiled_steps(road, hows: list, dt, frame: _Frame) -> bool:
+    """_batched_steps with the bicycle model and the closest lanes compiled (_k_motion); False, with
+    nothing changed, where the frame does not qualify."""
+    vehicles = road.vehicles
+    if not (KERNELS and _KERNELS_EXACT and frame.fast_closest) or road.record_history:
+        return False
+    network = frame.network
+    lanes = _lane_rows(network, frame, attributes=False) if isinstance(network, FastRoadNetwork) else None
+    if lanes is None or len({id(v.position) for v in vehicles}) != len(vehicles):
+        return False
+    indexes, lane_objects, lane_table, _ = lanes
+    motion, clipped = [], []
+    for v in vehicles:
+        if v.impact is not None or v.road is not road:
+            return False
+        # Vehicle.clip_actions, as _vehicle_step computes it; stored below, in the stock order
+        action = v.action
+        if v.crashed:
+            steering, acceleration = 0, -1.0 * v.speed
+        else:
+            steering, acceleration = action["steering"], action["acceleration"]
+        steering, acceleration = float(steering), float(acceleration)
+        if v.speed > v.MAX_SPEED:
+            acceleration = min(acceleration, 1.0 * (v.MAX_SPEED - v.speed))
+        elif v.speed < v.MIN_SPEED:
+            acceleration = max(acceleration, 1.0 * (v.MIN_SPEED - v.speed))
+        clipped.append((steering, acceleration))
+        x, y = v.position.tolist()
+        motion.append((steering, acceleration, float(v.speed), float(v.heading), x, y, v.LENGTH / 2))
+    table = np.array(motion, dtype=float)
+    if not np.isfinite(table).all():
+        return False
+    ok, out, closest = _k_motion(table, lane_table, float(dt))
+    if not ok:
+        return False
+    for v, how, (steering, acceleration), (x, y, heading, speed), lane in zip(
+            vehicles, hows, clipped, out.tolist(), closest.tolist()):
+        if how == 2:
+            v.timer += dt  # IDMVehicle.step
+        action = v.action
+        action["steering"], action["acceleration"] = steering, acceleration
+        position = v.position
+        position[0], position[1] = x, y
+        v.heading = np.float64(heading)
+        v.speed = np.float64(speed) if type(v.speed) is np.float64 else speed  # speed += acceleration * dt
+        v.lane_index = indexes[lane]
+        v.lane = lane_objects[lane]
+    return True
+
+
+def _compiled_collisions(road, dt, checks: _Checks) -> bool:
+    """Road.step's pair loop for a road of vehicles only, the filter of _collisions compiled
+    (_k_collision_pairs); False, with nothing done, where a vehicle's collision code or numbers are not
+    the stock ones (then _collisions runs)."""
+    vehicles = road.vehicles
+    if (not (KERNELS and _KERNELS_EXACT) or road.objects or not checks.intact or type(dt) not in _NUMBER
+            or RoadObject._is_colliding is not _STOCK_IS_COLLIDING
+            or utils.are_polygons_intersecting is not _STOCK_POLYGONS_INTERSECTING):
+        return False
+    facts = []
+    for v in vehicles:
+        # _collisions' and _polygon_facts' conditions, for every vehicle
+        position, heading, speed = v.position, v.heading, v.speed
+        if not (_stock_collisions(v) and checks.kind(type(v)).polygon and _COLLISION_METHODS.isdisjoint(vars(v))
+                and type(position) is np.ndarray and position.shape == (2,) and type(heading) in _NUMBER
+                and type(speed) in _NUMBER and v.LENGTH > 0 and v.WIDTH > 0):
+            return False
+        x, y = position.tolist()
+        facts.append((x, y, heading, speed, float(v.diagonal) / 2, v.LENGTH / 2, v.WIDTH / 2,
+                      bool(v.check_collisions), bool(v.collidable)))
+    table = np.array(facts, dtype=float)
+    if not np.isfinite(table).all():
+        return False
+    # One slack for the frame, as _collisions computes it.
+    size = float(np.abs(table[:, :2]).max()) + 2 * float(table[:, 4].max()) + float(np.abs(table[:, 3] * dt).max())
+    for i, j in _k_collision_pairs(table, float(dt), _slack(size)).tolist():
+        vehicles[i].handle_collisions(vehicles[j], dt)
+    return True
+
+
+# --------------------------------------------------------------------------------------------------
 # Collisions, and the road that runs the copies
 # --------------------------------------------------------------------------------------------------
 
@@ -1643,7 +2240,9 @@ class FastRoad(Road):
                 super().act()  # something fastsim relies on was replaced: the stock loop
                 return
             acts = [frame.act_of(vehicle) for vehicle in self.vehicles] if _acts_batchable(self.vehicles) else ()
-            if acts and None not in acts:
+            if acts and None not in acts and _compiled_acts(self, frame, acts):
+                pass  # the IDM vehicles' acts compiled (see "Compiled frames")
+            elif acts and None not in acts:
                 # Every vehicle runs a copy: the lateral decisions in order, then the IDM vehicles'
                 # steering and acceleration in one batch (see "Batched frames").
                 lateral_done = []
@@ -1683,10 +2282,12 @@ class FastRoad(Road):
         closest = frame.fast_closest
         batchable = frame.intact and _steps_batchable(self.vehicles)
         hows = [frame.step_of(vehicle, dt) for vehicle in self.vehicles] if batchable else ()
-        if not (hows and 0 not in hows and _batched_steps(self.vehicles, hows, dt, frame, closest)):
+        if not (hows and 0 not in hows and (_compiled_steps(self, hows, dt, frame)
+                                            or _batched_steps(self.vehicles, hows, dt, frame, closest))):
             self._step_one_by_one(dt, frame, closest)
         vehicles, everything = self.vehicles, self.vehicles + self.objects
-        if vehicles and len(everything) >= 2:
+        if vehicles and len(everything) >= 2 and not (
+                batchable and frame.intact and _compiled_collisions(self, dt, checks)):
             _collisions(vehicles, everything, dt, checks if frame.intact else None)
 
     def _step_one_by_one(self, dt: float, frame: _Frame, closest: bool) -> None:

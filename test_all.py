@@ -491,6 +491,7 @@ def counting(calls: collections.Counter, key: str, f):
 
 def test_fast_code_paths_run(monkeypatch):
     """The filters are exercised (not a stock-against-stock comparison) and actually filter."""
+    monkeypatch.setattr(fastsim, "KERNELS", False)  # section 1's filters (the compiled frames have their own)
     calls = collections.Counter()
     monkeypatch.setattr(fastsim._Frame, "on_lane", counting(calls, "on_lane", fastsim._Frame.on_lane))
     monkeypatch.setattr(RoadObject, "handle_collisions", counting(calls, "pairs", RoadObject.handle_collisions))
@@ -3816,9 +3817,11 @@ def test_polygon_filter_only_drops_no_ops():
 def batch_every_frame(monkeypatch):
     """Batch every frame, however few its vehicles (by default only frames of 16 or more are)."""
     monkeypatch.setattr(fastsim, "BATCH_MIN_VEHICLES", 1)
+    monkeypatch.setattr(fastsim, "KERNELS", False)  # section 4's path, not the compiled frames
 
 
 def count_batches(monkeypatch) -> collections.Counter:
+    monkeypatch.setattr(fastsim, "KERNELS", False)  # highway-v0's frames would be compiled
     calls = collections.Counter()
     for name in ("_batched_idm_acts", "_batched_steps", "_batched_closest_lanes", "_idm_act"):
         monkeypatch.setattr(fastsim, name, counting(calls, name, getattr(fastsim, name)))
@@ -3891,6 +3894,7 @@ def test_batched_scenes_identical(batch_every_frame):
 def test_batch_equals_the_copies_over_many_highway_steps(monkeypatch):
     """Two accelerated envs, one batched and one on the per-vehicle copies, 30 policy steps (450 frames,
     resets included): every attribute of every vehicle with its type."""
+    monkeypatch.setattr(fastsim, "KERNELS", False)
     batched, copies = envs.make_env("highway", seed=4), envs.make_env("highway", seed=4)
     rng = np.random.default_rng(4)
     for t in range(30):
@@ -3908,12 +3912,142 @@ def test_batch_equals_the_copies_over_many_highway_steps(monkeypatch):
 def test_rows_the_batch_cannot_take_go_to_the_copies(monkeypatch):
     """No row exact (the dot product's guard), or a steering that is not finite: the copies decide those
     vehicles, and the frame stays stock's."""
+    monkeypatch.setattr(fastsim, "KERNELS", False)
     monkeypatch.setattr(fastsim, "_dot", lambda a0, a1, b0, b1: (a0 * 0.0, np.zeros(a0.shape, dtype=bool)))
     lockstep("highway", "nine", 1, 1, per_frame=True)
     monkeypatch.undo()
+    monkeypatch.setattr(fastsim, "KERNELS", False)
     real = fastsim._batch_steering
     monkeypatch.setattr(fastsim, "_batch_steering", lambda *columns: real(*columns) * np.nan)
     lockstep("highway", "nine", 2, 1, per_frame=True)
+
+
+# --------------------------------------------------------------------------------------------------
+# Compiled frames: the same bits as stock and as the batched frames
+# --------------------------------------------------------------------------------------------------
+
+
+def count_kernels(monkeypatch) -> collections.Counter:
+    """Calls of the kernels (and how many said "ok") and of section 4's paths."""
+    calls = collections.Counter()
+    for name in ("_k_idm_acts", "_k_motion", "_compiled_collisions"):
+        real = getattr(fastsim, name)
+
+        def wrapped(*args, _real=real, _name=name):
+            result = _real(*args)
+            calls[_name] += 1
+            calls[_name + " ok"] += bool(result if type(result) is bool else result[0])
+            return result
+        monkeypatch.setattr(fastsim, name, wrapped)
+    for name in ("_batched_idm_acts", "_batched_steps", "_rest_of_frame"):
+        monkeypatch.setattr(fastsim, name, counting(calls, name, getattr(fastsim, name)))
+    return calls
+
+
+def test_kernel_preconditions_hold_on_this_machine():
+    """numba is installed and its arcsin, arctan, tan, sin, cos, pow and % give numpy's bits here (where
+    they do not, the compiled frames are off and the tests below compare section 4's path)."""
+    assert fastsim.numba is not None and fastsim._KERNELS_EXACT
+
+
+def test_kernel_guard_turns_the_compiled_frames_off(monkeypatch):
+    """_kernels_exact() says no when one function of the kernels differs from numpy's by one ulp, or
+    when np.dot fuses (a rule the kernels do not emulate)."""
+    assert fastsim._kernels_exact()
+    real = fastsim._k_functions
+    for row in range(8):
+        def one_ulp_off(x, exponent, _row=row):
+            out = real(x, exponent)
+            out[_row, 7] = np.nextafter(out[_row, 7], np.inf)
+            return out
+        monkeypatch.setattr(fastsim, "_k_functions", one_ulp_off)
+        assert not fastsim._kernels_exact(), row
+    monkeypatch.setattr(fastsim, "_k_functions", real)
+    monkeypatch.setattr(fastsim, "_DOT_RULE", "fused")
+    assert not fastsim._kernels_exact()
+
+
+def test_highway_frames_are_compiled(monkeypatch):
+    calls = count_kernels(monkeypatch)
+    env = envs.make_env("highway", seed=0)
+    env.step(1)
+    assert calls["_k_idm_acts"] == calls["_k_idm_acts ok"] == calls["_k_motion"] == calls["_k_motion ok"] == 15
+    assert calls["_compiled_collisions ok"] == 15 and calls["_batched_idm_acts"] == calls["_batched_steps"] == 0
+    monkeypatch.setattr(fastsim, "_KERNELS_EXACT", False)  # the guard of _kernels_exact
+    env.step(1)
+    assert calls["_k_idm_acts"] == 15 and calls["_batched_idm_acts"] == calls["_batched_steps"] == 15
+
+
+def test_compiled_highway_identical_to_stock(monkeypatch):
+    """highway-v0 on the compiled frames against stock highway-env: frame by frame after act() and
+    after step(), then whole steps over a crash and a reset, every attribute with its type."""
+    calls = count_kernels(monkeypatch)
+    lockstep("highway", "nine", 8, 2, per_frame=True)
+    _, _, episodes = lockstep("highway", "nine", 6, 14)
+    assert calls["_k_idm_acts ok"] >= 0.9 * calls["_k_idm_acts"] > 0 and calls["_k_motion ok"] > 0
+    assert episodes >= 1
+
+
+def test_compiled_equals_batched_over_many_highway_steps(monkeypatch):
+    """Two accelerated envs, one on the compiled frames and one on section 4's, 40 policy steps (600
+    frames, resets included): every attribute of every vehicle with its type."""
+    calls = count_kernels(monkeypatch)
+    compiled, batched = envs.make_env("highway", seed=9), envs.make_env("highway", seed=9)
+    rng = np.random.default_rng(9)
+    for t in range(40):
+        action = int(rng.integers(compiled.action_space.n))
+        outs = []
+        for env, flag in ((compiled, True), (batched, False)):
+            monkeypatch.setattr(fastsim, "KERNELS", flag)
+            outs.append(env.step(action))
+            if outs[-1][2] or outs[-1][3]:
+                env.reset(seed=200 + t)
+        assert_same(strict(outs[0][:4]), strict(outs[1][:4]), f"step {t}")
+        assert_same(env_strict(compiled), env_strict(batched), f"step {t} state")
+    assert calls["_k_idm_acts ok"] > 500 and calls["_batched_idm_acts"] > 500
+
+
+def vehicles_only(build):
+    """The scene `build` makes, without its road objects."""
+    def built():
+        road = build()
+        road.objects.clear()
+        return road
+    return built
+
+
+def tie_scene():
+    """Long lanes (no lane ends; centres y = 0, 4, 8) and two cars side by side on lane 0 at x = 84, a
+    fast one (30 m/s, first in road order) and a slow one (5 m/s). Their follower on lane 0 brakes for
+    the slow one (the front among tied s is the last in order); the car at x = 104 on lane 1, stuck
+    behind a slow car and due to decide now (timer past LANE_CHANGE_DELAY), may move to lane 0 only if
+    its new follower, the fast one (the rear among tied s is the first in order), need not brake hard:
+    it stays."""
+    net = RoadNetwork.straight_road_network(3, length=1000.0)
+    road = Road(network=net, np_random=np.random.RandomState(0))
+    cars = [([84.0, -2.5], 30.0, 0.0), ([84.0, 0.5], 5.0, 0.0), ([39.0, 0.0], 11.0, 0.0),
+            ([104.0, 4.0], 20.0, 1.5), ([125.0, 4.0], 5.0, 0.0), ([112.0, 8.0], 3.0, 0.0)]
+    for position, speed, timer in cars:
+        road.vehicles.append(IDMVehicle(road, position, heading=0.0, speed=speed, timer=timer))
+    return road
+
+
+def test_compiled_scenes_identical(monkeypatch):
+    """The constructed scenes on the compiled frames (every frame: BATCH_MIN_VEHICLES = 1): ties and
+    lane-band edges, wild states (every clip, not_zero and max(speed, 0)), collisions (with obstacles:
+    _collisions; without: the compiled filter), tied fronts and rears; and lanes that
+    end, where the kernel says no and section 4's path takes the frame."""
+    monkeypatch.setattr(fastsim, "BATCH_MIN_VEHICLES", 1)
+    calls = count_kernels(monkeypatch)
+    run_scene(lambda: straight_scene(probe=False), frames=12)
+    run_scene(wild_scene, frames=8)
+    run_scene(collision_scene, frames=6)  # (its obstacles: _collisions takes the pairs)
+    stock, _ = run_scene(vehicles_only(collision_scene), frames=10)
+    assert any(v.crashed for v in stock.vehicles) and calls["_compiled_collisions ok"] >= 10
+    run_scene(tie_scene, frames=10)
+    assert calls["_k_idm_acts ok"] > 0 and calls["_k_idm_acts"] > calls["_k_idm_acts ok"]
+    assert calls["_rest_of_frame"] == calls["_k_idm_acts"] - calls["_k_idm_acts ok"]
+    assert calls["_k_motion ok"] > 0
 
 
 def test_fma_emulation_is_one_rounding_of_the_exact_value():

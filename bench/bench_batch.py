@@ -1,14 +1,18 @@
-"""fastsim's batched frames against its per-vehicle copies: CPU per env step, in lockstep, one run.
+"""fastsim's batched frames against its per-vehicle copies (or its compiled frames against the batched
+ones): CPU per env step, in lockstep, one run.
 
     python bench/bench_batch.py                               # every scenario, frames of 16+ vehicles batched
     python bench/bench_batch.py --min-vehicles 1 --out bench/results/batch_every_frame.json
+    python bench/bench_batch.py --switch kernels --scenarios highway highway-fast   # section 5 against 4
 
 Two accelerated envs of one scenario, the same seed and random actions, step in turn (which goes first
 alternates): one with `fastsim.BATCH` on, one with it off. Each step's CPU time (this thread's, so a
 loaded machine's waits do not count) is summed per variant; the ratio is copies / batched. Every step
 the rewards and the ego's position are compared by their bytes (test_all.py compares every attribute).
 `--min-vehicles` sets fastsim.BATCH_MIN_VEHICLES: 1 batches every frame, however few its vehicles,
-which is how the default threshold was chosen. Writes bench/results/batch.json.
+which is how the default threshold was chosen. Writes bench/results/batch.json. With `--switch kernels`
+the two envs differ in `fastsim.KERNELS` instead (compiled frames on; off: the batched frames), and the
+result goes to bench/results/kernels.json.
 """
 
 from __future__ import annotations
@@ -33,7 +37,8 @@ import fastsim  # noqa: E402
 DEFAULT_STEPS = {"highway": 60, "highway-fast": 300, "intersection": 300, "roundabout": 300}
 
 
-def measure(name: str, steps: int, seed: int) -> dict:
+def measure(name: str, steps: int, seed: int, switch: str = "BATCH", on: str = "batched", off: str = "copies") -> dict:
+    """CPU ms per env step with fastsim.<switch> on (`on`) and off (`off`), the two envs in lockstep."""
     pair = {True: envs.make_env(name, seed=seed), False: envs.make_env(name, seed=seed)}
     cpu = {True: 0.0, False: 0.0}
     rng = np.random.default_rng(seed)
@@ -43,7 +48,7 @@ def measure(name: str, steps: int, seed: int) -> dict:
         rewards = {}
         for batch in ((True, False) if t % 2 else (False, True)):
             env = pair[batch]
-            fastsim.BATCH = batch
+            setattr(fastsim, switch, batch)
             start = time.thread_time()
             _, rewards[batch], terminated, truncated, _ = env.step(action)
             cpu[batch] += time.thread_time() - start
@@ -51,11 +56,11 @@ def measure(name: str, steps: int, seed: int) -> dict:
                 env.reset(seed=seed + 1000 * (t + 1))
         same_ego = pair[True].unwrapped.vehicle.position.tobytes() == pair[False].unwrapped.vehicle.position.tobytes()
         if np.float64(rewards[True]).tobytes() != np.float64(rewards[False]).tobytes() or not same_ego:
-            raise SystemExit(f"{name}: batched and per-vehicle runs differ at step {t}")
+            raise SystemExit(f"{name}: the runs with fastsim.{switch} on and off differ at step {t}")
         vehicles.append(len(pair[True].unwrapped.road.vehicles))
-    fastsim.BATCH = True
+    setattr(fastsim, switch, True)
     return {"scenario": name, "steps": steps, "vehicles_mean": float(np.mean(vehicles)),
-            "batched_cpu_ms_per_step": 1000 * cpu[True] / steps, "copies_cpu_ms_per_step": 1000 * cpu[False] / steps,
+            f"{on}_cpu_ms_per_step": 1000 * cpu[True] / steps, f"{off}_cpu_ms_per_step": 1000 * cpu[False] / steps,
             "speedup": cpu[False] / cpu[True], "identical": True}
 
 
@@ -66,25 +71,34 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--min-vehicles", type=int, default=fastsim.BATCH_MIN_VEHICLES,
                         help=f"fastsim.BATCH_MIN_VEHICLES for this run (default {fastsim.BATCH_MIN_VEHICLES})")
-    parser.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "batch.json")
+    parser.add_argument("--switch", choices=("batch", "kernels"), default="batch",
+                        help="batch: batched frames against the copies; kernels: compiled frames against batched ones")
+    parser.add_argument("--out", type=Path, default=None,
+                        help="result file (default bench/results/batch.json, or kernels.json with --switch kernels)")
     args = parser.parse_args()
+    switch = args.switch.upper()
+    out = args.out or ROOT / "bench" / "results" / ("batch.json" if switch == "BATCH" else "kernels.json")
+    if switch == "KERNELS" and not fastsim._KERNELS_EXACT:
+        parser.error("the compiled frames are off on this machine (fastsim._KERNELS_EXACT is False): nothing to compare")
     if args.min_vehicles < 1:
         parser.error(f"--min-vehicles must be at least 1, got {args.min_vehicles}")
     fastsim.BATCH_MIN_VEHICLES = args.min_vehicles
     rows = []
-    print("| scenario | vehicles | batched CPU ms/step | copies CPU ms/step | speed-up | identical |")
+    on, off = ("batched", "copies") if switch == "BATCH" else ("compiled", "batched")
+    print(f"| scenario | vehicles | {on} CPU ms/step | {off} CPU ms/step | speed-up | identical |")
     print("|---|---:|---:|---:|---:|---|")
     for name in args.scenarios:
-        row = measure(name, args.steps or DEFAULT_STEPS[name], args.seed)
+        row = measure(name, args.steps or DEFAULT_STEPS[name], args.seed, switch, on, off)
         rows.append(row)
-        print(f"| {name} | {row['vehicles_mean']:.1f} | {row['batched_cpu_ms_per_step']:.2f} | "
-              f"{row['copies_cpu_ms_per_step']:.2f} | {row['speedup']:.2f}x | yes |", flush=True)
-    record = {"command": "python bench/bench_batch.py " + " ".join(sys.argv[1:]), "min_vehicles": args.min_vehicles,
+        print(f"| {name} | {row['vehicles_mean']:.1f} | {row[on + '_cpu_ms_per_step']:.2f} | "
+              f"{row[off + '_cpu_ms_per_step']:.2f} | {row['speedup']:.2f}x | yes |", flush=True)
+    record = {"command": "python bench/bench_batch.py " + " ".join(sys.argv[1:]), "switch": switch,
+              "on": on, "off": off, "min_vehicles": args.min_vehicles,
               "machine": {"cpus": os.cpu_count(), "processor": platform.processor() or platform.machine(),
                           "python": platform.python_version(), "load_avg_1min_at_end": os.getloadavg()[0]},
               "rows": rows}
-    checkpoint.write_atomic(args.out, json.dumps(record, indent=2) + "\n")
-    print(f"saved {args.out}")
+    checkpoint.write_atomic(out, json.dumps(record, indent=2) + "\n")
+    print(f"saved {out}")
 
 
 if __name__ == "__main__":
