@@ -2049,11 +2049,15 @@ def _compiled_collisions(road, dt, checks: _Checks) -> bool:
             or RoadObject._is_colliding is not _STOCK_IS_COLLIDING
             or utils.are_polygons_intersecting is not _STOCK_POLYGONS_INTERSECTING):
         return False
-    facts = []
+    facts, known = [], {}  # class -> its collision code and polygon are the stock ones
     for v in vehicles:
         # _collisions' and _polygon_facts' conditions, for every vehicle
         position, heading, speed = v.position, v.heading, v.speed
-        if not (_stock_collisions(v) and checks.kind(type(v)).polygon and _COLLISION_METHODS.isdisjoint(vars(v))
+        cls = type(v)
+        stock = known.get(cls)
+        if stock is None:
+            stock = known[cls] = _stock_collisions(v) and checks.kind(cls).polygon
+        if not (stock and _COLLISION_METHODS.isdisjoint(vars(v))
                 and type(position) is np.ndarray and position.shape == (2,) and type(heading) in _NUMBER
                 and type(speed) in _NUMBER and v.LENGTH > 0 and v.WIDTH > 0):
             return False
