@@ -1487,15 +1487,17 @@ def _batched_closest_lanes(x: np.ndarray, y: np.ndarray, heading: np.ndarray, fr
 
 
 # --------------------------------------------------------------------------------------------------
-# 5. Compiled frames: the IDM vehicles' act() and every vehicle's motion as numba kernels
+# 5. Compiled frames: the IDM vehicles' act(), the motion and the collision filter as numba kernels
 # --------------------------------------------------------------------------------------------------
 # After section 4 a highway-v0 frame is still per-vehicle Python: MOBIL's lane decisions, the neighbour
-# searches, gathering the batch, storing the motion. Where a frame's lanes all lie along the axes (so
-# every lane coordinate is float arithmetic, see _axis_aligned), the vehicles that run other copies (the
-# ego) come before all IDM vehicles, and nothing odd is on the road, the IDM vehicles' whole act() runs
-# compiled, vehicle by vehicle in the stock order, on arrays gathered once; Road.step()'s motion and
-# closest lanes likewise. The kernels are the copies of section 2, statement for statement, on the same
-# doubles (the comments name the copy each block follows). What makes that exact:
+# searches, gathering the batch, storing the motion, the collision filter. Where a frame's lanes all lie
+# along the axes on one road segment (so every lane coordinate is float arithmetic, see _axis_aligned),
+# the vehicles that run other copies (the ego) come before all IDM vehicles, and nothing odd is on the
+# road, the IDM vehicles' whole act() runs compiled, vehicle by vehicle in the stock order, on arrays
+# gathered once (_k_idm_acts); in Road.step() the motion and closest lanes (_k_motion) and _collisions'
+# filter (_k_collision_pairs) likewise. The kernels are section 2's copies and _collisions' filter,
+# statement for statement, on the same doubles (the comments name the code each block follows). What
+# makes that exact:
 # * numba compiles without fastmath: + - * / and comparisons are the IEEE operations Python does, none
 #   fused or reordered, and float % is Python's.
 # * arcsin, arctan, tan, sin, cos and pow come from the C library in compiled code, where numpy may use

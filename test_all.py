@@ -4016,6 +4016,21 @@ def vehicles_only(build):
     return built
 
 
+def closing_scene():
+    """Cars that collide within a frame, on a road without objects: a fast car (2 m a frame) that after
+    its first move is 1.5 m behind a parked one (apart, inside the pre-check only through its speed
+    term, and meeting within dt), and overlapping pairs where only one of the two checks collisions
+    (handle_collisions still acts)."""
+    net = RoadNetwork.straight_road_network(3, length=1000.0)
+    road = Road(network=net, np_random=np.random.RandomState(0))
+    road.vehicles += [Box45(road, [50.0, 0.0], speed=30.0), Box45(road, [57.5, 0.0])]
+    for k, x in enumerate((150.0, 250.0)):
+        a, b = Box45(road, [x, 4.0]), Box45(road, [x + 3.0, 4.0])
+        (a if k else b).check_collisions = False
+        road.vehicles += [a, b]
+    return road
+
+
 def tie_scene():
     """Long lanes (no lane ends; centres y = 0, 4, 8) and two cars side by side on lane 0 at x = 84, a
     fast one (30 m/s, first in road order) and a slow one (5 m/s). Their follower on lane 0 brakes for
@@ -4035,7 +4050,7 @@ def tie_scene():
 def test_compiled_scenes_identical(monkeypatch):
     """The constructed scenes on the compiled frames (every frame: BATCH_MIN_VEHICLES = 1): ties and
     lane-band edges, wild states (every clip, not_zero and max(speed, 0)), collisions (with obstacles:
-    _collisions; without: the compiled filter), tied fronts and rears; and lanes that
+    _collisions; without: the compiled filter, closing cars included), tied fronts and rears; and lanes that
     end, where the kernel says no and section 4's path takes the frame."""
     monkeypatch.setattr(fastsim, "BATCH_MIN_VEHICLES", 1)
     calls = count_kernels(monkeypatch)
@@ -4045,6 +4060,8 @@ def test_compiled_scenes_identical(monkeypatch):
     stock, _ = run_scene(vehicles_only(collision_scene), frames=10)
     assert any(v.crashed for v in stock.vehicles) and calls["_compiled_collisions ok"] >= 10
     run_scene(tie_scene, frames=10)
+    stock, _ = run_scene(closing_scene, frames=3)
+    assert all(v.crashed for v in stock.vehicles)
     assert calls["_k_idm_acts ok"] > 0 and calls["_k_idm_acts"] > calls["_k_idm_acts ok"]
     assert calls["_rest_of_frame"] == calls["_k_idm_acts"] - calls["_k_idm_acts ok"]
     assert calls["_k_motion ok"] > 0
