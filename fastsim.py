@@ -1399,22 +1399,28 @@ def _steps_batchable(vehicles: list) -> bool:
     return BATCH and _ARRAYS_EXACT and len(vehicles) >= BATCH_MIN_VEHICLES
 
 
+def _clipped_action(v) -> tuple[float, float]:
+    """(steering, acceleration) as Vehicle.clip_actions leaves v.action, computed as _vehicle_step does,
+    without storing them."""
+    action = v.action
+    if v.crashed:
+        steering, acceleration = 0, -1.0 * v.speed
+    else:
+        steering, acceleration = action["steering"], action["acceleration"]
+    steering, acceleration = float(steering), float(acceleration)
+    if v.speed > v.MAX_SPEED:
+        acceleration = min(acceleration, 1.0 * (v.MAX_SPEED - v.speed))
+    elif v.speed < v.MIN_SPEED:
+        acceleration = max(acceleration, 1.0 * (v.MIN_SPEED - v.speed))
+    return steering, acceleration
+
+
 def _batched_steps(vehicles: list, hows: list, dt, frame: _Frame, closest: bool) -> bool:
     """_vehicle_step for every vehicle of the frame, the bicycle model as arrays; False (nothing changed)
     when a number is not finite or two vehicles share a position array, for the per-vehicle copies."""
     clipped, kinematics = [], []
     for v in vehicles:
-        # Vehicle.clip_actions, as _vehicle_step computes it; stored below, in the stock order
-        action = v.action
-        if v.crashed:
-            steering, acceleration = 0, -1.0 * v.speed
-        else:
-            steering, acceleration = action["steering"], action["acceleration"]
-        steering, acceleration = float(steering), float(acceleration)
-        if v.speed > v.MAX_SPEED:
-            acceleration = min(acceleration, 1.0 * (v.MAX_SPEED - v.speed))
-        elif v.speed < v.MIN_SPEED:
-            acceleration = max(acceleration, 1.0 * (v.MIN_SPEED - v.speed))
+        steering, acceleration = _clipped_action(v)  # stored below, in the stock order
         clipped.append((steering, acceleration))
         x, y = v.position.tolist()
         kinematics.append((steering, float(v.speed), float(v.heading), x, y, v.LENGTH / 2))
@@ -1760,7 +1766,8 @@ def _k_motion(motion, lanes, dt):
 
 @_jit
 def _k_polygons_apart(xa, ya, ca, sa, la, wa, dxa, dya, xb, yb, cb, sb, lb, wb, dxb, dyb):
-    # _polygons_apart, on the same formulas (a filter: its slack covers any rounding)
+    # _polygons_apart's test (its docstring says why it holds) for rectangles a and b given as
+    # (x, y, cos, sin, half length, half width, displacement x, y); the slack covers any rounding
     slack = 1e-6 + 1e-9 * (abs(xa) + abs(ya) + abs(xb) + abs(yb) + la + wa + lb + wb + abs(dxa) + abs(dya)
                            + abs(dxb) + abs(dyb))
     rx, ry = dxa - dxb, dya - dyb
@@ -1869,6 +1876,7 @@ def _warm_up() -> None:
     _k_idm_acts(table, lanes, 1)
     _k_motion(np.zeros((1, 7)) + 1.0, lanes, 0.1)
     _k_collision_pairs(np.ones((2, 9)), 0.1, 1e-6)
+    _k_polygons_apart(*[1.0] * 16)
 
 
 if _KERNELS_EXACT:
@@ -2007,17 +2015,7 @@ def _compiled_steps(road, hows: list, dt, frame: _Frame) -> bool:
     for v in vehicles:
         if v.impact is not None or v.road is not road:
             return False
-        # Vehicle.clip_actions, as _vehicle_step computes it; stored below, in the stock order
-        action = v.action
-        if v.crashed:
-            steering, acceleration = 0, -1.0 * v.speed
-        else:
-            steering, acceleration = action["steering"], action["acceleration"]
-        steering, acceleration = float(steering), float(acceleration)
-        if v.speed > v.MAX_SPEED:
-            acceleration = min(acceleration, 1.0 * (v.MAX_SPEED - v.speed))
-        elif v.speed < v.MIN_SPEED:
-            acceleration = max(acceleration, 1.0 * (v.MIN_SPEED - v.speed))
+        steering, acceleration = _clipped_action(v)  # stored below, in the stock order
         clipped.append((steering, acceleration))
         x, y = v.position.tolist()
         motion.append((steering, acceleration, float(v.speed), float(v.heading), x, y, v.LENGTH / 2))
@@ -2127,25 +2125,7 @@ def _polygons_apart(a, b) -> bool:
     this is only a filter."""
     if a is None or b is None:
         return False
-    xa, ya, ca, sa, la, wa, dxa, dya = a
-    xb, yb, cb, sb, lb, wb, dxb, dyb = b
-    slack = _slack(abs(xa) + abs(ya) + abs(xb) + abs(yb) + la + wa + lb + wb + abs(dxa) + abs(dya) + abs(dxb) + abs(dyb))
-    rx, ry = dxa - dxb, dya - dyb
-    for nx, ny in ((ca, sa), (-sa, ca), (cb, sb), (-sb, cb)):
-        pa, pb = xa * nx + ya * ny, xb * nx + yb * ny
-        ra = la * abs(ca * nx + sa * ny) + wa * abs(ca * ny - sa * nx)
-        rb = lb * abs(cb * nx + sb * ny) + wb * abs(cb * ny - sb * nx)
-        min_a, max_a, min_b, max_b = pa - ra, pa + ra, pb - rb, pb + rb
-        if not max(min_b - max_a, min_a - max_b) > slack:
-            continue  # touching or overlapping on this axis (or NaN)
-        shift = rx * nx + ry * ny
-        if shift < 0:
-            min_a += shift
-        else:
-            max_a += shift
-        if max(min_b - max_a, min_a - max_b) > slack:
-            return True
-    return False
+    return _k_polygons_apart(*a, *b)  # the arithmetic (section 5; compiled where numba is installed)
 
 
 _PYTHON_PAIRS = 80  # up to about this many pairs the pre-check runs pair by pair, above it as one matrix

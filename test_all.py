@@ -3891,22 +3891,29 @@ def test_batched_scenes_identical(batch_every_frame):
     run_scene(collision_scene, frames=6)
 
 
+def switch_lockstep(monkeypatch, switch: str, seed: int, steps: int, reset_base: int) -> None:
+    """Two accelerated highway-v0 envs, one with fastsim.<switch> on and one with it off, the same
+    actions for `steps` policy steps (an episode that ends resets both with seed reset_base + step):
+    every attribute of every vehicle, with its type, after every step."""
+    on, off = envs.make_env("highway", seed=seed), envs.make_env("highway", seed=seed)
+    rng = np.random.default_rng(seed)
+    for t in range(steps):
+        action = int(rng.integers(on.action_space.n))
+        outs = []
+        for env, flag in ((on, True), (off, False)):
+            monkeypatch.setattr(fastsim, switch, flag)
+            outs.append(env.step(action))
+            if outs[-1][2] or outs[-1][3]:
+                env.reset(seed=reset_base + t)
+        assert_same(strict(outs[0][:4]), strict(outs[1][:4]), f"step {t}")
+        assert_same(env_strict(on), env_strict(off), f"step {t} state")
+
+
 def test_batch_equals_the_copies_over_many_highway_steps(monkeypatch):
     """Two accelerated envs, one batched and one on the per-vehicle copies, 30 policy steps (450 frames,
     resets included): every attribute of every vehicle with its type."""
     monkeypatch.setattr(fastsim, "KERNELS", False)
-    batched, copies = envs.make_env("highway", seed=4), envs.make_env("highway", seed=4)
-    rng = np.random.default_rng(4)
-    for t in range(30):
-        action = int(rng.integers(batched.action_space.n))
-        outs = []
-        for env, flag in ((batched, True), (copies, False)):
-            monkeypatch.setattr(fastsim, "BATCH", flag)
-            outs.append(env.step(action))
-            if outs[-1][2] or outs[-1][3]:
-                env.reset(seed=100 + t)
-        assert_same(strict(outs[0][:4]), strict(outs[1][:4]), f"step {t}")
-        assert_same(env_strict(batched), env_strict(copies), f"step {t} state")
+    switch_lockstep(monkeypatch, "BATCH", seed=4, steps=30, reset_base=100)
 
 
 def test_rows_the_batch_cannot_take_go_to_the_copies(monkeypatch):
@@ -3992,18 +3999,7 @@ def test_compiled_equals_batched_over_many_highway_steps(monkeypatch):
     """Two accelerated envs, one on the compiled frames and one on section 4's, 40 policy steps (600
     frames, resets included): every attribute of every vehicle with its type."""
     calls = count_kernels(monkeypatch)
-    compiled, batched = envs.make_env("highway", seed=9), envs.make_env("highway", seed=9)
-    rng = np.random.default_rng(9)
-    for t in range(40):
-        action = int(rng.integers(compiled.action_space.n))
-        outs = []
-        for env, flag in ((compiled, True), (batched, False)):
-            monkeypatch.setattr(fastsim, "KERNELS", flag)
-            outs.append(env.step(action))
-            if outs[-1][2] or outs[-1][3]:
-                env.reset(seed=200 + t)
-        assert_same(strict(outs[0][:4]), strict(outs[1][:4]), f"step {t}")
-        assert_same(env_strict(compiled), env_strict(batched), f"step {t} state")
+    switch_lockstep(monkeypatch, "KERNELS", seed=9, steps=40, reset_base=200)
     assert calls["_k_idm_acts ok"] > 500 and calls["_batched_idm_acts"] > 500
 
 
