@@ -1654,7 +1654,7 @@ def _k_steering(table, lanes, i, target_lane, s_t, r_t):
 
 
 @_jit
-def _k_idm_acts(table, lanes, n_vehicles):
+def _k_idm_acts(table, lanes):
     """The act() of every IDM vehicle (table[:, V_IDM] == 1), in order: (ok, target lanes, timer reset,
     steering, acceleration). ok is False, with nothing to store, where a lane ends or a number is odd."""
     n = table.shape[0]
@@ -1676,7 +1676,7 @@ def _k_idm_acts(table, lanes, n_vehicles):
             s, r = _k_coords(lanes, lane, table[v, V_X], table[v, V_Y])
             s_all[lane, v], r_all[lane, v] = s, r
             on_all[lane, v] = abs(r) <= half and rear <= s < front
-    for i in range(n_vehicles):
+    for i in range(n):
         if table[i, V_IDM] != 1.0:
             continue
         lane_i = int(table[i, V_LANE])
@@ -1873,7 +1873,7 @@ def _warm_up() -> None:
     lanes[0, L_LENGTH], lanes[0, L_LEFT], lanes[0, L_RIGHT] = 100.0, -1.0, -1.0
     table = np.ones((1, V_COLUMNS))
     table[0, V_LANE] = table[0, V_TARGET] = 0.0
-    _k_idm_acts(table, lanes, 1)
+    _k_idm_acts(table, lanes)
     _k_motion(np.zeros((1, 7)) + 1.0, lanes, 0.1)
     _k_collision_pairs(np.ones((2, 9)), 0.1, 1e-6)
     _k_polygons_apart(*[1.0] * 16)
@@ -1976,7 +1976,7 @@ def _compiled_acts(road, frame: _Frame, acts: list) -> bool:
             _rest_of_frame(vehicles[first_idm:], frame)
             return True
         table[n, V_TARGET] = target
-    ok, targets, reset, steering, acceleration = _k_idm_acts(table, lane_table, len(vehicles))
+    ok, targets, reset, steering, acceleration = _k_idm_acts(table, lane_table)
     if not ok:
         _rest_of_frame(vehicles[first_idm:], frame)
         return True
