@@ -1511,8 +1511,13 @@ def _batched_closest_lanes(x: np.ndarray, y: np.ndarray, heading: np.ndarray, fr
 #   on sampled doubles, and the compiled frames are off where any differs (the Intel VM of
 #   bench/results/exactness_probe.json: libm's tan, arcsin, arctan and pow differ from numpy's there).
 # * desired_gap's np.dot must be the unfused rule (_DOT_RULE): no fused multiply-add to emulate.
+# * a StraightLane's two np.dot are then the unfused rule for any direction, and CircularLane's norm
+#   is sqrt of that rule (_NORM_IS_SQRT_DOT), so Road.step()'s motion kernel takes any network of known
+#   lanes (straight, sine, circular: the roundabout's and the intersection's too) and frames of any size:
+#   _motion_lanes, _k_lane_coords, _k_lane_heading. Their acts stay the copies (routes, next_lane and
+#   the road rules have no kernel).
 # Anything a kernel cannot take (a lane's end, a number that is not finite, an impact to apply) returns
-# "no" before anything is stored, and the frame runs section 4's path instead.
+# "no" before anything is stored, and the frame runs section 4's path (or the copies) instead.
 
 KERNELS = True  # False: no compiled frames (the tests compare both)
 
@@ -1523,8 +1528,11 @@ else:  # pragma: no cover - numba is in requirements.txt; without it the compile
         return function
 
 # Columns of the lane table (one row per lane, in the network's order) and of the vehicle table.
+# The last nine columns are for _k_motion's lanes of any known kind (_motion_lanes): the kind, a circular
+# lane's centre, radius, start phase and direction, a sine lane's amplitude, pulsation and phase.
 (L_SX, L_SY, L_C0, L_C1, L_L0, L_L1, L_LENGTH, L_HEADING, L_WIDTH, L_LIMIT, L_HAS_LIMIT, L_FORBIDDEN,
- L_VEHICLE_LENGTH, L_LEFT, L_RIGHT, L_COLUMNS) = range(16)
+ L_VEHICLE_LENGTH, L_LEFT, L_RIGHT, L_KIND, L_CX, L_CY, L_RADIUS, L_START_PHASE, L_DIRECTION, L_AMPLITUDE,
+ L_PULSATION, L_PHASE, L_COLUMNS) = range(25)
 (V_X, V_Y, V_SPEED, V_HEADING, V_TARGET_SPEED, V_TIMER, V_DELTA, V_LANE, V_TARGET, V_IDM, V_LANE_CHANGE,
  V_COMFORT_ACC_MAX, V_COMFORT_ACC_MIN, V_DISTANCE_WANTED, V_TIME_WANTED, V_POLITENESS, V_MIN_ACC_GAIN,
  V_MAX_BRAKING_IMPOSED, V_LANE_CHANGE_DELAY, V_ACC_MAX, V_TAU_PURSUIT, V_KP_LATERAL, V_KP_HEADING,
@@ -1565,6 +1573,41 @@ def _k_coords(lanes, lane, x, y):
     # _axis_coordinates: StraightLane.local_coordinates on a lane along an axis
     dx, dy = x - lanes[lane, L_SX], y - lanes[lane, L_SY]
     return 0.0 + dx * lanes[lane, L_C0] + dy * lanes[lane, L_C1], 0.0 + dx * lanes[lane, L_L0] + dy * lanes[lane, L_L1]
+
+
+@_jit
+def _k_lane_coords(lanes, lane, x, y):
+    # lane.local_coordinates((x, y)) for a lane of _motion_lanes, by its kind (lane.py)
+    kind = lanes[lane, L_KIND]
+    if kind == CIRCULAR:
+        # CircularLane.local_coordinates, np.linalg.norm(delta) being sqrt(delta.dot(delta)) (_NORM_IS_SQRT_DOT)
+        # and delta.dot(delta) the unfused rule
+        dx, dy = x - lanes[lane, L_CX], y - lanes[lane, L_CY]  # delta = position - self.center
+        start_phase, radius, direction = lanes[lane, L_START_PHASE], lanes[lane, L_RADIUS], lanes[lane, L_DIRECTION]
+        phi = np.arctan2(dy, dx)
+        phi = start_phase + _k_wrap_to_pi(phi - start_phase)
+        r = np.sqrt((0.0 + dx * dx) + dy * dy)
+        return direction * (phi - start_phase) * radius, direction * (radius - r)
+    s, r = _k_coords(lanes, lane, x, y)  # StraightLane: two np.dot, the unfused rule for any direction
+    if kind == SINE:
+        # SineLane.local_coordinates: lateral - amplitude * np.sin(pulsation * longitudinal + phase)
+        r = r - lanes[lane, L_AMPLITUDE] * np.sin(lanes[lane, L_PULSATION] * s + lanes[lane, L_PHASE])
+    return s, r
+
+
+@_jit
+def _k_lane_heading(lanes, lane, s):
+    # lane.heading_at(s) for a lane of _motion_lanes (_heading_at's formulas)
+    kind = lanes[lane, L_KIND]
+    if kind == CIRCULAR:
+        direction = lanes[lane, L_DIRECTION]
+        phi = direction * s / lanes[lane, L_RADIUS] + lanes[lane, L_START_PHASE]
+        return phi + PI / 2 * direction
+    heading = lanes[lane, L_HEADING]
+    if kind == SINE:
+        pulsation = lanes[lane, L_PULSATION]
+        return heading + np.arctan(lanes[lane, L_AMPLITUDE] * pulsation * np.cos(pulsation * s + lanes[lane, L_PHASE]))
+    return heading
 
 
 @_jit
@@ -1729,9 +1772,10 @@ def _k_idm_acts(table, lanes):
 @_jit
 def _k_motion(motion, lanes, dt):
     """Vehicle.step's bicycle model after clip_actions, then on_state_update's closest lane, for rows of
-    (steering, acceleration, speed, heading, x, y, LENGTH / 2): (ok, x, y, heading, speed, lane)."""
+    (steering, acceleration, speed, heading, x, y, LENGTH / 2) and lanes of _motion_lanes:
+    (ok, rows of (x, y, heading, speed, the coordinates s, r on the closest lane), closest lanes)."""
     n = motion.shape[0]
-    out = np.empty((n, 4))
+    out = np.empty((n, 6))
     closest = np.empty(n, np.int64)
     for i in range(n):
         steering, acceleration, speed, heading = motion[i, 0], motion[i, 1], motion[i, 2], motion[i, 3]
@@ -1746,18 +1790,19 @@ def _k_motion(motion, lanes, dt):
         # RoadNetwork.get_closest_lane_index: the first lane of the smallest distance_with_heading
         best, best_distance = -1, 0.0
         for lane in range(lanes.shape[0]):
-            s, r = _k_coords(lanes, lane, new_x, new_y)
+            s, r = _k_lane_coords(lanes, lane, new_x, new_y)
             over, under = s - lanes[lane, L_LENGTH], 0 - s
             if 0 > over:
                 over = 0.0
             if 0 > under:
                 under = 0.0
             distance = abs(r) + over + under
-            distance = distance + 1.0 * abs(_k_wrap_to_pi(new_heading - lanes[lane, L_HEADING]))
+            distance = distance + 1.0 * abs(_k_wrap_to_pi(new_heading - _k_lane_heading(lanes, lane, s)))
             if not np.isfinite(distance):
                 return False, out, closest
             if best < 0 or distance < best_distance:
                 best, best_distance = lane, distance
+                out[i, 4], out[i, 5] = s, r
         closest[i] = best
         if not (np.isfinite(new_x) and np.isfinite(new_y) and np.isfinite(new_heading) and np.isfinite(out[i, 3])):
             return False, out, closest
@@ -1826,8 +1871,9 @@ def _k_collision_pairs(facts, dt, slack):
 
 @_jit
 def _k_functions(x, exponent):
-    """arcsin, arctan, tan, sin, cos, pow, % and x * x as the kernels compute them, for _kernels_exact."""
-    out = np.empty((8, x.size))
+    """arcsin, arctan, tan, sin, cos, pow, %, x * x and arctan2 as the kernels compute them, for
+    _kernels_exact."""
+    out = np.empty((9, x.size))
     for i in range(x.size):
         v = x[i]
         out[0, i] = np.arcsin(_k_clip(v, -1.0, 1.0))
@@ -1838,12 +1884,14 @@ def _k_functions(x, exponent):
         out[5, i] = (abs(v) + 1e-3) ** exponent[i]
         out[6, i] = v % (2 * PI)
         out[7, i] = v * v
+        out[8, i] = np.arctan2(v, x[x.size - 1 - i])  # both arguments of all signs and sizes
     return out
 
 
 def _kernels_exact() -> bool:
     """Whether the kernels' functions give numpy's bits here (one float at a time, as the copies call
-    them), Python's % and np.power(x, 2); False also without numba, or when np.dot fuses."""
+    them), Python's % and np.power(x, 2); False also without numba, or when np.dot fuses (the kernels'
+    dot products and CircularLane's norm are the unfused rule)."""
     if numba is None or _DOT_RULE != "unfused" or not _ARRAYS_EXACT:
         return False
     rng = np.random.default_rng(2025)
@@ -1857,7 +1905,8 @@ def _kernels_exact() -> bool:
     xs = x.tolist()
     expected = [np.arcsin(np.clip(x, -1, 1)), np.arctan(x), np.tan(x), np.sin(x), np.cos(x),
                 np.array([np.power(abs(v) + 1e-3, e) for v, e in zip(xs, exponent.tolist())]),
-                np.array([v % (2 * PI) for v in xs]), np.array([np.power(v, 2) for v in xs])]
+                np.array([v % (2 * PI) for v in xs]), np.array([np.power(v, 2) for v in xs]),
+                np.array([np.arctan2(v, w) for v, w in zip(xs, xs[::-1])])]
     return all(row.tobytes() == np.asarray(want, dtype=float).tobytes() for row, want in zip(out, expected))
 
 
@@ -1921,6 +1970,58 @@ def _lane_rows(network, frame: _Frame, attributes: bool):
     if not np.isfinite(rows).all():
         return None
     return indexes, lanes, rows, row_of
+
+
+def _motion_row(lane, kind: int, length: float, heading: float | None) -> list | None:
+    """The lane's row of the table _k_motion reads, or None where a number is not a finite float (or an
+    int, or an int64 start below 2**53, which convert exactly) or an array not a 2-vector."""
+    def vector(a):
+        if type(a) is not np.ndarray or a.shape != (2,) or a.dtype not in (np.float64, np.int64):
+            return None
+        values = a.tolist()
+        return values if all(abs(v) < 2**53 for v in values) else None  # (NaN fails too)
+
+    row = [0.0] * L_COLUMNS
+    row[L_KIND], row[L_LENGTH] = kind, length
+    if kind == CIRCULAR:
+        center, numbers = vector(lane.center), (lane.radius, lane.start_phase, lane.direction)
+        if center is None or not all(type(n) in _NUMBER for n in numbers):
+            return None
+        row[L_CX], row[L_CY] = center
+        row[L_RADIUS], row[L_START_PHASE], row[L_DIRECTION] = map(float, numbers)
+    else:
+        start, direction, lateral = vector(lane.start), vector(lane.direction), vector(lane.direction_lateral)
+        if start is None or direction is None or lateral is None or lane.direction.dtype != np.float64 \
+                or lane.direction_lateral.dtype != np.float64 or type(lane.heading) not in _NUMBER:
+            return None
+        row[L_SX], row[L_SY], row[L_C0], row[L_C1], row[L_L0], row[L_L1] = start + direction + lateral
+        row[L_HEADING] = float(lane.heading)
+        if kind == SINE:
+            numbers = (lane.amplitude, lane.pulsation, lane.phase)
+            if not all(type(n) in _NUMBER for n in numbers):
+                return None
+            row[L_AMPLITUDE], row[L_PULSATION], row[L_PHASE] = map(float, numbers)
+    return row if all(math.isfinite(v) for v in row) else None
+
+
+def _motion_lanes(network, frame: _Frame):
+    """(lane indexes, lanes, their rows for _k_motion, their kinds) when every lane of the network is a
+    StraightLane, SineLane or CircularLane running highway-env's own methods on numbers _motion_row
+    takes, else None. Kept on the network until add_lane."""
+    indexes, lanes, _, facts = network._lane_table()
+    cached = network.__dict__.get("_fastsim_motion_lanes")
+    if cached is None or cached[0] is not network._fastsim_lanes:
+        found = None
+        rows = [_motion_row(lane, kind, length, heading) if kind else None
+                for lane, (_, kind, length, heading) in zip(lanes, facts)]
+        kinds = [kind for _, kind, _, _ in facts]
+        if lanes and None not in rows and (CIRCULAR not in kinds or _NORM_IS_SQRT_DOT):
+            found = (indexes, lanes, np.array(rows, dtype=float), kinds, frozenset(type(lane) for lane in lanes))
+        cached = network.__dict__["_fastsim_motion_lanes"] = (network._fastsim_lanes, found)
+    found = cached[1]
+    if found is None or not found[4] <= frame.lane_types:
+        return None  # (a lane class whose methods were replaced since)
+    return found[:4]
 
 
 def _compiled_acts(road, frame: _Frame, acts: list) -> bool:
@@ -2000,6 +2101,12 @@ def _rest_of_frame(idm_vehicles: list, frame: _Frame) -> None:
     _batched_idm_acts(lateral_done, frame)
 
 
+def _steps_compilable(vehicles: list) -> bool:
+    """Whether Road.step() may compile this frame's motion and collision filter (section 5), whatever
+    the number of vehicles: a kernel's call costs less than the copies' Python even for one."""
+    return BATCH and KERNELS and _KERNELS_EXACT and _ARRAYS_EXACT and len(vehicles) >= 1
+
+
 def _compiled_steps(road, hows: list, dt, frame: _Frame) -> bool:
     """_batched_steps with the bicycle model and the closest lanes compiled (_k_motion); False, with
     nothing changed, where the frame does not qualify."""
@@ -2007,10 +2114,10 @@ def _compiled_steps(road, hows: list, dt, frame: _Frame) -> bool:
     if not (KERNELS and _KERNELS_EXACT and frame.fast_closest) or road.record_history:
         return False
     network = frame.network
-    lanes = _lane_rows(network, frame, attributes=False) if isinstance(network, FastRoadNetwork) else None
+    lanes = _motion_lanes(network, frame) if isinstance(network, FastRoadNetwork) else None
     if lanes is None or len({id(v.position) for v in vehicles}) != len(vehicles):
         return False
-    indexes, lane_objects, lane_table, _ = lanes
+    indexes, lane_objects, lane_table, kinds = lanes
     motion, clipped = [], []
     for v in vehicles:
         if v.impact is not None or v.road is not road:
@@ -2025,7 +2132,8 @@ def _compiled_steps(road, hows: list, dt, frame: _Frame) -> bool:
     ok, out, closest = _k_motion(table, lane_table, float(dt))
     if not ok:
         return False
-    for v, how, (steering, acceleration), (x, y, heading, speed), lane in zip(
+    memo = frame.memo
+    for v, how, (steering, acceleration), (x, y, heading, speed, s, r), lane in zip(
             vehicles, hows, clipped, out.tolist(), closest.tolist()):
         if how == 2:
             v.timer += dt  # IDMVehicle.step
@@ -2036,7 +2144,11 @@ def _compiled_steps(road, hows: list, dt, frame: _Frame) -> bool:
         v.heading = np.float64(heading)
         v.speed = np.float64(speed) if type(v.speed) is np.float64 else speed  # speed += acceleration * dt
         v.lane_index = indexes[lane]
-        v.lane = lane_objects[lane]
+        v.lane = v_lane = lane_objects[lane]
+        # The closest lane's coordinates, for the next frame's controllers, in local_coordinates' types
+        kind = kinds[lane]
+        memo[_memo_key(v_lane, x, y)] = ((s, r) if kind == STRAIGHT else (s, np.float64(r)) if kind == SINE
+                                         else (np.float64(s), np.float64(r)))
     return True
 
 
@@ -2267,13 +2379,14 @@ class FastRoad(Road):
         frame = _Frame(self, checks, snapshot=False)
         closest = frame.fast_closest
         batchable = frame.intact and _steps_batchable(self.vehicles)
-        hows = [frame.step_of(vehicle, dt) for vehicle in self.vehicles] if batchable else ()
+        compilable = frame.intact and _steps_compilable(self.vehicles)
+        hows = [frame.step_of(vehicle, dt) for vehicle in self.vehicles] if batchable or compilable else ()
         if not (hows and 0 not in hows and (_compiled_steps(self, hows, dt, frame)
-                                            or _batched_steps(self.vehicles, hows, dt, frame, closest))):
+                                            or (batchable and _batched_steps(self.vehicles, hows, dt, frame, closest)))):
             self._step_one_by_one(dt, frame, closest)
         vehicles, everything = self.vehicles, self.vehicles + self.objects
         if vehicles and len(everything) >= 2 and not (
-                batchable and frame.intact and _compiled_collisions(self, dt, checks)):
+                compilable and frame.intact and _compiled_collisions(self, dt, checks)):
             _collisions(vehicles, everything, dt, checks if frame.intact else None)
 
     def _step_one_by_one(self, dt: float, frame: _Frame, closest: bool) -> None:

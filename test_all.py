@@ -3358,7 +3358,9 @@ def test_copies_run_for_known_classes():
 
 
 def test_copies_are_called(monkeypatch):
-    """Count calls through the frame's dispatch: the IDM copy acts for every IDM vehicle, every frame."""
+    """Count calls through the frame's dispatch: the IDM copy acts for every IDM vehicle, every frame, and
+    with the compiled frames off (which otherwise move these vehicles) the copy of Vehicle.step moves them."""
+    monkeypatch.setattr(fastsim, "KERNELS", False)
     calls = collections.Counter()
     monkeypatch.setattr(fastsim, "_vehicle_step", counting(calls, "step", fastsim._vehicle_step))
     monkeypatch.setattr(fastsim, "_KIND_CACHE", {})
@@ -3891,11 +3893,11 @@ def test_batched_scenes_identical(batch_every_frame):
     run_scene(collision_scene, frames=6)
 
 
-def switch_lockstep(monkeypatch, switch: str, seed: int, steps: int, reset_base: int) -> None:
-    """Two accelerated highway-v0 envs, one with fastsim.<switch> on and one with it off, the same
-    actions for `steps` policy steps (an episode that ends resets both with seed reset_base + step):
+def switch_lockstep(monkeypatch, switch: str, seed: int, steps: int, reset_base: int, name: str = "highway") -> None:
+    """Two accelerated envs of scenario `name`, one with fastsim.<switch> on and one with it off, the
+    same actions for `steps` policy steps (an episode that ends resets both with seed reset_base + step):
     every attribute of every vehicle, with its type, after every step."""
-    on, off = envs.make_env("highway", seed=seed), envs.make_env("highway", seed=seed)
+    on, off = envs.make_env(name, seed=seed), envs.make_env(name, seed=seed)
     rng = np.random.default_rng(seed)
     for t in range(steps):
         action = int(rng.integers(on.action_space.n))
@@ -3958,11 +3960,12 @@ def test_kernel_preconditions_hold_on_this_machine():
 
 
 def test_kernel_guard_turns_the_compiled_frames_off(monkeypatch):
-    """_kernels_exact() says no when one function of the kernels differs from numpy's by one ulp, or
-    when np.dot fuses (a rule the kernels do not emulate)."""
+    """_kernels_exact() says no when one function of the kernels (arcsin, arctan, tan, sin, cos, pow, %,
+    x * x, arctan2) differs from numpy's by one ulp, or when np.dot fuses (a rule the kernels do not
+    emulate)."""
     assert fastsim._kernels_exact()
     real = fastsim._k_functions
-    for row in range(8):
+    for row in range(9):
         def one_ulp_off(x, exponent, _row=row):
             out = real(x, exponent)
             out[_row, 7] = np.nextafter(out[_row, 7], np.inf)
@@ -4001,6 +4004,99 @@ def test_compiled_equals_batched_over_many_highway_steps(monkeypatch):
     calls = count_kernels(monkeypatch)
     switch_lockstep(monkeypatch, "KERNELS", seed=9, steps=40, reset_base=200)
     assert calls["_k_idm_acts ok"] > 500 and calls["_batched_idm_acts"] > 500
+
+
+def test_lane_kernels_equal_the_lane_methods():
+    """_k_lane_coords and _k_lane_heading against local_coordinates and heading_at, bit for bit, on every
+    lane of the roundabout and the intersection (straight lanes off the axes, sine lanes, arcs of both
+    directions) and a few more, at points near and far, signed zeros included."""
+    lanes = []
+    for name in ("roundabout", "intersection"):
+        lanes += envs.make_env(name, seed=0, accelerate=False).unwrapped.road.network.lanes_list()
+    lanes += [StraightLane([0, 0], [30, 40]), StraightLane([3.5, -2.0], [-40.0, 7.25]),
+              SineLane([0, 0], [50, 5], amplitude=2.5, pulsation=0.3, phase=1.0),
+              CircularLane([1.5, -2.0], 12.0, 3.0, -1.0, clockwise=False), CircularLane([0, 0], 7.0, -3.0, 3.0)]
+    kinds = {type(lane) for lane in lanes}
+    assert kinds == {StraightLane, SineLane, CircularLane}
+    rows = [fastsim._motion_row(lane, fastsim._LANE_KINDS[type(lane)], float(lane.length), None) for lane in lanes]
+    assert None not in rows
+    table = np.array(rows)
+    rng = np.random.default_rng(13)
+    points = [rng.uniform(-120, 120, 2) for _ in range(150)] + [
+        np.array(p) for p in ([0.0, 0.0], [-0.0, 0.0], [0.0, -0.0], [1.5, -2.0], [1e-300, 3.0], [2e4, -3e4])]
+    for k, lane in enumerate(lanes):
+        for p in points:
+            s, r = fastsim._k_lane_coords(table, k, *p.tolist())
+            want = lane.local_coordinates(p)
+            assert (np.float64(s).tobytes(), np.float64(r).tobytes()) == tuple(np.float64(w).tobytes() for w in want), (lane, p)
+            for longitudinal in (float(want[0]), 0.0, -0.0, 7.3, -55.5):
+                got = np.float64(fastsim._k_lane_heading(table, k, longitudinal)).tobytes()
+                assert got == np.float64(lane.heading_at(longitudinal)).tobytes(), (lane, longitudinal)
+
+
+def test_motion_lanes_refuse_what_the_kernel_cannot_compute():
+    """_motion_lanes takes a network of known lanes only: an instance's own lane method, an unknown lane
+    class, a lane class whose method was replaced since, or a NaN in the geometry gives None."""
+    env = envs.make_env("roundabout", seed=0)
+    network = env.unwrapped.road.network
+    frame = fastsim._Frame(env.unwrapped.road, fastsim._Checks(), snapshot=False)
+    assert fastsim._motion_lanes(network, frame) is not None
+    lane = network.lanes_list()[3]
+    lane.local_coordinates = lane.local_coordinates  # an instance attribute shadowing the method
+    network._fastsim_lanes = None  # (add_lane drops the tables; this test edits a lane in place)
+    assert fastsim._motion_lanes(network, frame) is None
+    del lane.local_coordinates
+    network._fastsim_lanes = None
+    assert fastsim._motion_lanes(network, frame) is not None
+    original = lane.length
+    lane.length = math.nan
+    network._fastsim_lanes = None
+    assert fastsim._motion_lanes(network, frame) is None
+    lane.length = original
+    network._fastsim_lanes = None
+    frame.lane_types = frozenset({StraightLane, SineLane})  # CircularLane's methods replaced
+    assert fastsim._motion_lanes(network, frame) is None
+
+
+@pytest.mark.parametrize("name", ["roundabout", "intersection"])
+def test_curved_scenario_steps_are_compiled_and_identical_to_stock(name, monkeypatch):
+    """On the roundabout and the intersection (5 and 8 vehicles, curved lanes, routes) every Road.step()
+    moves the vehicles in _k_motion and filters collisions compiled; frame by frame against stock, every
+    attribute with its type. With the guard off, the copies move them."""
+    calls = count_kernels(monkeypatch)
+    one_by_one = collections.Counter()
+    monkeypatch.setattr(fastsim.FastRoad, "_step_one_by_one",
+                        counting(one_by_one, "copies", fastsim.FastRoad._step_one_by_one))
+    _, fast, _ = lockstep(name, "nine", 3, 3, per_frame=True)
+    assert calls["_k_motion"] == calls["_k_motion ok"] >= 40 and calls["_compiled_collisions ok"] >= 40
+    # What the last step left in the memo, for the next frame's controllers: local_coordinates, its types too
+    memo = fastsim._memo_of(fast.unwrapped.road.network)
+    assert len(memo) == len(fast.unwrapped.road.vehicles)
+    for (lane, x, y, *_), coordinates in memo.items():
+        assert strict(coordinates) == strict(lane.local_coordinates(np.array([x, y])))
+    assert one_by_one["copies"] <= calls["_k_motion"] / 10  # (impacts: a crash's frames)
+    assert calls["_k_idm_acts"] == 0  # the acts stay the copies: the kernel needs lanes along the axes
+    env = envs.make_env(name, seed=0)
+    monkeypatch.setattr(fastsim, "_KERNELS_EXACT", False)
+    before = calls["_k_motion"]
+    env.step(1)
+    assert calls["_k_motion"] == before and one_by_one["copies"] >= 15
+
+
+@pytest.mark.parametrize("name", ["roundabout", "intersection"])
+def test_copies_identical_on_curved_scenarios(name, monkeypatch):
+    """The per-vehicle copies of Vehicle.step, which the compiled steps replaced on these scenarios, still
+    give stock's frames (KERNELS off)."""
+    monkeypatch.setattr(fastsim, "KERNELS", False)
+    lockstep(name, "nine", 4, 3, per_frame=True)
+
+
+def test_compiled_steps_equal_the_copies_over_many_intersection_steps(monkeypatch):
+    """Two accelerated intersections, one on the compiled steps and one on the copies, 30 policy steps
+    (resets included): every attribute of every vehicle with its type."""
+    calls = count_kernels(monkeypatch)
+    switch_lockstep(monkeypatch, "KERNELS", seed=5, steps=30, reset_base=300, name="intersection")
+    assert calls["_k_motion ok"] > 300
 
 
 def vehicles_only(build):
@@ -4056,6 +4152,8 @@ def test_compiled_scenes_identical(monkeypatch):
     stock, _ = run_scene(vehicles_only(collision_scene), frames=10)
     assert any(v.crashed for v in stock.vehicles) and calls["_compiled_collisions ok"] >= 10
     run_scene(tie_scene, frames=10)
+    run_scene(roundabout_scene, frames=5)  # sine and circular lanes, their joints and centre
+    run_scene(lambda: unknown_types_scene(probe=False), frames=6)  # a lane type the kernel refuses
     stock, _ = run_scene(closing_scene, frames=3)
     assert all(v.crashed for v in stock.vehicles)
     assert calls["_k_idm_acts ok"] > 0 and calls["_k_idm_acts"] > calls["_k_idm_acts ok"]
