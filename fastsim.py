@@ -1777,6 +1777,8 @@ def _k_motion(motion, lanes, dt):
     n = motion.shape[0]
     out = np.empty((n, 6))
     closest = np.empty(n, np.int64)
+    if not np.isfinite(motion).all():
+        return False, out, closest
     for i in range(n):
         steering, acceleration, speed, heading = motion[i, 0], motion[i, 1], motion[i, 2], motion[i, 3]
         x, y, half_length = motion[i, 4], motion[i, 5], motion[i, 6]
@@ -1842,14 +1844,21 @@ def _k_polygons_apart(xa, ya, ca, sa, la, wa, dxa, dya, xb, yb, cb, sb, lb, wb, 
 
 
 @_jit
-def _k_collision_pairs(facts, dt, slack):
+def _k_collision_pairs(facts, dt):
     """_collisions' filter for vehicles only (no objects), every pair (i, j > i) in the stock order:
-    the pairs whose handle_collisions may do something, as rows (i, j). facts rows: (x, y, heading,
-    speed, diagonal / 2, LENGTH / 2, WIDTH / 2, check_collisions, collidable). A pair is dropped when
-    handle_collisions returns at once (neither checks collisions, or one is not collidable), when the
-    spherical pre-check of _is_colliding holds by more than `slack`, or when _polygons_apart proves it."""
+    (ok, the pairs whose handle_collisions may do something, as rows (i, j)); not ok where a fact is not
+    finite. facts rows: (x, y, heading, speed, diagonal / 2, LENGTH / 2, WIDTH / 2, check_collisions,
+    collidable). A pair is dropped when handle_collisions returns at once (neither checks collisions, or
+    one is not collidable), when the spherical pre-check of _is_colliding holds by more than the slack,
+    or when _polygons_apart proves it."""
     n = facts.shape[0]
     pairs = np.empty((n * (n - 1) // 2, 2), np.int64)
+    if not np.isfinite(facts).all():
+        return False, pairs
+    # One slack for the frame, as _collisions computes it: _slack(the largest coordinate, twice the
+    # largest half diagonal, the largest move).
+    size = np.abs(facts[:, :2]).max() + 2 * facts[:, 4].max() + np.abs(facts[:, 3] * dt).max()
+    slack = 1e-6 + 1e-9 * size
     count = 0
     cos, sin = np.cos(facts[:, 2]), np.sin(facts[:, 2])
     for i in range(n):
@@ -1866,7 +1875,7 @@ def _k_collision_pairs(facts, dt, slack):
                 continue
             pairs[count, 0], pairs[count, 1] = i, j
             count += 1
-    return pairs[:count]
+    return True, pairs[:count]
 
 
 @_jit
@@ -1924,7 +1933,7 @@ def _warm_up() -> None:
     table[0, V_LANE] = table[0, V_TARGET] = 0.0
     _k_idm_acts(table, lanes)
     _k_motion(np.zeros((1, 7)) + 1.0, lanes, 0.1)
-    _k_collision_pairs(np.ones((2, 9)), 0.1, 1e-6)
+    _k_collision_pairs(np.ones((2, 9)), 0.1)
     _k_polygons_apart(*[1.0] * 16)
 
 
@@ -2126,10 +2135,7 @@ def _compiled_steps(road, hows: list, dt, frame: _Frame) -> bool:
         clipped.append((steering, acceleration))
         x, y = v.position.tolist()
         motion.append((steering, acceleration, float(v.speed), float(v.heading), x, y, v.LENGTH / 2))
-    table = np.array(motion, dtype=float)
-    if not np.isfinite(table).all():
-        return False
-    ok, out, closest = _k_motion(table, lane_table, float(dt))
+    ok, out, closest = _k_motion(np.array(motion, dtype=float), lane_table, float(dt))
     if not ok:
         return False
     memo = frame.memo
@@ -2176,12 +2182,10 @@ def _compiled_collisions(road, dt, checks: _Checks) -> bool:
         x, y = position.tolist()
         facts.append((x, y, heading, speed, float(v.diagonal) / 2, v.LENGTH / 2, v.WIDTH / 2,
                       bool(v.check_collisions), bool(v.collidable)))
-    table = np.array(facts, dtype=float)
-    if not np.isfinite(table).all():
+    ok, pairs = _k_collision_pairs(np.array(facts, dtype=float), float(dt))
+    if not ok:
         return False
-    # One slack for the frame, as _collisions computes it.
-    size = float(np.abs(table[:, :2]).max()) + 2 * float(table[:, 4].max()) + float(np.abs(table[:, 3] * dt).max())
-    for i, j in _k_collision_pairs(table, float(dt), _slack(size)).tolist():
+    for i, j in pairs.tolist():
         vehicles[i].handle_collisions(vehicles[j], dt)
     return True
 
