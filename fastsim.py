@@ -2138,7 +2138,10 @@ def _compiled_steps(road, hows: list, dt, frame: _Frame) -> bool:
     ok, out, closest = _k_motion(np.array(motion, dtype=float), lane_table, float(dt))
     if not ok:
         return False
-    memo = frame.memo
+    # The closest lanes' coordinates, for the next frame's controllers; not where that frame's acts will
+    # be compiled (_compiled_acts computes its own; on highway-v0 filling the memo cost 3 % of a step).
+    compiled_acts = _acts_batchable(vehicles) and _lane_rows(network, frame, attributes=False) is not None
+    memo = None if compiled_acts else frame.memo
     for v, how, (steering, acceleration), (x, y, heading, speed, s, r), lane in zip(
             vehicles, hows, clipped, out.tolist(), closest.tolist()):
         if how == 2:
@@ -2151,10 +2154,10 @@ def _compiled_steps(road, hows: list, dt, frame: _Frame) -> bool:
         v.speed = np.float64(speed) if type(v.speed) is np.float64 else speed  # speed += acceleration * dt
         v.lane_index = indexes[lane]
         v.lane = v_lane = lane_objects[lane]
-        # The closest lane's coordinates, for the next frame's controllers, in local_coordinates' types
-        kind = kinds[lane]
-        memo[_memo_key(v_lane, x, y)] = ((s, r) if kind == STRAIGHT else (s, np.float64(r)) if kind == SINE
-                                         else (np.float64(s), np.float64(r)))
+        if memo is not None:  # in local_coordinates' types
+            kind = kinds[lane]
+            memo[_memo_key(v_lane, x, y)] = ((s, r) if kind == STRAIGHT else (s, np.float64(r)) if kind == SINE
+                                             else (np.float64(s), np.float64(r)))
     return True
 
 

@@ -468,8 +468,8 @@ FAULTS = (
           "                out[i, 4], out[i, 5] = r, s",
           tests="compiled or kernel or curved"),
     Fault("fastsim.py",
-          "                                         else (np.float64(s), np.float64(r)))",
-          "                                         else (s, r))",
+          "                                             else (np.float64(s), np.float64(r)))",
+          "                                             else (s, r))",
           tests="compiled or kernel or curved"),
 )
 
