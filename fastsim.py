@@ -2112,7 +2112,8 @@ def _rest_of_frame(idm_vehicles: list, frame: _Frame) -> None:
 
 def _steps_compilable(vehicles: list) -> bool:
     """Whether Road.step() may compile this frame's motion and collision filter (section 5), whatever
-    the number of vehicles: a kernel's call costs less than the copies' Python even for one."""
+    the number of vehicles: with the roundabout's 5 and the intersection's 8 a step costs 1.2x less CPU
+    than on the copies (bench/results/kernels_small_frames.json)."""
     return BATCH and KERNELS and _KERNELS_EXACT and _ARRAYS_EXACT and len(vehicles) >= 1
 
 
@@ -2388,8 +2389,10 @@ class FastRoad(Road):
         batchable = frame.intact and _steps_batchable(self.vehicles)
         compilable = frame.intact and _steps_compilable(self.vehicles)
         hows = [frame.step_of(vehicle, dt) for vehicle in self.vehicles] if batchable or compilable else ()
-        if not (hows and 0 not in hows and (_compiled_steps(self, hows, dt, frame)
-                                            or (batchable and _batched_steps(self.vehicles, hows, dt, frame, closest)))):
+        moved = bool(hows) and 0 not in hows and (
+            _compiled_steps(self, hows, dt, frame)
+            or (batchable and _batched_steps(self.vehicles, hows, dt, frame, closest)))
+        if not moved:
             self._step_one_by_one(dt, frame, closest)
         vehicles, everything = self.vehicles, self.vehicles + self.objects
         if vehicles and len(everything) >= 2 and not (
