@@ -1527,6 +1527,8 @@ else:  # pragma: no cover - numba is in requirements.txt; without it the compile
     def _jit(function):
         return function
 
+_k_slack = _jit(_slack)  # the filters' room for rounding, in the kernels
+
 # Columns of the lane table (one row per lane, in the network's order) and of the vehicle table.
 # The last nine columns are for _k_motion's lanes of any known kind (_motion_lanes): the kind, a circular
 # lane's centre, radius, start phase and direction, a sine lane's amplitude, pulsation and phase.
@@ -1815,8 +1817,8 @@ def _k_motion(motion, lanes, dt):
 def _k_polygons_apart(xa, ya, ca, sa, la, wa, dxa, dya, xb, yb, cb, sb, lb, wb, dxb, dyb):
     # _polygons_apart's test (its docstring says why it holds) for rectangles a and b given as
     # (x, y, cos, sin, half length, half width, displacement x, y); the slack covers any rounding
-    slack = 1e-6 + 1e-9 * (abs(xa) + abs(ya) + abs(xb) + abs(yb) + la + wa + lb + wb + abs(dxa) + abs(dya)
-                           + abs(dxb) + abs(dyb))
+    slack = _k_slack(abs(xa) + abs(ya) + abs(xb) + abs(yb) + la + wa + lb + wb + abs(dxa) + abs(dya)
+                     + abs(dxb) + abs(dyb))
     rx, ry = dxa - dxb, dya - dyb
     for axis in range(4):
         if axis == 0:
@@ -1857,8 +1859,7 @@ def _k_collision_pairs(facts, dt):
         return False, pairs
     # One slack for the frame, as _collisions computes it: _slack(the largest coordinate, twice the
     # largest half diagonal, the largest move).
-    size = np.abs(facts[:, :2]).max() + 2 * facts[:, 4].max() + np.abs(facts[:, 3] * dt).max()
-    slack = 1e-6 + 1e-9 * size
+    slack = _k_slack(np.abs(facts[:, :2]).max() + 2 * facts[:, 4].max() + np.abs(facts[:, 3] * dt).max())
     count = 0
     cos, sin = np.cos(facts[:, 2]), np.sin(facts[:, 2])
     for i in range(n):
@@ -1981,7 +1982,7 @@ def _lane_rows(network, frame: _Frame, attributes: bool):
     return indexes, lanes, rows, row_of
 
 
-def _motion_row(lane, kind: int, length: float, heading: float | None) -> list | None:
+def _motion_row(lane, kind: int, length: float) -> list | None:
     """The lane's row of the table _k_motion reads, or None where a number is not a finite float (or an
     int, or an int64 start below 2**53, which convert exactly) or an array not a 2-vector."""
     def vector(a):
@@ -2021,8 +2022,7 @@ def _motion_lanes(network, frame: _Frame):
     cached = network.__dict__.get("_fastsim_motion_lanes")
     if cached is None or cached[0] is not network._fastsim_lanes:
         found = None
-        rows = [_motion_row(lane, kind, length, heading) if kind else None
-                for lane, (_, kind, length, heading) in zip(lanes, facts)]
+        rows = [_motion_row(lane, kind, length) if kind else None for lane, (_, kind, length, _) in zip(lanes, facts)]
         kinds = [kind for _, kind, _, _ in facts]
         if lanes and None not in rows and (CIRCULAR not in kinds or _NORM_IS_SQRT_DOT):
             found = (indexes, lanes, np.array(rows, dtype=float), kinds, frozenset(type(lane) for lane in lanes))
@@ -2395,8 +2395,7 @@ class FastRoad(Road):
         if not moved:
             self._step_one_by_one(dt, frame, closest)
         vehicles, everything = self.vehicles, self.vehicles + self.objects
-        if vehicles and len(everything) >= 2 and not (
-                compilable and frame.intact and _compiled_collisions(self, dt, checks)):
+        if vehicles and len(everything) >= 2 and not (compilable and _compiled_collisions(self, dt, checks)):
             _collisions(vehicles, everything, dt, checks if frame.intact else None)
 
     def _step_one_by_one(self, dt: float, frame: _Frame, closest: bool) -> None:

@@ -4018,7 +4018,7 @@ def test_lane_kernels_equal_the_lane_methods():
               CircularLane([1.5, -2.0], 12.0, 3.0, -1.0, clockwise=False), CircularLane([0, 0], 7.0, -3.0, 3.0)]
     kinds = {type(lane) for lane in lanes}
     assert kinds == {StraightLane, SineLane, CircularLane}
-    rows = [fastsim._motion_row(lane, fastsim._LANE_KINDS[type(lane)], float(lane.length), None) for lane in lanes]
+    rows = [fastsim._motion_row(lane, fastsim._LANE_KINDS[type(lane)], float(lane.length)) for lane in lanes]
     assert None not in rows
     table = np.array(rows)
     rng = np.random.default_rng(13)
@@ -4054,6 +4054,13 @@ def test_motion_lanes_refuse_what_the_kernel_cannot_compute():
     assert fastsim._motion_lanes(network, frame) is None
     lane.length = original
     network._fastsim_lanes = None
+    known_class = type(lane)
+    lane.__class__ = type("OtherLane", (known_class,), {})  # a lane class fastsim does not know
+    network._fastsim_lanes = None
+    assert fastsim._motion_lanes(network, frame) is None
+    lane.__class__ = known_class
+    network._fastsim_lanes = None
+    assert fastsim._motion_lanes(network, frame) is not None
     frame.lane_types = frozenset({StraightLane, SineLane})  # CircularLane's methods replaced
     assert fastsim._motion_lanes(network, frame) is None
 
