@@ -89,12 +89,13 @@ give a lone float (checked at import), np.dot's fused multiply-add is emulated e
 an axis get their coordinates and closest lanes from exact float formulas. The section's comment says
 what is reordered and why that is safe. `fastsim.BATCH = False` turns the batched frames off.
 
-5. Compiled frames: on such a frame whose lanes all lie along the axes on one road segment (highway-v0,
-highway-fast), the IDM vehicles' whole act(), every vehicle's motion and closest lane, and the collision
-filter run as numba kernels, vehicle by vehicle in the stock order: section 2's statements on the same
-doubles (numba without fastmath fuses and reorders nothing; its C-library arcsin, arctan, tan, sin, cos
-and pow are checked against numpy's at import, and the kernels are off where one differs). The
-section's comment lists what they take and what they leave to section 4. `fastsim.KERNELS = False`
+5. Compiled frames: on a frame of any size on a network of known lanes (all four scenarios), the IDM
+vehicles' whole act(), every vehicle's motion and closest lane, the collision filter, and the road
+rules' predictions and pre-check run as numba kernels, vehicle by vehicle in the stock order: section
+2's statements on the same doubles (numba without fastmath fuses and reorders nothing; its C-library
+arcsin, arctan, tan, sin, cos and pow are checked against numpy's at import, and the kernels are off
+where one differs). An act the kernel cannot take (the ego's, a lane's end) runs its copy in between.
+The section's comment lists what they take and what they leave to section 4. `fastsim.KERNELS = False`
 turns them off.
 
 Assumptions (all hold in highway-env 1.12.1): Vehicle.act() changes no vehicle's position, speed,
@@ -1496,14 +1497,20 @@ def _batched_closest_lanes(x: np.ndarray, y: np.ndarray, heading: np.ndarray, fr
 # 5. Compiled frames: the IDM vehicles' act(), the motion and the collision filter as numba kernels
 # --------------------------------------------------------------------------------------------------
 # After section 4 a highway-v0 frame is still per-vehicle Python: MOBIL's lane decisions, the neighbour
-# searches, gathering the batch, storing the motion, the collision filter. Where a frame's lanes all lie
-# along the axes on one road segment (so every lane coordinate is float arithmetic, see _axis_aligned),
-# the vehicles that run other copies (the ego) come before all IDM vehicles, and nothing odd is on the
-# road, the IDM vehicles' whole act() runs compiled, vehicle by vehicle in the stock order, on arrays
-# gathered once (_k_idm_acts); in Road.step() the motion and closest lanes (_k_motion) and _collisions'
-# filter (_k_collision_pairs) likewise. The kernels are section 2's copies and _collisions' filter,
-# statement for statement, on the same doubles (the comments name the code each block follows). What
-# makes that exact:
+# searches, gathering the batch, storing the motion, the collision filter; and the roundabout's and the
+# intersection's frames are too small for section 4 at all. Where every lane of the network is a known
+# one (_motion_lanes: straight, sine, circular, on any road segments) and nothing odd is on the road, the
+# kernels take a frame of any size:
+# * Road.act(): the IDM vehicles' whole act(), vehicle by vehicle in the stock order, on arrays gathered
+#   once (_k_idm_acts). It stops where a vehicle's act is not its to run: another class's copy (the
+#   ego's), a target lane past its end (follow_road's next_lane walks the graph and may draw a random
+#   road), MOBIL on a route that names its lane; that vehicle's copy runs in Python, and the kernel goes
+#   on from the next one, reading the target lane the copy chose (_compiled_acts).
+# * Road.step(): the motion and closest lanes (_k_motion), and _collisions' filter (_k_collision_pairs).
+# * RegulatedRoad.enforce_road_rules(): the vehicles' predictions along their routes (_k_predictions)
+#   and the spherical pre-check of every pair (_k_apart).
+# The kernels are section 2's copies and _collisions' filter, statement for statement, on the same doubles
+# (the comments name the code each block follows). What makes that exact:
 # * numba compiles without fastmath: + - * / and comparisons are the IEEE operations Python does, none
 #   fused or reordered, and float % is Python's.
 # * arcsin, arctan, tan, sin, cos and pow come from the C library in compiled code, where numpy may use
@@ -1512,12 +1519,10 @@ def _batched_closest_lanes(x: np.ndarray, y: np.ndarray, heading: np.ndarray, fr
 #   bench/results/exactness_probe.json: libm's tan, arcsin, arctan and pow differ from numpy's there).
 # * desired_gap's np.dot must be the unfused rule (_DOT_RULE): no fused multiply-add to emulate.
 # * a StraightLane's two np.dot are then the unfused rule for any direction, and CircularLane's norm
-#   is sqrt of that rule (_NORM_IS_SQRT_DOT), so Road.step()'s motion kernel takes any network of known
-#   lanes (straight, sine, circular: the roundabout's and the intersection's too) and frames of any size:
-#   _motion_lanes, _k_lane_coords, _k_lane_heading. Their acts stay the copies (routes, next_lane and
-#   the road rules have no kernel).
-# Anything a kernel cannot take (a lane's end, a number that is not finite, an impact to apply) returns
-# "no" before anything is stored, and the frame runs section 4's path (or the copies) instead.
+#   is sqrt of that rule (_NORM_IS_SQRT_DOT): _k_lane_coords, _k_lane_heading and _k_lane_position
+#   compute every known lane's methods.
+# Anything a kernel cannot take (a number that is not finite, an impact to apply) returns "no" before
+# anything is stored, and the frame runs section 4's path (or the copies) instead.
 
 KERNELS = True  # False: no compiled frames (the tests compare both)
 
@@ -1530,18 +1535,24 @@ else:  # pragma: no cover - numba is in requirements.txt; without it the compile
 _k_slack = _jit(_slack)  # the filters' room for rounding, in the kernels
 
 # Columns of the lane table (one row per lane, in the network's order) and of the vehicle table.
-# The last nine columns are for _k_motion's lanes of any known kind (_motion_lanes): the kind, a circular
-# lane's centre, radius, start phase and direction, a sine lane's amplitude, pulsation and phase.
+# L_KIND and after: the lane's kind, a circular lane's centre, radius, start phase and direction, a sine
+# lane's amplitude, pulsation and phase (_motion_row), and the road segment (from, to) it lies on.
 (L_SX, L_SY, L_C0, L_C1, L_L0, L_L1, L_LENGTH, L_HEADING, L_WIDTH, L_LIMIT, L_HAS_LIMIT, L_FORBIDDEN,
  L_VEHICLE_LENGTH, L_LEFT, L_RIGHT, L_KIND, L_CX, L_CY, L_RADIUS, L_START_PHASE, L_DIRECTION, L_AMPLITUDE,
- L_PULSATION, L_PHASE, L_COLUMNS) = range(25)
-(V_X, V_Y, V_SPEED, V_HEADING, V_TARGET_SPEED, V_TIMER, V_DELTA, V_LANE, V_TARGET, V_IDM, V_LANE_CHANGE,
- V_COMFORT_ACC_MAX, V_COMFORT_ACC_MIN, V_DISTANCE_WANTED, V_TIME_WANTED, V_POLITENESS, V_MIN_ACC_GAIN,
- V_MAX_BRAKING_IMPOSED, V_LANE_CHANGE_DELAY, V_ACC_MAX, V_TAU_PURSUIT, V_KP_LATERAL, V_KP_HEADING,
- V_LENGTH, V_MAX_STEERING, V_COLUMNS) = range(26)
+ L_PULSATION, L_PHASE, L_SEGMENT, L_COLUMNS) = range(26)
+# V_ACT: 1 the vehicle's act() runs in the kernel (an IDM vehicle), 0 it does nothing (a crashed one),
+# -1 its copy runs in Python, the kernel stopping there (_compiled_acts). V_ROUTE: 1 where MOBIL would
+# read the route's lane (route[0][2] is not None), which the kernel leaves to the copy.
+(V_X, V_Y, V_SPEED, V_HEADING, V_TARGET_SPEED, V_TIMER, V_DELTA, V_LANE, V_TARGET, V_ACT, V_LANE_CHANGE,
+ V_ROUTE, V_COMFORT_ACC_MAX, V_COMFORT_ACC_MIN, V_DISTANCE_WANTED, V_TIME_WANTED, V_POLITENESS,
+ V_MIN_ACC_GAIN, V_MAX_BRAKING_IMPOSED, V_LANE_CHANGE_DELAY, V_ACC_MAX, V_TAU_PURSUIT, V_KP_LATERAL,
+ V_KP_HEADING, V_LENGTH, V_MAX_STEERING, V_COLUMNS) = range(27)
+# Columns of the acts' output: the target lane (a lane row), the timer reset, steering, acceleration.
+O_TARGET, O_RESET, O_STEERING, O_ACCELERATION, O_COLUMNS = range(5)
 _IDM_COLUMNS = ("COMFORT_ACC_MAX", "COMFORT_ACC_MIN", "DISTANCE_WANTED", "TIME_WANTED", "POLITENESS",
                 "LANE_CHANGE_MIN_ACC_GAIN", "LANE_CHANGE_MAX_BRAKING_IMPOSED", "LANE_CHANGE_DELAY", "ACC_MAX",
                 "TAU_PURSUIT", "KP_LATERAL", "KP_HEADING", "LENGTH", "MAX_STEERING_ANGLE")
+_GET_IDM_COLUMNS = operator.attrgetter(*_IDM_COLUMNS)
 
 
 @_jit
@@ -1572,7 +1583,7 @@ def _k_wrap_to_pi(x):
 
 @_jit
 def _k_coords(lanes, lane, x, y):
-    # _axis_coordinates: StraightLane.local_coordinates on a lane along an axis
+    # StraightLane.local_coordinates: its two np.dot as the unfused rule, (0.0 + dx * c0) + dy * c1
     dx, dy = x - lanes[lane, L_SX], y - lanes[lane, L_SY]
     return 0.0 + dx * lanes[lane, L_C0] + dy * lanes[lane, L_C1], 0.0 + dx * lanes[lane, L_L0] + dy * lanes[lane, L_L1]
 
@@ -1666,7 +1677,7 @@ def _k_acceleration(table, lanes, s_all, owner, ego, front):
 
 @_jit
 def _k_mobil(table, lanes, s_all, on_all, i, lane_index):
-    # _mobil, without a route (the gathering leaves a vehicle with a route to section 4)
+    # _mobil, without its route check (where the route names a lane, _k_idm_acts leaves the act to the copy)
     new_preceding, new_following, _ = _k_neighbours(s_all, on_all, i, lane_index)
     new_following_a = _k_acceleration(table, lanes, s_all, i, new_following, new_preceding)
     new_following_pred_a = _k_acceleration(table, lanes, s_all, i, new_following, i)
@@ -1686,7 +1697,7 @@ def _k_mobil(table, lanes, s_all, on_all, i, lane_index):
 def _k_steering(table, lanes, i, target_lane, s_t, r_t):
     # steering_control (lateral_offset 0) and IDMVehicle.act's np.clip of it
     speed, heading = table[i, V_SPEED], table[i, V_HEADING]
-    lane_future_heading = lanes[target_lane, L_HEADING]  # StraightLane.heading_at
+    lane_future_heading = _k_lane_heading(lanes, target_lane, s_t + speed * table[i, V_TAU_PURSUIT])
     lateral_speed_command = -table[i, V_KP_LATERAL] * r_t
     speed = _k_not_zero(speed)
     heading_command = np.arcsin(_k_clip(lateral_speed_command / speed, -1.0, 1.0))
@@ -1699,50 +1710,63 @@ def _k_steering(table, lanes, i, target_lane, s_t, r_t):
 
 
 @_jit
-def _k_idm_acts(table, lanes):
-    """The act() of every IDM vehicle (table[:, V_IDM] == 1), in order: (ok, target lanes, timer reset,
-    steering, acceleration). ok is False, with nothing to store, where a lane ends or a number is odd."""
-    n = table.shape[0]
-    n_lanes = lanes.shape[0]
-    targets = np.empty(n, np.int64)
-    reset = np.zeros(n, np.bool_)
-    steering = np.zeros(n)
-    acceleration = np.zeros(n)
-    for v in range(n):
-        targets[v] = int(table[v, V_TARGET])
-    # Every vehicle's coordinates on every lane, and whether it is on the lane for the neighbour search.
+def _k_lane_positions(table, lanes):
+    """Every vehicle's coordinates on every lane, and whether it is on the lane for the neighbour search
+    (AbstractLane.on_lane with margin 1, width_at being the width): (ok, s, r, on), each (lanes, vehicles).
+    ok is False where a number of the table is not finite, or an IDM vehicle's ACC_MAX or
+    MAX_STEERING_ANGLE is not positive (the clip bounds: the sign of a zero result would be numpy's)."""
+    n, n_lanes = table.shape[0], lanes.shape[0]
     s_all = np.empty((n_lanes, n))
     r_all = np.empty((n_lanes, n))
     on_all = np.zeros((n_lanes, n), np.bool_)
+    if not np.isfinite(table).all():
+        return False, s_all, r_all, on_all
+    for v in range(n):
+        if table[v, V_ACT] == 1.0 and not (table[v, V_ACC_MAX] > 0 and table[v, V_MAX_STEERING] > 0):
+            return False, s_all, r_all, on_all
     for lane in range(n_lanes):
         half = lanes[lane, L_WIDTH] / 2 + 1.0  # width / 2 + margin
         rear, front = -lanes[lane, L_VEHICLE_LENGTH], lanes[lane, L_LENGTH] + lanes[lane, L_VEHICLE_LENGTH]
         for v in range(n):
-            s, r = _k_coords(lanes, lane, table[v, V_X], table[v, V_Y])
+            s, r = _k_lane_coords(lanes, lane, table[v, V_X], table[v, V_Y])
             s_all[lane, v], r_all[lane, v] = s, r
             on_all[lane, v] = abs(r) <= half and rear <= s < front
-    for i in range(n):
-        if table[i, V_IDM] != 1.0:
-            continue
-        lane_i = int(table[i, V_LANE])
-        # follow_road: a target lane past its end needs network.next_lane: not here
-        target = targets[i]
+    return True, s_all, r_all, on_all
+
+
+@_jit
+def _k_idm_acts(table, lanes, s_all, r_all, on_all, out, start):
+    """The act() of the vehicles from `start` on, in order, into `out` (rows of O_TARGET, O_RESET,
+    O_STEERING, O_ACCELERATION; O_TARGET holds every vehicle's target lane on entry). Returns the first
+    vehicle whose act() the kernel leaves to its copy, its row of `out` untouched (a vehicle of another
+    class, a target lane past its end, which needs network.next_lane, MOBIL on a route's lane, or a
+    result that is not finite), or the number of vehicles when it did them all."""
+    n = table.shape[0]
+    for i in range(start, n):
+        if table[i, V_ACT] == 0.0:
+            continue  # crashed: IDMVehicle.act returns at once
+        if table[i, V_ACT] != 1.0:
+            return i
+        lane_i, target = int(table[i, V_LANE]), int(out[i, O_TARGET])
+        # follow_road: a target lane past its end (AbstractLane.after_end) needs network.next_lane
         if s_all[target, i] > lanes[target, L_LENGTH] - lanes[target, L_VEHICLE_LENGTH] / 2:
-            return False, targets, reset, steering, acceleration
+            return i
+        new_target, reset = target, False
         # _change_lane_policy
         if table[i, V_LANE_CHANGE] == 1.0:
             if lane_i != target:
-                # (one road segment: lane_index[:2] == target_lane_index[:2]) abort if another vehicle
-                # changes into the same lane too close ahead
-                for v in range(n):
-                    if v != i and int(table[v, V_LANE]) != targets[i] and targets[v] == targets[i]:
-                        d = s_all[lane_i, v] - s_all[lane_i, i]
-                        d_star = _k_desired_gap(table, i, i, v)
-                        if 0 < d < d_star:
-                            targets[i] = lane_i
-                            break
+                # on the target's road segment (lane_index[:2] == target_lane_index[:2]), abort if
+                # another vehicle changes into the same lane too close ahead
+                if lanes[lane_i, L_SEGMENT] == lanes[target, L_SEGMENT]:
+                    for v in range(n):
+                        if v != i and int(table[v, V_LANE]) != target and int(out[v, O_TARGET]) == target:
+                            d = s_all[lane_i, v] - s_all[lane_i, i]
+                            d_star = _k_desired_gap(table, i, i, v)
+                            if 0 < d < d_star:
+                                new_target = lane_i
+                                break
             elif table[i, V_LANE_CHANGE_DELAY] < table[i, V_TIMER]:  # utils.do_every
-                reset[i] = True  # self.timer = 0
+                reset = True  # self.timer = 0
                 for side in (L_LEFT, L_RIGHT):  # network.side_lanes: id - 1, then id + 1
                     candidate = int(lanes[lane_i, side])
                     if candidate < 0 or lanes[candidate, L_FORBIDDEN]:
@@ -1753,31 +1777,34 @@ def _k_idm_acts(table, lanes):
                         continue
                     if abs(table[i, V_SPEED]) < 1:
                         continue
+                    if table[i, V_ROUTE] == 1.0:
+                        return i  # _mobil's route check reads lane ids: the copy's
                     if _k_mobil(table, lanes, s_all, on_all, i, candidate):
-                        targets[i] = candidate
+                        new_target = candidate
         # _idm_control: steering towards the target lane, IDM on the current and the target lane
-        target = targets[i]
-        steering[i] = _k_steering(table, lanes, i, target, s_all[target, i], r_all[target, i])
+        steering = _k_steering(table, lanes, i, new_target, s_all[new_target, i], r_all[new_target, i])
         front, _, _ = _k_neighbours(s_all, on_all, i, lane_i)
         a = _k_acceleration(table, lanes, s_all, i, i, front)
-        if lane_i != target:
-            front, _, _ = _k_neighbours(s_all, on_all, i, target)
+        if lane_i != new_target:
+            front, _, _ = _k_neighbours(s_all, on_all, i, new_target)
             target_a = _k_acceleration(table, lanes, s_all, i, i, front)
             if target_a < a:
                 a = target_a  # min(acceleration, target_idm_acceleration)
-        acceleration[i] = _k_clip(a, -table[i, V_ACC_MAX], table[i, V_ACC_MAX])
-        if not (np.isfinite(steering[i]) and np.isfinite(acceleration[i])):
-            return False, targets, reset, steering, acceleration
-    return True, targets, reset, steering, acceleration
+        acceleration = _k_clip(a, -table[i, V_ACC_MAX], table[i, V_ACC_MAX])
+        if not (np.isfinite(steering) and np.isfinite(acceleration)):
+            return i
+        out[i, O_TARGET], out[i, O_RESET], out[i, O_STEERING], out[i, O_ACCELERATION] = \
+            new_target, reset, steering, acceleration
+    return n
 
 
 @_jit
 def _k_motion(motion, lanes, dt):
     """Vehicle.step's bicycle model after clip_actions, then on_state_update's closest lane, for rows of
     (steering, acceleration, speed, heading, x, y, LENGTH / 2) and lanes of _motion_lanes:
-    (ok, rows of (x, y, heading, speed, the coordinates s, r on the closest lane), closest lanes)."""
+    (ok, rows of (x, y, heading, speed), closest lanes)."""
     n = motion.shape[0]
-    out = np.empty((n, 6))
+    out = np.empty((n, 4))
     closest = np.empty(n, np.int64)
     if not np.isfinite(motion).all():
         return False, out, closest
@@ -1806,7 +1833,6 @@ def _k_motion(motion, lanes, dt):
                 return False, out, closest
             if best < 0 or distance < best_distance:
                 best, best_distance = lane, distance
-                out[i, 4], out[i, 5] = s, r
         closest[i] = best
         if not (np.isfinite(new_x) and np.isfinite(new_y) and np.isfinite(new_heading) and np.isfinite(out[i, 3])):
             return False, out, closest
@@ -1880,6 +1906,96 @@ def _k_collision_pairs(facts, dt):
 
 
 @_jit
+def _k_lane_position(lanes, lane, s):
+    # lane.position(s, 0) for a lane of _motion_lanes, as _predict_constant_speed computes it (lane.py)
+    kind = lanes[lane, L_KIND]
+    if kind == CIRCULAR:
+        # center + (radius - lateral * direction) * [cos(phi), sin(phi)], phi = direction * s / radius + start_phase
+        direction = lanes[lane, L_DIRECTION]
+        phi = direction * s / lanes[lane, L_RADIUS] + lanes[lane, L_START_PHASE]
+        radius = lanes[lane, L_RADIUS] - 0.0 * direction
+        return lanes[lane, L_CX] + radius * np.cos(phi), lanes[lane, L_CY] + radius * np.sin(phi)
+    lateral = 0.0
+    if kind == SINE:
+        # the straight one, at lateral + amplitude * sin(pulsation * s + phase)
+        lateral = lateral + lanes[lane, L_AMPLITUDE] * np.sin(lanes[lane, L_PULSATION] * s + lanes[lane, L_PHASE])
+    # start + longitudinal * direction + lateral * direction_lateral
+    return (lanes[lane, L_SX] + s * lanes[lane, L_C0] + lateral * lanes[lane, L_L0],
+            lanes[lane, L_SY] + s * lanes[lane, L_C1] + lateral * lanes[lane, L_L1])
+
+
+@_jit
+def _k_predictions(lanes, vehicles, routes, route_lengths, times):
+    """_predict_constant_speed for rows of (x, y, speed, lane) and their routes (rows of lanes with
+    route_head's lane ids filled in, -1 where the graph has no such lane; route_lengths of them each),
+    lanes of _motion_lanes: (done, positions (vehicles, times, 2), headings (vehicles, times)). done[i] is
+    False where the prediction reaches a lane the graph lacks (the stock code raises there) or a number
+    is not finite."""
+    m, n_times = vehicles.shape[0], times.shape[0]
+    positions = np.empty((m, n_times, 2))
+    headings = np.empty((m, n_times))
+    done = np.zeros(m, np.bool_)
+    if not np.isfinite(times).all():
+        return done, positions, headings
+    for i in range(m):
+        if not (np.isfinite(vehicles[i]).all() and routes[i, 0] >= 0):
+            continue
+        # coordinates = vehicle.lane.local_coordinates(vehicle.position)
+        s_0, _ = _k_lane_coords(lanes, int(vehicles[i, 3]), vehicles[i, 0], vehicles[i, 1])
+        done[i] = True
+        for t in range(n_times):
+            # RoadNetwork.position_heading_along_route(route, coordinates[0] + speed * t, 0, lane_index)
+            longitudinal = s_0 + vehicles[i, 2] * times[t]
+            k = 0
+            lane = routes[i, 0]
+            while k + 1 < route_lengths[i] and longitudinal > lanes[lane, L_LENGTH]:
+                longitudinal -= lanes[lane, L_LENGTH]
+                k += 1
+                lane = routes[i, k]
+                if lane < 0:
+                    break
+            if lane < 0:
+                done[i] = False
+                break
+            x, y = _k_lane_position(lanes, lane, longitudinal)
+            heading = _k_lane_heading(lanes, lane, longitudinal)
+            if not (np.isfinite(x) and np.isfinite(y) and np.isfinite(heading)):
+                done[i] = False
+                break
+            positions[i, t, 0], positions[i, t, 1], headings[i, t] = x, y, heading
+    return done, positions, headings
+
+
+@_jit
+def _k_apart(a, reach):
+    """FastRegulatedRoad._apart's matrices for predicted positions a (vehicles, times, 2) and reach[i] =
+    vehicle i's LENGTH: near[i, j, t] unless |a[j, t] - a[i, t]| > reach[i] + slack, the slack covering
+    any rounding of the distance, and apart[i, j] when near at no time t (every time is near where a
+    number is not finite): (apart, near)."""
+    m, n_times = a.shape[0], a.shape[1]
+    apart = np.zeros((m, m), np.bool_)
+    near = np.ones((m, m, n_times), np.bool_)
+    if not (np.isfinite(a).all() and np.isfinite(reach).all()):
+        return apart, near
+    top = 0.0
+    for i in range(m):
+        for t in range(n_times):
+            top = max(top, abs(a[i, t, 0]), abs(a[i, t, 1]))
+    slack = _k_slack(2 * top + np.abs(reach).max())
+    for i in range(m):
+        for j in range(m):
+            far = True
+            for t in range(n_times):
+                dx, dy = a[j, t, 0] - a[i, t, 0], a[j, t, 1] - a[i, t, 1]
+                if math.sqrt(dx * dx + dy * dy) > reach[i] + slack:
+                    near[i, j, t] = False
+                else:
+                    far = False
+            apart[i, j] = far
+    return apart, near
+
+
+@_jit
 def _k_functions(x, exponent):
     """arcsin, arctan, tan, sin, cos, pow, %, x * x and arctan2 as the kernels compute them, for
     _kernels_exact."""
@@ -1932,54 +2048,16 @@ def _warm_up() -> None:
     lanes[0, L_LENGTH], lanes[0, L_LEFT], lanes[0, L_RIGHT] = 100.0, -1.0, -1.0
     table = np.ones((1, V_COLUMNS))
     table[0, V_LANE] = table[0, V_TARGET] = 0.0
-    _k_idm_acts(table, lanes)
+    _k_idm_acts(table, lanes, *_k_lane_positions(table, lanes)[1:], np.zeros((1, O_COLUMNS)), 0)
     _k_motion(np.zeros((1, 7)) + 1.0, lanes, 0.1)
+    _k_predictions(lanes, np.zeros((1, 4)), np.zeros((1, 1), np.int64), np.ones(1, np.int64), np.ones(2))
+    _k_apart(np.zeros((2, 2, 2)), np.ones(2))
     _k_collision_pairs(np.ones((2, 9)), 0.1)
     _k_polygons_apart(*[1.0] * 16)
 
 
 if _KERNELS_EXACT:
     _warm_up()
-
-
-def _lane_rows(network, frame: _Frame, attributes: bool):
-    """(lane indexes, lanes, the lane table, {lane index: row}) for a network of lanes along the axes on
-    one road segment, else None. The geometry and the side lanes are kept on the network until add_lane;
-    with `attributes`, the lanes' width, speed limit, forbidden flag and VEHICLE_LENGTH are read now."""
-    if StraightLane not in frame.lane_types or type(network).side_lanes is not RoadNetwork.side_lanes:
-        return None
-    cached = network.__dict__.get("_fastsim_kernel_lanes")
-    if cached is None or cached[0] is not network._fastsim_lanes:
-        table = network._axis_table(frame.lane_types)
-        found = None
-        if table is not None and len({index[:2] for index in table[0]}) == 1:  # one segment: see _k_idm_acts
-            indexes, lanes, sx, sy, c0, c1, l0, l1, length, heading = table
-            rows = np.zeros((len(lanes), L_COLUMNS))
-            rows[:, L_SX], rows[:, L_SY], rows[:, L_C0], rows[:, L_C1] = sx, sy, c0, c1
-            rows[:, L_L0], rows[:, L_L1], rows[:, L_LENGTH], rows[:, L_HEADING] = l0, l1, length, heading
-            row_of = {index: k for k, index in enumerate(indexes)}
-            for k, index in enumerate(indexes):
-                side = RoadNetwork.side_lanes(network, index)  # id - 1, then id + 1, on the same segment
-                left = [row_of[s] for s in side if s[2] == index[2] - 1]
-                right = [row_of[s] for s in side if s[2] == index[2] + 1]
-                rows[k, L_LEFT], rows[k, L_RIGHT] = (left or [-1])[0], (right or [-1])[0]
-            found = (indexes, lanes, rows, row_of)
-        cached = network.__dict__["_fastsim_kernel_lanes"] = (network._fastsim_lanes, found)
-    found = cached[1]
-    if found is None or not attributes:
-        return found
-    indexes, lanes, rows, row_of = found
-    rows = rows.copy()
-    for k, lane in enumerate(lanes):
-        limit, width, vehicle_length, forbidden = lane.speed_limit, lane.width, lane.VEHICLE_LENGTH, lane.forbidden
-        if (type(width) not in _NUMBER or type(vehicle_length) not in _NUMBER or type(forbidden) is not bool
-                or (limit is not None and (type(limit) not in _NUMBER or not limit > 0))):
-            return None
-        rows[k, L_WIDTH], rows[k, L_VEHICLE_LENGTH], rows[k, L_FORBIDDEN] = width, vehicle_length, forbidden
-        rows[k, L_HAS_LIMIT], rows[k, L_LIMIT] = limit is not None, 0.0 if limit is None else limit
-    if not np.isfinite(rows).all():
-        return None
-    return indexes, lanes, rows, row_of
 
 
 def _motion_row(lane, kind: int, length: float) -> list | None:
@@ -2014,10 +2092,10 @@ def _motion_row(lane, kind: int, length: float) -> list | None:
     return row if all(math.isfinite(v) for v in row) else None
 
 
-def _motion_lanes(network, frame: _Frame):
-    """(lane indexes, lanes, their rows for _k_motion, their kinds) when every lane of the network is a
-    StraightLane, SineLane or CircularLane running highway-env's own methods on numbers _motion_row
-    takes, else None. Kept on the network until add_lane."""
+def _motion_lanes(network, lane_types: frozenset):
+    """(lane indexes, lanes, their rows for the kernels, {lane index: row}) when every lane of the network
+    is a StraightLane, SineLane or CircularLane running highway-env's own methods (its class in
+    lane_types) on numbers _motion_row takes, else None. Kept on the network until add_lane."""
     indexes, lanes, _, facts = network._lane_table()
     cached = network.__dict__.get("_fastsim_motion_lanes")
     if cached is None or cached[0] is not network._fastsim_lanes:
@@ -2025,89 +2103,151 @@ def _motion_lanes(network, frame: _Frame):
         rows = [_motion_row(lane, kind, length) if kind else None for lane, (_, kind, length, _) in zip(lanes, facts)]
         kinds = [kind for _, kind, _, _ in facts]
         if lanes and None not in rows and (CIRCULAR not in kinds or _NORM_IS_SQRT_DOT):
-            found = (indexes, lanes, np.array(rows, dtype=float), kinds, frozenset(type(lane) for lane in lanes))
+            row_of = {index: k for k, index in enumerate(indexes)}
+            found = (indexes, lanes, np.array(rows, dtype=float), row_of, frozenset(type(lane) for lane in lanes))
         cached = network.__dict__["_fastsim_motion_lanes"] = (network._fastsim_lanes, found)
     found = cached[1]
-    if found is None or not found[4] <= frame.lane_types:
+    if found is None or not found[4] <= lane_types:
         return None  # (a lane class whose methods were replaced since)
     return found[:4]
 
 
+_LANE_ATTRIBUTES = operator.attrgetter("width", "speed_limit", "VEHICLE_LENGTH", "forbidden")
+
+
+def _act_lanes(network, frame: _Frame, attributes: bool):
+    """(lane indexes, lanes, the lane table, {lane index: row}) for _k_idm_acts: _motion_lanes' rows with
+    each lane's side lanes and road segment (kept on the network until add_lane) and, with `attributes`,
+    its width, speed limit, forbidden flag and VEHICLE_LENGTH, read now (the rows are rebuilt when one of
+    them is not the object it was); None where _motion_lanes refuses the network or an attribute is not
+    a number the kernel computes with exactly."""
+    if type(network).side_lanes is not RoadNetwork.side_lanes:
+        return None
+    motion = _motion_lanes(network, frame.lane_types)
+    if motion is None:
+        return None
+    indexes, lanes, motion_rows, row_of = motion
+    cached = network.__dict__.get("_fastsim_act_lanes")
+    if cached is None or cached[0] is not motion_rows:
+        rows = motion_rows.copy()
+        segments = {}
+        found = (indexes, lanes, rows, row_of)
+        for k, index in enumerate(indexes):
+            side = RoadNetwork.side_lanes(network, index)  # id - 1, then id + 1, on the same segment
+            left = [row_of.get(s) for s in side if s[2] == index[2] - 1]
+            right = [row_of.get(s) for s in side if s[2] == index[2] + 1]
+            if None in left or None in right:
+                found = None  # a side lane the graph does not hold
+                break
+            rows[k, L_LEFT], rows[k, L_RIGHT] = (left or [-1])[0], (right or [-1])[0]
+            rows[k, L_SEGMENT] = segments.setdefault(index[:2], len(segments))
+        cached = network.__dict__["_fastsim_act_lanes"] = [motion_rows, found, None, None]
+    found = cached[1]
+    if found is None or not attributes:
+        return found
+    values = list(map(_LANE_ATTRIBUTES, found[1]))
+    flat = [value for lane_values in values for value in lane_values]
+    if cached[2] is None or not all(map(operator.is_, flat, cached[2])):
+        indexes, lanes, rows, row_of = found
+        rows = rows.copy()
+        for k, (width, limit, vehicle_length, forbidden) in enumerate(values):
+            if (type(width) not in _NUMBER or type(vehicle_length) not in _NUMBER or type(forbidden) is not bool
+                    or (limit is not None and (type(limit) not in _NUMBER or not limit > 0))):
+                return None
+            rows[k, L_WIDTH], rows[k, L_VEHICLE_LENGTH], rows[k, L_FORBIDDEN] = width, vehicle_length, forbidden
+            rows[k, L_HAS_LIMIT], rows[k, L_LIMIT] = limit is not None, 0.0 if limit is None else limit
+        if not np.isfinite(rows).all():
+            return None
+        cached[2], cached[3] = flat, (indexes, lanes, rows, row_of)
+    return cached[3]
+
+
+def _acts_compilable(vehicles: list) -> bool:
+    """Whether Road.act() may compile this frame's IDM vehicles' acts (section 5), whatever their number."""
+    return BATCH and KERNELS and _KERNELS_EXACT and len(vehicles) >= 1
+
+
 def _compiled_acts(road, frame: _Frame, acts: list) -> bool:
-    """Road.act() with the IDM vehicles' acts compiled (_k_idm_acts); False, with nothing changed, where
-    the frame does not qualify (then section 4's path runs). The other copies (the ego's) run first, in
-    order: they must all come before the first IDM vehicle."""
+    """Road.act() with the IDM vehicles' acts compiled (_k_idm_acts) and the other copies run in Python
+    where they come in the road's order (the ego's copy, or an IDM vehicle's that the kernel leaves to
+    it); False, with nothing changed, where the frame does not qualify (then the copies run)."""
     vehicles = road.vehicles
     if not (KERNELS and _KERNELS_EXACT) or road.objects or not frame.fast_neighbours or frame.points is None:
         return False
     network = frame.network
-    if not isinstance(network, FastRoadNetwork):
-        return False
-    lanes = _lane_rows(network, frame, attributes=True)
+    lanes = _act_lanes(network, frame, attributes=True) if isinstance(network, FastRoadNetwork) else None
     if lanes is None:
         return False
     indexes, lane_objects, lane_table, row_of = lanes
-    first_idm = next((k for k, act in enumerate(acts) if act is _idm_act), len(acts))
-    if any(act is _idm_act for act in acts[:first_idm]) or any(act is not _idm_act for act in acts[first_idm:]):
-        return False
     rows, constants = [], {}
     no_constants = [1.0] * len(_IDM_COLUMNS)  # (read only as an IDM vehicle's own constants)
     for v, act, (x, y) in zip(vehicles, acts, frame.points):
         k = frame.kin(v)
+        if not k or not frame.is_controlled(v):
+            return False
         lane, target = row_of.get(v.lane_index), row_of.get(v.target_lane_index)
-        if lane is None or target is None or v.lane is not lane_objects[lane] or not k:
+        if lane is None or target is None or v.lane is not lane_objects[lane]:
             return False
         # V_X, V_Y, V_SPEED, V_HEADING, V_TARGET_SPEED (a number: act_of checked it for every copy), ...
         row = [x, y, k.speed, k.heading, v.target_speed]
-        if act is _idm_act:
+        route = v.route  # None, or a list of lane indexes (MOBIL reads route[0][2])
+        plain_route = route is None or (type(route) is list and (
+            not route or (type(route[0]) is tuple and len(route[0]) == 3)))
+        if act is _idm_act and type(v.enable_lane_change) is bool and plain_route:
             cls = type(v)
             values = constants.get(cls)
             if values is None:
-                values = constants[cls] = [getattr(cls, name) for name in _IDM_COLUMNS]
-            if type(v.enable_lane_change) is not bool or v.route:
-                return False
-            # ... V_TIMER, V_DELTA, V_LANE, V_TARGET, V_IDM (0: crashed, its act returns at once),
-            # V_LANE_CHANGE, then the class constants
-            row += [v.timer, v.DELTA, lane, target, 0.0 if v.crashed else 1.0, v.enable_lane_change]
+                values = constants[cls] = list(_GET_IDM_COLUMNS(cls))
+            # ... V_TIMER, V_DELTA, V_LANE, V_TARGET, V_ACT (0: crashed, its act returns at once),
+            # V_LANE_CHANGE, V_ROUTE, then the class constants
+            row += [v.timer, v.DELTA, lane, target, 0.0 if v.crashed else 1.0, v.enable_lane_change,
+                    bool(route) and route[0][2] is not None]
             row += values
         else:
-            row += [0.0, 0.0, lane, target, 0.0, 0.0]
+            row += [0.0, 0.0, lane, target, -1.0, 0.0, 0.0]  # its copy runs in Python
             row += no_constants
         rows.append(row)
     table = np.array(rows, dtype=float)
-    idm = table[first_idm:]
-    if not (np.isfinite(table).all() and (idm[:, V_ACC_MAX] > 0).all() and (idm[:, V_MAX_STEERING] > 0).all()):
-        return False
-    # The copies of the leading vehicles (the ego), in order; the kernel then sees their target lanes.
-    for n in range(first_idm):
-        acts[n](vehicles[n], frame)
-        target = row_of.get(vehicles[n].target_lane_index)
-        if target is None:
-            _rest_of_frame(vehicles[first_idm:], frame)
-            return True
-        table[n, V_TARGET] = target
-    ok, targets, reset, steering, acceleration = _k_idm_acts(table, lane_table)
+    ok, s_all, r_all, on_all = _k_lane_positions(table, lane_table)
     if not ok:
-        _rest_of_frame(vehicles[first_idm:], frame)
-        return True
-    targets, reset, steering, acceleration = targets.tolist(), reset.tolist(), steering.tolist(), acceleration.tolist()
-    for n in range(first_idm, len(vehicles)):
-        row = rows[n]
-        if row[V_IDM] != 1.0:
-            continue  # crashed: IDMVehicle.act returns at once
-        v = vehicles[n]
-        if targets[n] != row[V_TARGET]:
-            v.target_lane_index = indexes[targets[n]]
-        if reset[n]:
-            v.timer = 0
-        v.action = {"steering": np.float64(steering[n]), "acceleration": np.float64(acceleration[n])}
+        return False
+    out = np.zeros((len(rows), O_COLUMNS))
+    out[:, O_TARGET] = table[:, V_TARGET]
+    start = 0
+    while start < len(rows):
+        stop = start
+        if rows[start][V_ACT] != -1.0:
+            stop = _k_idm_acts(table, lane_table, s_all, r_all, on_all, out, start)
+            _store_acts(vehicles, rows, out.tolist(), indexes, start, stop)
+            if stop == len(rows):
+                break
+        # The copy of the vehicle the kernel stopped at (or that it never takes), in the road's order;
+        # the kernel then goes on from the next one, reading this one's target lane as their acts would.
+        v = vehicles[stop]
+        acts[stop](v, frame)
+        target = row_of.get(v.target_lane_index)
+        if target is None:  # (a lane of another network): the copies take the rest of the frame
+            for v, act in zip(vehicles[stop + 1:], acts[stop + 1:]):
+                act(v, frame)
+            break
+        out[stop, O_TARGET] = target
+        start = stop + 1
     return True
 
 
-def _rest_of_frame(idm_vehicles: list, frame: _Frame) -> None:
-    """Section 4's path for the IDM vehicles of a frame whose leading copies already ran."""
-    lateral_done = [(v, _idm_lateral(v, frame)) for v in idm_vehicles if not v.crashed]
-    _batched_idm_acts(lateral_done, frame)
+def _store_acts(vehicles: list, rows: list, out: list, indexes: list, start: int, stop: int) -> None:
+    """What _k_idm_acts decided for vehicles start to stop - 1, stored as their acts would."""
+    for n in range(start, stop):
+        row = rows[n]
+        if row[V_ACT] != 1.0:
+            continue  # crashed: IDMVehicle.act returns at once
+        v = vehicles[n]
+        target, reset, steering, acceleration = out[n]
+        if target != row[V_TARGET]:
+            v.target_lane_index = indexes[int(target)]
+        if reset:
+            v.timer = 0
+        v.action = {"steering": np.float64(steering), "acceleration": np.float64(acceleration)}
 
 
 def _steps_compilable(vehicles: list) -> bool:
@@ -2117,34 +2257,31 @@ def _steps_compilable(vehicles: list) -> bool:
     return BATCH and KERNELS and _KERNELS_EXACT and _ARRAYS_EXACT and len(vehicles) >= 1
 
 
-def _compiled_steps(road, hows: list, dt, frame: _Frame) -> bool:
-    """_batched_steps with the bicycle model and the closest lanes compiled (_k_motion); False, with
-    nothing changed, where the frame does not qualify."""
+def _compiled_steps(road, hows: list, dt, frame: _Frame) -> list | None:
+    """_batched_steps with the bicycle model and the closest lanes compiled (_k_motion): the vehicles'
+    new (x, y, heading, speed) as floats; None, with nothing changed, where the frame does not qualify."""
     vehicles = road.vehicles
     if not (KERNELS and _KERNELS_EXACT and frame.fast_closest) or road.record_history:
-        return False
+        return None
     network = frame.network
-    lanes = _motion_lanes(network, frame) if isinstance(network, FastRoadNetwork) else None
+    lanes = _motion_lanes(network, frame.lane_types) if isinstance(network, FastRoadNetwork) else None
     if lanes is None or len({id(v.position) for v in vehicles}) != len(vehicles):
-        return False
-    indexes, lane_objects, lane_table, kinds = lanes
+        return None
+    indexes, lane_objects, lane_table, _ = lanes
     motion, clipped = [], []
     for v in vehicles:
         if v.impact is not None or v.road is not road:
-            return False
+            return None
         steering, acceleration = _clipped_action(v)  # stored below, in the stock order
         clipped.append((steering, acceleration))
         x, y = v.position.tolist()
         motion.append((steering, acceleration, float(v.speed), float(v.heading), x, y, v.LENGTH / 2))
     ok, out, closest = _k_motion(np.array(motion, dtype=float), lane_table, float(dt))
     if not ok:
-        return False
-    # The closest lanes' coordinates, for the next frame's controllers; not where that frame's acts will
-    # be compiled (_compiled_acts computes its own; on highway-v0 filling the memo cost 3 % of a step).
-    compiled_acts = _acts_batchable(vehicles) and _lane_rows(network, frame, attributes=False) is not None
-    memo = None if compiled_acts else frame.memo
-    for v, how, (steering, acceleration), (x, y, heading, speed, s, r), lane in zip(
-            vehicles, hows, clipped, out.tolist(), closest.tolist()):
+        return None
+    states = out.tolist()
+    for v, how, (steering, acceleration), (x, y, heading, speed), lane in zip(
+            vehicles, hows, clipped, states, closest.tolist()):
         if how == 2:
             v.timer += dt  # IDMVehicle.step
         action = v.action
@@ -2154,36 +2291,37 @@ def _compiled_steps(road, hows: list, dt, frame: _Frame) -> bool:
         v.heading = np.float64(heading)
         v.speed = np.float64(speed) if type(v.speed) is np.float64 else speed  # speed += acceleration * dt
         v.lane_index = indexes[lane]
-        v.lane = v_lane = lane_objects[lane]
-        if memo is not None:  # in local_coordinates' types
-            kind = kinds[lane]
-            memo[_memo_key(v_lane, x, y)] = ((s, r) if kind == STRAIGHT else (s, np.float64(r)) if kind == SINE
-                                             else (np.float64(s), np.float64(r)))
-    return True
+        v.lane = lane_objects[lane]
+    return states
 
 
-def _compiled_collisions(road, dt, checks: _Checks) -> bool:
+def _compiled_collisions(road, dt, checks: _Checks, states: list | None = None) -> bool:
     """Road.step's pair loop for a road of vehicles only, the filter of _collisions compiled
     (_k_collision_pairs); False, with nothing done, where a vehicle's collision code or numbers are not
-    the stock ones (then _collisions runs)."""
+    the stock ones (then _collisions runs). states: the (x, y, heading, speed) _compiled_steps just
+    stored, if it moved the vehicles (numbers that pass the checks here)."""
     vehicles = road.vehicles
     if (not (KERNELS and _KERNELS_EXACT) or road.objects or not checks.intact or type(dt) not in _NUMBER
             or RoadObject._is_colliding is not _STOCK_IS_COLLIDING
             or utils.are_polygons_intersecting is not _STOCK_POLYGONS_INTERSECTING):
         return False
     facts, known = [], {}  # class -> its collision code and polygon are the stock ones
-    for v in vehicles:
+    for v, state in zip(vehicles, states or [None] * len(vehicles)):
         # _collisions' and _polygon_facts' conditions, for every vehicle
-        position, heading, speed = v.position, v.heading, v.speed
         cls = type(v)
         stock = known.get(cls)
         if stock is None:
             stock = known[cls] = _stock_collisions(v) and checks.kind(cls).polygon
-        if not (stock and _COLLISION_METHODS.isdisjoint(vars(v))
-                and type(position) is np.ndarray and position.shape == (2,) and type(heading) in _NUMBER
-                and type(speed) in _NUMBER and v.LENGTH > 0 and v.WIDTH > 0):
+        if not (stock and _COLLISION_METHODS.isdisjoint(vars(v)) and v.LENGTH > 0 and v.WIDTH > 0):
             return False
-        x, y = position.tolist()
+        if state is None:
+            position, heading, speed = v.position, v.heading, v.speed
+            if not (type(position) is np.ndarray and position.shape == (2,) and type(heading) in _NUMBER
+                    and type(speed) in _NUMBER):
+                return False
+            x, y = position.tolist()
+        else:
+            x, y, heading, speed = state
         facts.append((x, y, heading, speed, float(v.diagonal) / 2, v.LENGTH / 2, v.WIDTH / 2,
                       bool(v.check_collisions), bool(v.collidable)))
     ok, pairs = _k_collision_pairs(np.array(facts, dtype=float), float(dt))
@@ -2345,10 +2483,11 @@ class FastRoad(Road):
             if not frame.intact:
                 super().act()  # something fastsim relies on was replaced: the stock loop
                 return
-            acts = [frame.act_of(vehicle) for vehicle in self.vehicles] if _acts_batchable(self.vehicles) else ()
-            if acts and None not in acts and _compiled_acts(self, frame, acts):
+            compilable, batchable = _acts_compilable(self.vehicles), _acts_batchable(self.vehicles)
+            acts = [frame.act_of(vehicle) for vehicle in self.vehicles] if compilable or batchable else ()
+            if acts and None not in acts and compilable and _compiled_acts(self, frame, acts):
                 pass  # the IDM vehicles' acts compiled (see "Compiled frames")
-            elif acts and None not in acts:
+            elif acts and None not in acts and batchable:
                 # Every vehicle runs a copy: the lateral decisions in order, then the IDM vehicles'
                 # steering and acceleration in one batch (see "Batched frames").
                 lateral_done = []
@@ -2389,13 +2528,13 @@ class FastRoad(Road):
         batchable = frame.intact and _steps_batchable(self.vehicles)
         compilable = frame.intact and _steps_compilable(self.vehicles)
         hows = [frame.step_of(vehicle, dt) for vehicle in self.vehicles] if batchable or compilable else ()
-        moved = bool(hows) and 0 not in hows and (
-            _compiled_steps(self, hows, dt, frame)
-            or (batchable and _batched_steps(self.vehicles, hows, dt, frame, closest)))
+        states = _compiled_steps(self, hows, dt, frame) if hows and 0 not in hows else None
+        moved = states is not None or (bool(hows) and 0 not in hows and batchable
+                                       and _batched_steps(self.vehicles, hows, dt, frame, closest))
         if not moved:
             self._step_one_by_one(dt, frame, closest)
         vehicles, everything = self.vehicles, self.vehicles + self.objects
-        if vehicles and len(everything) >= 2 and not (compilable and _compiled_collisions(self, dt, checks)):
+        if vehicles and len(everything) >= 2 and not (compilable and _compiled_collisions(self, dt, checks, states)):
             _collisions(vehicles, everything, dt, checks if frame.intact else None)
 
     def _step_one_by_one(self, dt: float, frame: _Frame, closest: bool) -> None:
@@ -2772,12 +2911,63 @@ class FastRegulatedRoad(RegulatedRoad, FastRoad):
             cache[key] = positions, headings, np.array(positions, dtype=float).reshape(-1, 2)
         return cache[key]
 
+    def _compiled_predictions(self, horizon, step) -> None:
+        """Put every vehicle's prediction that _predict_constant_speed would copy in the cache, by one
+        call of _k_predictions on the network's lanes where it takes them (the rest: _prediction)."""
+        network, lane_types, cache = self.network, self._fastsim_lane_types, self._fastsim_predictions
+        if (not (KERNELS and _KERNELS_EXACT) or not lane_types or cache is None
+                or not isinstance(network, FastRoadNetwork)
+                or type(network).position_heading_along_route is not _STOCK_ALONG_ROUTE
+                or type(network).get_lane is not _STOCK_GET_LANE):
+            return
+        lanes = _motion_lanes(network, lane_types)
+        if lanes is None:
+            return
+        _, lane_objects, lane_table, row_of = lanes
+        graph = network.graph
+        chosen, rows, routes = [], [], []
+        for v in self.vehicles:
+            # _predict_constant_speed's conditions, and numbers the kernel takes
+            if ((v, horizon, step) in cache or type(v).predict_trajectory_constant_speed is not _STOCK_PREDICTION
+                    or "predict_trajectory_constant_speed" in vars(v) or v.road is not self):
+                continue
+            position, speed, current = v.position, v.speed, v.lane_index
+            lane = row_of.get(current)
+            if (lane is None or v.lane is not lane_objects[lane] or type(position) is not np.ndarray
+                    or position.dtype is not _FLOAT64 or position.shape != (2,) or type(speed) not in _NUMBER):
+                continue
+            heads = []
+            for lane_index in v.route or [current]:  # route_head of each step of the route, as a lane row
+                if type(lane_index) is not tuple or len(lane_index) != 3:
+                    heads.append(-1)  # (the stock code fails there, if it gets there)
+                    continue
+                if lane_index[2] is None:
+                    id_ = current[2] if current[2] < len(graph[current[0]][current[1]]) else 0
+                    lane_index = (lane_index[0], lane_index[1], id_)
+                heads.append(row_of.get(lane_index, -1))
+            x, y = position.tolist()
+            chosen.append(v)
+            rows.append((x, y, speed, lane))
+            routes.append(heads)
+        if not chosen:
+            return
+        table = np.full((len(routes), max(map(len, routes))), -1, dtype=np.int64)
+        for k, heads in enumerate(routes):
+            table[k, :len(heads)] = heads
+        done, positions, headings = _k_predictions(lane_table, np.array(rows, dtype=float), table,
+                                                   np.array([len(heads) for heads in routes], dtype=np.int64),
+                                                   np.arange(step, horizon, step))
+        for v, ok, array, values in zip(chosen, done.tolist(), positions, headings.tolist()):
+            if ok:
+                cache[(v, horizon, step)] = tuple(array), tuple(values), array
+
     def _apart(self, horizon, step):
-        """(row of each vehicle, matrix): apart[i, j] when vehicles i and j fail the spherical pre-check
-        of is_conflict_possible at every time step, with room for rounding. enforce_road_rules asks
-        about every pair of self.vehicles, so every vehicle is predicted anyway (predictions are pure:
-        which one comes first does not matter)."""
+        """(row of each vehicle, apart, near): near[i, j, t] unless vehicles i and j fail the spherical
+        pre-check of is_conflict_possible at time step t, with room for rounding, and apart[i, j] when
+        near at no time step. enforce_road_rules asks about every pair of self.vehicles, so every vehicle
+        is predicted anyway (predictions are pure: which one comes first does not matter)."""
         if self._fastsim_apart is None:
+            self._compiled_predictions(horizon, step)
             rows, arrays, lengths = {}, [], []
             for v in self.vehicles:
                 if type(v).predict_trajectory_constant_speed in _PURE_PREDICTIONS and id(v) not in rows:
@@ -2785,29 +2975,37 @@ class FastRegulatedRoad(RegulatedRoad, FastRoad):
                     arrays.append(self._prediction(v, horizon, step)[2])
                     lengths.append(float(v.LENGTH))
             if len(arrays) < 2 or len({len(a) for a in arrays}) != 1:
-                self._fastsim_apart = ({}, None)
+                self._fastsim_apart = ({}, None, None)
+            elif KERNELS and _KERNELS_EXACT:
+                self._fastsim_apart = (rows, *_k_apart(np.stack(arrays), np.array(lengths)))
             else:
                 a = np.stack(arrays)  # (vehicles, times, 2)
                 gaps = np.sqrt(((a[None, :, :, :] - a[:, None, :, :]) ** 2).sum(axis=-1))
                 reach = np.array(lengths)[:, None, None]  # v1.LENGTH, v1 = the row
                 slack = _slack(2 * float(np.abs(a).max(initial=0)) + float(np.abs(reach).max()))
-                self._fastsim_apart = (rows, (gaps > reach + slack).all(axis=-1))
+                far = gaps > reach + slack
+                self._fastsim_apart = (rows, far.all(axis=-1), ~far)
         return self._fastsim_apart
 
     def is_conflict_possible(self, v1, v2, horizon: int = 3, step: float = 0.25) -> bool:
         # RegulatedRoad.is_conflict_possible (a staticmethod there), on the time steps that can pass its
         # spherical pre-check.
+        near = None
         if self._fastsim_predictions is not None and horizon == 3 and step == 0.25:
-            rows, apart = self._apart(horizon, step)
+            rows, apart, near_all = self._apart(horizon, step)
             i, j = rows.get(id(v1)), rows.get(id(v2))
-            if i is not None and j is not None and apart[i, j]:
-                return None  # no time step passes the pre-check: the stock loop ends and returns None
+            if i is not None and j is not None:
+                if apart[i, j]:
+                    return None  # no time step passes the pre-check: the stock loop ends and returns None
+                near = near_all[i, j]
         positions_1, headings_1, array_1 = self._prediction(v1, horizon, step)
         positions_2, headings_2, array_2 = self._prediction(v2, horizon, step)
-        n = min(len(positions_1), len(positions_2))  # the stock zip(strict=False)
-        gaps = np.sqrt(((array_2[:n] - array_1[:n]) ** 2).sum(axis=1))
-        slack = _slack(float(np.abs(array_1[:n]).max(initial=0)) + float(np.abs(array_2[:n]).max(initial=0)))
-        for t in np.flatnonzero(~(gaps > v1.LENGTH + slack)):
+        if near is None:
+            n = min(len(positions_1), len(positions_2))  # the stock zip(strict=False)
+            gaps = np.sqrt(((array_2[:n] - array_1[:n]) ** 2).sum(axis=1))
+            slack = _slack(float(np.abs(array_1[:n]).max(initial=0)) + float(np.abs(array_2[:n]).max(initial=0)))
+            near = ~(gaps > v1.LENGTH + slack)
+        for t in np.flatnonzero(near):
             position_1, heading_1 = positions_1[t], headings_1[t]
             position_2, heading_2 = positions_2[t], headings_2[t]
             if np.linalg.norm(position_2 - position_1) > v1.LENGTH:

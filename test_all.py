@@ -3684,6 +3684,70 @@ def test_prediction_copy_matches_stock():
     assert compared > 50
 
 
+def test_compiled_predictions_match_stock(monkeypatch):
+    """FastRegulatedRoad._compiled_predictions (_k_predictions) against
+    ControlledVehicle.predict_trajectory_constant_speed, bit for bit, for every vehicle of the
+    intersection and (its sine lanes and two-lane arcs) the roundabout over a few steps, routes across
+    lane ends included; one kernel call a frame. A vehicle it leaves out is one the stock code fails on."""
+    times = np.arange(0.25, 3, 0.25)
+    calls = collections.Counter()
+    monkeypatch.setattr(fastsim, "_k_predictions", counting(calls, "kernel", fastsim._k_predictions))
+    compared = 0
+    for name in ("intersection", "roundabout"):
+        env = envs.make_env(name, seed=1)
+        road = env.unwrapped.road
+        for _ in range(6):
+            env.step(1)
+            road._fastsim_predictions, road._fastsim_lane_types = {}, fastsim._known_lane_types()
+            try:
+                before = calls["kernel"]
+                fastsim.FastRegulatedRoad._compiled_predictions(road, 3, 0.25)
+                assert calls["kernel"] == before + 1  # every vehicle in one call
+                cache = road._fastsim_predictions
+                for v in road.vehicles:
+                    try:
+                        want_positions, want_headings = ControlledVehicle.predict_trajectory_constant_speed(v, times)
+                    except (IndexError, KeyError):  # a route the stock code cannot follow
+                        assert (v, 3, 0.25) not in cache
+                        continue
+                    positions, headings, array = cache[(v, 3, 0.25)]
+                    assert [p.tobytes() for p in positions] == [np.asarray(p, float).tobytes() for p in want_positions]
+                    assert np.array(headings).tobytes() == np.array(want_headings, dtype=float).tobytes()
+                    assert array.tobytes() == np.array(want_positions, dtype=float).tobytes()
+                    compared += 1
+            finally:
+                road._fastsim_predictions = road._fastsim_lane_types = None
+    assert compared > 50
+
+
+def test_compiled_apart_matrix_equals_the_numpy_one():
+    """_k_apart against _apart's numpy expression (the path with the kernels off), on predictions whose
+    distances sit within a few ulps of the reach at one time step or all, on far and on overlapping
+    ones, and with a NaN, which leaves every time step near."""
+    rng = np.random.default_rng(21)
+    reach = np.array([5.0, 4.5, 5.0, 6.0, 5.0, 5.0])
+    a = rng.uniform(-60, 60, (6, 11, 2))
+    a[1] = a[0] + [3.0, 4.0]  # 5 m from vehicle 0 at every time: vehicle 0's reach exactly
+    a[2] = a[0] + [3.0, 4.0 + 4e-15]
+    a[3, 4] = a[0, 4] + [0.0, 6.0 + 1e-14]
+    a[4] = a[5] + 100.0
+
+    def expected(a, reach):
+        gaps = np.sqrt(((a[None, :, :, :] - a[:, None, :, :]) ** 2).sum(axis=-1))
+        slack = fastsim._slack(2 * float(np.abs(a).max(initial=0)) + float(np.abs(reach).max()))
+        far = gaps > reach[:, None, None] + slack
+        return far.all(axis=-1), ~far
+
+    apart, near = fastsim._k_apart(a, reach)
+    want_apart, want_near = expected(a, reach)
+    assert apart.tobytes() == want_apart.tobytes() and near.tobytes() == want_near.tobytes()
+    assert apart[4, 5] and apart[5, 4] and not apart[0, 1] and not apart[0, 2] and not apart.diagonal().any()
+    assert not near[0, 3, 4] and near[3, 0, 4] and near[0, 2].all()  # (reach 5 against 6)
+    a[3, 2, 1] = np.nan
+    apart, near = fastsim._k_apart(a, reach)
+    assert not apart.any() and near.all()
+
+
 def test_conflict_matrix_matches_stock():
     """Inside enforce_road_rules (predictions cached, the pre-check matrix built), every pair's
     is_conflict_possible equals the stock static method's."""
@@ -3937,18 +4001,22 @@ def test_rows_the_batch_cannot_take_go_to_the_copies(monkeypatch):
 
 
 def count_kernels(monkeypatch) -> collections.Counter:
-    """Calls of the kernels (and how many said "ok") and of section 4's paths."""
+    """Calls of the kernels (and how many said "ok": for _k_idm_acts, went through to the last vehicle)
+    and of section 4's paths."""
     calls = collections.Counter()
-    for name in ("_k_idm_acts", "_k_motion", "_compiled_collisions"):
+    for name in ("_k_idm_acts", "_k_motion", "_compiled_collisions", "_compiled_acts"):
         real = getattr(fastsim, name)
 
         def wrapped(*args, _real=real, _name=name):
             result = _real(*args)
             calls[_name] += 1
-            calls[_name + " ok"] += bool(result if type(result) is bool else result[0])
+            if _name == "_k_idm_acts":
+                calls[_name + " ok"] += result == args[0].shape[0]
+            else:
+                calls[_name + " ok"] += bool(result if type(result) is bool else result[0])
             return result
         monkeypatch.setattr(fastsim, name, wrapped)
-    for name in ("_batched_idm_acts", "_batched_steps", "_rest_of_frame"):
+    for name in ("_batched_idm_acts", "_batched_steps"):
         monkeypatch.setattr(fastsim, name, counting(calls, name, getattr(fastsim, name)))
     return calls
 
@@ -4040,54 +4108,78 @@ def test_motion_lanes_refuse_what_the_kernel_cannot_compute():
     env = envs.make_env("roundabout", seed=0)
     network = env.unwrapped.road.network
     frame = fastsim._Frame(env.unwrapped.road, fastsim._Checks(), snapshot=False)
-    assert fastsim._motion_lanes(network, frame) is not None
+    assert fastsim._motion_lanes(network, frame.lane_types) is not None
     lane = network.lanes_list()[3]
     lane.local_coordinates = lane.local_coordinates  # an instance attribute shadowing the method
     network._fastsim_lanes = None  # (add_lane drops the tables; this test edits a lane in place)
-    assert fastsim._motion_lanes(network, frame) is None
+    assert fastsim._motion_lanes(network, frame.lane_types) is None
     del lane.local_coordinates
     network._fastsim_lanes = None
-    assert fastsim._motion_lanes(network, frame) is not None
+    assert fastsim._motion_lanes(network, frame.lane_types) is not None
     original = lane.length
     lane.length = math.nan
     network._fastsim_lanes = None
-    assert fastsim._motion_lanes(network, frame) is None
+    assert fastsim._motion_lanes(network, frame.lane_types) is None
     lane.length = original
     network._fastsim_lanes = None
     known_class = type(lane)
     lane.__class__ = type("OtherLane", (known_class,), {})  # a lane class fastsim does not know
     network._fastsim_lanes = None
-    assert fastsim._motion_lanes(network, frame) is None
+    assert fastsim._motion_lanes(network, frame.lane_types) is None
     lane.__class__ = known_class
     network._fastsim_lanes = None
-    assert fastsim._motion_lanes(network, frame) is not None
+    assert fastsim._motion_lanes(network, frame.lane_types) is not None
     frame.lane_types = frozenset({StraightLane, SineLane})  # CircularLane's methods replaced
-    assert fastsim._motion_lanes(network, frame) is None
+    assert fastsim._motion_lanes(network, frame.lane_types) is None
+
+
+def test_act_lanes_follow_the_lanes_attributes():
+    """_act_lanes' table for _k_idm_acts: each lane's side lanes on its own road segment and the segment
+    itself (the roundabout's two-lane ring), and the width, speed limit, forbidden flag and
+    VEHICLE_LENGTH as they are now: a value replaced since the last frame is the one it reads, and a
+    value the kernel cannot compute with exactly gives None."""
+    env = envs.make_env("roundabout", seed=0)
+    network = env.unwrapped.road.network
+    frame = fastsim._Frame(env.unwrapped.road, fastsim._Checks(), snapshot=False)
+    indexes, lanes, rows, row_of = fastsim._act_lanes(network, frame, attributes=True)
+    for k, (_from, _to, _id) in enumerate(indexes):
+        count = len(network.graph[_from][_to])
+        assert rows[k, fastsim.L_LEFT] == (row_of[(_from, _to, _id - 1)] if _id > 0 else -1)
+        assert rows[k, fastsim.L_RIGHT] == (row_of[(_from, _to, _id + 1)] if _id < count - 1 else -1)
+        same_segment = [j for j, index in enumerate(indexes) if index[:2] == (_from, _to)]
+        assert {rows[j, fastsim.L_SEGMENT] for j in same_segment} == {rows[k, fastsim.L_SEGMENT]}
+        assert rows[k, fastsim.L_WIDTH] == lanes[k].width and rows[k, fastsim.L_HAS_LIMIT] == (lanes[k].speed_limit is not None)
+    assert len({rows[k, fastsim.L_SEGMENT] for k in range(len(indexes))}) == len({i[:2] for i in indexes})
+    assert any(rows[:, fastsim.L_LEFT] >= 0)  # (the ring has two lanes)
+    lane = lanes[5]
+    lane.width, lane.speed_limit, lane.forbidden = 3.25, 7.5, True
+    _, _, rows, _ = fastsim._act_lanes(network, frame, attributes=True)
+    assert (rows[5, fastsim.L_WIDTH], rows[5, fastsim.L_LIMIT], rows[5, fastsim.L_FORBIDDEN]) == (3.25, 7.5, 1.0)
+    lane.speed_limit = np.float32(7.5)  # float32 arithmetic: not the kernel's
+    assert fastsim._act_lanes(network, frame, attributes=True) is None
 
 
 @pytest.mark.parametrize("name", ["roundabout", "intersection"])
 def test_curved_scenario_steps_are_compiled_and_identical_to_stock(name, monkeypatch):
-    """On the roundabout and the intersection (5 and 8 vehicles, curved lanes, routes) every Road.step()
-    moves the vehicles in _k_motion and filters collisions compiled; frame by frame against stock, every
-    attribute with its type. With the guard off, the copies move them."""
+    """On the roundabout and the intersection (5 and 8 vehicles, curved lanes, routes) every Road.act()
+    runs the IDM vehicles' acts in _k_idm_acts (stopping for the ego's copy, which comes first or in
+    between, and for lane ends, where next_lane follows the route) and every Road.step() moves the
+    vehicles in _k_motion and filters collisions compiled; frame by frame against stock, every attribute
+    with its type. With the guard off, the copies act and move."""
     calls = count_kernels(monkeypatch)
     one_by_one = collections.Counter()
     monkeypatch.setattr(fastsim.FastRoad, "_step_one_by_one",
                         counting(one_by_one, "copies", fastsim.FastRoad._step_one_by_one))
-    _, fast, _ = lockstep(name, "nine", 3, 3, per_frame=True)
+    lockstep(name, "nine", 3, 3, per_frame=True)
     assert calls["_k_motion"] == calls["_k_motion ok"] >= 40 and calls["_compiled_collisions ok"] >= 40
-    # What the last step left in the memo, for the next frame's controllers: local_coordinates, its types too
-    memo = fastsim._memo_of(fast.unwrapped.road.network)
-    assert len(memo) == len(fast.unwrapped.road.vehicles)
-    for (lane, x, y, *_), coordinates in memo.items():
-        assert strict(coordinates) == strict(lane.local_coordinates(np.array([x, y])))
+    assert calls["_compiled_acts ok"] == calls["_compiled_acts"] == calls["_k_motion"]  # every frame's acts
+    assert calls["_k_idm_acts"] > calls["_k_idm_acts ok"] > 0  # some stops: lane ends, an ego in between
     assert one_by_one["copies"] <= calls["_k_motion"] / 10  # (impacts: a crash's frames)
-    assert calls["_k_idm_acts"] == 0  # the acts stay the copies: the kernel needs lanes along the axes
     env = envs.make_env(name, seed=0)
     monkeypatch.setattr(fastsim, "_KERNELS_EXACT", False)
-    before = calls["_k_motion"]
+    before = calls["_k_motion"], calls["_k_idm_acts"]
     env.step(1)
-    assert calls["_k_motion"] == before and one_by_one["copies"] >= 15
+    assert (calls["_k_motion"], calls["_k_idm_acts"]) == before and one_by_one["copies"] >= 15
 
 
 @pytest.mark.parametrize("name", ["roundabout", "intersection"])
@@ -4150,7 +4242,7 @@ def test_compiled_scenes_identical(monkeypatch):
     """The constructed scenes on the compiled frames (every frame: BATCH_MIN_VEHICLES = 1): ties and
     lane-band edges, wild states (every clip, not_zero and max(speed, 0)), collisions (with obstacles:
     _collisions; without: the compiled filter, closing cars included), tied fronts and rears; and lanes that
-    end, where the kernel says no and section 4's path takes the frame."""
+    end, where the kernel stops for the copy, which follows next_lane, and then goes on."""
     monkeypatch.setattr(fastsim, "BATCH_MIN_VEHICLES", 1)
     calls = count_kernels(monkeypatch)
     run_scene(lambda: straight_scene(probe=False), frames=12)
@@ -4163,8 +4255,7 @@ def test_compiled_scenes_identical(monkeypatch):
     run_scene(lambda: unknown_types_scene(probe=False), frames=6)  # a lane type the kernel refuses
     stock, _ = run_scene(closing_scene, frames=3)
     assert all(v.crashed for v in stock.vehicles)
-    assert calls["_k_idm_acts ok"] > 0 and calls["_k_idm_acts"] > calls["_k_idm_acts ok"]
-    assert calls["_rest_of_frame"] == calls["_k_idm_acts"] - calls["_k_idm_acts ok"]
+    assert calls["_k_idm_acts ok"] > 0 and calls["_k_idm_acts"] > calls["_k_idm_acts ok"]  # (lane ends: stops)
     assert calls["_k_motion ok"] > 0
 
 
