@@ -4238,11 +4238,25 @@ def tie_scene():
     return road
 
 
+def route_scene():
+    """A car due to decide (timer past LANE_CHANGE_DELAY) on the middle of three long lanes, stuck behind
+    a slow car, whose route names lane 0, where a slower car sits just ahead; lane 2 is free. MOBIL's
+    route check keeps it in its lane (lane 2 is the wrong direction, lane 0 needs hard braking); MOBIL
+    without it would take lane 2."""
+    net = RoadNetwork.straight_road_network(3, length=1000.0)
+    road = Road(network=net, np_random=np.random.RandomState(0))
+    road.vehicles.append(IDMVehicle(road, [50.0, 4.0], heading=0.0, speed=20.0, timer=1.5, route=[("0", "1", 0)]))
+    road.vehicles.append(IDMVehicle(road, [62.0, 4.0], heading=0.0, speed=5.0))
+    road.vehicles.append(IDMVehicle(road, [56.0, 0.0], heading=0.0, speed=3.0))
+    return road
+
+
 def test_compiled_scenes_identical(monkeypatch):
     """The constructed scenes on the compiled frames (every frame: BATCH_MIN_VEHICLES = 1): ties and
     lane-band edges, wild states (every clip, not_zero and max(speed, 0)), collisions (with obstacles:
-    _collisions; without: the compiled filter, closing cars included), tied fronts and rears; and lanes that
-    end, where the kernel stops for the copy, which follows next_lane, and then goes on."""
+    _collisions; without: the compiled filter, closing cars included), tied fronts and rears, MOBIL on a
+    route's lane; and lanes that end, where the kernel stops for the copy, which follows next_lane, and
+    then goes on."""
     monkeypatch.setattr(fastsim, "BATCH_MIN_VEHICLES", 1)
     calls = count_kernels(monkeypatch)
     run_scene(lambda: straight_scene(probe=False), frames=12)
@@ -4251,6 +4265,8 @@ def test_compiled_scenes_identical(monkeypatch):
     stock, _ = run_scene(vehicles_only(collision_scene), frames=10)
     assert any(v.crashed for v in stock.vehicles) and calls["_compiled_collisions ok"] >= 10
     run_scene(tie_scene, frames=10)
+    stock, _ = run_scene(route_scene, frames=4)  # MOBIL on a route's lane: the kernel stops for the copy
+    assert stock.vehicles[0].target_lane_index == ("0", "1", 1)
     run_scene(roundabout_scene, frames=5)  # sine and circular lanes, their joints and centre
     run_scene(lambda: unknown_types_scene(probe=False), frames=6)  # a lane type the kernel refuses
     stock, _ = run_scene(closing_scene, frames=3)
