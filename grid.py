@@ -127,8 +127,8 @@ BUDGETS = {
     # roundabout also at the paper's settings. 3 seeds (scalability: 2), 50-episode evaluations every
     # 2.5e4 steps (5e4 on the intersection), 200 greedy test episodes. 57 runs, one at a time: 24 on the
     # roundabout at about 7 min, 12 on the intersection at about 27, 21 on highway-v0 at about 38 (the
-    # simulator of commit 5bfdff2; fastsim's compiled frames train 3.0x as fast on highway-v0,
-    # bench/README.md, so about 13 min of training steps): about 21 h. Measured, per scenario:
+    # simulator of commit 5bfdff2; fastsim's compiled frames train 3.0x as fast on highway-v0, so about 13
+    # min of training steps, and about 1.5x on the intersection, bench/README.md): about 21 h. Measured, per scenario:
     # bench/comparison.py's training_minutes.
     "tables": Budget("tables", scenarios=("roundabout", "intersection", "highway"), ablation_scenario="highway",
                      steps={"highway": 100_000, "highway-fast": 100_000, "intersection": 200_000,
