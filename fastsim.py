@@ -2115,12 +2115,12 @@ def _motion_lanes(network, lane_types: frozenset):
 _LANE_ATTRIBUTES = operator.attrgetter("width", "speed_limit", "VEHICLE_LENGTH", "forbidden")
 
 
-def _act_lanes(network, frame: _Frame, attributes: bool):
+def _act_lanes(network, frame: _Frame):
     """(lane indexes, lanes, the lane table, {lane index: row}) for _k_idm_acts: _motion_lanes' rows with
-    each lane's side lanes and road segment (kept on the network until add_lane) and, with `attributes`,
-    its width, speed limit, forbidden flag and VEHICLE_LENGTH, read now (the rows are rebuilt when one of
-    them is not the object it was); None where _motion_lanes refuses the network or an attribute is not
-    a number the kernel computes with exactly."""
+    each lane's side lanes and road segment (kept on the network until add_lane), and its width, speed
+    limit, forbidden flag and VEHICLE_LENGTH, read now (the rows are rebuilt when one of them is not the
+    object it was); None where _motion_lanes refuses the network or an attribute is not a number the
+    kernel computes with exactly."""
     if type(network).side_lanes is not RoadNetwork.side_lanes:
         return None
     motion = _motion_lanes(network, frame.lane_types)
@@ -2143,8 +2143,8 @@ def _act_lanes(network, frame: _Frame, attributes: bool):
             rows[k, L_SEGMENT] = segments.setdefault(index[:2], len(segments))
         cached = network.__dict__["_fastsim_act_lanes"] = [motion_rows, found, None, None]
     found = cached[1]
-    if found is None or not attributes:
-        return found
+    if found is None:
+        return None
     values = list(map(_LANE_ATTRIBUTES, found[1]))
     flat = [value for lane_values in values for value in lane_values]
     if cached[2] is None or not all(map(operator.is_, flat, cached[2])):
@@ -2175,7 +2175,7 @@ def _compiled_acts(road, frame: _Frame, acts: list) -> bool:
     if not (KERNELS and _KERNELS_EXACT) or road.objects or not frame.fast_neighbours or frame.points is None:
         return False
     network = frame.network
-    lanes = _act_lanes(network, frame, attributes=True) if isinstance(network, FastRoadNetwork) else None
+    lanes = _act_lanes(network, frame) if isinstance(network, FastRoadNetwork) else None
     if lanes is None:
         return False
     indexes, lane_objects, lane_table, row_of = lanes
@@ -2218,7 +2218,7 @@ def _compiled_acts(road, frame: _Frame, acts: list) -> bool:
         stop = start
         if rows[start][V_ACT] != -1.0:
             stop = _k_idm_acts(table, lane_table, s_all, r_all, on_all, out, start)
-            _store_acts(vehicles, rows, out.tolist(), indexes, start, stop)
+            _store_acts(vehicles[start:stop], rows[start:stop], out[start:stop].tolist(), indexes)
             if stop == len(rows):
                 break
         # The copy of the vehicle the kernel stopped at (or that it never takes), in the road's order;
@@ -2235,14 +2235,12 @@ def _compiled_acts(road, frame: _Frame, acts: list) -> bool:
     return True
 
 
-def _store_acts(vehicles: list, rows: list, out: list, indexes: list, start: int, stop: int) -> None:
-    """What _k_idm_acts decided for vehicles start to stop - 1, stored as their acts would."""
-    for n in range(start, stop):
-        row = rows[n]
+def _store_acts(vehicles: list, rows: list, out: list, indexes: list) -> None:
+    """What _k_idm_acts decided for these vehicles (their table rows, their rows of its output), stored
+    as their acts would."""
+    for v, row, (target, reset, steering, acceleration) in zip(vehicles, rows, out):
         if row[V_ACT] != 1.0:
             continue  # crashed: IDMVehicle.act returns at once
-        v = vehicles[n]
-        target, reset, steering, acceleration = out[n]
         if target != row[V_TARGET]:
             v.target_lane_index = indexes[int(target)]
         if reset:

@@ -4141,7 +4141,7 @@ def test_act_lanes_follow_the_lanes_attributes():
     env = envs.make_env("roundabout", seed=0)
     network = env.unwrapped.road.network
     frame = fastsim._Frame(env.unwrapped.road, fastsim._Checks(), snapshot=False)
-    indexes, lanes, rows, row_of = fastsim._act_lanes(network, frame, attributes=True)
+    indexes, lanes, rows, row_of = fastsim._act_lanes(network, frame)
     for k, (_from, _to, _id) in enumerate(indexes):
         count = len(network.graph[_from][_to])
         assert rows[k, fastsim.L_LEFT] == (row_of[(_from, _to, _id - 1)] if _id > 0 else -1)
@@ -4153,10 +4153,10 @@ def test_act_lanes_follow_the_lanes_attributes():
     assert any(rows[:, fastsim.L_LEFT] >= 0)  # (the ring has two lanes)
     lane = lanes[5]
     lane.width, lane.speed_limit, lane.forbidden = 3.25, 7.5, True
-    _, _, rows, _ = fastsim._act_lanes(network, frame, attributes=True)
+    _, _, rows, _ = fastsim._act_lanes(network, frame)
     assert (rows[5, fastsim.L_WIDTH], rows[5, fastsim.L_LIMIT], rows[5, fastsim.L_FORBIDDEN]) == (3.25, 7.5, 1.0)
     lane.speed_limit = np.float32(7.5)  # float32 arithmetic: not the kernel's
-    assert fastsim._act_lanes(network, frame, attributes=True) is None
+    assert fastsim._act_lanes(network, frame) is None
 
 
 @pytest.mark.parametrize("name", ["roundabout", "intersection"])
