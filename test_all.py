@@ -4834,6 +4834,60 @@ def test_the_glance_shows_the_study_until_the_grid_has_every_seed(tmp_path):
     assert "†" not in block
 
 
+def test_the_glance_long_run_paragraph_states_its_evaluations_test_and_verdict(tmp_path):
+    """The long run's paragraph (bench/glance.py): how far it is, its evaluations' ranges, and, once tested,
+    its test against the short runs' early termination and the verdict by the stated rule, all three ways."""
+    run_dir = tmp_path / "highway_1e6"
+    _main_command_run(run_dir, [(101_376, 28.5, 0.115), (500_736, 29.5, 0.05), (700_416, 29.4, 0.19)],
+                      env="highway", preset="highway", total_timesteps=1_000_000, eval_every=100_000)
+    short_runs = []
+    for seed, crashes in ((0, 14), (1, 18), (2, 22)):  # 7, 9, 11 %: mean 9.0, std 1.63
+        spec = grid.RunSpec("highway", "decision_perceiver", seed=seed)
+        _fake_tested_run(tmp_path / "tables", spec, velocity=27.0, crashes=crashes)
+        short_runs.append(tmp_path / "tables" / "runs" / spec.name)
+    numbers = glance.long_run_numbers(run_dir, short_runs)
+    assert numbers["short"]["mean"] == pytest.approx(9.0) and numbers["short"]["std"] == pytest.approx(1.633, abs=1e-3)
+    text = glance.long_run_text(numbers, run_dir.name, 0.0)
+    assert text == ("**Highway at the paper's budget.** `python train.py --env highway --preset highway` (1,000,000 "
+                    "steps, seed 0), run here once (`bench/results/highway_1e6/`): so far 700,416 of 1,000,000 steps "
+                    "in 1.9 h on AMD EPYC. Its 3 evaluations (200 greedy episodes every 100,000 steps) drove "
+                    "28.50-29.50 m/s and ended early in 5.0-19.0 % of episodes (11.5 % at 101,376 steps, 19.0 % at "
+                    "700,416)."), text
+    assert glance.falls_toward_zero(numbers) is None  # no test yet
+
+    _main_command_evaluation(run_dir, 1_001_472, 29.6, 0.06)  # the last update's step, as the wall time's
+    for early, verdict, answer in ((0.074, False, "no"), (0.072, True, "yes, but not to it"),  # the line: 7.37 %
+                                   (0.0, True, "yes")):
+        (run_dir / "test.json").write_text(json.dumps({"episodes": 500, "velocity_mean": 29.61,
+                                                       "early_termination_rate": early}))
+        numbers = glance.long_run_numbers(run_dir, short_runs)
+        assert glance.falls_toward_zero(numbers) is verdict
+        text = glance.long_run_text(numbers, run_dir.name, 0.0)
+        assert "run here once (`bench/results/highway_1e6/`): 1,001,472 steps in 2.8 h on AMD EPYC." in text, text
+        assert (f"Test (`python evaluate.py bench/results/highway_1e6 --episodes 500`): 29.61 m/s, "
+                f"{100 * early:.1f} % early termination, against the preset's 9.0 ± 1.6 % after 1e5 steps (3 seeds) and the paper's 0 %. "
+                f"Does early termination fall toward 0 % with the paper's budget (the test below that mean minus "
+                f"its std)? **{answer}**.") in text, text
+    path = glance.plot_long_run(numbers, tmp_path / "curve.png", (29.25, 0.0))
+    assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and path.stat().st_size > 10_000
+
+
+def test_the_glance_long_runs_command_is_the_committed_runs(tmp_path):
+    """The command the long run's paragraph names resolves, through train.py's own parser, presets and
+    defaults, to the settings in the committed run's args.json."""
+    argv = glance.LONG_RUN_COMMAND.split()
+    assert argv[:2] == ["python", "train.py"]
+    given = vars(train.build_parser().parse_args(argv[2:] + ["--run-dir", str(tmp_path / "run")]))
+    args, _ = train.prepare(train.Args(**given))
+    committed = json.loads((glance.LONG_RUN / "args.json").read_text())
+    resolved = dataclasses.asdict(args)
+    differ = {k: (committed.get(k), v) for k, v in resolved.items()
+              if k not in main_command.NOT_SETTINGS and committed.get(k) != v}
+    assert differ == {}, differ
+    # tested, it is the finished run: its committed policy.pt is the network trained to total_timesteps
+    assert not (glance.LONG_RUN / "test.json").is_file() or main_command.trained_policy(glance.LONG_RUN)
+
+
 def _main_command_evaluation(run_dir: Path, step: int, velocity: float, early: float) -> None:
     """One eval.csv row of 200 episodes, at 100 steps/s."""
     checkpoint.append_row(run_dir / "eval.csv", checkpoint.EVAL_FIELDS, {
