@@ -4868,6 +4868,11 @@ def test_the_glance_long_run_paragraph_states_its_evaluations_test_and_verdict(t
                 f"{100 * early:.1f} % early termination, against the preset's 9.0 ± 1.6 % after 1e5 steps (3 seeds) and the paper's 0 %. "
                 f"Does early termination fall toward 0 % with the paper's budget (the test below that mean minus "
                 f"its std)? **{answer}**.") in text, text
+        assert text.endswith(f"**{answer}**.")  # no policy.pt: nothing to play
+    (run_dir / "policy.pt").write_bytes(b"")
+    text = glance.long_run_text(glance.long_run_numbers(run_dir, short_runs), run_dir.name, 0.0)
+    assert text.endswith("**yes**. `python evaluate.py bench/results/highway_1e6 --episodes 20 --video 1` plays its "
+                         "network."), text
     path = glance.plot_long_run(numbers, tmp_path / "curve.png", (29.25, 0.0))
     assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and path.stat().st_size > 10_000
 

@@ -169,7 +169,7 @@ def scenario_table(env: str, cells: dict, budget: grid.Budget, found_floors: dic
 
 def long_run_numbers(run_dir: Path, short_runs: list[Path]) -> dict | None:
     """What the long run's files say: steps so far, wall time, CPUs, its evaluations (step, velocity,
-    early termination in %), its test (once run), and the short-budget runs it is set against (their
+    early termination in %), its test (once run), whether it has a policy.pt, and the short-budget runs it is set against (their
     seed-mean early termination and its std across seeds, in %); None before its first evaluation."""
     evaluations = [{"step": int(float(r["global_step"])), "velocity": float(r["velocity_mean"]),
                     "early_termination": 100 * float(r["early_termination_rate"]), "episodes": int(r["episodes"])}
@@ -181,7 +181,8 @@ def long_run_numbers(run_dir: Path, short_runs: list[Path]) -> dict | None:
     numbers = {"args": json.loads((run_dir / "args.json").read_text()), "evaluations": evaluations,
                "steps": max(int(float(row["global_step"])) for row in last),
                "wall_time_h": max(float(row["wall_time_s"]) for row in last) / 3600,
-               "cpus": sorted({m["cpu"] for m in json.loads((run_dir / "machine.json").read_text())})}
+               "cpus": sorted({m["cpu"] for m in json.loads((run_dir / "machine.json").read_text())}),
+               "policy": (run_dir / "policy.pt").is_file()}
     if (run_dir / "test.json").is_file():
         test = json.loads((run_dir / "test.json").read_text())
         numbers["test"] = {"episodes": test["episodes"], "velocity": test["velocity_mean"],
@@ -230,6 +231,8 @@ def long_run_text(numbers: dict, run_name: str, paper_early: float) -> str:
                                            else "yes, but not to it")
         text += (f" Does early termination fall toward {paper_early:.0f} % with the paper's budget (the test "
                  f"below that mean minus its std)? **{answer}**.")
+    if done and numbers["policy"]:
+        text += f" `python evaluate.py bench/results/{run_name} --episodes 20 --video 1` plays its network."
     return text
 
 
