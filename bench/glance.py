@@ -22,7 +22,6 @@ budget's says how many. test_all.py checks that the README shows what these file
 from __future__ import annotations
 
 import argparse
-import io
 import json
 import sys
 import textwrap
@@ -171,13 +170,14 @@ def long_run_numbers(run_dir: Path, short_runs: list[Path]) -> dict | None:
     """What the long run's files say: steps so far, wall time, CPUs, its evaluations (step, velocity,
     early termination in %), its test (once run), whether it has a policy.pt, and the short-budget runs it is set against (their
     seed-mean early termination and its std across seeds, in %); None before its first evaluation."""
+    eval_rows, train_rows = (checkpoint.read_rows(run_dir / name) for name in ("eval.csv", "train.csv"))
+    if not eval_rows:
+        return None
     evaluations = [{"step": int(float(r["global_step"])), "velocity": float(r["velocity_mean"]),
                     "early_termination": 100 * float(r["early_termination_rate"]), "episodes": int(r["episodes"])}
-                   for r in checkpoint.read_rows(run_dir / "eval.csv")]
-    if not evaluations:
-        return None
+                   for r in eval_rows]
     # the later of the last evaluation and the last update (train.py writes both, evaluations included)
-    last = [rows[-1] for rows in (checkpoint.read_rows(run_dir / name) for name in ("eval.csv", "train.csv")) if rows]
+    last = [rows[-1] for rows in (eval_rows, train_rows) if rows]
     numbers = {"args": json.loads((run_dir / "args.json").read_text()), "evaluations": evaluations,
                "steps": max(int(float(row["global_step"])) for row in last),
                "wall_time_h": max(float(row["wall_time_s"]) for row in last) / 3600,
@@ -262,21 +262,16 @@ def plot_long_run(numbers: dict, path: Path, paper: tuple[float, float]) -> Path
     figure.suptitle(f"{args['env']}, --preset {args['preset']}, seed {args['seed']}, "
                     f"to {args['total_timesteps']:,} steps")
     figure.tight_layout()
-    checkpoint.write_atomic(path, _figure_bytes(figure))
+    figure.savefig(path, dpi=120)
     plt.close(figure)
     return path
 
 
-def _figure_bytes(figure) -> bytes:
-    buffer = io.BytesIO()
-    figure.savefig(buffer, format="png", dpi=120)
-    return buffer.getvalue()
-
-
-def long_run(grid_dir: Path = GRID, run_dir: Path = LONG_RUN) -> tuple[dict | None, str]:
-    """(numbers, paragraph) of the long run, set against the highway table's 1e5-step preset row."""
+def long_run(cells: dict, run_dir: Path = LONG_RUN) -> tuple[dict | None, str]:
+    """(numbers, paragraph) of the long run, set against the highway table's 1e5-step preset row (cells:
+    comparison.finished_runs of the grid)."""
     budget = grid.BUDGETS["tables"]
-    short_runs, _ = row_runs(SCENARIOS["highway"]["rows"][0], comparison.finished_runs(grid_dir, budget), budget)
+    short_runs, _ = row_runs(SCENARIOS["highway"]["rows"][0], cells, budget)
     numbers = long_run_numbers(run_dir, short_runs) if run_dir.is_dir() else None
     if numbers is None:
         return None, ""
@@ -306,7 +301,7 @@ def readme_block(grid_dir: Path = GRID, floors_path: Path = floors.RESULTS, run_
                   f"rounds differently: Status).")
     intro_lines = textwrap.wrap(intro, 104, break_on_hyphens=False)
     lines = [README_BEGIN, *intro_lines, "", "\n\n".join(tables)]
-    _, paragraph = long_run(grid_dir, run_dir)
+    _, paragraph = long_run(cells, run_dir)
     if paragraph:
         lines += ["", *textwrap.wrap(paragraph, 104, break_on_hyphens=False)]
         if (run_dir / "curve.png").is_file():
@@ -319,7 +314,7 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--readme", action="store_true", help="also rewrite README.md's block")
     args = parser.parse_args(argv)
-    if args.readme and (numbers := long_run()[0]):
+    if args.readme and (numbers := long_run(comparison.finished_runs(GRID, grid.BUDGETS["tables"]))[0]):
         paper = comparison.PAPER["highway"]["decision_perceiver"]
         plot_long_run(numbers, LONG_RUN / "curve.png", (paper[0], paper[4]))
     block = readme_block()
