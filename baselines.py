@@ -196,14 +196,18 @@ MODEL_SIZES = {
 SIZE_NAMES = ("n_latents", "latent_dim", "n_heads", "hidden", "embed_dim")  # every size of any model
 
 
-def build_model(name: str, n_actions: int, **sizes) -> nn.Module:
+def build_model(name: str, n_actions: int, attention: str | None = None, **sizes) -> nn.Module:
     """The network `name` with n_actions policy outputs. `sizes` are size arguments (SIZE_NAMES); one
-    given as None keeps the model's own default. ValueError (one line) for an unknown name or a size
-    the model does not take."""
+    given as None keeps the model's own default. attention: DecisionPerceiver's form of eq. 4 ("folded",
+    its default, or "plain"). ValueError (one line) for an unknown name or a setting the model does not take."""
     if name not in MODELS:
         raise ValueError(f"unknown model {name!r}; choose one of: {', '.join(MODELS)}")
+    if attention is not None:
+        if name != "decision_perceiver":
+            raise ValueError(f"attention does not apply to {name} (only decision_perceiver has two forms)")
+        sizes["attention"] = attention
     sizes = {k: v for k, v in sizes.items() if v is not None}
-    unknown = [k for k in sizes if k not in MODEL_SIZES[name]]
+    unknown = [k for k in sizes if k not in MODEL_SIZES[name] and k != "attention"]
     if unknown:
         raise ValueError(f"{', '.join(unknown)} does not apply to {name} (its sizes: {', '.join(MODEL_SIZES[name])})")
     return MODELS[name](n_actions, **sizes)

@@ -17,7 +17,7 @@ Contents, top-down:
   1. atomic writes (a crash mid-write leaves the previous file) and reads that run no code
   2. RNG states (python, numpy, torch), and a block that leaves them as they were
   3. environment snapshots: every worker's simulator state, pickled and compressed
-  4. policy.pt: the network alone; model_from_args rebuilds a network from a run's settings
+  4. policy.pt: the network alone; args_as_trained and model_from_args rebuild a run's task and network
   5. checkpoint.pt: save, load, restore
   6. eval.csv and train.csv: one row per periodic evaluation, one per update
   7. machine.json: the machine (CPU, PyTorch's kernel set, versions) of each training session
@@ -146,12 +146,37 @@ def restore_env_snapshot(vec_env, snapshot: bytes | list) -> None:
 # --------------------------------------------------------------------------------------------------
 
 
+def args_as_trained(args: dict) -> dict:
+    """A run's settings with the ones its args.json predates filled in as that run used them, so an old
+    run replays, resumes and evaluates on the task it was trained on. "duration": a run from before
+    the setting existed ran highway-env's own episode (11 s on the roundabout, envs.HIGHWAY_ENV_DURATION)
+    unless its env_config named one. "attention": DecisionPerceiver's runs before --attention were folded.
+    "simulator": "stock" where env_config said {"accelerate": false}, else "fast"."""
+    args = dict(args)
+    if args.get("model") == "decision_perceiver" and args.get("attention") is None:
+        args["attention"] = "folded"  # the only form before --attention existed
+    if args.get("simulator") is None:  # before --simulator: env_config's "accelerate" (default true)
+        args["simulator"] = "fast" if (args.get("env_config") or {}).get("accelerate", True) else "stock"
+    if args.get("duration") is None and args.get("env") in envs.SCENARIOS:
+        args["duration"] = (args.get("env_config") or {}).get("duration", envs.HIGHWAY_ENV_DURATION[args["env"]])
+    return args
+
+
+def env_kwargs_from_args(args: dict) -> dict:
+    """What envs.make_env / make_vec_env need to rebuild a run's task from its settings."""
+    args = args_as_trained(args)
+    return {"actions": args.get("actions", "nine"), "max_vehicles": args.get("max_vehicles"),
+            "position_scale": args.get("position_scale"),
+            "config": {**(args.get("env_config") or {}), "duration": args["duration"],
+                       "accelerate": args["simulator"] == "fast"}}
+
+
 def model_from_args(args: dict) -> torch.nn.Module:
     """The network a run's args describe: model name, scenario and action set (the number of actions),
     size settings. ValueError (one line) where they do not make a network."""
     n_actions = envs.n_actions(args["env"], args.get("actions", "nine"))
     sizes = {name: args.get(name) for name in baselines.SIZE_NAMES}
-    return baselines.build_model(args["model"], n_actions, **sizes)
+    return baselines.build_model(args["model"], n_actions, attention=args.get("attention"), **sizes)
 
 
 def save_policy(path: Path, args: dict, model, global_step: int) -> None:
@@ -177,7 +202,7 @@ def load_policy(path) -> tuple[torch.nn.Module, dict]:
         model.load_state_dict(state["model"])
     except (KeyError, RuntimeError) as error:
         raise ValueError(f"does not match the network its args describe ({_first_line(error)})") from None
-    return model, state
+    return model, {**state, "args": args_as_trained(state["args"])}
 
 
 # --------------------------------------------------------------------------------------------------
@@ -217,7 +242,7 @@ def load_checkpoint(path) -> dict:
     missing = [k for k in REQUIRED if k not in state]
     if missing:
         raise ValueError(f"incomplete checkpoint: no {', '.join(missing)}")
-    return state
+    return {**state, "args": args_as_trained(state["args"])}
 
 
 def restore(saved: dict, model, optimizer, train_envs, tracker) -> tuple[dict, dict]:

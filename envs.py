@@ -54,6 +54,8 @@ import fastsim
 
 SCENARIOS = ("highway", "highway-fast", "intersection", "roundabout")
 ACTION_SETS = ("nine", "five")
+# "fast": highway-env with fastsim's accelerated road, the same trajectories; "stock": highway-env untouched.
+SIMULATORS = ("fast", "stock")
 
 # Observed vehicles per scenario when max_vehicles is not given. The paper's ablation uses 5-20 on
 # highway; highway-env's own intersection observation holds 15 rows.
@@ -84,6 +86,18 @@ NINE_ACTIONS_LONGITUDINAL = ("KEEP", "FASTER_SMALL", "FASTER_LARGE", "SLOWER_SMA
 LATERAL_SHIFT = {"LEFT_HALF": -0.5, "LEFT_FULL": -1.0, "RIGHT_HALF": 0.5, "RIGHT_FULL": 1.0}
 SPEED_SHIFT = {"FASTER_SMALL": 1, "FASTER_LARGE": 2, "SLOWER_SMALL": -1, "SLOWER_LARGE": -2}
 LATERAL_ACTIONS = frozenset(LATERAL_SHIFT) | {"LANE_LEFT", "LANE_RIGHT"}
+
+# Episode length in policy steps (highway-env's "duration", in seconds at 1 Hz). The paper gives none; its
+# returns pin the roundabout's down (docs/design.md, "The roundabout's duration"): Table III's returns of
+# 17.90-18.28 cannot come from roundabout-v0's 11 steps, since the normalised reward is at most 1 per step,
+# and near 10 m/s a step earns 0.90-0.95 (standing 0.833, 8 m/s 0.917, 16 m/s 1.0), so about 20 steps.
+# Chosen among 17, 20 and 23 s by 3 seeds of DecisionPerceiver at the paper's settings, judged on their
+# evaluation episodes against Table III's row (bench/results/roundabout_duration/). The other scenarios keep
+# highway-env's own, whose returns match the paper's in scale.
+DURATION = {"highway": 40, "highway-fast": 30, "intersection": 13, "roundabout": 20}
+# highway-env 1.12.1's own, which every run trained before the roundabout's change used (args.json without
+# a "duration"): `--env-config '{"duration": 11}'` or `--duration 11` gives roundabout-v0 as it ships.
+HIGHWAY_ENV_DURATION = {"highway": 40, "highway-fast": 30, "intersection": 13, "roundabout": 11}
 
 # Target speeds of highway-env's five-action set per scenario; the nine-action grid is twice as fine.
 DEFAULT_TARGET_SPEEDS = {
@@ -212,7 +226,7 @@ class NineActionVehicle(MDPVehicle):
 
 # The fast path. On all but the first frame of a policy step the ego's act() gets no action; inside
 # fastsim's road this copy runs instead, built from fastsim's exact float copies of the stock
-# controllers (np.clip on scalars alone was 8 % of a roundabout step). Same statements in the same
+# controllers (numpy's np.clip on a scalar costs more than the arithmetic around it). Same statements in the same
 # order as act(None) above, so the lockstep tests in test_all.py see the same bytes.
 def _act_without_action(vehicle: NineActionVehicle, frame) -> None:
     """NineActionVehicle.act(None) on fastsim's copies: follow_road twice (act()'s own, then
@@ -231,7 +245,14 @@ def _act_without_action(vehicle: NineActionVehicle, frame) -> None:
     vehicle.action = action  # Vehicle.act(action)
 
 
-fastsim.register_act(NineActionVehicle, _act_without_action, ("act", "follow_road", "steering_control"))
+# The copy runs only while NineActionVehicle's three methods are the code it was checked against, bit for
+# bit, by test_all.py's lockstep tests: their fingerprint below. Edit one of them and the class's own
+# methods run on every frame instead (a warning says so), so the edit takes effect exactly as on stock
+# highway-env; to have the copy again, make it match, run the lockstep tests and update the fingerprint
+# (test_all.py's test_the_ego_copy_is_verified_against_the_methods_as_they_read prints the new one).
+VERIFIED_ACT_FINGERPRINT = "aa7690c47373f51265a3f63c40ba4a6e7b45bf6627c9d95035ada41dc619dd04"
+fastsim.register_act(NineActionVehicle, _act_without_action, ("act", "follow_road", "steering_control"),
+                     VERIFIED_ACT_FINGERPRINT)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -360,7 +381,7 @@ class ScenarioMixin:
     """Adds to a highway-env env: the chosen action set, the Dict observation, the accelerated road,
     and the extra `info` fields. Scenario settings live in highway-env's config under new keys:
     "action_set" ("nine"/"five"), "max_vehicles", "position_scale" ([x, y] metres per unit of the
-    position features) and "accelerate" (bool)."""
+    position features) and "accelerate" (bool); "duration" is set to DURATION's (the paper's roundabout)."""
 
     scenario: str
 
@@ -372,6 +393,7 @@ class ScenarioMixin:
             "max_vehicles": DEFAULT_MAX_VEHICLES[cls.scenario],
             "position_scale": list(DEFAULT_POSITION_SCALE),
             "accelerate": True,
+            "duration": DURATION[cls.scenario],
         })
         return config
 
@@ -455,7 +477,8 @@ class IntersectionScenario(ScenarioMixin, IntersectionEnv):
 
 
 class RoundaboutScenario(ScenarioMixin, RoundaboutEnv):
-    """highway-env's roundabout-v0: enter, interact with the traffic in the ring, exit at the goal; 11 s."""
+    """highway-env's roundabout-v0 (enter, interact with the traffic in the ring, exit at the goal) for 20 s,
+    the paper's episode, where highway-env's is 11 s (DURATION above)."""
 
     scenario = "roundabout"
 

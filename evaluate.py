@@ -48,6 +48,7 @@ import torch
 import baselines
 import checkpoint
 import envs
+import perceiver
 from perceiver import model_inputs
 
 # Seed offsets: training envs use seed + i, periodic evaluation seed + 10_000 + k,
@@ -256,8 +257,7 @@ class Run:
 
     def env_kwargs(self) -> dict:
         """What make_env needs, from the training args alone."""
-        return {"actions": self.args.get("actions", "nine"), "max_vehicles": self.max_vehicles,
-                "position_scale": self.args.get("position_scale"), "config": self.args.get("env_config")}
+        return {**checkpoint.env_kwargs_from_args(self.args), "max_vehicles": self.max_vehicles}
 
 
 def load_run(directory, with_model: bool = True) -> Run:
@@ -284,6 +284,8 @@ def load_run(directory, with_model: bool = True) -> Run:
             args = json.loads((directory / "args.json").read_text())
         except (OSError, ValueError) as error:
             raise RunError(f"{directory / 'args.json'}: unreadable ({error})") from None
+        if isinstance(args, dict):
+            args = checkpoint.args_as_trained(args)
         run = Run(directory, args)
     _check_run_args(args, directory, with_model)
     test_path = directory / "test.json"
@@ -817,12 +819,30 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--video-format", choices=("gif", "mp4"), default="gif",
                         help="mp4 needs the imageio-ffmpeg package")
     parser.add_argument("--device", default="cpu")
+    parser.add_argument("--simulator", choices=envs.SIMULATORS, default=None,
+                        help="play on fast (fastsim's accelerated road) or stock highway-env; the trajectories "
+                             "are the same (default: the run's own, from its args)")
+    parser.add_argument("--attention", choices=perceiver.ATTENTION_FORMS, default=None,
+                        help="DecisionPerceiver runs: compute the attention folded or plain, as eq. 4 reads "
+                             "(equal up to float rounding; default: the run's own)")
     args = parser.parse_args(argv)
     if args.episodes < 0 or args.video < 0 or args.n_envs < 1:
         parser.error("--episodes and --video must be >= 0, --n-envs >= 1")
     if args.video and args.video_format == "mp4" and not mp4_available():
         parser.error("--video-format mp4 needs imageio-ffmpeg (pip install imageio-ffmpeg); GIF works without it")
     return args
+
+
+def play_with(run: Run, simulator: str | None = None, attention: str | None = None) -> None:
+    """Play a loaded run on another simulator or with another form of DecisionPerceiver's attention
+    (None: as it was trained). Neither changes what the run learned: the simulators give the same
+    trajectories, and the attention's forms the same numbers up to float rounding."""
+    if simulator is not None:
+        run.args = {**run.args, "simulator": simulator}
+    if attention is not None and run.args.get("model") == "decision_perceiver":
+        run.args = {**run.args, "attention": attention}
+        if run.model is not None:
+            run.model.cross_attn.form = attention
 
 
 def default_out_dir(runs: list[Run]) -> Path:
@@ -849,6 +869,8 @@ def main(argv=None) -> int:
     if not runs:
         print("evaluate.py: error: none of the directories given holds a trained network", file=sys.stderr)
         return 2
+    for run in runs:
+        play_with(run, simulator=args.simulator, attention=args.attention)
     label_runs(runs)
     runs = sort_runs(runs)
 

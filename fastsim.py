@@ -106,8 +106,12 @@ from __future__ import annotations
 
 import abc
 import bisect
+import hashlib
+import inspect
 import math
 import operator
+import textwrap
+import warnings
 
 import numpy as np
 from highway_env import utils
@@ -125,7 +129,7 @@ from highway_env.vehicle.kinematics import Vehicle
 from highway_env.vehicle.objects import Landmark, Obstacle, RoadObject
 
 __all__ = ["accelerate_road", "FastRoad", "FastRegulatedRoad", "FastRoadNetwork", "register_act",
-           "follow_road", "steering_control", "clip"]
+           "methods_fingerprint", "follow_road", "steering_control", "clip"]
 
 NEIGHBOUR_MARGIN = 1  # the `margin=1` of Road.neighbour_vehicles' on_lane test [m]
 PI = np.pi  # a Python float: utils.wrap_to_pi's and the controllers' np.pi
@@ -344,13 +348,26 @@ class _Kind:
 _REGISTERED_ACTS: dict = {}
 
 
-def register_act(cls: type, copy, replaces: tuple[str, ...]) -> None:
+def methods_fingerprint(cls: type, names: tuple[str, ...]) -> str:
+    """sha256 of the source text of cls's own methods `names` (dedented, so moving them keeps it): what
+    a copy of them was verified against. Any edit inside them, a comment included, changes it."""
+    digest = hashlib.sha256()
+    for name in names:
+        digest.update(name.encode() + b"\0" + textwrap.dedent(inspect.getsource(vars(cls)[name])).encode() + b"\0")
+    return digest.hexdigest()
+
+
+def register_act(cls: type, copy, replaces: tuple[str, ...], verified: str) -> bool:
     """Let FastRoad.act() run copy(vehicle, frame) instead of vehicle.act() for the vehicles of exactly
     this class, an MDPVehicle subclass outside highway-env whose `replaces` methods (its act among them)
     are its own variants of the stock ones. The copy must give what cls.act() with no action gives, bit
     for bit, and may use this file's copies (follow_road, steering_control, clip, frame.kin/coords).
-    The rules of section 3 still hold: every other method resolves to the stock one, and the copy runs
-    only while the class's methods are those of registration (a later change gets the stock path)."""
+
+    verified: methods_fingerprint(cls, replaces) of the code the copy was checked against. Where the
+    methods' source no longer has it (someone edited them), the copy is not registered, a warning says
+    so, and the class's own methods run on every frame; returns whether it was registered. The rules of
+    section 3 still hold: every other method resolves to the stock one, and the copy runs only while the
+    class's methods are those of registration (a change at run time gets the stock path)."""
     if not (isinstance(cls, type) and issubclass(cls, MDPVehicle)) or "act" not in replaces:
         raise ValueError(f"register_act: {cls!r} must be an MDPVehicle subclass that replaces act")
     unknown = sorted(set(replaces) - set(_VEHICLE_METHODS))
@@ -359,8 +376,14 @@ def register_act(cls: type, copy, replaces: tuple[str, ...]) -> None:
     inherited = sorted(name for name in replaces if name not in vars(cls))
     if inherited:
         raise ValueError(f"register_act: {cls.__name__} does not define {inherited} itself")
-    _REGISTERED_ACTS[cls] = (copy, {name: vars(cls)[name] for name in replaces})
     _KIND_CACHE.pop(cls, None)
+    if methods_fingerprint(cls, replaces) != verified:
+        _REGISTERED_ACTS.pop(cls, None)
+        warnings.warn(f"fastsim: {cls.__name__}'s {', '.join(replaces)} are not the code its copy was verified "
+                      f"against, so they run as written on every frame (the copy is off)", stacklevel=2)
+        return False
+    _REGISTERED_ACTS[cls] = (copy, {name: vars(cls)[name] for name in replaces})
+    return True
 
 
 def _stock_base(cls: type):

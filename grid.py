@@ -585,6 +585,9 @@ def parse_args(argv=None) -> argparse.Namespace:
                              "small and tables: short-horizon on roundabout and intersection, highway on highway "
                              "and highway-fast)")
     parser.add_argument("--train-args", default="", help="extra train.py flags for every new run, e.g. '--hidden 64'")
+    parser.add_argument("--simulator", choices=envs.SIMULATORS, default=None,
+                        help="train.py --simulator for every new run (default: train.py's, fast; the same "
+                             "trajectories as stock highway-env)")
     parser.add_argument("--out", type=Path, default=None, help="output folder (default grid/<budget>)")
     parser.add_argument("--jobs", type=int, default=None, help="local runs at a time (default: cores / cores per run)")
     parser.add_argument("--ray", action="store_true", help="run each training run as a Ray task")
@@ -644,7 +647,7 @@ def run_grid(args) -> int:
     budget = budget_from_args(args)
     out_dir = (args.out or Path("grid") / budget.name).resolve()
     specs = build_grid(budget, seeds=args.seeds, scenarios=args.scenarios, models=args.models, ablations=args.ablations)
-    extra = shlex.split(args.train_args)
+    extra = shlex.split(args.train_args) + (["--simulator", args.simulator] if args.simulator else [])
     if args.dry_run:
         states = {}  # run name -> state
         for spec in specs:

@@ -116,6 +116,10 @@ class PerceiverConfig:
     latent_dim: int = 128  # D
     n_heads: int = 4      # §III-A: 4 heads, 128x128 projections
     hidden: int = 128     # width of the agent MLP and of the policy/value MLPs (§III-A)
+    attention: str = "folded"  # how eq. 4 is computed (LatentCrossAttention.form): "folded" or "plain"
+
+
+ATTENTION_FORMS = ("folded", "plain")
 
 
 class AgentEncoder(nn.Module):
@@ -155,17 +159,22 @@ class LatentCrossAttention(nn.Module):
     leave every output unchanged.
     """
 
-    # Which of the two methods below forward runs: "folded" (the default: the same numbers as "plain"
-    # in fewer operations, bench/bench_attention.py measures by how much) or "plain" (the formula as it
-    # reads, for stepping through). Set it on an instance: model.cross_attn.form = "plain".
-    form = "folded"
-
     def __init__(self, config: PerceiverConfig):
         super().__init__()
+        if config.attention not in ATTENTION_FORMS:
+            raise ValueError(f"unknown attention form {config.attention!r}; choose one of: {', '.join(ATTENTION_FORMS)}")
+        # Which of the two methods below forward runs (train.py --attention, recorded in args.json):
+        # "plain" computes eq. 4 as it reads, for reading and stepping through; "folded", the default, the
+        # same softmax(QK^T/sqrt(d))V in another order, equal up to float rounding (test_all.py holds them
+        # within 1e-5 of each other and of nn.MultiheadAttention). Chosen as the default for speed: a PPO
+        # minibatch step 1.6x as fast (bench/results/attention.json), train.py's whole-run figure in
+        # bench/README.md ("The attention's two forms").
+        self.form = config.attention
         # paper §III-A: latents of size (N, D) = (4, 128) initialised from U[0, 1]
         self.latents = nn.Parameter(torch.rand(config.n_latents, config.latent_dim))
-        # one multi-head attention with 4 heads and (D, D) projections for Q, K, V and the output;
-        # it holds the parameters (in_proj_weight = [W_q; W_k; W_v], in_proj_bias, out_proj)
+        # one multi-head attention with 4 heads and (D, D) projections for Q, K, V and the output. It only
+        # holds the parameters (in_proj_weight = [W_q; W_k; W_v], in_proj_bias, out_proj): plain and folded
+        # compute with them, and its own forward is never called (test_all.py checks both against it)
         self.attn = nn.MultiheadAttention(config.latent_dim, config.n_heads, batch_first=True)
 
     def forward(self, tokens: torch.Tensor, present: torch.Tensor, need_weights: bool = False):
@@ -256,12 +265,12 @@ class DecisionPerceiver(nn.Module):
     """
 
     def __init__(self, n_actions, ego_dim=6, agent_dim=6, n_latents=4, latent_dim=128, n_heads=4,
-                 hidden=128):
+                 hidden=128, attention="folded"):
         super().__init__()
         if latent_dim % n_heads:
             raise ValueError(f"latent_dim must be a multiple of n_heads, got {latent_dim} and {n_heads}")
         self.config = config = PerceiverConfig(n_actions, ego_dim, agent_dim, n_latents, latent_dim,
-                                               n_heads, hidden)
+                                               n_heads, hidden, attention)
         self.encoder = AgentEncoder(config)
         self.cross_attn = LatentCrossAttention(config)
         # paper §II-B: no pooling anywhere; the N latent outputs are flattened, then joined with the ego
@@ -274,7 +283,9 @@ class DecisionPerceiver(nn.Module):
         attended, weights = self.cross_attn(tokens, present, need_weights)  # (B, N, D): the latents' outputs
         # Ego fusion as paper §III-A describes it: the flattened latent outputs and the raw ego state are
         # concatenated and fed to the two heads. (§II-B speaks of fusing the ego "through an additional MLP
-        # layer"; here that layer is the first layer of each head, no separate ego MLP: docs/design.md.)
+        # layer"; here that layer is the first layer of each head, no separate ego MLP. §III-A says the
+        # attention "scores" are concatenated; these are the attention outputs. No residual, feed-forward
+        # or LayerNorm on the latents, unlike Perceiver IO: the paper names none. docs/design.md.)
         features = torch.cat([attended.flatten(1), ego], dim=-1)  # (B, N, D) -> (B, N*D + ego_dim)
         return features, weights
 

@@ -9,6 +9,16 @@ where a test only checks plumbing. Speed is measured in bench/, never asserted h
 
 from __future__ import annotations
 
+import os
+
+# numpy's AVX-512 loops (x86-64-v4) for arcsin, arctan, tan, power and arctan2 differ from the C library's
+# in the last bit, and fastsim's compiled kernels call the C library's, so on such a CPU fastsim's guard
+# keeps the kernels off (fastsim._KERNELS_EXACT). So that the suite tests the kernels on every CPU, numpy
+# here takes its other loops, which call the C library; set before numpy loads, inherited by the CLI runs.
+_CPUINFO = open("/proc/cpuinfo").read().split() if os.path.exists("/proc/cpuinfo") else []
+if "avx512f" in _CPUINFO:
+    os.environ.setdefault("NPY_DISABLE_CPU_FEATURES", "X86_V4 AVX512_ICL AVX512_SPR")
+
 import collections
 import copy
 import csv
@@ -17,7 +27,6 @@ import fractions
 import json
 import lzma
 import math
-import os
 import pickle
 import random
 import re
@@ -51,6 +60,7 @@ import fastsim
 import grid
 import ppo
 import train
+import baselines
 from baselines import DeepSet, EgoAttention, LFFDS, MODELS
 from perceiver import DecisionPerceiver
 
@@ -1794,10 +1804,199 @@ def test_position_scale_reaches_the_training_evaluation_and_test_envs(tmp_path, 
     rebuilt.close()
 
 
+def test_the_roundabout_is_the_papers_20_second_episode_and_the_others_keep_highway_envs():
+    """The paper's roundabout returns (about 18 at about 10 m/s) need about 20 steps of reward <= 1; the
+    other scenarios' returns match highway-env's own durations, which must stay exactly those."""
+    from highway_env.envs.highway_env import HighwayEnv, HighwayEnvFast
+    from highway_env.envs.intersection_env import IntersectionEnv
+    from highway_env.envs.roundabout_env import RoundaboutEnv
+    stock = {"highway": HighwayEnv, "highway-fast": HighwayEnvFast, "intersection": IntersectionEnv,
+             "roundabout": RoundaboutEnv}
+    assert envs.DURATION["roundabout"] == 20
+    for name, cls in stock.items():
+        assert envs.HIGHWAY_ENV_DURATION[name] == cls.default_config()["duration"], name
+        assert envs.SCENARIO_CLASSES[name].default_config()["duration"] == envs.DURATION[name], name
+        if name != "roundabout":
+            assert envs.DURATION[name] == envs.HIGHWAY_ENV_DURATION[name], name
+    # an episode that nothing ends early is truncated after exactly 20 policy steps
+    env = envs.make_env("roundabout", seed=3)
+    env.reset(seed=3)
+    stop = envs.NINE_ACTIONS.index("SLOWER_LARGE")  # waits before the entrance: nothing reaches it
+    for step in range(1, 30):
+        _, _, terminated, truncated, _ = env.step(stop)
+        if terminated or truncated:
+            break
+    assert (step, terminated, truncated) == (20, False, True)
+    env.close()
+    # train.py records the episode length it resolved; --duration and --env-config's "duration" agree or fail
+    resolved = train.prepare(train.Args(env="roundabout", run_dir="unused"))[0]
+    assert resolved.duration == 20 and train.prepare(train.Args(env="highway", run_dir="unused"))[0].duration == 40
+    stock_roundabout = train.prepare(train.Args(env="roundabout", env_config={"duration": 11}, run_dir="unused"))[0]
+    assert stock_roundabout.duration == 11
+    assert checkpoint.env_kwargs_from_args(dataclasses.asdict(stock_roundabout))["config"] == {"duration": 11,
+                                                                                       "accelerate": True}
+    with pytest.raises(train.UsageError, match=r'--duration 11 and --env-config\'s "duration": 20 are the same'):
+        train.prepare(train.Args(env="roundabout", duration=11, env_config={"duration": 20}, run_dir="unused"))
+    with pytest.raises(train.UsageError, match=r"--duration must be a positive integer \(policy steps\), got 0"):
+        train.prepare(train.Args(env="roundabout", duration=0, run_dir="unused"))
+
+
+def test_a_run_from_before_the_duration_setting_resumes_and_evaluates_on_highway_envs_11_seconds(tmp_path,
+                                                                                                 monkeypatch):
+    """args.json and checkpoint.pt of runs trained before "duration" existed do not name it; they ran
+    roundabout-v0's 11 s, and that is what a resume, an evaluation and a replay rebuild."""
+    args = _args(tmp_path, env="roundabout", total_timesteps=32, eval_every=1_000_000)
+    run_dir = Path(train.train(args))
+    assert json.loads((run_dir / "args.json").read_text())["duration"] == 20
+    for name in ("checkpoint.pt", "policy.pt"):  # make it an old run: no "duration" anywhere
+        state = torch.load(run_dir / name, weights_only=True)
+        del state["args"]["duration"]
+        torch.save(state, run_dir / name)
+    old_args = json.loads((run_dir / "args.json").read_text())
+    del old_args["duration"]
+    (run_dir / "args.json").write_text(json.dumps(old_args))
+    configs, real_make_env = [], envs.make_env
+    monkeypatch.setattr(envs, "make_env", lambda *a, **k: configs.append(k.get("config")) or real_make_env(*a, **k))
+    train.train(dataclasses.replace(args, resume=str(run_dir), run_dir=None, total_timesteps=64))
+    assert configs and all(config["duration"] == 11 for config in configs), configs
+    assert json.loads((run_dir / "args.json").read_text())["duration"] == 11
+    for with_model in (True, False):
+        run = evaluate.load_run(run_dir, with_model=with_model)
+        assert run.args["duration"] == 11 and run.env_kwargs()["config"]["duration"] == 11
+    # the committed 11 s runs of the tables resolve so too
+    committed = evaluate.load_run(REPO / "bench/results/tables/runs/roundabout__decision_perceiver__nine__mdefault__s0__paper",
+                                  with_model=False)
+    assert committed.args["duration"] == 11
+
+
+def test_simulator_stock_is_stock_highway_env_and_trains_the_same_network_as_fast(tmp_path, monkeypatch):
+    """--simulator stock builds every env with highway-env's own code (no fastsim road) and, the trajectories
+    being the same, ends in the same weights as the default fast one; args.json records which ran."""
+    accelerated, real_make_env = [], envs.make_env
+    monkeypatch.setattr(envs, "make_env", lambda *a, **k: accelerated.append(k["config"]["accelerate"])
+                        or real_make_env(*a, **k))
+    weights = {}
+    for simulator in ("fast", "stock"):
+        accelerated.clear()
+        run_dir = Path(train.train(_args(tmp_path / simulator, simulator=simulator, eval_episodes=1,
+                                         run_dir=str(tmp_path / simulator))))
+        assert json.loads((run_dir / "args.json").read_text())["simulator"] == simulator
+        assert accelerated and set(accelerated) == {simulator == "fast"}, accelerated
+        run = evaluate.load_run(run_dir)
+        env = real_make_env(run.scenario, **run.env_kwargs())
+        assert isinstance(env.unwrapped.road, fastsim.FastRoad) == (simulator == "fast")
+        env.close()
+        weights[simulator] = checkpoint.load_policy(run_dir / "policy.pt")[0].state_dict()
+    for name, tensor in weights["fast"].items():
+        assert torch.equal(tensor, weights["stock"][name]), name
+    # the older spelling, env_config's "accelerate", resolves to the same setting; a contradiction fails
+    assert train.prepare(train.Args(env="roundabout", env_config={"accelerate": False}, run_dir="x"))[0].simulator == "stock"
+    with pytest.raises(train.UsageError, match=r'--simulator stock and --env-config\'s "accelerate": true contradict'):
+        train.prepare(train.Args(env="roundabout", simulator="stock", env_config={"accelerate": True}, run_dir="x"))
+    old = checkpoint.args_as_trained({"env": "highway", "model": "deepset", "env_config": {"accelerate": False}})
+    assert old["simulator"] == "stock" and "attention" not in old
+
+
+def test_attention_plain_and_simulator_stock_run_end_to_end_through_both_clis(tmp_path, capsys):
+    """train.py --attention plain trains with eq. 4 as written and records it; evaluate.py plays a run with
+    either form and either simulator; a run from before --attention resolves to the folded form it used."""
+    run_dir = tmp_path / "plain"
+    result = _run_cli("--env", "highway-fast", "--n-envs", "2", "--num-steps", "16", "--total-timesteps", "32",
+                      "--eval-every", "32", "--eval-episodes", "1", "--minibatch-size", "16", "--update-epochs", "1",
+                      "--attention", "plain", "--simulator", "stock", "--run-dir", str(run_dir), "--no-progress",
+                      *TINY_FLAGS)
+    assert result.returncode == 0, result.stderr
+    recorded = json.loads((run_dir / "args.json").read_text())
+    assert (recorded["attention"], recorded["simulator"]) == ("plain", "stock")
+    model, _ = checkpoint.load_policy(run_dir / "policy.pt")
+    assert model.cross_attn.form == "plain"
+    tested = _run_script("evaluate.py", run_dir, "--episodes", "2", "--n-envs", "1", "--attention", "folded",
+                         "--simulator", "fast")
+    assert tested.returncode == 0, tested.stderr
+    assert json.loads((run_dir / "test.json").read_text())["episodes"] == 2
+    run = evaluate.load_run(run_dir)
+    evaluate.play_with(run, simulator="fast", attention="folded")
+    assert run.model.cross_attn.form == "folded" and run.env_kwargs()["config"]["accelerate"] is True
+    # before --attention existed every DecisionPerceiver ran folded; a model without the choice refuses it
+    assert checkpoint.args_as_trained({"env": "highway", "model": "decision_perceiver"})["attention"] == "folded"
+    assert checkpoint.model_from_args({"env": "highway", "model": "decision_perceiver"}).cross_attn.form == "folded"
+    assert _usage_error(capsys, "--env", "highway", "--model", "deepset", "--attention", "plain")
+    assert "--attention does not apply to deepset (only decision_perceiver has two forms)" in capsys.readouterr().err
+    with pytest.raises(ValueError, match="unknown attention form 'fast'; choose one of: folded, plain"):
+        DecisionPerceiver(N_ACTIONS, attention="fast")
+
+
+def test_envs_imports_and_steps_without_numba():
+    """numba only speeds fastsim up: with it hidden, `import envs` works and the fast road still steps
+    (on its numpy frames), as a user without numba gets."""
+    code = ("import sys; sys.modules['numba'] = None\n"
+            "import envs, fastsim\n"
+            "assert fastsim.numba is None\n"
+            "env = envs.make_env('roundabout', seed=0)\n"
+            "env.step(0); print('stepped', type(env.unwrapped.road).__name__)\n")
+    result = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.strip() == "stepped FastRoad"
+
+
+def test_the_ego_copy_is_verified_against_the_methods_as_they_read():
+    """envs.py's fingerprint is that of NineActionVehicle's act, follow_road and steering_control as they
+    read now (the code the lockstep tests verify the copy against), so the copy runs by default."""
+    now = fastsim.methods_fingerprint(envs.NineActionVehicle, ("act", "follow_road", "steering_control"))
+    assert now == envs.VERIFIED_ACT_FINGERPRINT, (
+        f"NineActionVehicle's methods changed: make envs._act_without_action match them, run the lockstep "
+        f"tests (-k 'identical or lockstep'), then set VERIFIED_ACT_FINGERPRINT = {now!r}")
+    assert envs.NineActionVehicle in fastsim._REGISTERED_ACTS
+
+
+_EGO_AFTER_THREE_LEFT_FULL = """
+import json, warnings
+warnings.simplefilter("always")
+import envs
+out = {}
+for accelerate in (True, False):
+    env = envs.make_env("highway-fast", seed=0, accelerate=accelerate)
+    env.reset(seed=0)
+    path = []
+    for _ in range(3):
+        env.step(envs.NINE_ACTIONS.index("LEFT_FULL"))
+        path.append([float(v) for v in (*env.unwrapped.vehicle.position, env.unwrapped.vehicle.heading)])
+    out["fast" if accelerate else "stock"] = path
+import fastsim
+out["copy_registered"] = envs.NineActionVehicle in fastsim._REGISTERED_ACTS
+print(json.dumps(out))
+"""
+
+
+def test_an_edited_steering_control_changes_the_default_run_exactly_as_stock_highway_env(tmp_path):
+    """The student's case: in a scratch copy, steering_control edited to return 0.0. With fastsim on (the
+    default) the ego must then drive exactly as stock highway-env drives it with the same edit, since the
+    copy no longer matches the code it was verified against; unedited, both run the copy's path."""
+    for name in ("envs.py", "fastsim.py"):
+        shutil.copy(REPO / name, tmp_path / name)
+    source = (tmp_path / "envs.py").read_text()
+    head = "    def steering_control(self, target_lane_index) -> float:\n"
+    assert source.count(head) == 1
+    (tmp_path / "envs.py").write_text(source.replace(head, head + "        return 0.0\n"))
+    runs = {}
+    for where in (REPO, tmp_path):
+        result = subprocess.run([sys.executable, "-W", "always", "-c", _EGO_AFTER_THREE_LEFT_FULL], cwd=where,
+                                capture_output=True, text=True, timeout=120)
+        assert result.returncode == 0, result.stderr
+        runs[where] = (json.loads(result.stdout.strip().splitlines()[-1]), result.stderr)
+    edited, edited_err = runs[tmp_path]
+    assert edited["fast"] == edited["stock"] and not edited["copy_registered"]
+    assert "NineActionVehicle's act, follow_road, steering_control are not the code its copy was verified" in edited_err
+    assert edited["fast"][-1][1] == pytest.approx(8.0)  # no steering: the ego stays in its lane (y = 8 m)
+    original, original_err = runs[REPO]
+    assert original["fast"] == original["stock"] and original["copy_registered"] and "verified" not in original_err
+    assert original["fast"][-1][1] < 4.0  # it did change lanes to the left
+
+
 def test_help_is_grouped_with_examples_and_each_default_once():
     text = train.build_parser().format_help()
     headings = [line for line in text.splitlines() if line and not line.startswith(" ") and line.endswith(":")]
-    assert headings[-6:] == ["task:", "network size:", "PPO:", "evaluation:", "run control:", "examples:"], headings
+    assert headings[-6:] == ["task:", "network:", "PPO:", "evaluation:", "run control:", "examples:"], headings
     assert text.count("Stable-Baselines3") == 1 and "[gamma]" in text  # the bracket convention, said once
     examples = text.split("examples:")[1]
     commands = [line.strip() for line in examples.splitlines() if line.strip().startswith("python train.py")]
@@ -1906,17 +2105,20 @@ def test_sigterm_leaves_one_line_a_checkpoint_and_no_worker(tmp_path):
 def test_the_seed_decides_the_initial_network(tmp_path, monkeypatch):
     """The seeding block seeds torch with --seed: runs of one seed start from the same weights, runs of
     two seeds from different ones (the env seeds alone would hide a fixed torch seed after an update)."""
-    initial = {}  # run directory -> the weights of the last network built for it: the one trained
-    build = checkpoint.model_from_args
+    built = []  # the weights of every network built, as built; a run's last one is the one it trained
+    build = baselines.build_model
 
-    def recording(args):
-        model = build(args)
-        initial[args["run_dir"]] = {k: v.clone() for k, v in model.state_dict().items()}
+    def recording(*args, **kwargs):
+        model = build(*args, **kwargs)
+        built.append({k: v.clone() for k, v in model.state_dict().items()})
         return model
 
-    monkeypatch.setattr(checkpoint, "model_from_args", recording)
-    first, same, other = (initial[train.train(_args(tmp_path / f"run{n}", seed=seed, total_timesteps=32))]
-                          for n, seed in enumerate((0, 0, 1)))
+    monkeypatch.setattr(baselines, "build_model", recording)
+
+    def initial(n, seed):
+        train.train(_args(tmp_path / f"run{n}", seed=seed, total_timesteps=32))
+        return built[-1]
+    first, same, other = (initial(n, seed) for n, seed in enumerate((0, 0, 1)))
     assert all(torch.equal(first[k], same[k]) for k in same)
     assert not all(torch.equal(first[k], other[k]) for k in other)
 
@@ -1958,14 +2160,15 @@ def test_machine_json_records_each_session_and_a_resume_on_another_cpu_says_so(t
     assert [s["from_step"] for s in json.loads((run / "machine.json").read_text())] == [0, 32]
     assert "another machine" not in capsys.readouterr().err  # same machine: no note
 
-    other = {**here, "cpu": "Other CPU 9000", "torch_cpu_capability": "AVX512"}
+    other_capability = "AVX2" if here["torch_cpu_capability"] == "AVX512" else "AVX512"
+    other = {**here, "cpu": "Other CPU 9000", "torch_cpu_capability": other_capability}
     monkeypatch.setattr(checkpoint, "machine_info", lambda: dict(other))
     train.train(train.Args(resume=str(run), total_timesteps=96, progress=False))
     sessions = json.loads((run / "machine.json").read_text())
     assert [s["from_step"] for s in sessions] == [0, 32, 64] and sessions[-1] == {"from_step": 64, **other}
     err = capsys.readouterr().err
     assert (f"steps 32-64 of this run were trained on another machine (cpu {here['cpu']!r} -> 'Other CPU 9000'; "
-            f"torch_cpu_capability {here['torch_cpu_capability']!r} -> 'AVX512')") in err
+            f"torch_cpu_capability {here['torch_cpu_capability']!r} -> {other_capability!r})") in err
 
     # a session starting at step 32 again (a resume from an older checkpoint) replaces those from 32 on
     assert "steps 0-32 of this run" in checkpoint.record_machine(run / "machine.json", 32)
@@ -3410,12 +3613,27 @@ def test_registered_copy_steps_aside_for_subclasses_and_patches(monkeypatch):
 
 
 def test_register_act_rejects_what_it_cannot_run():
+    fingerprint = envs.VERIFIED_ACT_FINGERPRINT
     with pytest.raises(ValueError, match="must be an MDPVehicle subclass that replaces act"):
-        fastsim.register_act(IDMVehicle, envs._act_without_action, ("act",))
+        fastsim.register_act(IDMVehicle, envs._act_without_action, ("act",), fingerprint)
     with pytest.raises(ValueError, match=r"cannot replace \['predict'\]"):
-        fastsim.register_act(envs.NineActionVehicle, envs._act_without_action, ("act", "predict"))
+        fastsim.register_act(envs.NineActionVehicle, envs._act_without_action, ("act", "predict"), fingerprint)
     with pytest.raises(ValueError, match=r"does not define \['speed_control'\] itself"):
-        fastsim.register_act(envs.NineActionVehicle, envs._act_without_action, ("act", "speed_control"))
+        fastsim.register_act(envs.NineActionVehicle, envs._act_without_action, ("act", "speed_control"), fingerprint)
+    # a fingerprint that is not the methods' own: not registered (the class's methods run), with a warning
+    replaces = ("act", "follow_road", "steering_control")
+    try:
+        with pytest.warns(UserWarning, match="NineActionVehicle's act, follow_road, steering_control are not the "
+                                             "code its copy was verified against"):
+            assert fastsim.register_act(envs.NineActionVehicle, envs._act_without_action, replaces, "0" * 64) is False
+        assert envs.NineActionVehicle not in fastsim._REGISTERED_ACTS
+        env = envs.make_env("roundabout", seed=0)
+        env.step(0)
+        assert fastsim._kind_of(envs.NineActionVehicle).act is None  # its own act() runs
+        env.close()
+    finally:
+        assert fastsim.register_act(envs.NineActionVehicle, envs._act_without_action, replaces, fingerprint) is True
+    assert fastsim._kind_of(envs.NineActionVehicle).act is envs._act_without_action
 
 
 # --------------------------------------------------------------------------------------------------
@@ -4373,7 +4591,14 @@ def test_the_comparison_states_the_fixed_policies_for_scale_from_floors_json(tmp
     (tmp_path / "floors.json").write_text(json.dumps({"rows": rows}))
     assert comparison.floors_sentence(tmp_path / "floors.json") == (
         "For scale, fixed policies (`bench/results/floors.json`, test seeds from 20000): intersection keep lane "
-        "and always faster 8.72 m/s at 49.5 %; roundabout keep lane 7.87 m/s at 20.5 %.")
+        "and always faster 8.72 m/s at 49.5 %; roundabout (11 s) keep lane 7.87 m/s at 20.5 %.")
+    # rows of the paper's 20 s roundabout are not those of the 11 s runs, and are read for them alone
+    rows.append({"env": "roundabout", "duration": 20, "policy": "keep lane", "velocity_mean": 8.5,
+                 "early_termination_rate": 0.3})
+    (tmp_path / "floors.json").write_text(json.dumps({"rows": rows}))
+    assert comparison.floors_sentence(tmp_path / "floors.json").endswith("roundabout (11 s) keep lane 7.87 m/s at 20.5 %.")
+    assert comparison.floors_sentence(tmp_path / "floors.json", envs.DURATION).endswith(
+        "; roundabout keep lane 8.50 m/s at 30.0 %.")
     assert comparison.floors_sentence(tmp_path / "none.json") == ""
     readme = (ROOT / "README.md").read_text()
     committed = comparison.floors_sentence()
@@ -4433,9 +4658,10 @@ def test_comparison_tables_give_seed_means_and_stds_beside_the_papers_values(tmp
     numbers = json.loads((grid_dir / "comparison.json").read_text())
     main = numbers["main/roundabout"]
     assert list(main) == ["deepset", "decision_perceiver"]  # the unfinished LFFDS run is left out
-    assert main["deepset"]["velocity"] == {"mean": 9.0, "std": 1.0, "per_seed": [8.0, 10.0]}
+    # ± is the sample std across seeds (ddof 1): of 8 and 10, sqrt(2)
+    assert main["deepset"]["velocity"] == {"mean": 9.0, "std": pytest.approx(math.sqrt(2)), "per_seed": [8.0, 10.0]}
     assert main["deepset"]["early_termination"]["mean"] == pytest.approx(2.5)
-    assert main["deepset"]["early_termination"]["std"] == pytest.approx(2.5)
+    assert main["deepset"]["early_termination"]["std"] == pytest.approx(2.5 * math.sqrt(2))
     assert numbers["paper-settings/roundabout"]["lffds"]["velocity"]["mean"] == 3.0
     # training wall time per scenario: the finished runs' last wall_time_s, the unfinished LFFDS run left out
     assert numbers["training_minutes"]["roundabout"] == pytest.approx(
@@ -4447,26 +4673,51 @@ def test_comparison_tables_give_seed_means_and_stds_beside_the_papers_values(tmp
     table = (grid_dir / "comparison.md").read_text()
     # DecisionPerceiver is faster and crashes less (1.0 % against 2.5 %): bold; DeepSet second, underlined;
     # the paper's value beside each
-    assert "| DeepSet | 2 | <u>9.00</u> ± 1.00 | 9.77 ± 3.06 | <u>4.50</u> ± 0.50 | 17.90 ± 2.62 | " \
-           "<u>2.5</u> ± 2.5 | 5.4 ± 2.3 |" in table, table
+    assert "| DeepSet | 2 | <u>9.00</u> ± 1.41 | 9.77 ± 3.06 | <u>4.50</u> ± 0.71 | 17.90 ± 2.62 | " \
+           "<u>2.5</u> ± 3.5 | 5.4 ± 2.3 |" in table, table
     assert "| DecisionPerceiver | 1 | **9.50** | 9.95 ± 2.92 |" in table, table  # one seed: no spread shown
-    assert "**roundabout at the paper's settings**" in table
+    assert "**roundabout at the paper's settings, highway-env's own 11 s episode (the paper's is 20 s)**" in table
     ablations = (grid_dir / "ablations.md").read_text()  # the highway run is also nine actions' and M = 10's one seed
     assert "| nine | 1 | 28.00 | 14.00 | 0.0 |" in ablations and "| 10 | 1 | 28.00 |  | 0.0 |" in ablations, ablations
     assert (grid_dir / "fig3_velocity.png").stat().st_size > 10_000
 
 
+def test_t_quantiles_and_intervals_match_reference_values():
+    """Student's t quantiles against the printed table; Welch's interval against the pooled t interval it
+    equals for equal sizes and variances; the point claim's interval by hand."""
+    for df, printed in ((1, 12.7062), (2, 4.3027), (4, 2.7764), (10, 2.2281), (30, 2.0423), (1000, 1.9623)):
+        assert comparison.t_quantile(0.975, df) == pytest.approx(printed, abs=2e-4), df
+    assert comparison.t_quantile(0.95, 3) == pytest.approx(2.3534, abs=2e-4)
+    # equal n and variance: Welch's df = 2n - 2, se = sqrt(2 s^2 / n); here diff -1, se sqrt(2/3), df 4
+    difference, low, high = comparison.welch_interval([1.0, 2.0, 3.0], [2.0, 3.0, 4.0])
+    half = 2.7764451 * math.sqrt(2 / 3)
+    assert (difference, low, high) == pytest.approx((-1.0, -1.0 - half, -1.0 + half), abs=1e-6)
+    # unequal variances: Welch-Satterthwaite's df, by hand
+    a, b = [27.0, 28.0, 29.0, 30.0], [20.0, 26.0]
+    va, vb = np.var(a, ddof=1) / 4, np.var(b, ddof=1) / 2
+    df = (va + vb) ** 2 / (va ** 2 / 3 + vb ** 2 / 1)
+    half = comparison.t_quantile(0.975, df) * math.sqrt(va + vb)
+    assert comparison.welch_interval(a, b) == pytest.approx((5.5, 5.5 - half, 5.5 + half))
+    assert comparison.welch_interval([5.0, 5.0], [4.0, 4.0]) == (1.0, 1.0, 1.0)  # no spread: the point
+    assert comparison.mean_interval([27.8, 28.0, 28.2]) == pytest.approx(
+        (28.0, 28.0 - 4.30265 * 0.2 / math.sqrt(3), 28.0 + 4.30265 * 0.2 / math.sqrt(3)), abs=1e-4)
+    assert [comparison.direction_verdict(lo, hi) for lo, hi in ((0.1, 2), (-2, -0.1), (-1, 1), (0.0, 1))] == [
+        "confirmed", "contradicted", "inconclusive", "inconclusive"]
+    assert comparison.combined_verdict(["confirmed", "confirmed"]) == "confirmed"
+    assert comparison.combined_verdict(["confirmed", "inconclusive"]) == "inconclusive"
+    assert comparison.combined_verdict(["inconclusive", "contradicted", "confirmed"]) == "contradicted"
+
+
 def test_the_claims_are_judged_only_on_full_cells_and_by_their_stated_rules(tmp_path):
     grid_dir = tmp_path / "tables"
     for seed in (0, 1, 2):
-        # roundabout: DecisionPerceiver never terminates early, the set-based networks are faster: confirmed
+        # roundabout: DecisionPerceiver never terminates early, LFFDS is faster: every part confirmed
         for model, velocity, crashes in (("deepset", 10.0, 10), ("lffds", 10.1, 10), ("ego_attention", 9.0, 4),
                                          ("decision_perceiver", 9.9, 0)):
             _fake_tested_run(grid_dir, grid.RunSpec("roundabout", model, seed=seed), velocity=velocity, crashes=crashes)
-        # highway: 27.8, 28.0, 28.2 m/s; 28.0 + its std 0.16 stays below 28.5: not confirmed
+        # highway: 27.8, 28.0, 28.2 m/s; 28.5 lies above the interval 28.0 ± 0.50: contradicted
         _fake_tested_run(grid_dir, grid.RunSpec("highway", "decision_perceiver", seed=seed),
                          velocity=27.8 + 0.2 * seed, crashes=0)
-        # paper settings: the curves rise by half their end value (see _fake_tested_run): 0.5 and 2.0 m/s
         _fake_tested_run(grid_dir, grid.RunSpec("roundabout", "deepset", seed=seed, preset="paper"), velocity=1.0, crashes=0)
         _fake_tested_run(grid_dir, grid.RunSpec("roundabout", "lffds", seed=seed, preset="paper"), velocity=4.0, crashes=0)
     _fake_tested_run(grid_dir, grid.RunSpec("highway", "ego_attention", seed=0), velocity=29.0, crashes=0)
@@ -4474,114 +4725,116 @@ def test_the_claims_are_judged_only_on_full_cells_and_by_their_stated_rules(tmp_
     assert result.returncode == 0, result.stderr
     claims = json.loads((grid_dir / "comparison.json").read_text())["claims"]
     verdicts = [(c["scenario"], c["verdict"]) for c in claims]
-    assert verdicts == [("highway", "not confirmed"), ("highway", "not testable yet"), ("highway", "not testable yet"),
-                        ("highway", "not testable yet"), ("intersection", "not testable yet"),
-                        ("roundabout", "confirmed"), ("roundabout", "not confirmed")] + [("highway", "not testable yet")] * 3, verdicts
-    assert claims[-1]["why"] == "waiting for M = 5 (0 of 2 seeds), M = 15 (0 of 2 seeds), M = 20 (0 of 2 seeds)"
-    assert claims[0]["ours"] == "28.00 ± 0.16 m/s (test after 1e5 steps)"
+    assert verdicts == [("highway", "contradicted")] + [("highway", "not testable yet")] * 4 + [
+        ("intersection", "not testable yet")] * 2 + [("roundabout", "confirmed")] + [
+        ("roundabout", "not testable at this budget")] * 2 + [
+        ("highway", "not testable yet")] * 4 + [("all three", "not testable yet")] * 2, verdicts
+    assert claims[0]["ours"].startswith("28.00 m/s [27.50, 28.50]") and "outside" in claims[0]["why"]
     assert claims[1]["why"] == "waiting for Ego-attention (1 of 3 seeds)"  # the full cell is not waited for
-    assert claims[4]["why"].startswith("waiting for DeepSet (0 of 3 seeds)")
-    assert claims[5]["ours"].startswith("DeepSet 10.00 m/s, 5.0 %; LFFDS 10.10 m/s, 5.0 %")
-    assert claims[6]["ours"] == ("DeepSet varies by 0.50 m/s over its evaluations; "
-                                     "LFFDS varies by 2.00 m/s over its evaluations")
+    assert claims[7]["ours"] == ("early termination DecisionPerceiver − DeepSet: -5.0 % [-5.0, -5.0]; "
+                                 "early termination DecisionPerceiver − LFFDS: -5.0 % [-5.0, -5.0]; "
+                                 "velocity LFFDS − DecisionPerceiver: +0.20 m/s [+0.20, +0.20]")
+    assert "highway-env's own 11 s roundabout" in claims[7]["claim"]  # the tables' roundabout is the 11 s one
+    assert claims[-1]["why"].startswith("waiting for DeepSet (highway) (0 of 3 seeds)")
     table = (grid_dir / "claims.md").read_text()
-    assert "| roundabout | DecisionPerceiver safest" in table and "| **confirmed** |" in table, table
+    assert "| roundabout | DecisionPerceiver terminates early less often" in table and "| **confirmed**: " in table
 
 
-def test_a_failed_rank_claim_shows_how_far_apart_the_networks_are():
-    budget = grid.BUDGETS["tables"]
-
-    def row(velocity, velocity_std, early, early_std):
-        return {"seeds": 3, "velocity": {"mean": velocity, "std": velocity_std},
-                "return": {"mean": 1.0, "std": 0.0}, "early_termination": {"mean": early, "std": early_std}}
-
-    # DeepSet terminates early less often than DecisionPerceiver: the claim fails, with the spread beside it
-    rows = {"deepset": row(9.87, 0.11, 1.3, 0.5), "lffds": row(10.31, 1.46, 2.2, 0.6),
-            "ego_attention": row(9.76, 0.15, 1.7, 0.6), "decision_perceiver": row(9.62, 0.16, 1.5, 0.7)}
-
-    def safest_claim():
-        return next(c for c in comparison.claims({"main/roundabout": rows}, {}, budget)
-                    if c["scenario"] == "roundabout" and "safest" in c["claim"])
-
-    claim = safest_claim()
-    assert claim["verdict"] == "not confirmed"
-    assert claim["why"] == ("fails: DecisionPerceiver lowest early termination (velocity means span 9.62-10.31 m/s, "
-                            "stds across seeds 0.11-1.46 m/s; early termination means span 1.3-2.2 %, stds across "
-                            "seeds 0.5-0.7 %)")
-    rows["decision_perceiver"] = row(9.62, 0.16, 1.0, 0.7)
-    assert (safest_claim()["verdict"], safest_claim()["why"]) == ("confirmed", "")
-    # a verdict on cells that hold runs playing a fixed policy names them (only those of its cells)
-    fixed = {"checked": ["roundabout"], "runs": [
-        {"group": "main", "env": "roundabout", "model": "lffds", "seed": s, "policies": ["always faster"]} for s in (0, 2)]
-        + [{"group": "paper-settings", "env": "roundabout", "model": "deepset", "seed": 1, "policies": ["keep lane"]}]}
-    claim = next(c for c in comparison.claims({"main/roundabout": rows}, {}, budget, fixed) if "safest" in c["claim"])
-    assert (claim["verdict"], claim["why"]) == ("confirmed", "among the runs, LFFDS seeds 0, 2 (always faster) play a "
-                                                             "fixed policy, episode for episode")
+def _claim_row(velocity, spread=0.0, early=0.0, ret=1.0, seeds=3):
+    """A cell's numbers as comparison.cell_numbers gives them (early termination in %): seed means spread
+    evenly by ±spread around the velocity (3 seeds: v - spread, v, v + spread)."""
+    offsets = np.linspace(-spread, spread, seeds) if seeds > 1 else np.zeros(1)
+    velocities = (velocity + offsets).tolist()
+    return {"seeds": seeds, "velocity": {"mean": velocity, "std": float(np.std(velocities, ddof=1)) if seeds > 1 else 0.0,
+                                         "per_seed": velocities},
+            "return": {"mean": ret, "std": 0.0, "per_seed": [ret] * seeds},
+            "early_termination": {"mean": early, "std": 0.0, "per_seed": [early] * seeds}}
 
 
-def _claim_row(velocity, velocity_std=0.0, early=0.0, ret=1.0, seeds=3):
-    """A cell's numbers as comparison.cell_numbers gives them (early termination in %)."""
-    return {"seeds": seeds, "velocity": {"mean": velocity, "std": velocity_std}, "return": {"mean": ret, "std": 0.0},
-            "early_termination": {"mean": early, "std": 0.0}}
+def _claim(numbers: dict, claim_start: str, cells=None, budget=None, fixed=None) -> dict:
+    judged = comparison.claims(numbers, cells or {}, budget or grid.BUDGETS["tables"], fixed)
+    return next(c for c in judged if c["claim"].startswith(claim_start))
 
 
 def _claim_verdict(numbers: dict, claim_start: str, cells=None, budget=None) -> str:
-    judged = comparison.claims(numbers, cells or {}, budget or grid.BUDGETS["tables"])
-    return next(c["verdict"] for c in judged if c["claim"].startswith(claim_start))
+    return _claim(numbers, claim_start, cells, budget)["verdict"]
 
 
 def test_each_claims_rule_decides_at_its_boundary(tmp_path):
-    """Every claim's stated rule, on hand-made cells either side of its line: ties, a mean within or
-    beyond a std, a part of a claim that fails alone, a cell one seed short."""
+    """Every claim's rule, on hand-made cells either side of its line: an interval that holds 0 or the
+    paper's point, one part of a claim that fails alone, a cell one seed short, the claims the runs
+    cannot test whatever they hold."""
     R, dp, ego, ds, lf = _claim_row, "decision_perceiver", "ego_attention", "deepset", "lffds"
-    first = "DecisionPerceiver drives at 28.5 m/s"  # highway: 28.5 within our mean + its std across seeds
-    assert _claim_verdict({"main/highway": {dp: R(28.0, 0.6)}}, first) == "confirmed"
-    assert _claim_verdict({"main/highway": {dp: R(28.0, 0.4)}}, first) == "not confirmed"
-    later = "Ego-attention needs 5e5 steps"  # Ego-attention within its std of DecisionPerceiver already
-    assert _claim_verdict({"main/highway": {dp: R(28.0), ego: R(27.5, 0.6)}}, later) == "not confirmed"
-    assert _claim_verdict({"main/highway": {dp: R(28.0), ego: R(27.5, 0.4)}}, later) == "not testable at this budget"
-    top = "DecisionPerceiver and Ego-attention rank first and second"  # on every metric
+    first = "DecisionPerceiver drives at 28.5 m/s"  # 28.5 inside the t interval of the seed mean
+    # 3 seeds 28 ± s: the interval is 28 ± 4.303 s / sqrt(3) = 28 ± 2.484 s, so 0.5 needs s > 0.2013
+    assert _claim_verdict({"main/highway": {dp: R(28.0, 0.21)}}, first) == "confirmed"
+    assert _claim_verdict({"main/highway": {dp: R(28.0, 0.20)}}, first) == "contradicted"
+    later = "Ego-attention needs 5e5 steps"
+    assert _claim_verdict({"main/highway": {dp: R(28.0), ego: R(27.5)}}, later) == "not testable at this budget"
+    top = "DecisionPerceiver and Ego-attention rank first and second"
     ranked = {ds: R(27.0, early=3.0, ret=28.0), lf: R(26.0, early=4.0, ret=27.0),
               ego: R(27.9, early=2.0, ret=29.0), dp: R(28.0, early=1.0, ret=30.0)}
     assert _claim_verdict({"main/highway": ranked}, top) == "confirmed"
-    assert _claim_verdict({"main/highway": {**ranked, ds: R(27.95, early=3.0, ret=28.0)}}, top) == "not confirmed"
+    # one part with spread enough to hold 0: inconclusive; one part the other way: contradicted
+    assert _claim_verdict({"main/highway": {**ranked, ds: R(27.0, 1.0, early=3.0, ret=28.0)}}, top) == "inconclusive"
+    assert _claim_verdict({"main/highway": {**ranked, ds: R(27.95, early=3.0, ret=28.0)}}, top) == "contradicted"
     gains = "DecisionPerceiver gains 6.2 %"  # faster than both set-based networks and safer than both
     assert _claim_verdict({"main/highway": {**ranked, lf: R(26.0, early=1.5)}}, gains) == "confirmed"
-    assert _claim_verdict({"main/highway": {**ranked, lf: R(26.0, early=0.5)}}, gains) == "not confirmed"
-    judged = comparison.claims({"main/highway": {**ranked, lf: R(28.5, early=1.5)}}, {}, grid.BUDGETS["tables"])
-    assert next(c for c in judged if c["claim"].startswith(gains))["why"] == (
-        "faster than both: no; terminates early less often than both: yes (confirmed when both hold)")
-
-    crossing = "DecisionPerceiver fastest, LFFDS second"  # strictly, at the table's rounding
+    assert _claim_verdict({"main/highway": {**ranked, lf: R(26.0, early=0.5)}}, gains) == "contradicted"
+    assert "contradicts itself" in _claim({"main/highway": ranked}, gains)["paper"]
+    crossing = "DecisionPerceiver fastest, LFFDS second"
     rows = {lf: R(7.0, early=25.0), ds: R(6.9, early=25.0), ego: R(6.0, early=20.0), dp: R(8.0, early=30.0)}
     assert _claim_verdict({"main/intersection": rows}, crossing) == "confirmed"
-    assert _claim_verdict({"main/intersection": {**rows, ds: R(7.001, early=25.0)}}, crossing) == "not confirmed"
-    assert _claim_verdict({"main/intersection": {**rows, lf: R(8.0, early=25.0)}}, crossing) == "not confirmed"
-    safest = "DecisionPerceiver safest"  # the lowest early termination, and both set-based networks faster
+    assert _claim_verdict({"main/intersection": {**rows, ds: R(7.001, early=25.0)}}, crossing) == "contradicted"
+    assert _claim_verdict({"main/intersection": {**rows, lf: R(8.0, early=25.0)}}, crossing) == "inconclusive"
+    ego_claim = "Ego-attention achieves a higher reward"
+    assert _claim_verdict({"main/intersection": {**rows, ego: R(6.0, early=20.0, ret=2.0)}}, ego_claim) == "confirmed"
+    assert _claim_verdict({"main/intersection": rows}, ego_claim) == "inconclusive"  # equal returns: 0 in each
+    safest = "DecisionPerceiver terminates early less often"  # than both set-based networks; LFFDS faster
     rows = {ds: R(10.0, early=5.0), lf: R(10.1, early=5.0), ego: R(9.0, early=4.0), dp: R(9.9, early=0.0)}
     assert _claim_verdict({"main/roundabout": rows}, safest) == "confirmed"
-    assert _claim_verdict({"main/roundabout": {**rows, ds: R(9.9, early=5.0)}}, safest) == "not confirmed"
-    assert _claim_verdict({"main/roundabout": {**rows, ego: R(9.0, early=0.0)}}, safest) == "not confirmed"
+    assert _claim_verdict({"main/roundabout": {**rows, lf: R(9.8, early=5.0)}}, safest) == "contradicted"
     assert _claim_verdict({"main/roundabout": {**rows, ds: R(10.0, early=5.0, seeds=2)}}, safest) == "not testable yet"
+    # the conclusion's claims, over the three scenarios' cells
+    three = {f"main/{s}": rows for s in ("highway", "intersection", "roundabout")}
+    assert _claim_verdict(three, "5-8 times lower collision rate") == "confirmed"  # 0 % against Ego's 4 %
+    assert _claim_verdict(three, "DecisionPerceiver consistently outperforms") == "contradicted"  # LFFDS faster
+    a_fixed = {"checked": ["roundabout"], "runs": [
+        {"group": "main", "env": "roundabout", "model": "lffds", "seed": s, "policies": ["always faster"]} for s in (0, 2)]}
+    assert _claim({"main/roundabout": rows}, safest, fixed=a_fixed)["why"].endswith(
+        "among the runs, LFFDS seeds 0, 2 (always faster) play a fixed policy, episode for episode")
 
-    # the ablations read the runs' curves too: three seeds of each action set, the same evaluation returns
-    grid_dir = tmp_path / "tables"
-    for seed in (0, 1, 2):
-        for actions in ("nine", "five"):
-            _fake_tested_run(grid_dir, grid.RunSpec("highway", dp, actions=actions, seed=seed), velocity=28.0,
-                             crashes=0, eval_returns=(30.0, 29.0))
-    cells = comparison.finished_runs(grid_dir, grid.BUDGETS["tables"])
-    for nine, five, verdict in ((14.0, 13.99, "confirmed"), (14.0, 14.0, "not confirmed")):
+    # the ablations: a higher test return, by Welch's t; spikes every 2e5 steps are not testable in 1e5
+    for nine, five, verdict in ((14.0, 13.99, "confirmed"), (14.0, 14.0, "inconclusive"), (13.0, 14.0, "contradicted")):
         numbers = {"actions": {"nine": R(28.0, ret=nine), "five": R(26.0, ret=five)}}
-        assert _claim_verdict(numbers, "Nine actions give a higher", cells) == verdict
-    assert _claim_verdict(numbers, "Nine actions train more steadily", cells) == "not confirmed"  # equal falls
-    # scalability: only steps of +5 vehicles count; a grid without one cannot test the claim
-    per_five = "Each +5 observed vehicles"
+        assert _claim_verdict(numbers, "Nine actions give a higher") == verdict
+    assert _claim_verdict(numbers, "Nine actions train more steadily") == "not testable at this budget"
+    # scalability: the density claim cannot be tested; "without catastrophe" keeps half the smallest M's speed
     budget = dataclasses.replace(grid.BUDGETS["tables"], max_vehicles_grid=(5, 10, 20))
-    numbers = {"scalability": {"5": R(30.0, seeds=2), "10": R(25.0, seeds=2), "20": R(24.0, seeds=2)}}
-    assert _claim_verdict(numbers, per_five, budget=budget) == "confirmed"  # 5 -> 10: -16.7 %; 10 -> 20 is +10
-    budget = dataclasses.replace(budget, max_vehicles_grid=(5, 20))
-    assert _claim_verdict(numbers, per_five, budget=budget) == "not testable at this budget"
+    numbers = {"scalability": {"5": R(30.0, seeds=2), "10": R(25.0, seeds=2), "20": R(15.1, seeds=2)}}
+    assert _claim_verdict(numbers, "Each +5 observed vehicles", budget=budget) == "not testable at this budget"
+    assert _claim_verdict(numbers, "More observed vehicles degrade", budget=budget) == "confirmed"
+    numbers["scalability"]["20"] = R(14.9, seeds=2)
+    assert _claim_verdict(numbers, "More observed vehicles degrade", budget=budget) == "contradicted"
+
+
+def test_a_verdict_in_the_readme_is_its_interval_recomputed_from_the_committed_test_files():
+    """The highway gains claim's velocity part against DeepSet: each seed's test mean straight from the
+    committed test.json files, Welch's interval of the difference, and the word the README gives it."""
+    runs = REPO / "bench/results/tables/runs"
+    seed_means = {model: [float(np.mean(json.loads((runs / f"highway__{model}__nine__mdefault__s{s}" / "test.json")
+                                                   .read_text())["per_episode"]["velocity"])) for s in (0, 1, 2)]
+                  for model in ("decision_perceiver", "deepset")}
+    difference, low, high = comparison.welch_interval(seed_means["decision_perceiver"], seed_means["deepset"])
+    part = f"velocity DecisionPerceiver − DeepSet: {difference:+.2f} m/s [{low:+.2f}, {high:+.2f}]"
+    readme = (REPO / "README.md").read_text()
+    row = next(line for line in readme.splitlines() if line.startswith("| highway | DecisionPerceiver gains 6.2 %"))
+    assert part in row, row
+    word = comparison.direction_verdict(low, high)
+    assert word == ("confirmed" if low > 0 else "contradicted" if high < 0 else "inconclusive")
+    # the claim's verdict is its parts' combined: confirmed only where this part is
+    verdict = re.search(r"\| \*\*([a-z ]+)\*\*", row).group(1)
+    assert word == "confirmed" or verdict != "confirmed"
 
 
 def test_the_ablations_tables_plots_and_claims_from_the_grids_action_set_and_scalability_runs(tmp_path):
@@ -4599,18 +4852,18 @@ def test_the_ablations_tables_plots_and_claims_from_the_grids_action_set_and_sca
     assert result.returncode == 0, result.stderr
     numbers = json.loads((grid_dir / "comparison.json").read_text())
     assert numbers["actions"]["nine"]["seeds"] == 3 and numbers["scalability"]["10"]["seeds"] == 2  # shared runs, 2 seeds
-    assert numbers["scalability"]["20"]["early_termination"] == {"mean": 0.5, "std": 0.5, "per_seed": [0.0, 1.0]}
+    assert numbers["scalability"]["20"]["early_termination"] == {"mean": 0.5, "std": pytest.approx(math.sqrt(0.5)),
+                                                                 "per_seed": [0.0, 1.0]}
     table = (grid_dir / "ablations.md").read_text()
     assert "| nine | 3 | 28.00 ± 0.00 | 14.00 ± 0.00 | 0.0 ± 0.0 |" in table, table
     assert "| five | 3 | 26.00 ± 0.00 | 13.00 ± 0.00 | 0.0 ± 0.0 |" in table, table
-    assert "| 15 | 2 | 21.00 ± 0.00 | -25.0 % | 0.5 ± 0.5 |" in table, table
-    higher, steadier, per_five = json.loads((grid_dir / "comparison.json").read_text())["claims"][-3:]
-    assert (higher["verdict"], higher["ours"]) == (
-        "confirmed", "test return nine 14.00 ± 0.00, five 13.00 ± 0.00; last evaluation 32.00 against 29.00")
-    assert (steadier["verdict"], steadier["ours"]) == (  # no train.csv: judged on the evaluations
-        "confirmed", "largest fall between evaluations: nine 0.00, five 2.00")
-    assert (per_five["verdict"], per_five["ours"]) == (
-        "not confirmed", "M 5→10: -6.7 %; M 10→15: -25.0 %; M 15→20: -20.0 %")
+    assert "| 15 | 2 | 21.00 ± 0.00 | -25.0 % | 0.5 ± 0.7 |" in table, table
+    higher, steadier, per_five, no_collapse = json.loads((grid_dir / "comparison.json").read_text())["claims"][-6:-2]
+    assert (higher["verdict"], higher["ours"]) == ("confirmed", "return nine actions − five actions: +1.00 [+1.00, +1.00]")
+    assert steadier["verdict"] == per_five["verdict"] == "not testable at this budget"
+    # M = 20 keeps 16.8 / 30 = 56 % of M = 5's speed, above half of it
+    assert (no_collapse["verdict"], no_collapse["ours"]) == (
+        "confirmed", "M = 20 keeps 56 % of M = 5's speed; its speed minus 0.5 of M = 5's: +1.80 m/s [+1.80, +1.80]")
     for figure in ("fig5_actions.png", "scalability.png"):
         assert (grid_dir / figure).stat().st_size > 10_000, figure
     one_panel = (grid_dir / "fig5_actions.png").stat().st_size
@@ -4633,13 +4886,9 @@ def test_the_ablations_tables_plots_and_claims_from_the_grids_action_set_and_sca
                                                                              seed=s).name for s in (0, 1, 2)])
     steps, mean, std, seeds = curve
     assert steps.tolist() == [25_344, 50_688, 76_032, 126_720] and seeds == 2
-    assert mean.tolist() == [10.0, 12.0, 13.0, 14.0] and std.tolist() == [0.0, 0.0, 0.5, 0.0]
+    assert mean.tolist() == [10.0, 12.0, 13.0, 14.0] and std.tolist() == pytest.approx([0.0, 0.0, math.sqrt(0.5), 0.0])
     result = _run_script("bench/comparison.py", "--grid", grid_dir, timeout=120)
     assert result.returncode == 0, result.stderr
-    steadier = json.loads((grid_dir / "comparison.json").read_text())["claims"][-2]
-    assert (steadier["verdict"], steadier["ours"]) == ("confirmed", (
-        "largest fall of the seed-mean training return below its best so far: nine 0.00, five 5.00 "
-        "(2 and 3 seeds logged it)"))
     assert (grid_dir / "fig5_actions.png").stat().st_size > one_panel  # the training-return panel beside it
 
 
@@ -4801,12 +5050,16 @@ def test_the_readme_glance_tables_are_the_committed_files():
     readme = (ROOT / "README.md").read_text()
     block = glance.readme_block()
     assert block in readme, "README.md's glance block is stale: run python bench/glance.py --readme"
-    assert glance.README_BEGIN in block and block.count("\n| floor: ") == 4
-    # the main command's row is its 500-episode test, whatever the grid holds
-    main = json.loads((glance.MAIN_COMMAND / "test.json").read_text())
-    assert main["episodes"] == 500 and (f"| paper settings, the main command (seed 0, 500 test episodes) | 3e6 | "
+    assert glance.README_BEGIN in block and block.count("\n| floor: ") == 5  # the roundabout at 20 s and 11 s
+    # the 11 s main command's row is its 500-episode test, whatever the grid holds
+    main = json.loads((glance.RESULTS / "main_command_11s" / "test.json").read_text())
+    assert main["episodes"] == 500 and (f"| paper settings, 3e6 steps (seed 0, 500 test episodes) | 3e6 | "
                                         f"{main['velocity_mean']:.2f} | {100 * main['early_termination_rate']:.1f} | "
                                         f"{main['return_mean']:.2f} |") in block
+    # each roundabout table beside the floors of its own episode length: standing still earns 0.833 a step
+    twenty, eleven = block.split("**Roundabout**")[1].split("**Roundabout, highway-env's own 11 s**")
+    assert "| floor: stop and wait / keep lane / always faster / random | — | 0.08 / " in twenty
+    assert " | 16.67 / " in twenty.split("| floor:")[1] and " | 9.17 / " in eleven.split("| floor:")[1]
 
 
 def test_the_glance_shows_the_study_until_the_grid_has_every_seed(tmp_path):
@@ -4841,12 +5094,12 @@ def test_the_glance_long_run_paragraph_states_its_evaluations_test_and_verdict(t
     _main_command_run(run_dir, [(101_376, 28.5, 0.115), (500_736, 29.5, 0.05), (700_416, 29.4, 0.19)],
                       env="highway", preset="highway", total_timesteps=1_000_000, eval_every=100_000)
     short_runs = []
-    for seed, crashes in ((0, 14), (1, 18), (2, 22)):  # 7, 9, 11 %: mean 9.0, std 1.63
+    for seed, crashes in ((0, 14), (1, 18), (2, 22)):  # 7, 9, 11 %: mean 9.0, sample std 2.0
         spec = grid.RunSpec("highway", "decision_perceiver", seed=seed)
         _fake_tested_run(tmp_path / "tables", spec, velocity=27.0, crashes=crashes)
         short_runs.append(tmp_path / "tables" / "runs" / spec.name)
     numbers = glance.long_run_numbers(run_dir, short_runs)
-    assert numbers["short"]["mean"] == pytest.approx(9.0) and numbers["short"]["std"] == pytest.approx(1.633, abs=1e-3)
+    assert numbers["short"]["mean"] == pytest.approx(9.0) and numbers["short"]["std"] == pytest.approx(2.0)
     text = glance.long_run_text(numbers, run_dir.name, 0.0)
     assert text == ("**Highway at the paper's budget.** `python train.py --env highway --preset highway` (1,000,000 "
                     "steps, seed 0), run here once (`bench/results/highway_1e6/`): so far 700,416 of 1,000,000 steps "
@@ -4856,7 +5109,7 @@ def test_the_glance_long_run_paragraph_states_its_evaluations_test_and_verdict(t
     assert glance.falls_toward_zero(numbers) is None  # no test yet
 
     _main_command_evaluation(run_dir, 1_001_472, 29.6, 0.06)  # the last update's step, as the wall time's
-    for early, verdict, answer in ((0.074, False, "no"), (0.072, True, "yes, but not to it"),  # the line: 7.37 %
+    for early, verdict, answer in ((0.071, False, "no"), (0.069, True, "yes, but not to it"),  # the line: 7.0 %
                                    (0.0, True, "yes")):
         (run_dir / "test.json").write_text(json.dumps({"episodes": 500, "velocity_mean": 29.61,
                                                        "early_termination_rate": early}))
@@ -4865,7 +5118,7 @@ def test_the_glance_long_run_paragraph_states_its_evaluations_test_and_verdict(t
         text = glance.long_run_text(numbers, run_dir.name, 0.0)
         assert "run here once (`bench/results/highway_1e6/`): 1,001,472 steps in 2.8 h on AMD EPYC." in text, text
         assert (f"Test (`python evaluate.py bench/results/highway_1e6 --episodes 500`): 29.61 m/s, "
-                f"{100 * early:.1f} % early termination, against the preset's 9.0 ± 1.6 % after 1e5 steps (3 seeds) and the paper's 0 %. "
+                f"{100 * early:.1f} % early termination, against the preset's 9.0 ± 2.0 % after 1e5 steps (3 seeds) and the paper's 0 %. "
                 f"Does early termination fall toward 0 % with the paper's budget (the test below that mean minus "
                 f"its std)? **{answer}**.") in text, text
         assert text.endswith(f"**{answer}**.")  # no policy.pt: nothing to play
@@ -4884,7 +5137,7 @@ def test_the_glance_long_runs_command_is_the_committed_runs(tmp_path):
     assert argv[:2] == ["python", "train.py"]
     given = vars(train.build_parser().parse_args(argv[2:] + ["--run-dir", str(tmp_path / "run")]))
     args, _ = train.prepare(train.Args(**given))
-    committed = json.loads((glance.LONG_RUN / "args.json").read_text())
+    committed = checkpoint.args_as_trained(json.loads((glance.LONG_RUN / "args.json").read_text()))
     resolved = dataclasses.asdict(args)
     differ = {k: (committed.get(k), v) for k, v in resolved.items()
               if k not in main_command.NOT_SETTINGS and committed.get(k) != v}
@@ -4905,8 +5158,7 @@ def _main_command_run(run_dir: Path, evaluations, **changed) -> None:
     """A run directory as `python train.py --env roundabout` leaves it part-way: args.json with every
     default, eval.csv rows (step, velocity, early termination), a train.csv row per update, machine.json."""
     run_dir.mkdir(parents=True)
-    args = {**dataclasses.asdict(train.Args(env="roundabout", total_timesteps=3_000_000)),
-            "run_dir": str(run_dir), **changed}
+    args = {**dataclasses.asdict(train.prepare(train.Args(env="roundabout", run_dir=str(run_dir)))[0]), **changed}
     (run_dir / "args.json").write_text(json.dumps(args))
     for step, velocity, early in evaluations:
         _main_command_evaluation(run_dir, step, velocity, early)
@@ -5172,7 +5424,8 @@ def test_the_committed_policies_are_the_presets_runs_and_give_the_studys_test_ag
         folder = POLICIES / name
         model, saved = checkpoint.load_policy(folder / "policy.pt")  # the network builds from its own args
         args, test = json.loads((folder / "args.json").read_text()), json.loads((folder / "test.json").read_text())
-        assert saved["args"] == args and args["env"] == name and args["model"] == "decision_perceiver"
+        assert saved["args"] == checkpoint.args_as_trained(args) and args["env"] == name
+        assert args["model"] == "decision_perceiver"
         assert args["preset"] == ("highway" if name.startswith("highway") else "short-horizon") and args["seed"] == 0
         assert test["global_step"] == saved["global_step"] >= args["total_timesteps"] and test["episodes"] == 200
         assert (folder / "policy.pt").stat().st_size < 1.5e6

@@ -2,7 +2,8 @@
 
     python train.py --env roundabout                          # the paper's settings (3e6 steps)
     python train.py --env highway-fast --model deepset --total-timesteps 2e5
-    python train.py --env roundabout --preset short-horizon --total-timesteps 1e5   # learns in 1e5 steps
+    python train.py --env roundabout --total-timesteps 1e5     # the paper's settings learn it in 1e5 steps
+    python train.py --env roundabout --duration 11 --preset short-horizon --total-timesteps 1e5  # highway-env's 11 s
     python train.py --resume runs/roundabout__decision_perceiver__0__1765000000 --total-timesteps 4e6
     python train.py --help                                    # every setting, with its default
 
@@ -54,6 +55,7 @@ import baselines
 import checkpoint
 import envs
 import evaluate
+import perceiver
 import ppo
 
 EVAL_SEED_OFFSET = 10_000  # periodic evaluation uses seed + 10_000 onwards (evaluate.py tests from + 20_000)
@@ -71,10 +73,12 @@ RESUMABLE_CHANGES = ("total_timesteps", "eval_every", "eval_episodes", "eval_env
 # observed), so its results are results on highway-env's task. Measured in bench/learning_study.py.
 PRESETS = {
     "paper": {},
-    # The roundabout's stock reward pays 0.83 per step for standing still and at most 1.0 for driving,
-    # while a crash forfeits every step left: with γ 0.95 PPO learns to stop at the entrance. A shorter
-    # horizon (highway-env's own PPO example uses γ 0.8) weighs the next steps' speed against the
-    # crash risk a few steps ahead, and the policy learns to yield and then go.
+    # On highway-env's own 11 s roundabout (--duration 11) the reward pays 0.83 per step for standing
+    # still and at most 1.0 for driving, while a crash forfeits every step left: with γ 0.95 PPO learns
+    # to stop at the entrance. A shorter horizon (highway-env's own PPO example uses γ 0.8) weighs the
+    # next steps' speed against the crash risk a few steps ahead, and the policy learns to yield and
+    # then go. On the paper's 20 s roundabout the paper's γ 0.95 learns to drive without it (docs/design.md),
+    # so there the preset is not needed; it stays for the 11 s task and the intersection.
     "short-horizon": {"gamma": 0.8},
     # On the highway γ 0.95 crawls at the lowest target speed; γ 0.9 looks far enough ahead to gain
     # speed. y, Δy in units of 10 m (not 100 m) put the 4 m lanes 0.4 apart in the input instead of 0.04,
@@ -84,7 +88,8 @@ PRESETS = {
 }
 PRESET_HELP = {
     "paper": "the paper's settings",
-    "short-horizon": "γ 0.8 instead of 0.95, learns the roundabout and the intersection (docs/learning.md)",
+    "short-horizon": "γ 0.8 instead of 0.95, learns highway-env's own 11 s roundabout (--duration 11) and the "
+                     "intersection; the paper's 20 s roundabout learns without it (docs/learning.md)",
     "highway": "γ 0.9, --position-scale 100 10 and --anneal-lr, learns the highway in 1e5 steps "
                "(docs/learning.md)",
 }
@@ -115,12 +120,22 @@ class Args:
               "4 m lanes", shown_default="100 100", nargs=2, metavar=("X", "Y"), paper=True)
     env_config: dict | None = flag(None, "JSON merged over the scenario's highway-env config, e.g. "
                                          "'{\"vehicles_count\": 30}'")
+    duration: int | None = flag(None, "policy steps per episode (highway-env's \"duration\", seconds at 1 Hz)",
+                                "40 highway, 30 highway-fast, 13 intersection, 20 roundabout (the paper's; "
+                                "highway-env's own is 11)")
+    simulator: str = flag("fast", "fast: highway-env with fastsim.py's accelerated road (the same trajectories, "
+                                  "tested frame by frame); stock: highway-env's own code, untouched",
+                          choices=envs.SIMULATORS)
     # the network's size (None: the model's own, the paper's)
     n_latents: int | None = flag(None, "DecisionPerceiver: latent queries N", "4")
     latent_dim: int | None = flag(None, "DecisionPerceiver: latent width D", "128")
     n_heads: int | None = flag(None, "DecisionPerceiver / Ego-attention: attention heads", "4 / 2")
     hidden: int | None = flag(None, "width of the agent MLP and of the policy/value heads", "128")
     embed_dim: int | None = flag(None, "Ego-attention: embedding width", "64")
+    attention: str | None = flag(None, "DecisionPerceiver: how eq. 4's softmax(QKᵀ/√d)V is computed: folded, the "
+                                       "same numbers in fewer operations, or plain, as the paper writes it "
+                                       "(perceiver.LatentCrossAttention)", "folded",
+                                 choices=perceiver.ATTENTION_FORMS)
     # PPO
     preset: str = flag("paper", "named settings: " + "; ".join(f"{name}: {text}" for name, text in PRESET_HELP.items())
                        + " (a flag given with another value than the paper's wins)", choices=tuple(PRESETS))
@@ -172,7 +187,7 @@ PAPER_SETTINGS = {f.name: f.default for f in dataclasses.fields(Args) if f.metad
 # --help shows Args in these groups; each starts at the field named here and runs to the next.
 FLAG_GROUPS = {
     "env": ("task", None),
-    "n_latents": ("network size", "A size left out is the model's own, the paper's."),
+    "n_latents": ("network", "A size left out is the model's own, the paper's."),
     "preset": ("PPO", "Names in [brackets] are Stable-Baselines3's for the same setting."),
     "eval_every": ("evaluation", "Greedy episodes on envs seeded seed + 10000 onwards, never trained on."),
     "seed": ("run control", None),
@@ -220,12 +235,15 @@ def train(args: Args) -> str:
     # ---- environments, network, optimizer, rollout storage ----
     # StopSignals first, so that the env workers start with the signals handled
     with StopSignals() as stop, envs.closing(envs.make_vec_env(
-            args.env, args.n_envs, seed=args.seed, asynchronous=args.async_envs, actions=args.actions,
-            max_vehicles=args.max_vehicles, position_scale=args.position_scale,
-            config=args.env_config)) as train_envs:
+            args.env, args.n_envs, seed=args.seed, asynchronous=args.async_envs,
+            **checkpoint.env_kwargs_from_args(asdict(args)))) as train_envs:
         run_dir.mkdir(parents=True, exist_ok=True)
         checkpoint.write_atomic(run_dir / "args.json", json.dumps(asdict(args), indent=2) + "\n")
-        model = checkpoint.model_from_args(asdict(args)).to(device)
+        # the network: one of baselines.MODELS, its sizes from args (None: the model's own, the paper's),
+        # one policy output per action (checkpoint.model_from_args rebuilds it the same way from args.json)
+        n_actions = envs.n_actions(args.env, args.actions)  # 9, the paper's A_new; 5 on the intersection
+        sizes = {name: getattr(args, name) for name in baselines.SIZE_NAMES}
+        model = baselines.build_model(args.model, n_actions, attention=args.attention, **sizes).to(device)
         optimizer = torch.optim.Adam(model.parameters(), lr=args.learning_rate, eps=1e-5,  # eps: SB3's
                                      fused=device.type in ("cpu", "cuda"))  # one kernel for all parameters
         buffer = ppo.RolloutBuffer(args.num_steps, args.n_envs, train_envs.single_observation_space)
@@ -339,12 +357,12 @@ def stopped_message(args: Args, counters: dict, last_saved_step: int, error: Exc
 def run_evaluation(model, args: Args, device) -> dict:
     """Greedy episodes on separate environments seeded seed + 10_000 onwards -> evaluate.summarize."""
     with checkpoint.preserved_rng():
+        task = checkpoint.env_kwargs_from_args(asdict(args))
         episodes = evaluate.evaluate_policy(
-            model, args.env, actions=args.actions, max_vehicles=args.max_vehicles,
-            position_scale=args.position_scale,
+            model, args.env, actions=task["actions"], max_vehicles=task["max_vehicles"],
+            position_scale=task["position_scale"], env_config=task["config"],
             episodes=args.eval_episodes, seed=args.seed + EVAL_SEED_OFFSET,
-            n_envs=args.eval_envs or min(args.n_envs, args.eval_episodes), greedy=True, device=device,
-            env_config=args.env_config)
+            n_envs=args.eval_envs or min(args.n_envs, args.eval_episodes), greedy=True, device=device)
     return evaluate.summarize(episodes)
 
 
@@ -448,6 +466,13 @@ def prepare(args: Args) -> tuple[Args, dict | None]:
     if args.total_timesteps is None:
         args = dataclasses.replace(args, total_timesteps=default_budget(args.env))
     check_args(args)
+    # recorded in args.json as resolved, so that the run names its episode length, simulator and attention
+    if args.duration is None:
+        args = dataclasses.replace(args, duration=(args.env_config or {}).get("duration", envs.DURATION[args.env]))
+    if "accelerate" in (args.env_config or {}):  # the older spelling of --simulator stock
+        args = dataclasses.replace(args, simulator="fast" if args.env_config["accelerate"] else "stock")
+    if args.attention is None and args.model == "decision_perceiver":
+        args = dataclasses.replace(args, attention="folded")
     if saved is not None and saved["global_step"] >= args.total_timesteps:
         raise UsageError(f"the run already has {saved['global_step']:,} steps, total_timesteps is "
                          f"{args.total_timesteps:,}: give a larger --total-timesteps to continue")
@@ -515,6 +540,19 @@ def check_args(args: Args) -> None:
         raise UsageError("--position-scale and --env-config's \"position_scale\" are the same setting: give one")
     if args.env not in envs.SCENARIOS:
         raise UsageError(f"unknown scenario {args.env!r}; choose one of: {', '.join(envs.SCENARIOS)}")
+    if args.duration is not None and args.duration < 1:
+        raise UsageError(f"--duration must be a positive integer (policy steps), got {args.duration}")
+    if args.simulator not in envs.SIMULATORS:
+        raise UsageError(f"unknown --simulator {args.simulator!r}; choose one of: {', '.join(envs.SIMULATORS)}")
+    if args.simulator == "stock" and (args.env_config or {}).get("accelerate", False):
+        raise UsageError(f"--simulator {args.simulator} and --env-config's \"accelerate\": "
+                         f"{json.dumps(args.env_config['accelerate'])} contradict each other: give one")
+    if args.attention is not None and args.model != "decision_perceiver":
+        raise UsageError(f"--attention does not apply to {args.model} (only decision_perceiver has two forms)")
+    config_duration = (args.env_config or {}).get("duration", args.duration)
+    if args.duration is not None and config_duration != args.duration:
+        raise UsageError(f"--duration {args.duration} and --env-config's \"duration\": {config_duration} are "
+                         f"the same setting: give one")
     if args.model not in baselines.MODELS:
         raise UsageError(f"unknown model {args.model!r}; choose one of: {', '.join(baselines.MODELS)}")
     if args.actions not in envs.ACTION_SETS:
@@ -612,12 +650,13 @@ class OneLineErrorParser(argparse.ArgumentParser):
 
 EXAMPLES = """examples:
   python train.py --env roundabout
-      the paper's roundabout run (24 envs, 3e6 steps) in runs/roundabout__decision_perceiver__0__<time>
+      the paper's roundabout run (20 s episodes, 24 envs, 3e6 steps) in runs/roundabout__decision_perceiver__0__<time>
   python train.py --resume runs/roundabout__decision_perceiver__0__1765000000 --total-timesteps 4e6
       continue that run from its last checkpoint, to 4e6 steps
-  python train.py --env roundabout --preset short-horizon --total-timesteps 1e5
+  python train.py --env roundabout --duration 11 --preset short-horizon --total-timesteps 1e5
   python train.py --env highway-fast --preset highway --total-timesteps 1e5
-      the settings that learned each scenario best in 1e5 steps on 2 cores (docs/learning.md)
+      the settings that learned highway-env's own 11 s roundabout and highway-fast in 1e5 steps on 2
+      cores (docs/learning.md)
 """
 
 

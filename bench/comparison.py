@@ -8,7 +8,7 @@ claims about them.
 
 Reads every finished run of the `tables` budget (its test.json and eval.csv, no network needed) and
 writes to OUT (default: the grid folder):
-  comparison.md     one table per scenario in the paper's layout: mean ± std across seeds of each seed's
+  comparison.md     one table per scenario in the paper's layout: mean ± sample std (ddof 1) across seeds of each seed's
                     test mean, the best bold and the second underlined (ours ranked among ours), the
                     paper's value beside each; the roundabout also at the paper's settings
   comparison.json   the same numbers, the claims below, each scenario's training wall time, and the runs
@@ -20,9 +20,11 @@ writes to OUT (default: the grid folder):
   fig5_actions.png  nine and five actions against training steps, band over seeds: the training return
                     (train.csv, as the paper's Fig. 5) of the runs that logged it, and the evaluation return
   scalability.png   test velocity and early termination against M, ± std across seeds
-  claims.md         each claim the paper makes about the comparison, its number, ours, and a verdict:
-                    confirmed, not confirmed, not testable at this budget (with why), or not testable
-                    yet (a cell it needs has fewer seeds than the budget's)
+  claims.md         each claim the paper makes about the comparison, its number (and where the paper
+                    contradicts itself, which reading is judged), ours with each difference's 95 %
+                    interval (Welch's t over seeds), and a verdict: confirmed, contradicted,
+                    inconclusive, not testable at this budget (with why), or not testable yet (a cell
+                    it needs has fewer seeds than the budget's)
 With --readme, README.md's block between README_BEGIN and README_END gets the tables, the figures and
 the claims (test_all.py checks that the committed README shows what the committed runs give).
 """
@@ -31,6 +33,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 import textwrap
 from pathlib import Path
@@ -63,6 +66,9 @@ PAPER = {
                    "ego_attention": (9.326, 2.592, 18.28, 1.332, 0.000, 0.000),
                    "decision_perceiver": (9.951, 2.922, 18.05, 1.960, 0.000, 0.000)},
 }
+# The `tables` grid's runs were trained before the roundabout became the paper's 20 s episode: every one
+# of them ran highway-env's own durations, the roundabout's 11 s (envs.HIGHWAY_ENV_DURATION).
+TABLES_DURATIONS = envs.HIGHWAY_ENV_DURATION
 METRICS = (("velocity", "Velocity [m/s] ↑", "higher", 2, 0), ("return", "Return ↑", "higher", 2, 2),
            ("early_termination", "Early term. [%] ↓", "lower", 1, 4))
 
@@ -87,14 +93,22 @@ def finished_runs(grid_dir: Path, budget: grid.Budget) -> dict[tuple, list[Path]
     return cells
 
 
+def seed_std(values, axis=None):
+    """The sample std across seeds (ddof 1), the ± of every table and band here; 0 for a single seed,
+    which has no spread to estimate."""
+    values = np.asarray(values, dtype=float)
+    count = values.shape[0] if axis == 0 else values.size
+    return values.std(axis=axis, ddof=1) if count > 1 else np.zeros_like(values.mean(axis=axis))
+
+
 def cell_numbers(run_dirs: list[Path]) -> dict:
-    """Mean and std across seeds of each seed's test mean (early termination in %)."""
+    """Mean and sample std (ddof 1) across seeds of each seed's test mean (early termination in %)."""
     tests = [json.loads((d / "test.json").read_text()) for d in run_dirs]
     numbers = {"seeds": len(tests), "train_seeds": sorted(t["train_seed"] for t in tests)}
     for key, *_ in METRICS:
         scale = 100.0 if key == "early_termination" else 1.0
         per_seed = np.array([np.mean(t["per_episode"][key]) for t in tests], dtype=float) * scale
-        numbers[key] = {"mean": float(per_seed.mean()), "std": float(per_seed.std()), "per_seed": per_seed.tolist()}
+        numbers[key] = {"mean": float(per_seed.mean()), "std": float(seed_std(per_seed)), "per_seed": per_seed.tolist()}
     return numbers
 
 
@@ -114,7 +128,7 @@ def _mean_curve(run_dirs: list[Path], column: str) -> tuple[np.ndarray, np.ndarr
     length = min(len(c) for c in curves)
     steps = np.array([float(r["global_step"]) for r in curves[0][:length]])
     values = np.array([[float(r[column]) for r in c[:length]] for c in curves])  # (seeds, evals)
-    return steps, values.mean(axis=0), values.std(axis=0)
+    return steps, values.mean(axis=0), seed_std(values, axis=0)
 
 
 def training_curve(run_dir: Path) -> tuple[np.ndarray, np.ndarray] | None:
@@ -132,7 +146,7 @@ def mean_training_curve(run_dirs: list[Path]) -> tuple[np.ndarray, np.ndarray, n
         return None
     steps = sorted(set.intersection(*(set(c[0].tolist()) for c in curves)))
     values = np.array([[dict(zip(c[0].tolist(), c[1].tolist()))[step] for step in steps] for c in curves])
-    return np.array(steps), values.mean(axis=0), values.std(axis=0), len(curves)  # values: (seeds, updates)
+    return np.array(steps), values.mean(axis=0), seed_std(values, axis=0), len(curves)  # values: (seeds, updates)
 
 
 def comparison_tables(cells: dict) -> tuple[str, dict]:
@@ -145,6 +159,9 @@ def comparison_tables(cells: dict) -> tuple[str, dict]:
             continue
         numbers[f"{group}/{scenario}"] = rows
         title = scenario + (" at the paper's settings" if group == "paper-settings" else "")
+        if TABLES_DURATIONS[scenario] != envs.DURATION[scenario]:
+            title += (f", highway-env's own {TABLES_DURATIONS[scenario]} s episode (the paper's is "
+                      f"{envs.DURATION[scenario]} s)")
         lines += [f"**{title}**", "",
                   "| Model | seeds | " + " | ".join(f"{label} | paper" for _, label, *_ in METRICS) + " |",
                   "|---|---:|" + "---:|---:|" * len(METRICS)]
@@ -286,68 +303,121 @@ def plot_ablations(cells: dict, numbers: dict, budget: grid.Budget, out: Path) -
     return written
 
 
-# -- the paper's claims about the comparison (§III-B: training, test) and the ablations (§III-C) -------
+# -- statistics: 95 % intervals over training seeds ------------------------------------------------------
+# A claim that compares two networks is judged on a 95 % interval of the difference of their seed means
+# (each seed's test mean is one observation: the seeds, not the episodes of one trained network, are the
+# independent repeats), by Welch's t, which allows the two networks different spreads and needs no
+# equal seed counts. With 3 seeds a bootstrap over seeds has only 10 distinct resamples, too few for an
+# interval, so Welch's t it is. A point claim (28.5 m/s) is consistent when it lies in the t interval
+# of the seed mean.
+
+LEVEL = 0.95
+
+
+def _t_cdf(x: float, df: float) -> float:
+    """Student's t distribution function at x >= 0: 1/2 plus the density's integral from 0 to x, by
+    Simpson's rule on 4,000 intervals (no SciPy)."""
+    log_norm = math.lgamma((df + 1) / 2) - math.lgamma(df / 2) - 0.5 * math.log(df * math.pi)
+    t = np.linspace(0.0, x, 4001)
+    density = np.exp(log_norm - (df + 1) / 2 * np.log1p(t * t / df))
+    h = x / 4000
+    return 0.5 + h / 3 * (density[0] + density[-1] + 4 * density[1:-1:2].sum() + 2 * density[2:-1:2].sum())
+
+
+def t_quantile(p: float, df: float) -> float:
+    """The p-quantile (0.5 < p < 1) of Student's t with df degrees of freedom (any real df > 0), by
+    bisection on _t_cdf to 1e-10."""
+    low, high = 0.0, 1.0
+    while _t_cdf(high, df) < p:
+        high *= 2
+    while high - low > 1e-10:
+        middle = (low + high) / 2
+        low, high = (middle, high) if _t_cdf(middle, df) < p else (low, middle)
+    return (low + high) / 2
+
+
+def mean_interval(values) -> tuple[float, float, float]:
+    """(mean, low, high): the LEVEL t interval of the mean of `values` (sample std, ddof 1)."""
+    values = np.asarray(values, dtype=float)
+    mean = float(values.mean())
+    if len(values) < 2:
+        return mean, -math.inf, math.inf
+    half = t_quantile((1 + LEVEL) / 2, len(values) - 1) * values.std(ddof=1) / math.sqrt(len(values))
+    return mean, mean - half, mean + half
+
+
+def welch_interval(a, b) -> tuple[float, float, float]:
+    """(difference, low, high): mean(a) - mean(b) and its LEVEL interval by Welch's t (each sample's own
+    variance, ddof 1; Welch-Satterthwaite degrees of freedom). Samples without spread give the point."""
+    a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
+    difference = float(a.mean() - b.mean())
+    if len(a) < 2 or len(b) < 2:
+        return difference, -math.inf, math.inf
+    va, vb = a.var(ddof=1) / len(a), b.var(ddof=1) / len(b)
+    if va + vb == 0:
+        return difference, difference, difference
+    df = (va + vb) ** 2 / (va ** 2 / (len(a) - 1) + vb ** 2 / (len(b) - 1))
+    half = t_quantile((1 + LEVEL) / 2, df) * math.sqrt(va + vb)
+    return difference, difference - half, difference + half
+
+
+def direction_verdict(low: float, high: float) -> str:
+    """A difference the paper says is positive: confirmed when its interval lies above 0, contradicted when
+    below, inconclusive when it holds 0."""
+    return "confirmed" if low > 0 else "contradicted" if high < 0 else "inconclusive"
+
+
+def combined_verdict(verdicts: list[str]) -> str:
+    """A claim of several parts: confirmed when every part is, contradicted when any part is, else inconclusive."""
+    if all(v == "confirmed" for v in verdicts):
+        return "confirmed"
+    return "contradicted" if "contradicted" in verdicts else "inconclusive"
+
+
+# -- the paper's claims about the comparison (§III-B: training, test), the ablations (§III-C), and the
+# conclusion's summary of them --------------------------------------------------------------------------
 
 PAPER_BUDGET_COMMAND = "python grid.py --budget paper --seeds 0 1 2 --no-ablations"
-CONSTANT = 1.0  # [m/s] "nearly constant velocity": the seed-mean evaluation curve stays within this range
+KEEPS = 0.5  # "without catastrophic degradation": the largest M keeps at least this share of the smallest's speed
+UNITS = {"velocity": " m/s", "return": "", "early_termination": " %"}
+DIGITS = {"velocity": 2, "return": 2, "early_termination": 1}
+# The paper says higher is better for velocity and return, lower for early termination.
+BETTER = {"velocity": 1, "return": 1, "early_termination": -1}
 
 
 def _name(model: str) -> str:
     return evaluate.MODEL_DISPLAY_NAMES[model]
 
 
-def _best(rows: dict, key: str, better: str, digits: int) -> list[str]:
-    """The models in rank order of their rounded seed mean (ties keep the paper's row order)."""
-    sign = -1 if better == "higher" else 1
-    return sorted(rows, key=lambda m: sign * round(rows[m][key]["mean"], digits))
+def _part(rows: dict, a: str, b: str, key: str, label=None) -> dict:
+    """'a is better than b on key' (higher velocity or return, lower early termination) as a part of a
+    claim: the difference a - b of seed means, its 95 % interval and the verdict. label: how to name a and
+    b (default: the networks' names)."""
+    label = label or _name
+    difference, low, high = welch_interval(rows[a][key]["per_seed"], rows[b][key]["per_seed"])
+    sign = BETTER[key]
+    verdict = direction_verdict(*sorted((sign * low, sign * high)))
+    digits, unit = DIGITS[key], UNITS[key]
+    text = (f"{key.replace('_', ' ')} {label(a)} − {label(b)}: {difference:+.{digits}f}{unit} "
+            f"[{low:+.{digits}f}, {high:+.{digits}f}]")
+    return {"text": text, "verdict": verdict}
 
 
-def _strictly_first(rows: dict, model: str, key: str, better: str, digits: int) -> bool:
-    value = round(rows[model][key]["mean"], digits)
-    others = [round(rows[m][key]["mean"], digits) for m in rows if m != model]
-    return all(value > o if better == "higher" else value < o for o in others)
-
-
-def _spread(rows: dict, key: str, unit: str, digits: int) -> str:
-    """How far apart the networks' seed means are, beside their stds across seeds: whether a failed rank
-    is a wide gap or lies within the seeds' own spread is the reader's to see."""
-    means = [rows[m][key]["mean"] for m in rows]
-    stds = [rows[m][key]["std"] for m in rows]
-    return (f"{key.replace('_', ' ')} means span {min(means):.{digits}f}-{max(means):.{digits}f}{unit}, "
-            f"stds across seeds {min(stds):.{digits}f}-{max(stds):.{digits}f}{unit}")
-
-
-def _rank_verdict(rows: dict, parts: dict[str, bool]) -> tuple[str, str]:
-    """(verdict, why) of a ranking claim made of named parts; a failed one shows the networks' spread."""
-    failed = [p for p, ok in parts.items() if not ok]
-    if not failed:
-        return "confirmed", ""
-    spreads = [_spread(rows, "velocity", " m/s", 2), _spread(rows, "early_termination", " %", 1)]
-    return "not confirmed", "fails: " + "; ".join(failed) + " (" + "; ".join(spreads) + ")"
-
-
-def curve_range(run_dirs: list[Path]) -> float:
-    """max - min over evaluations of the evaluation velocity, averaged over seeds first."""
-    _, mean, _ = _mean_curve(run_dirs, "velocity_mean")
-    return float(mean.max() - mean.min())
-
-
-def largest_fall(run_dirs: list[Path]) -> float:
-    """The largest drop of the seed-mean evaluation return from one evaluation to the next (0: none)."""
-    _, mean, _ = _mean_curve(run_dirs, "return_mean")
-    return float(np.max(-np.diff(mean), initial=0.0))
-
-
-def largest_drawdown(mean: np.ndarray) -> float:
-    """How far a curve falls, at most, below its best value so far (0: it never falls): a downward spike
-    of the training return shows here, whichever update it lands on."""
-    return float(np.max(np.maximum.accumulate(mean) - mean, initial=0.0))
+def _parts_claim(parts: list[dict]) -> tuple[str, str, str]:
+    """(ours, verdict, why) of a claim made of parts: each part's difference and 95 % interval."""
+    verdict = combined_verdict([p["verdict"] for p in parts])
+    counts = {v: sum(p["verdict"] == v for p in parts) for v in ("confirmed", "contradicted", "inconclusive")}
+    why = ", ".join(f"{n} {v}" for v, n in counts.items() if n) + f" of {len(parts)} parts"
+    return "; ".join(p["text"] for p in parts), verdict, why
 
 
 def claims(numbers: dict, cells: dict, budget: grid.Budget, fixed: dict | None = None) -> list[dict]:
-    """Every claim of the paper about the comparison and the ablations, judged on cells that have all the
-    budget's seeds (scalability: its scalability seeds). Each: scenario, claim, paper (its number), ours,
-    verdict, why. fixed: fixed_policy_runs(); a verdict on cells holding such runs names them."""
+    """Every claim of the paper about the comparison, the ablations and its conclusion, judged on cells that
+    have all the budget's seeds (scalability: its scalability seeds). Each: scenario, claim, paper (its
+    number, and where the paper contradicts itself, which reading is judged), ours (each difference with
+    its 95 % interval, Welch's t over seeds), verdict (confirmed, contradicted, inconclusive, not testable at
+    this budget; or not testable yet while a cell lacks seeds), why. fixed: fixed_policy_runs(); a verdict
+    on cells holding such runs names them."""
     rows_out = []
     seeds, scalability_seeds = len(budget.seeds), budget.scalability_seeds or len(budget.seeds)
 
@@ -365,9 +435,10 @@ def claims(numbers: dict, cells: dict, budget: grid.Budget, fixed: dict | None =
         ours, verdict, why = judge(rows)
         rows_out.append(dict(scenario=scenario, claim=claim, paper=paper, ours=ours, verdict=verdict, why=why))
 
-    def add(scenario, claim, paper, group, models, judge):
+    def add(scenario, claim, paper, group, models, judge, cell_scenarios=None):
+        scenarios = cell_scenarios or [scenario]
         playing = [run for run in (fixed or {}).get("runs", [])
-                   if (run["group"], run["env"]) == (group, scenario) and run["model"] in models]
+                   if run["group"] == group and run["env"] in scenarios and run["model"] in models]
 
         def judge_and_name_fixed_runs(rows):
             ours, verdict, why = judge(rows)
@@ -375,141 +446,167 @@ def claims(numbers: dict, cells: dict, budget: grid.Budget, fixed: dict | None =
                 why += ("; " if why else "") + "among the runs, " + _fixed_runs_named(playing) + \
                     " play a fixed policy, episode for episode"
             return ours, verdict, why
-        judge_when_full(scenario, claim, paper, numbers.get(f"{group}/{scenario}", {}), models, seeds, _name,
-                        judge_and_name_fixed_runs)
+        if cell_scenarios:  # a claim over several scenarios: rows keyed (scenario, model)
+            rows = {(s, m): numbers.get(f"{group}/{s}", {})[m] for s in scenarios for m in models
+                    if m in numbers.get(f"{group}/{s}", {})}
+            keys = [(s, m) for s in scenarios for m in models]
+            label = lambda key: f"{_name(key[1])} ({key[0]})"  # noqa: E731
+        else:
+            rows, keys, label = numbers.get(f"{group}/{scenario}", {}), models, _name
+        judge_when_full(scenario, claim, paper, rows, keys, seeds, label, judge_and_name_fixed_runs)
 
     dp, ego, ds, lf = "decision_perceiver", "ego_attention", "deepset", "lffds"
-    v, r, et = ("velocity", "higher", 2), ("return", "higher", 2), ("early_termination", "lower", 1)
+    eleven = "" if TABLES_DURATIONS["roundabout"] == envs.DURATION["roundabout"] else \
+        f" (judged on highway-env's own {TABLES_DURATIONS['roundabout']} s roundabout)"
 
+    # -- highway (§III-B, Table I)
     def first_evaluation(rows):
-        mean, std = rows[dp]["velocity"]["mean"], rows[dp]["velocity"]["std"]
-        ok = mean + std >= 28.5
-        return (f"{mean:.2f} ± {std:.2f} m/s (test after 1e5 steps)", "confirmed" if ok else "not confirmed",
-                "28.5 m/s lies within or below our mean + its std across seeds" if ok
-                else "28.5 m/s lies above our mean + its std across seeds")
+        mean, low, high = mean_interval(rows[dp]["velocity"]["per_seed"])
+        inside = low <= 28.5 <= high
+        return (f"{mean:.2f} m/s [{low:.2f}, {high:.2f}] (test after 1e5 steps)",
+                "confirmed" if inside else "contradicted",
+                "28.5 m/s lies " + ("inside" if inside else "outside") + " the 95 % interval of our seed mean")
     add("highway", "DecisionPerceiver drives at 28.5 m/s from the first evaluation, at 1e5 steps",
         "28.5 m/s", "main", [dp], first_evaluation)
 
     def ego_later(rows):
-        d, e = rows[dp]["velocity"], rows[ego]["velocity"]
-        ours = f"at 1e5 steps: Ego-attention {e['mean']:.2f}, DecisionPerceiver {d['mean']:.2f} m/s"
-        if e["mean"] + e["std"] >= d["mean"]:
-            return ours, "not confirmed", "Ego-attention matches DecisionPerceiver already at 1e5 steps"
-        return (ours, "not testable at this budget",
-                f"the runs end at 1e5 steps, where Ego-attention is {d['mean'] - e['mean']:.2f} m/s slower "
-                f"(consistent with the claim); whether it matches by 5e5 needs `{PAPER_BUDGET_COMMAND}`")
+        part = _part(rows, dp, ego, "velocity")
+        return (part["text"] + " at 1e5 steps", "not testable at this budget",
+                "whether Ego-attention matches by 5e5 steps needs runs to 1e6 steps: "
+                "bench/results/highway_1e6 and highway_1e6_ego_attention, one seed each, when both are tested")
     add("highway", "Ego-attention needs 5e5 steps to match DecisionPerceiver", "5e5 steps", "main", [dp, ego],
         ego_later)
 
+    def set_based_slower(rows):
+        parts = [_part(rows, ego, m, "velocity") for m in (ds, lf)]
+        return ("; ".join(p["text"] for p in parts) + " at 1e5 steps", "not testable at this budget",
+                "converging slower is a claim about the training curves up to 1e6 steps; these runs end at 1e5")
+    add("highway", "DeepSet and LFFDS converge slower than Ego-attention", "Fig. 3", "main", [ds, lf, ego],
+        set_based_slower)
+
     def top_two(rows):
-        tops = {key: _best(rows, key, better, digits)[:2] for key, better, digits in (v, r, et)}
-        ok = all(set(t) == {dp, ego} for t in tops.values())
-        ours = "; ".join(f"{key.replace('_', ' ')}: {', '.join(_name(m) for m in t)}" for key, t in tops.items())
-        return ours, "confirmed" if ok else "not confirmed", "the first two of each metric, by seed mean"
+        return _parts_claim([_part(rows, top, other, key) for key in ("velocity", "return", "early_termination")
+                             for top in (dp, ego) for other in (ds, lf)])
     add("highway", "DecisionPerceiver and Ego-attention rank first and second on velocity, return and early "
         "termination", "Table I", "main", MODELS, top_two)
 
     def gains(rows):
-        d = rows[dp]
-        velocity = {m: 100 * (d["velocity"]["mean"] / rows[m]["velocity"]["mean"] - 1) for m in (ds, lf)}
-        ours = (f"velocity {velocity[ds]:+.1f} % against DeepSet, {velocity[lf]:+.1f} % against LFFDS; early "
-                f"termination {d['early_termination']['mean']:.1f} against {rows[ds]['early_termination']['mean']:.1f}"
-                f" and {rows[lf]['early_termination']['mean']:.1f} %")
-        faster = all(velocity[m] > 0 for m in (ds, lf))
-        safer = all(d["early_termination"]["mean"] < rows[m]["early_termination"]["mean"] for m in (ds, lf))
-        why = (f"faster than both: {'yes' if faster else 'no'}; terminates early less often than both: "
-               f"{'yes' if safer else 'no'} (confirmed when both hold)")
-        return ours, "confirmed" if faster and safer else "not confirmed", why
+        return _parts_claim([_part(rows, dp, m, key) for key in ("velocity", "early_termination") for m in (ds, lf)])
     add("highway", "DecisionPerceiver gains 6.2 % velocity and 24.1 % early termination over DeepSet and LFFDS",
-        "+6.2 % (29.25 against 27.53 m/s); 0.0 against 8.8 and 18.0 %", "main", [dp, ds, lf], gains)
+        "+6.2 % (29.25 against 27.53 m/s); 0.0 against 8.8 and 18.0 %. The paper contradicts itself: its "
+        "\"4.203 % in reward\" is the velocity gain over LFFDS (29.25 / 28.07), and its 24.1 % follows from no "
+        "pair of Table I's rates; judged as Table I has it: faster and safer than both",
+        "main", [dp, ds, lf], gains)
 
-    def intersection(rows):
-        fastest = _best(rows, *v)
-        parts = {"DecisionPerceiver fastest": _strictly_first(rows, dp, *v),
-                 "LFFDS second": fastest[1] == lf and _strictly_first({m: rows[m] for m in rows if m != dp}, lf, *v),
-                 "Ego-attention lowest early termination": _strictly_first(rows, ego, *et)}
-        ours = (f"velocity order {', '.join(_name(m) for m in fastest)}; lowest early termination "
-                f"{_name(_best(rows, *et)[0])}")
-        return (ours, *_rank_verdict(rows, parts))
-    add("intersection", "DecisionPerceiver fastest, LFFDS second; Ego-attention lowest early termination",
-        "8.24, 7.14 m/s; 27.4 %", "main", MODELS, intersection)
+    # -- intersection (Table II)
+    def intersection_speed(rows):
+        ours, verdict, why = _parts_claim([_part(rows, dp, m, "velocity") for m in (lf, ds, ego)]
+                                          + [_part(rows, lf, m, "velocity") for m in (ds, ego)])
+        gain = 100 * (rows[dp]["velocity"]["mean"] / rows[lf]["velocity"]["mean"] - 1)
+        return f"{ours}; DecisionPerceiver over LFFDS {gain:+.1f} %", verdict, why
+    add("intersection", "DecisionPerceiver fastest, LFFDS second: a 15.4 % gain",
+        "8.24 against 7.14 m/s (15.5 % by Table II's digits)", "main", MODELS, intersection_speed)
 
+    def ego_safest(rows):
+        return _parts_claim([_part(rows, ego, m, key) for key in ("return", "early_termination") for m in (dp, ds, lf)])
+    add("intersection", "Ego-attention achieves a higher reward and the lowest early termination",
+        "4.55, 27.4 % against 4.24-4.33, 32.6-43.2 %", "main", MODELS, ego_safest)
+
+    # -- roundabout (Table III)
     def roundabout(rows):
-        parts = {"DecisionPerceiver lowest early termination": _strictly_first(rows, dp, *et),
-                 "DeepSet and LFFDS faster than DecisionPerceiver":
-                     all(round(rows[m]["velocity"]["mean"], 2) > round(rows[dp]["velocity"]["mean"], 2)
-                         for m in (ds, lf))}
-        ours = "; ".join(f"{_name(m)} {rows[m]['velocity']['mean']:.2f} m/s, "
-                         f"{rows[m]['early_termination']['mean']:.1f} %" for m in MODELS)
-        return (ours, *_rank_verdict(rows, parts))
-    add("roundabout", "DecisionPerceiver safest (0 % early termination against about 5 %), the set-based "
-        "networks slightly faster", "0.0 against 5.4, 5.2 %; 9.95 against 9.77, 10.07 m/s", "main", MODELS,
-        roundabout)
+        return _parts_claim([_part(rows, dp, m, "early_termination") for m in (ds, lf)]
+                            + [_part(rows, lf, dp, "velocity")])
+    add("roundabout", "DecisionPerceiver terminates early less often than DeepSet and LFFDS (about 5x), which are "
+        "faster" + eleven,
+        "0.0 against 5.4, 5.2 %; 9.95 against 9.77, 10.07 m/s. The paper contradicts itself: its text calls "
+        "DeepSet 5 % faster, but Table III has DeepSet slower (9.77); judged as Table III has it: LFFDS faster",
+        "main", [dp, ds, lf], roundabout)
 
     def constant(rows):
-        ranges = {m: curve_range(cells[("paper-settings", "roundabout", m)]) for m in (ds, lf)}
-        ours = "; ".join(f"{_name(m)} varies by {ranges[m]:.2f} m/s over its evaluations" for m in ranges)
-        ok = all(x <= CONSTANT for x in ranges.values())
-        return ours, "confirmed" if ok else "not confirmed", \
-            f"nearly constant: the seed-mean evaluation velocity stays within {CONSTANT} m/s (over 1e5 steps)"
+        return ("", "not testable at this budget",
+                "nearly constant through 3e6 steps of training; these runs end at 1e5")
     add("roundabout", "At the paper's settings DeepSet and LFFDS keep a nearly constant velocity through "
         "training", "Fig. 3 (3e6 steps)", "paper-settings", [ds, lf], constant)
 
-    # The ablations, on the ablation scenario (§III-C)
+    def top_at_3e6(rows):
+        return ("", "not testable at this budget", "a claim about 3e6 steps; these runs end at 1e5")
+    add("roundabout", "DecisionPerceiver and Ego-attention reach the highest and second-highest velocities at "
+        "3e6 steps", "Fig. 3. The paper contradicts itself: Table III has LFFDS fastest (10.07 against 9.95 "
+        "and 9.33 m/s)", "main", [dp, ego], top_at_3e6)
+
+    # -- the ablations, on the ablation scenario (§III-C)
     scenario = budget.ablation_scenario
-    runs = {a: cells.get(("actions", scenario, a), []) for a in envs.ACTION_SETS}
 
     def higher_return(rows):
-        nine, five = rows["nine"]["return"], rows["five"]["return"]
-        last = {a: _mean_curve(runs[a], "return_mean")[1][-1] for a in runs}
-        ours = (f"test return nine {nine['mean']:.2f} ± {nine['std']:.2f}, five {five['mean']:.2f} ± "
-                f"{five['std']:.2f}; last evaluation {last['nine']:.2f} against {last['five']:.2f}")
-        ok = round(nine["mean"], 2) > round(five["mean"], 2)
-        return ours, "confirmed" if ok else "not confirmed", "by the test return's seed mean"
+        part = _part(rows, "nine", "five", "return", label=lambda a: f"{a} actions")
+        return part["text"], part["verdict"], "Welch's t over seeds on the test return"
     judge_when_full(scenario, "Nine actions give a higher accumulated reward than five", "Fig. 5",
                     numbers.get("actions", {}), ["nine", "five"], seeds, lambda a: f"{a} actions", higher_return)
 
     def steadier(rows):
-        training = {a: mean_training_curve(runs[a]) for a in runs}
-        if all(curve is not None and curve[3] >= 2 for curve in training.values()):
-            falls = {a: largest_drawdown(curve[1]) for a, curve in training.items()}
-            ours = (f"largest fall of the seed-mean training return below its best so far: nine "
-                    f"{falls['nine']:.2f}, five {falls['five']:.2f} ({training['nine'][3]} and "
-                    f"{training['five'][3]} seeds logged it)")
-            rule = ("steadier: the smaller largest fall of the seed-mean training return (train.csv) below its "
-                    "best so far")
-        else:  # runs trained before train.csv: their evaluations only
-            falls = {a: largest_fall(runs[a]) for a in runs}
-            ours = f"largest fall between evaluations: nine {falls['nine']:.2f}, five {falls['five']:.2f}"
-            rule = ("steadier: a smaller largest fall of the seed-mean evaluation return between successive "
-                    "evaluations (fewer than 2 seeds of each logged a training curve)")
-        ok = falls["nine"] < falls["five"]
-        return (ours, "confirmed" if ok else "not confirmed",
-                rule + "; spikes 2e5 steps apart cannot show within 1e5 steps")
+        return ("", "not testable at this budget",
+                "spikes every 2e5 steps cannot show within 1e5 steps of training")
     judge_when_full(scenario, "Nine actions train more steadily; five show downward spikes every 2e5 steps",
                     "Fig. 5", numbers.get("actions", {}), ["nine", "five"], seeds, lambda a: f"{a} actions",
                     steadier)
 
     ms = [str(m) for m in budget.max_vehicles_grid]
 
-    def speed_per_five(rows):
-        changes = {f"{a}→{b}": 100 * (rows[b]["velocity"]["mean"] / rows[a]["velocity"]["mean"] - 1)
-                   for a, b in zip(ms, ms[1:]) if int(b) - int(a) == 5}
-        if not changes:
-            return "", "not testable at this budget", f"no two of its M ({', '.join(ms)}) are 5 apart"
-        ours = "; ".join(f"M {k}: {v:+.1f} %" for k, v in changes.items())
-        ok = all(-30 <= v <= -15 for v in changes.values())
-        return (ours, "confirmed" if ok else "not confirmed",
-                "confirmed when every +5 lowers the seed-mean test velocity by 15-30 %; the paper also raised "
-                "the traffic density by an amount it does not give, here highway-env's traffic stays for every M")
-    judge_when_full(scenario, "Each +5 observed vehicles lowers the average speed by 15-30 %, without "
-                    "catastrophic degradation", "15-30 % per +5 vehicles", numbers.get("scalability", {}), ms,
-                    scalability_seeds, lambda m: f"M = {m}", speed_per_five)
+    def per_five(rows):
+        return ("", "not testable at this budget",
+                "the paper raised the traffic density with M by an amount it does not give; here highway-env's "
+                "traffic is the same for every M")
+    judge_when_full(scenario, "Each +5 observed vehicles lowers the average speed by 15-30 %, the density "
+                    "raised with them", "15-30 % per +5 vehicles", numbers.get("scalability", {}), ms,
+                    scalability_seeds, lambda m: f"M = {m}", per_five)
+
+    def no_collapse(rows):
+        small, large = ms[0], ms[-1]
+        kept = np.asarray(rows[large]["velocity"]["per_seed"])
+        share = [KEEPS * v for v in rows[small]["velocity"]["per_seed"]]
+        difference, low, high = welch_interval(kept, share)
+        ratio = rows[large]["velocity"]["mean"] / rows[small]["velocity"]["mean"]
+        return (f"M = {large} keeps {100 * ratio:.0f} % of M = {small}'s speed; its speed minus {KEEPS:g} of "
+                f"M = {small}'s: {difference:+.2f} m/s [{low:+.2f}, {high:+.2f}]", direction_verdict(low, high),
+                f"no catastrophic degradation: the largest M keeps at least {100 * KEEPS:.0f} % of the smallest "
+                f"M's speed (the paper's 15-30 % per +5 compounds to 34-61 % kept from 5 to 20)")
+    judge_when_full(scenario, "More observed vehicles degrade the speed without catastrophe",
+                    "15-30 % per +5 vehicles", numbers.get("scalability", {}), [ms[0], ms[-1]],
+                    scalability_seeds, lambda m: f"M = {m}", no_collapse)
+
+    # -- the conclusion (§IV), over the three scenarios
+    scenarios = ["highway", "intersection", "roundabout"]
+
+    def lower_collisions(rows):
+        parts = []
+        for s in scenarios:
+            safest = min((ds, lf, ego), key=lambda m: rows[(s, m)]["early_termination"]["mean"])
+            parts.append(_part(rows, (s, dp), (s, safest), "early_termination",
+                               label=lambda key: f"{_name(key[1])} ({key[0]})"))
+        confirmed = sum(p["verdict"] == "confirmed" for p in parts)
+        contradicted = sum(p["verdict"] == "contradicted" for p in parts)
+        verdict = "confirmed" if confirmed >= 2 else "contradicted" if contradicted >= 2 else "inconclusive"
+        return ("; ".join(p["text"] for p in parts), verdict,
+                f"against the safest baseline of each scenario, lower in at least two: {confirmed} confirmed, "
+                f"{contradicted} contradicted of 3 (the factor 5-8 is not judged)")
+    add("all three", "5-8 times lower collision rate than the strongest baseline in two of the three scenarios"
+        + eleven,
+        "Conclusion. The paper contradicts itself: its tables give no such factor against the safest baseline "
+        "(highway 0.0 against 0.0 %, intersection 43.2 against 27.4 %, roundabout 0.0 against 0.0 %)",
+        "main", MODELS, lower_collisions, cell_scenarios=scenarios)
+
+    def fastest_everywhere(rows):
+        return _parts_claim([_part(rows, (s, dp), (s, m), "velocity", label=lambda key: f"{_name(key[1])} ({key[0]})")
+                             for s in scenarios for m in (ds, lf, ego)])
+    add("all three", "DecisionPerceiver consistently outperforms the baselines in average velocity" + eleven,
+        "Conclusion. The paper contradicts itself: Table III has LFFDS faster on the roundabout (10.07 against "
+        "9.95 m/s)", "main", MODELS, fastest_everywhere, cell_scenarios=scenarios)
     return rows_out
 
 
 def claims_table(rows: list[dict]) -> str:
-    lines = ["| scenario | the paper's claim | paper | ours | verdict |", "|---|---|---|---|---|"]
+    lines = ["| scenario | the paper's claim | paper | ours: difference [95 % interval] | verdict |",
+             "|---|---|---|---|---|"]
     for row in rows:
         verdict = f"**{row['verdict']}**" + (f": {row['why']}" if row["why"] else "")
         lines.append(f"| {row['scenario']} | {row['claim']} | {row['paper']} | {row['ours']} | {verdict} |")
@@ -525,11 +622,13 @@ README_END = "<!-- end of results -->"
 FLOOR_POLICIES = ("keep lane", "always faster")
 
 
-def floors_sentence(path: Path = floors.RESULTS) -> str:
+def floors_sentence(path: Path = floors.RESULTS, durations: dict = None) -> str:
     """For scale beside the tables: the fixed policies' test velocity and early termination per
-    scenario, from bench/floors.py's results ("" without them). A network that learned nothing more
-    than full throttle shows as exactly "always faster"."""
-    rows = floors.read_results(path)
+    scenario, from bench/floors.py's results at the episode lengths the tables' runs had (durations,
+    default TABLES_DURATIONS), "" without them. A network that learned nothing more than full throttle
+    shows as exactly "always faster"."""
+    durations = durations or TABLES_DURATIONS
+    rows = floors.read_results(path, durations)
     parts = []
     for scenario in ("highway", "intersection", "roundabout"):
         found = {policy: rows[scenario, policy] for policy in FLOOR_POLICIES if (scenario, policy) in rows}
@@ -538,7 +637,8 @@ def floors_sentence(path: Path = floors.RESULTS) -> str:
             score = f"{row['velocity_mean']:.2f} m/s at {100 * row['early_termination_rate']:.1f} %"
             scores.setdefault(score, []).append(policy)
         if scores:
-            parts.append(f"{scenario} " + ", ".join(f"{' and '.join(policies)} {score}"
+            label = scenario if durations[scenario] == envs.DURATION[scenario] else f"{scenario} ({durations[scenario]} s)"
+            parts.append(f"{label} " + ", ".join(f"{' and '.join(policies)} {score}"
                                                     for score, policies in scores.items()))
     if not parts:
         return ""
@@ -640,8 +740,8 @@ def readme_block(found: dict, budget: grid.Budget, figures: dict[str, str]) -> s
     done = finished_count(found["cells"])
     specs = grid.build_grid(budget)
     episodes = "/".join(str(n) for n in sorted({grid.test_episodes_for(spec, budget) for spec in specs}))
-    intro = (f"Finished so far: {done} of the `{budget.name}` budget's {len(specs)} runs. Each row: mean ± std "
-             f"across seeds (one seed: its mean alone) of each seed's test mean ({episodes} greedy episodes, "
+    intro = (f"Finished so far: {done} of the `{budget.name}` budget's {len(specs)} runs. Each row: mean ± sample "
+             f"std (ddof 1) across seeds (one seed: its mean alone) of each seed's test mean ({episodes} greedy episodes, "
              f"their env seeds from {evaluate.TEST_SEED_OFFSET} + the training seed on); best bold, second "
              f"underlined, among ours; the paper's value (500 episodes after 1e6 steps, 3e6 on the roundabout) "
              f"beside it. " + floors_sentence() + " " + fixed_policy_sentence(found["fixed"]))
@@ -661,8 +761,14 @@ def readme_block(found: dict, budget: grid.Budget, figures: dict[str, str]) -> s
         ("scalability.png", "Input scalability: test velocity and early termination against M")) if name in figures]
     if pair:
         lines.extend([" ".join(pair), ""])
-    lines += [*textwrap.wrap("The paper's claims, judged by the rule in each verdict (a claim waits until every "
-                             "cell it needs has all its seeds):", 100), "", found["claims_md"].strip(), "", README_END]
+    lines += [*textwrap.wrap("The paper's claims. A claim comparing networks is judged on the 95 % interval of "
+                             "each difference of seed means (Welch's t over the training seeds, each seed's test "
+                             "mean one observation): confirmed where it excludes 0 in the paper's direction, "
+                             "contradicted where it excludes 0 the other way, inconclusive where it holds 0; a "
+                             "claim of several parts is confirmed when all are, contradicted when any is. A "
+                             "claim about more steps, traffic or episodes than the runs have is not testable at "
+                             "this budget; one whose cells lack seeds waits (not testable yet):", 100),
+              "", found["claims_md"].strip(), "", README_END]
     return "\n".join(lines)
 
 

@@ -3,6 +3,7 @@
     python bench/floors.py                                   # all four scenarios, 200 episodes each
     python bench/floors.py --envs roundabout --episodes 50
     python bench/floors.py --envs intersection roundabout --by-seed 0 1 2   # per training seed's test seeds
+    python bench/floors.py --envs roundabout --duration 11   # roundabout-v0's own 11 s, beside the 20 s rows
 
 A trained policy is only worth reporting next to these. Each floor is played by evaluate.py's own
 `evaluate_policy` on the same test seeds (20_000 onwards) as a trained run's test, so the numbers are
@@ -14,7 +15,7 @@ directly comparable with evaluate.py's table:
                   intersection, 20 m/s on the highways)
   random          uniform over the scenario's actions (sampled, one generator per episode)
 
-Writes bench/results/floors.json (and .csv): one row per scenario and policy.
+Writes bench/results/floors.json (and .csv): one row per scenario, episode length and policy.
 
 With --by-seed S ..., the deterministic policies (all but random) play instead the test episodes of a
 run of each training seed S (seeds 20_000 + S onwards) and bench/results/floors_by_seed.json keeps a
@@ -88,23 +89,35 @@ def measure_by_seed(env_name: str, policy: str, train_seed: int, episodes: int, 
             "early_termination_rate": summary["early_termination_rate"], "digest": episodes_digest(per_episode)}
 
 
-def measure(env_name: str, policy: str, episodes: int, n_envs: int) -> dict:
+def measure(env_name: str, policy: str, episodes: int, n_envs: int, duration: int | None = None) -> dict:
+    """duration: the episode length (None: the scenario's, envs.DURATION)."""
     action = POLICIES[policy]
     model = fixed_policy(env_name, policy)
+    duration = duration or envs.DURATION[env_name]
     start = time.perf_counter()
     per_episode = evaluate.evaluate_policy(model, env_name, episodes=episodes, seed=TEST_SEED, n_envs=n_envs,
-                                           greedy=action is not None)
-    return {"env": env_name, "policy": policy, "episodes": episodes, "test_seeds": [TEST_SEED, TEST_SEED + episodes - 1],
+                                           greedy=action is not None, env_config={"duration": duration})
+    return {"env": env_name, "policy": policy, "duration": duration, "episodes": episodes,
+            "test_seeds": [TEST_SEED, TEST_SEED + episodes - 1],
             **evaluate.summarize(per_episode), "wall_time_s": round(time.perf_counter() - start, 1)}
 
 
-def read_results(path: Path = RESULTS) -> dict[tuple[str, str], dict]:
-    """floors.json as {(scenario, policy): row}; {} when it is missing or unreadable."""
+def row_duration(row: dict) -> int:
+    """A row's episode length; rows measured before the roundabout's change name none: highway-env's own."""
+    return row.get("duration") or envs.HIGHWAY_ENV_DURATION[row["env"]]
+
+
+def read_results(path: Path = RESULTS, durations: dict | None = None) -> dict[tuple[str, str], dict]:
+    """floors.json as {(scenario, policy): row} at each scenario's episode length (durations, default
+    envs.DURATION: the project's tasks; envs.HIGHWAY_ENV_DURATION for roundabout-v0's 11 s); {} when the
+    file is missing or unreadable."""
+    durations = durations or envs.DURATION
     try:
         rows = json.loads(Path(path).read_text())["rows"]
     except (OSError, ValueError, KeyError, TypeError):
         return {}
-    return {(r["env"], r["policy"]): r for r in rows if "env" in r and "policy" in r}
+    return {(r["env"], r["policy"]): r for r in rows
+            if "env" in r and "policy" in r and r["env"] in durations and row_duration(r) == durations[r["env"]]}
 
 
 def main(argv=None) -> int:
@@ -112,6 +125,9 @@ def main(argv=None) -> int:
     parser.add_argument("--envs", nargs="+", default=list(envs.SCENARIOS), choices=envs.SCENARIOS)
     parser.add_argument("--episodes", type=int, default=200, help="test episodes per scenario and policy")
     parser.add_argument("--n-envs", type=int, default=2, help="worker processes")
+    parser.add_argument("--duration", type=int, default=None,
+                        help="episode length in policy steps (default: the scenario's; 11 gives roundabout-v0's own); "
+                             "rows of each length are kept side by side")
     parser.add_argument("--by-seed", type=int, nargs="+", metavar="SEED",
                         help="play the test episodes of these training seeds instead (default --out: "
                              "bench/results/floors_by_seed.json)")
@@ -126,22 +142,23 @@ def main(argv=None) -> int:
     rows = json.loads(args.out.read_text())["rows"] if args.out.exists() else []
     for env_name in args.envs:
         for policy in POLICIES:
-            row = measure(env_name, policy, args.episodes, args.n_envs)
+            row = measure(env_name, policy, args.episodes, args.n_envs, args.duration)
             row["command"] = command
-            rows = [r for r in rows if (r["env"], r["policy"]) != (env_name, policy)] + [row]
-            print(f"{env_name:13s} {policy:14s} {row['velocity_mean']:6.2f} ± {row['velocity_std']:5.2f} m/s  "
+            rows = [r for r in rows if (r["env"], r["policy"], row_duration(r)) != (env_name, policy, row["duration"])]
+            rows.append(row)
+            print(f"{env_name:13s} {row['duration']:3d} s {policy:14s} {row['velocity_mean']:6.2f} ± {row['velocity_std']:5.2f} m/s  "
                   f"return {row['return_mean']:6.2f}  early termination {100 * row['early_termination_rate']:5.1f} %"
                   f"  ({row['wall_time_s']} s)", flush=True)
             record = {"rows": rows}
             temporary = args.out.with_name(args.out.name + ".tmp")
             temporary.write_text(json.dumps(record, indent=2) + "\n")
             temporary.replace(args.out)
-    fields = ("env", "policy", "episodes", "velocity_mean", "velocity_std", "return_mean", "return_std",
+    fields = ("env", "duration", "policy", "episodes", "velocity_mean", "velocity_std", "return_mean", "return_std",
               "early_termination_rate", "crash_rate", "length_mean")
     with open(args.out.with_suffix(".csv"), "w", newline="") as handle:
         writer = csv.DictWriter(handle, fieldnames=fields, extrasaction="ignore")
         writer.writeheader()
-        writer.writerows(rows)
+        writer.writerows({**r, "duration": row_duration(r)} for r in rows)
     return 0
 
 

@@ -8,12 +8,14 @@ Every number comes from a results file of the repository, never from a hand-type
                 all of the budget's seeds
   study runs    bench/results/study/<plan>/<variant>__s<seed>/test.json (bench/learning_study.py), where
                 the grid has no such cell, or (marked †) until the grid's cell has all its seeds
-  main command  bench/results/main_command/test.json (python train.py --env roundabout, 3e6 steps)
+  main command  bench/results/main_command/test.json (python train.py --env roundabout, 3e6 steps, the
+                paper's 20 s roundabout); main_command_11s/ the same command on highway-env's own 11 s
   long run      bench/results/highway_1e6/ (python train.py --env highway --preset highway: 1e6
                 steps, seed 0): its row once tested, and below the tables what its
                 evaluations did, whether its early termination fell toward the paper's 0 %, and its curve
                 (curve.png, drawn by --readme)
-  floors        bench/results/floors.json (bench/floors.py: fixed policies on the same test seeds)
+  floors        bench/results/floors.json (bench/floors.py: fixed policies on the same test seeds, at each
+                table's episode length)
   paper         bench/comparison.py's PAPER (Tables I-III)
 Each row: the mean over its seeds of each seed's test mean; a row of another seed count than the
 budget's says how many. test_all.py checks that the README shows what these files give.
@@ -32,6 +34,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 import checkpoint  # noqa: E402
+import envs  # noqa: E402
 import evaluate  # noqa: E402
 import grid  # noqa: E402
 import comparison  # noqa: E402  (bench/comparison.py and bench/floors.py, beside this script)
@@ -61,16 +64,31 @@ class Row:
 
 
 # Per scenario: heading, rows, the paper's DecisionPerceiver (steps; its return where comparable), floors.
+# A table's key is its scenario, or for a second task of one scenario "<scenario>:<duration>s" (its floors
+# are read at that episode length).
+PAPER_ROUNDABOUT = envs.DURATION["roundabout"]
 SCENARIOS = {
     "roundabout": {
-        "heading": "**Roundabout** (roundabout-v0: 11 s, target speeds 0-16 m/s)",
+        "heading": (f"**Roundabout** (roundabout-v0 for {PAPER_ROUNDABOUT} s, the paper's episode; target speeds "
+                    f"0-16 m/s)"),
+        "rows": (Row("**paper settings**, the main command (seed 0, 500 test episodes)", "3e6",
+                     runs=("main_command",), count_seeds=False, headline=True),
+                 Row(f"paper settings (`bench/results/roundabout_duration/d{PAPER_ROUNDABOUT}`)", "1e5",
+                     runs=tuple(f"roundabout_duration/d{PAPER_ROUNDABOUT}/runs/"
+                                f"roundabout__decision_perceiver__nine__mdefault__s{s}" for s in (0, 1, 2)))),
+        "paper": ("3e6", "18.05"),
+        "floors": ("stop and wait", "keep lane", "always faster", "random"),
+    },
+    "roundabout:11s": {
+        "heading": ("**Roundabout, highway-env's own 11 s** (roundabout-v0 as it ships, `--duration 11`; the "
+                    "runs from before the roundabout became the paper's 20 s)"),
         "rows": (Row("**`--preset short-horizon`**", "1e5", grid=("main", "roundabout", "decision_perceiver"),
                      headline=True),
                  Row("paper settings (this project, the `tables` grid's runs)", "1e5",
                      grid=("paper-settings", "roundabout", "decision_perceiver")),
-                 Row("paper settings, the main command (seed 0, 500 test episodes)", "3e6", runs=("main_command",),
+                 Row("paper settings, 3e6 steps (seed 0, 500 test episodes)", "3e6", runs=("main_command_11s",),
                      count_seeds=False)),
-        "paper": ("3e6", "(other reward scale)"),
+        "paper": ("3e6", "(other task: 20 s)"),
         "floors": ("stop and wait", "keep lane", "always faster", "random"),
     },
     "highway": {
@@ -130,9 +148,17 @@ def _bold(values: list[str], bold: bool) -> list[str]:
     return [f"**{v}**" if bold else v for v in values]
 
 
-def scenario_table(env: str, cells: dict, budget: grid.Budget, found_floors: dict) -> tuple[str, bool]:
-    """One scenario's markdown table, and whether a row used the study's seeds for the grid's (†)."""
-    spec = SCENARIOS[env]
+def table_task(key: str) -> tuple[str, int]:
+    """A table's scenario and episode length: "roundabout:11s" -> ("roundabout", 11)."""
+    env, _, duration = key.partition(":")
+    return env, int(duration[:-1]) if duration else envs.DURATION[env]
+
+
+def scenario_table(key: str, cells: dict, budget: grid.Budget, floors_path: Path) -> tuple[str, bool]:
+    """One table's markdown, and whether a row used the study's seeds for the grid's (†)."""
+    spec = SCENARIOS[key]
+    env, duration = table_task(key)
+    found_floors = floors.read_results(floors_path, {**envs.DURATION, env: duration})
     arrival = env == "intersection"
     columns = ["policy", "steps", "velocity [m/s]", "early termination [%]"] + (["arrived [%]"] if arrival else [])
     lines = [spec["heading"], "", "| " + " | ".join(columns + ["return"]) + " |",
@@ -284,16 +310,16 @@ def readme_block(grid_dir: Path = GRID, floors_path: Path = floors.RESULTS, run_
     run's paragraph and curve."""
     budget = grid.BUDGETS["tables"]
     cells = comparison.finished_runs(grid_dir, budget)
-    found_floors = floors.read_results(floors_path)
-    fewer = sorted({(env, row["episodes"]) for (env, _), row in found_floors.items()
-                    if row["episodes"] != budget.test_episodes})
+    found_floors = [(key, row) for key in SCENARIOS for (env, _), row in
+                    floors.read_results(floors_path, dict([table_task(key)])).items()]
+    fewer = sorted({(key, row["episodes"]) for key, row in found_floors if row["episodes"] != budget.test_episodes})
     floors_file = floors_path.resolve().relative_to(ROOT).as_posix()
     intro = ("Rows: their runs' test.json under `bench/results/` (grid, study, main command, highway_1e6). "
              f"Floors: fixed policies on the same test seeds (`python bench/floors.py`, `{floors_file}`"
              + "".join(f"; {n} episodes on {env}" for env, n in fewer) + ").")
     tables, dagger = [], False
-    for env in SCENARIOS:
-        table, stand_in = scenario_table(env, cells, budget, found_floors)
+    for key in SCENARIOS:
+        table, stand_in = scenario_table(key, cells, budget, floors_path)
         tables.append(table)
         dagger |= stand_in
     if dagger:

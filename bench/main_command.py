@@ -5,8 +5,10 @@ it reached and when, against the paper's 9.95 m/s and the fixed policies.
     python bench/main_command.py RUN_DIR --readme   # and rewrite README.md's block from them
     python bench/main_command.py --readme           # the block from the files already committed
 
-The run must be that command's: the roundabout with every setting at train.py's default (seed 0, the
-paper's settings, 3e6 steps, 200 evaluation episodes every 1e5 steps). Any other run is refused, naming
+The run must be that command's: the roundabout with every setting at train.py's default (the paper's
+20 s episode, seed 0, the paper's settings, 3e6 steps, 200 evaluation episodes every 1e5 steps). The
+same command's run on highway-env's own 11 s roundabout, from before the episode became 20 s, is kept
+in bench/results/main_command_11s/. Any other run is refused, naming
 the settings that differ. Its files may come at any point of the run (it takes hours; --resume
 continues it), so the block says how far it is. While the run is unfinished its checkpoint.pt is
 copied too, so the committed folder continues it exactly on another machine (of the same kind of CPU):
@@ -64,14 +66,16 @@ README_END = "<!-- end of main command -->"
 
 def main_command_args() -> dict:
     """The settings `python train.py --env roundabout` resolves to (args.json's, but for NOT_SETTINGS)."""
-    args = train.Args(env="roundabout", total_timesteps=train.default_budget("roundabout"))
+    args, _ = train.prepare(train.Args(env="roundabout"))
     return {k: v for k, v in dataclasses.asdict(args).items() if k not in NOT_SETTINGS}
 
 
 def differences(run_args: dict) -> list[str]:
     """The settings in which a run's args.json differs from the main command's, as 'name value (main
-    command: value)'; [] for the main command's run."""
+    command: value)'; [] for the main command's run. A run from before the roundabout's 20 s episode
+    resolves to 11 s (checkpoint.args_as_trained), so it is not the main command's."""
     expected = main_command_args()
+    run_args = checkpoint.args_as_trained(run_args)
     return [f"{k} {run_args.get(k)!r} (the main command: {v!r})" for k, v in expected.items() if run_args.get(k) != v]
 
 
@@ -109,7 +113,8 @@ def copy_run(run_dir: Path, out: Path) -> None:
 
 
 def roundabout_floors(path: Path = floors.RESULTS) -> dict:
-    """The roundabout's fixed policies: name -> (velocity [m/s], early termination [%])."""
+    """The roundabout's fixed policies on the main command's task (the paper's 20 s episode): name ->
+    (velocity [m/s], early termination [%])."""
     return {policy: (row["velocity_mean"], 100 * row["early_termination_rate"])
             for (env, policy), row in floors.read_results(path).items()
             if env == "roundabout" and policy in FLOOR_POLICIES}
