@@ -79,8 +79,9 @@ NINE_ACTIONS = (
     "LEFT_HALF", "LEFT_FULL", "RIGHT_HALF", "RIGHT_FULL",
     "FASTER_SMALL", "FASTER_LARGE", "SLOWER_SMALL", "SLOWER_LARGE",
 )
-# Intersection roads have one lane: lateral actions would do nothing, so only the longitudinal five.
-NINE_ACTIONS_LONGITUDINAL = ("KEEP", "FASTER_SMALL", "FASTER_LARGE", "SLOWER_SMALL", "SLOWER_LARGE")
+# The nine actions' longitudinal five (KEEP and the four speed moves): intersection roads have one lane, so
+# lateral actions would do nothing there.
+LONGITUDINAL_ACTIONS = ("KEEP", "FASTER_SMALL", "FASTER_LARGE", "SLOWER_SMALL", "SLOWER_LARGE")
 
 # Lateral moves in lanes (negative = left = towards lane index 0) and speed moves in fine-grid steps.
 LATERAL_SHIFT = {"LEFT_HALF": -0.5, "LEFT_FULL": -1.0, "RIGHT_HALF": 0.5, "RIGHT_FULL": 1.0}
@@ -91,9 +92,14 @@ LATERAL_ACTIONS = frozenset(LATERAL_SHIFT) | {"LANE_LEFT", "LANE_RIGHT"}
 # returns pin the roundabout's down (docs/design.md, "The roundabout's duration"): Table III's returns of
 # 17.90-18.28 cannot come from roundabout-v0's 11 steps, since the normalised reward is at most 1 per step,
 # and near 10 m/s a step earns 0.90-0.95 (standing 0.833, 8 m/s 0.917, 16 m/s 1.0), so about 20 steps.
-# Chosen among 17, 20 and 23 s by 3 seeds of DecisionPerceiver at the paper's settings, judged on their
-# evaluation episodes against Table III's row (bench/results/roundabout_duration/). The other scenarios keep
-# highway-env's own, whose returns match the paper's in scale.
+# Chosen by runs (bench/roundabout_duration.py): DecisionPerceiver, the paper's settings, seeds 0-2, 1e5 steps,
+# the last two evaluations' 300 episodes (seeds + 10000 on, never the test seeds) against Table III's row
+# (9.95 ± 2.92 m/s, return 18.05 ± 1.96, 0 %), ranked on those five figures, the smallest rank sum wins:
+#     11 s   6.39 ± 2.18 m/s   return  9.87 ± 0.27   0.0 %   rank sum 17
+#     17 s   8.27 ± 3.14       return 15.46 ± 0.95   1.7 %            13
+#     20 s   8.95 ± 3.66       return 18.19 ± 1.02   0.3 %             9   <- chosen
+#     23 s   6.78 ± 3.43       return 20.28 ± 1.30   0.7 %            11
+# The other scenarios keep highway-env's own, whose returns match the paper's in scale (docs/design.md).
 DURATION = {"highway": 40, "highway-fast": 30, "intersection": 13, "roundabout": 20}
 # highway-env 1.12.1's own, which every run trained before the roundabout's change used (args.json without
 # a "duration"): `--env-config '{"duration": 11}'` or `--duration 11` gives roundabout-v0 as it ships.
@@ -124,7 +130,7 @@ def action_names(name: str, actions: str = "nine") -> list[str]:
     _check_choice("scenario", name, SCENARIOS)
     _check_choice("action set", actions, ACTION_SETS)
     if actions == "nine":
-        return list(NINE_ACTIONS_LONGITUDINAL if name == "intersection" else NINE_ACTIONS)
+        return list(LONGITUDINAL_ACTIONS if name == "intersection" else NINE_ACTIONS)
     stock = DiscreteMetaAction.ACTIONS_LONGI if name == "intersection" else DiscreteMetaAction.ACTIONS_ALL
     return [stock[i] for i in range(len(stock))]
 
@@ -265,7 +271,7 @@ class NineMetaAction(DiscreteMetaAction):
 
     def __init__(self, env, target_speeds, longitudinal_only: bool = False, **kwargs) -> None:
         super().__init__(env, target_speeds=fine_speed_grid(target_speeds))
-        names = NINE_ACTIONS_LONGITUDINAL if longitudinal_only else NINE_ACTIONS
+        names = LONGITUDINAL_ACTIONS if longitudinal_only else NINE_ACTIONS
         self.actions = dict(enumerate(names))
         self.actions_indexes = {v: k for k, v in self.actions.items()}
 

@@ -167,8 +167,10 @@ class LatentCrossAttention(nn.Module):
         # "plain" computes eq. 4 as it reads, for reading and stepping through; "folded", the default, the
         # same softmax(QK^T/sqrt(d))V in another order, equal up to float rounding (test_all.py holds them
         # within 1e-5 of each other and of nn.MultiheadAttention). Chosen as the default for speed: a PPO
-        # minibatch step 1.6x as fast (bench/results/attention.json), train.py's whole-run figure in
-        # bench/README.md ("The attention's two forms").
+        # minibatch step 1.6x as fast (bench/results/attention.json), a whole training run 1.12x (median of
+        # 3 alternating rounds, roundabout, paper settings: bench/results/attention_train.json). Its price
+        # is exactness against eq. 4 as written: rounding differs in the last bits, a greedy or sampled
+        # action can flip, and runs of the two forms drift apart (weights 7e-2 apart after 4 updates).
         self.form = config.attention
         # paper §III-A: latents of size (N, D) = (4, 128) initialised from U[0, 1]
         self.latents = nn.Parameter(torch.rand(config.n_latents, config.latent_dim))

@@ -41,10 +41,9 @@ class RolloutBuffer:
     """One rollout of num_steps steps from num_envs environments; every tensor is (num_steps, num_envs, ...).
 
     obs[k][t] is the observation the policy acted on at step t. next_values[t] is V(s_{t+1}) where the
-    episode goes on, V(final_obs) where it was truncated at t, and 0 where it terminated at t
-    (collect_rollout assembles it after the loop).
-    The storage is on the CPU, where the vector env's numpy arrays are: `numpy[name]` are numpy views
-    of the same memory, so the per-step writes are cheap numpy copies that torch sees without a copy.
+    episode goes on and V(final_obs) where it was truncated at t; where it terminated at t it holds the
+    next episode's first value, which compute_gae's (1 − term_t) ignores (collect_rollout assembles it
+    after the loop). The storage is on the CPU, where the vector env's numpy arrays are.
     """
 
     def __init__(self, num_steps: int, num_envs: int, observation_space) -> None:
@@ -58,9 +57,6 @@ class RolloutBuffer:
         self.next_values = torch.zeros((T, E))
         self.terminations = torch.zeros((T, E))  # 1.0: the episode terminated at t
         self.episode_ends = torch.zeros((T, E))  # 1.0: terminated or truncated at t
-        self.numpy = {k: v.numpy() for k, v in self.obs.items()}
-        for name in ("actions", "logprobs", "rewards", "values", "terminations", "episode_ends"):
-            self.numpy[name] = getattr(self, name).numpy()
 
     def flatten(self, advantages: torch.Tensor, returns: torch.Tensor, device="cpu") -> dict:
         """(T, E, ...) -> (T·E, ...): the batch the update samples minibatches from (views on the CPU)."""
@@ -151,27 +147,26 @@ def collect_rollout(envs, model: nn.Module, buffer: RolloutBuffer, next_obs: dic
     With SAME_STEP autoreset, when an episode ends at step t the vector env has already reset it:
     obs_{t+1} is the next episode's first observation and info["final_obs"][i] (masked by
     info["_final_obs"]) is the observation the episode ended in. So next_values[t] = V(final_obs)
-    where the episode was truncated (the time limit cut a trajectory that would have gone on), 0
-    where it terminated (no future; compute_gae's (1 − term_t) says the same), and V(obs_{t+1})
-    otherwise, which is the next step's stored value, or one extra forward pass after the last step.
+    where the episode was truncated (the time limit cut a trajectory that would have gone on), and
+    V(obs_{t+1}) otherwise, which is the next step's stored value, or one extra forward pass after the
+    last step. Where the episode terminated there is no future: compute_gae's (1 − term_t) drops the
+    bootstrap there, the one place that does.
     """
-    store = buffer.numpy  # numpy views of the buffer's tensors: writes land in the tensors
     final_values = torch.zeros_like(buffer.next_values)                    # (T, E): V(final_obs) where cut
     cut_at = torch.zeros_like(buffer.next_values, dtype=torch.bool)         # (T, E): truncated, not terminated
     episodes = []
     for t in range(buffer.num_steps):
         # store: the observation the policy acts on, (E, ...) per key
         for k in OBS_KEYS:
-            store[k][t] = next_obs[k]
-        # act: a ~ π(·|s_t), log π(a|s_t) and V(s_t), each (E,)
+            buffer.obs[k][t] = torch.from_numpy(next_obs[k])
+        # act: a ~ π(·|s_t), log π(a|s_t) and V(s_t), each (E,), on the observation just stored
         action, logprob, value = act(model, *(buffer.obs[k][t].to(device) for k in OBS_KEYS))
-        action = action.cpu().numpy()
-        store["actions"][t], store["logprobs"][t], store["values"][t] = action, logprob.cpu().numpy(), value.cpu().numpy()
+        buffer.actions[t], buffer.logprobs[t], buffer.values[t] = action.cpu(), logprob.cpu(), value.cpu()
         # step: every env at once; an episode that ends here is already reset in next_obs
-        next_obs, reward, terminated, truncated, info = envs.step(action)
+        next_obs, reward, terminated, truncated, info = envs.step(action.cpu().numpy())
         # record: the reward, how episodes ended, and V(final_obs) where the time limit cut one
-        store["rewards"][t], store["terminations"][t] = reward, terminated
-        store["episode_ends"][t] = terminated | truncated
+        buffer.rewards[t], buffer.terminations[t] = torch.from_numpy(reward), torch.from_numpy(terminated)
+        buffer.episode_ends[t] = torch.from_numpy(terminated | truncated)
         cut = truncated & ~terminated  # a crash at the time limit is a termination: no bootstrap
         if cut.any():
             idx = np.flatnonzero(cut)
@@ -181,11 +176,10 @@ def collect_rollout(envs, model: nn.Module, buffer: RolloutBuffer, next_obs: dic
         episodes += tracker.step(reward, terminated, truncated, info)
 
     # next_values[t] = V(s_{t+1}), in one place: the next step's value (V(obs_T) after the last step),
-    # V(final_obs) where the episode was cut, 0 where it terminated
+    # V(final_obs) where the episode was cut
     last_value = value_of(model, next_obs, device).cpu()                   # (E,)
     following = torch.cat([buffer.values[1:], last_value.unsqueeze(0)])     # (T-1, E) ++ (1, E) -> (T, E)
-    bootstrap = torch.where(cut_at, final_values, following)               # (T, E)
-    buffer.next_values.copy_(torch.where(buffer.terminations.bool(), 0.0, bootstrap))
+    buffer.next_values.copy_(torch.where(cut_at, final_values, following))  # (T, E)
     return next_obs, episodes
 
 

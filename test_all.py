@@ -75,6 +75,7 @@ import glance  # noqa: E402
 import learning_study  # noqa: E402
 import main_command  # noqa: E402
 import mutation_sweep  # noqa: E402
+import roundabout_duration  # noqa: E402
 
 torch.set_num_threads(1)  # tests run beside env worker processes on 2 cores
 os.environ.setdefault("SDL_VIDEODRIVER", "offscreen")  # headless rendering (dummy gives black frames)
@@ -1627,9 +1628,15 @@ def test_rollout_bootstraps_truncation_from_final_obs_and_not_terminations():
     assert truncs.any() and terms.any()
     # at a truncation the final observation is step 10 of 10 -> V = 101, the reset one would give 1
     assert torch.all(buffer.next_values[truncs] == 101.0)
-    assert torch.all(buffer.next_values[terms] == 0.0)  # not the reset observation's 1
+    # at a termination next_values holds the next episode's first value (the reset observation's 1), and
+    # compute_gae's (1 - term_t) is what drops it: zeroing it first changes no advantage
+    assert torch.all(buffer.next_values[terms] == 1.0)
     going_on = ~ends[:-1]
     assert torch.equal(buffer.next_values[:-1][going_on], buffer.values[1:][going_on])
+    gae = [ppo.compute_gae(buffer.rewards, buffer.values, next_values, buffer.terminations, buffer.episode_ends,
+                           gamma=0.9, gae_lambda=0.8)[0]
+           for next_values in (buffer.next_values, torch.where(terms, 0.0, buffer.next_values))]
+    assert torch.equal(*gae)
 
 
 class _ObsDeterminedPolicy(torch.nn.Module):
@@ -1839,6 +1846,26 @@ def test_the_roundabout_is_the_papers_20_second_episode_and_the_others_keep_high
         train.prepare(train.Args(env="roundabout", duration=11, env_config={"duration": 20}, run_dir="unused"))
     with pytest.raises(train.UsageError, match=r"--duration must be a positive integer \(policy steps\), got 0"):
         train.prepare(train.Args(env="roundabout", duration=0, run_dir="unused"))
+
+
+def test_the_roundabouts_duration_is_the_one_its_committed_evaluations_choose():
+    """bench/roundabout_duration.py's table from the committed eval.csv files (evaluation episodes only):
+    the same as committed, the one docs/design.md shows, and its choice is envs.DURATION's."""
+    summary = roundabout_duration.summarise()
+    assert sorted(summary["durations"]) == [11, 17, 20, 23]
+    assert all(row["episodes"] == 300 and row["last_steps"] == [101_376] * 3 for row in summary["durations"].values())
+    assert summary["chosen"] == envs.DURATION["roundabout"] == 20
+    committed = json.loads((roundabout_duration.RESULTS / "duration.json").read_text())
+    assert committed == json.loads(json.dumps(summary))  # the file is what the script computes now
+    assert roundabout_duration.markdown(summary).strip() in (REPO / "docs/design.md").read_text()
+    # the pooling of rows of 50 episodes is the mean and std of all their episodes together
+    first, second = np.array([1.0, 2.0, 3.0]), np.array([5.0, 7.0, 9.0])
+    rows = [{"velocity_mean": e.mean(), "velocity_std": e.std(), "return_mean": 2 * e.mean(), "return_std": 2 * e.std(),
+             "early_termination_rate": rate} for e, rate in ((first, 0.0), (second, 0.5))]
+    both = np.concatenate([first, second])
+    assert roundabout_duration.pooled(rows) == pytest.approx({
+        "velocity_mean": both.mean(), "velocity_std": both.std(), "return_mean": 2 * both.mean(),
+        "return_std": 2 * both.std(), "early_termination_pct": 25.0})
 
 
 def test_a_run_from_before_the_duration_setting_resumes_and_evaluates_on_highway_envs_11_seconds(tmp_path,

@@ -37,9 +37,9 @@ import envs  # noqa: E402
 PAPER_BATCH = 24 * 64  # env steps per update at the paper's settings
 
 
-def train_once(tree: Path, env: str, steps: int, run_dir: Path) -> dict:
+def train_once(tree: Path, env: str, steps: int, run_dir: Path, flags=()) -> dict:
     command = [sys.executable, "train.py", "--env", env, "--total-timesteps", str(steps), "--eval-episodes", "0",
-               "--no-progress", "--run-dir", str(run_dir)]
+               "--no-progress", "--run-dir", str(run_dir), *flags]
     environment = {**os.environ, "SDL_VIDEODRIVER": "offscreen"}
     subprocess.run(command, cwd=tree, check=True, stdout=subprocess.DEVNULL, env=environment)
     saved = checkpoint.load_checkpoint(run_dir / "checkpoint.pt")

@@ -201,13 +201,14 @@ def plot_fig3(cells: dict, path: Path) -> Path | None:
             axis.plot(steps, mean, marker="o", markersize=3, color=color,
                       label=f"{evaluate.MODEL_DISPLAY_NAMES[model]} ({_seeds(len(run_dirs))})")
             axis.fill_between(steps, mean - std, mean + std, alpha=0.2, color=color)
-        axis.set_title(scenario + (", paper settings" if group == "paper-settings" else ""))
+        eleven = f" ({TABLES_DURATIONS[scenario]} s)" if TABLES_DURATIONS[scenario] != envs.DURATION[scenario] else ""
+        axis.set_title(scenario + eleven + (", paper settings" if group == "paper-settings" else ""))
         axis.xaxis.set_major_formatter(evaluate.format_steps)
         axis.set_xlabel("training steps")
         axis.set_ylabel("evaluation velocity [m/s]")
         axis.grid(alpha=0.3)
         axis.legend(fontsize=8)
-    figure.suptitle("Fig. 3: velocity during training (mean over seeds, band ± std across seeds)")
+    figure.suptitle("Fig. 3: velocity during training (mean over seeds, band ± sample std across seeds)")
     figure.tight_layout()
     figure.savefig(path, dpi=120)
     plt.close(figure)
