@@ -5058,7 +5058,7 @@ def test_the_readme_status_bullets_quote_the_complete_cells():
     status = readme.split("**Status.**", 1)[1].split(comparison.README_BEGIN, 1)[0]
     found = json.loads((ROOT / "bench" / "results" / "tables" / "comparison.json").read_text())
     seeds = len(grid.BUDGETS["tables"].seeds)
-    bullets = {m.group(1).lower(): m.group(2) for m in re.finditer(r"^- (\w+) \(complete\): (.*?)(?=^- |\Z)",
+    bullets = {m.group(1).lower(): m.group(2) for m in re.finditer(r"^- (\w+)(?:, [^(]*)? \(complete\): (.*?)(?=^- |\Z)",
                                                                      status, re.M | re.S)}
     assert {"roundabout", "intersection"} <= set(bullets)
     for scenario, text in bullets.items():

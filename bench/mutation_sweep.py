@@ -46,8 +46,8 @@ FAULTS = (
           equivalent="a crash at the time limit is zeroed again by the termination mask; only one extra "
                      "forward pass"),
     Fault("ppo.py",
-          "buffer.next_values.copy_(torch.where(buffer.terminations.bool(), 0.0, bootstrap))",
-          "buffer.next_values.copy_(bootstrap)",
+          "buffer.next_values.copy_(torch.where(cut_at, final_values, following))",
+          "buffer.next_values.copy_(following)",
           tests="ppo or gae or rollout or bootstrap or truncat"),
     Fault("ppo.py",
           "not_ended[t] * next_advantage",
