@@ -75,6 +75,7 @@ import glance  # noqa: E402
 import learning_study  # noqa: E402
 import main_command  # noqa: E402
 import mutation_sweep  # noqa: E402
+import own_best  # noqa: E402
 import roundabout_duration  # noqa: E402
 
 torch.set_num_threads(1)  # tests run beside env worker processes on 2 cores
@@ -4843,6 +4844,48 @@ def test_each_claims_rule_decides_at_its_boundary(tmp_path):
     assert _claim_verdict(numbers, "More observed vehicles degrade", budget=budget) == "confirmed"
     numbers["scalability"]["20"] = R(14.9, seeds=2)
     assert _claim_verdict(numbers, "More observed vehicles degrade", budget=budget) == "contradicted"
+
+
+def test_own_best_chooses_each_networks_setting_on_its_evaluation_returns_and_plans_the_rest(tmp_path):
+    """bench/own_best.py: each network's score per candidate is the mean of its last two evaluations' return
+    (eval.csv, never test.json), the highest wins and a tie goes to the earlier candidate; a candidate
+    missing or still training leaves the network unchosen, and the plan names the grid.py runs still due."""
+    tables, out = tmp_path / "tables", tmp_path / "own_best"
+    returns = {  # model -> {preset: the two evaluations' returns}; "highway" is the tables grid's own preset
+        "decision_perceiver": {"paper": (10.0, 12.0), "short-horizon": (20.0, 30.0), "highway": (30.0, 26.0)},
+        "deepset": {"paper": (5.0, 5.0), "short-horizon": (6.0, 4.0), "highway": (4.0, 4.0)},
+        "ego_attention": {"paper": (1.0, 1.0), "short-horizon": (1.0, 9.0), "highway": (2.0, 2.0)},
+        "lffds": {"paper": (1.0, 1.0), "highway": (2.0, 2.0)}}
+    for model, presets in returns.items():
+        for preset, evaluations in presets.items():
+            folder = own_best.candidate_dir(out, "highway", preset, tables)
+            _fake_tested_run(folder, grid.RunSpec("highway", model, seed=0), velocity=20.0, crashes=0,
+                             eval_returns=evaluations)
+    # a candidate still training is not scored: its last evaluation is short of the budget's 1e5 steps
+    still = own_best.candidate_run(out / "highway" / "short-horizon", "highway", "lffds")
+    still.mkdir(parents=True)
+    checkpoint.append_row(still / "eval.csv", checkpoint.EVAL_FIELDS, {"global_step": 50_688, "return_mean": 99.0})
+    chosen = own_best.select(out, tables)["highway"]
+    assert chosen["decision_perceiver"]["scores"] == {"paper": 11.0, "short-horizon": 25.0, "highway": 28.0}
+    assert chosen["decision_perceiver"]["chosen"] == "highway"
+    assert chosen["deepset"]["chosen"] == "paper"  # 5.0 against 5.0: the earlier candidate
+    assert chosen["ego_attention"]["chosen"] == "short-horizon"
+    assert chosen["lffds"]["scores"]["short-horizon"] is None and chosen["lffds"]["chosen"] is None
+    commands = own_best.plan(out, tables)
+    assert (f"python grid.py --budget tables --scenarios highway --models lffds --preset short-horizon --seeds 0 "
+            f"--no-ablations --out {out / 'highway' / 'short-horizon'}") in commands
+    assert (f"python grid.py --budget tables --scenarios highway --models deepset --preset paper --seeds 1 2 "
+            f"--no-ablations --out {out / 'highway' / 'paper'}") in commands
+    assert (f"python grid.py --budget tables --scenarios highway --models decision_perceiver --preset highway "
+            f"--seeds 1 2 --no-ablations --out {tables}") in commands
+    assert not any("--models lffds --preset paper" in c for c in commands)  # done already
+    # every command is one grid.py accepts, and it names runs where select() looks for them
+    for command in commands:
+        argv = shlex.split(command)[2:]
+        args = grid.parse_args(argv)
+        specs = grid.build_grid(grid.budget_from_args(args), seeds=args.seeds, scenarios=args.scenarios,
+                                models=args.models, ablations=args.ablations)
+        assert all(spec.name == grid.RunSpec(spec.env, spec.model, seed=spec.seed).name for spec in specs)
 
 
 def test_a_verdict_in_the_readme_is_its_interval_recomputed_from_the_committed_test_files():

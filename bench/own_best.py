@@ -1,0 +1,127 @@
+"""Each network at its own best setting: the candidates, the choice on evaluation episodes, the runs it needs.
+
+    python bench/own_best.py              # the plan: each candidate's state, the grid.py commands still to run
+    python bench/own_best.py --select     # choose each network's setting from the finished seed-0 candidates
+
+The `tables` grid gave every network DecisionPerceiver's preset (chosen on DecisionPerceiver alone). Here
+every network gets the same candidates, the paper's settings, `short-horizon` and `highway`, at the
+`tables` budget with seed 0, on highway-v0 and the intersection:
+
+  candidates   OUT/<scenario>/<preset>/runs/<run>   (grid.py --budget tables --preset P --seeds 0), except
+               the `tables` grid's own preset, whose seed-0 runs are reused from bench/results/tables
+  the rule     a candidate's score is the mean of its last two evaluations' return (eval.csv: greedy
+               episodes on seeds + 10000 on, never the test seeds); the highest wins, a tie going to the
+               earlier of CANDIDATES. Test episodes are not read.
+  then         the chosen setting on seeds 1 and 2 (seed 0 is the candidate run), in the same folder
+
+Writes OUT/selection.json with --select (OUT: bench/results/own_best): per scenario and network, each
+candidate's score, the chosen preset and the folder its seeds go to.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shlex
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+import checkpoint  # noqa: E402
+import grid  # noqa: E402
+
+OUT = ROOT / "bench" / "results" / "own_best"
+TABLES = ROOT / "bench" / "results" / "tables"
+CANDIDATES = ("paper", "short-horizon", "highway")  # the order also breaks ties
+SCENARIOS = ("highway", "intersection")
+LAST_EVALUATIONS = 2
+
+
+def candidate_dir(out: Path, scenario: str, preset: str, tables: Path = TABLES) -> Path:
+    """The grid folder of one candidate: the tables grid itself for the preset it gave every network."""
+    if preset == grid.BUDGETS["tables"].presets[scenario]:
+        return tables
+    return out / scenario / preset
+
+
+def candidate_run(folder: Path, scenario: str, model: str, seed: int = 0) -> Path:
+    return folder / "runs" / grid.RunSpec(scenario, model, seed=seed).name
+
+
+def score(run_dir: Path, scenario: str) -> float | None:
+    """The mean of the last LAST_EVALUATIONS evaluations' return, or None before the run has trained to
+    the budget (a run still training is not scored)."""
+    rows = checkpoint.read_rows(run_dir / "eval.csv") if (run_dir / "eval.csv").is_file() else []
+    if not rows or int(float(rows[-1]["global_step"])) < grid.BUDGETS["tables"].steps[scenario]:
+        return None
+    last = rows[-LAST_EVALUATIONS:]
+    return sum(float(r["return_mean"]) for r in last) / len(last)
+
+
+def select(out: Path = OUT, tables: Path = TABLES) -> dict:
+    """{scenario: {model: {"scores": {preset: score or None}, "chosen": preset or None, "runs": folder}}}:
+    chosen once every candidate is scored."""
+    found = {}
+    for scenario in SCENARIOS:
+        for model in grid.MODELS:
+            scores = {p: score(candidate_run(candidate_dir(out, scenario, p, tables), scenario, model), scenario)
+                      for p in CANDIDATES}
+            chosen = None
+            if all(s is not None for s in scores.values()):
+                chosen = max(CANDIDATES, key=lambda p: (scores[p], -CANDIDATES.index(p)))
+            found.setdefault(scenario, {})[model] = {
+                "scores": scores, "chosen": chosen,
+                "runs": _shown(candidate_dir(out, scenario, chosen, tables)) if chosen else None}
+    return found
+
+
+def _shown(path: Path) -> str:
+    return str(path.relative_to(ROOT)) if path.resolve().is_relative_to(ROOT) else str(path)
+
+
+def plan(out: Path = OUT, tables: Path = TABLES) -> list[str]:
+    """The grid.py commands still to run: the missing candidates, then the chosen settings' seeds 1-2."""
+    commands = []
+    chosen = select(out, tables)
+
+    def command(scenario, models, preset, seeds, folder):
+        return shlex.join(["python", "grid.py", "--budget", "tables", "--scenarios", scenario, "--models", *models,
+                           "--preset", preset, "--seeds", *map(str, seeds), "--no-ablations", "--out", _shown(folder)])
+    for scenario in SCENARIOS:
+        for preset in CANDIDATES:
+            folder = candidate_dir(out, scenario, preset, tables)
+            missing = [m for m in grid.MODELS if score(candidate_run(folder, scenario, m), scenario) is None]
+            if missing:
+                commands.append(command(scenario, missing, preset, [0], folder))
+        for model, row in chosen[scenario].items():
+            if row["chosen"] is None:
+                continue
+            folder = candidate_dir(out, scenario, row["chosen"], tables)
+            if any(score(candidate_run(folder, scenario, model, s), scenario) is None for s in (1, 2)):
+                commands.append(command(scenario, [model], row["chosen"], [1, 2], folder))
+    return commands
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--select", action="store_true", help="write OUT/selection.json from the finished candidates")
+    parser.add_argument("--out", type=Path, default=OUT)
+    args = parser.parse_args(argv)
+    found = select(args.out)
+    for scenario, models in found.items():
+        for model, row in models.items():
+            scores = ", ".join(f"{p} {'-' if s is None else f'{s:.2f}'}" for p, s in row["scores"].items())
+            print(f"{scenario:>12} {model:>18}: {scores} -> {row['chosen'] or 'not yet'}")
+    if args.select:
+        args.out.mkdir(parents=True, exist_ok=True)
+        checkpoint.write_atomic(args.out / "selection.json", json.dumps({
+            "rule": f"the mean of the last {LAST_EVALUATIONS} evaluations' return (evaluation episodes), highest "
+                    f"wins, ties to the earlier of {', '.join(CANDIDATES)}", "selection": found}, indent=2) + "\n")
+    for command in plan(args.out):
+        print(command)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
