@@ -5475,12 +5475,15 @@ def test_the_reading_path_links_to_the_lines_of_what_it_names():
 # ==================================================================================================
 
 POLICIES = ROOT / "policies"
-# the learning study's run of the same command and seed (bench/results/study), whose test the retrained
-# policy must give again: the runs are bit-reproducible
-STUDY_TWINS = {"roundabout": "roundabout-screen/gamma0.8__s0",
-               "highway-fast": "highway-fast-screen/gamma0.9_lanes10_anneal__s0",
-               "intersection": "intersection-screen/gamma0.8__s0",
-               "highway": "highway-confirm/gamma0.9_lanes10_anneal__s0"}
+# the run of the same command and seed (bench/results/...), whose test the retrained policy must give again:
+# the runs are bit-reproducible. The roundabout's is the paper's 20 s task at the paper's settings, the
+# duration study's seed 0 (bench/results/roundabout_duration), of which policies/roundabout is a copy.
+TWINS = {"roundabout": "roundabout_duration/d20/runs/roundabout__decision_perceiver__nine__mdefault__s0",
+         "highway-fast": "study/highway-fast-screen/gamma0.9_lanes10_anneal__s0",
+         "intersection": "study/intersection-screen/gamma0.8__s0",
+         "highway": "study/highway-confirm/gamma0.9_lanes10_anneal__s0"}
+PRESETS_OF_POLICIES = {"roundabout": "paper", "intersection": "short-horizon", "highway": "highway",
+                       "highway-fast": "highway"}
 
 
 def _committed_policies():
@@ -5496,11 +5499,11 @@ def test_the_committed_policies_are_the_presets_runs_and_give_the_studys_test_ag
         args, test = json.loads((folder / "args.json").read_text()), json.loads((folder / "test.json").read_text())
         assert saved["args"] == checkpoint.args_as_trained(args) and args["env"] == name
         assert args["model"] == "decision_perceiver"
-        assert args["preset"] == ("highway" if name.startswith("highway") else "short-horizon") and args["seed"] == 0
+        assert args["preset"] == PRESETS_OF_POLICIES[name] and args["seed"] == 0
         assert test["global_step"] == saved["global_step"] >= args["total_timesteps"] and test["episodes"] == 200
         assert (folder / "policy.pt").stat().st_size < 1.5e6
         assert f"policies/{name}/checkpoint.pt" not in _tracked_files()  # the weights alone, no checkpoint
-        study = json.loads((ROOT / "bench/results/study" / STUDY_TWINS[name] / "test.json").read_text())
+        study = json.loads((ROOT / "bench/results" / TWINS[name] / "test.json").read_text())
         assert test["per_episode"] == study["per_episode"], name  # bit-reproducible: the same 200 episodes
         # the README's table of policies shows this test, not a number typed once and left
         row = next(line for line in readme.splitlines() if line.startswith(f"| `policies/{name}` |"))
@@ -5517,9 +5520,9 @@ def _tracked_files() -> str:
 
 @pytest.mark.parametrize("name", _committed_policies())
 def test_a_committed_policy_beats_the_stop_and_wait_floor_on_its_first_test_episodes(name, tmp_path, capsys):
-    floors = json.loads((ROOT / "bench/results/floors.json").read_text())["rows"]
-    floor = next(r["velocity_mean"] for r in floors if r["env"] == name and r["policy"] == "stop and wait")
     folder = POLICIES / name
+    duration = checkpoint.args_as_trained(json.loads((folder / "args.json").read_text()))["duration"]
+    floor = floors.read_results(durations={name: duration})[(name, "stop and wait")]["velocity_mean"]
     committed = (folder / "test.json").read_bytes()
     assert evaluate.main([str(folder), "--episodes", "3", "--n-envs", "1", "--out", str(tmp_path)]) == 0
     err = capsys.readouterr().err
