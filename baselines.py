@@ -91,14 +91,14 @@ class DeepSet(nn.Module):
         self.set_encoder = SetEncoder(config)
         self.rho = mlp((config.phi_widths[-1],) + tuple(config.rho_widths))
         self.ego_encoder = mlp((ego_dim, config.ego_width))
-        self.heads = PolicyValueMLPs(config.rho_widths[-1] + config.ego_width, n_actions, hidden)
-        init_orthogonal(self, self.heads)  # skips LearnedFourierFeatures (not an nn.Linear)
+        self.policy_value = PolicyValueMLPs(config.rho_widths[-1] + config.ego_width, n_actions, hidden)
+        init_orthogonal(self, self.policy_value)  # skips LearnedFourierFeatures (not an nn.Linear)
 
     def forward(self, ego, others, mask):
         present = presence(mask)                                        # (B, M) bool
         pooled = self.set_encoder(zero_absent(others, present), present)  # (B, 256)
         features = torch.cat([self.rho(pooled), self.ego_encoder(ego)], dim=-1)  # (B, 256 + 64)
-        return self.heads(features)
+        return self.policy_value(features)
 
 
 class LFFDS(DeepSet):
@@ -142,8 +142,8 @@ class EgoAttention(nn.Module):
         self.key = nn.Linear(embed_dim, embed_dim, bias=False)
         self.value = nn.Linear(embed_dim, embed_dim, bias=False)
         self.combine = nn.Linear(embed_dim, embed_dim, bias=False)  # W_o
-        self.heads = PolicyValueMLPs(embed_dim, n_actions, hidden)
-        init_orthogonal(self, self.heads)
+        self.policy_value = PolicyValueMLPs(embed_dim, n_actions, hidden)
+        init_orthogonal(self, self.policy_value)
 
     def attend(self, ego, others, mask):
         """Returns the attended ego feature (B, E) and the head-wise weights (B, h, 1 + M)."""
@@ -167,7 +167,7 @@ class EgoAttention(nn.Module):
 
     def forward(self, ego, others, mask):
         attended, _ = self.attend(ego, others, mask)
-        return self.heads(attended)
+        return self.policy_value(attended)
 
     def attention_weights(self, ego, others, mask) -> torch.Tensor:
         """(B, M): the ego's attention to each other vehicle, averaged over heads. The ego's weight

@@ -171,6 +171,12 @@ def env_kwargs_from_args(args: dict) -> dict:
                        "accelerate": args["simulator"] == "fast"}}
 
 
+def current_names(weights: dict) -> dict:
+    """A state_dict with the names of today's networks: files written before the policy/value MLPs were
+    named `policy_value` call them `heads` (beside the attention's `n_heads`, a name that read as both)."""
+    return {("policy_value." + k[len("heads."):] if k.startswith("heads.") else k): v for k, v in weights.items()}
+
+
 def model_from_args(args: dict) -> torch.nn.Module:
     """The network a run's args describe: model name, scenario and action set (the number of actions),
     size settings. ValueError (one line) where they do not make a network."""
@@ -199,7 +205,7 @@ def load_policy(path) -> tuple[torch.nn.Module, dict]:
     except (KeyError, ValueError, TypeError) as error:
         raise ValueError(f"its args describe no network ({_first_line(error)})") from None
     try:
-        model.load_state_dict(state["model"])
+        model.load_state_dict(current_names(state["model"]))
     except (KeyError, RuntimeError) as error:
         raise ValueError(f"does not match the network its args describe ({_first_line(error)})") from None
     return model, {**state, "args": args_as_trained(state["args"])}
@@ -248,7 +254,7 @@ def load_checkpoint(path) -> dict:
 def restore(saved: dict, model, optimizer, train_envs, tracker) -> tuple[dict, dict]:
     """Put a run back where `saved` left it: network, optimizer, every env's simulator, the episode
     tracker and the RNGs. Returns the envs' observation (the next step's input) and the counters."""
-    model.load_state_dict(saved["model"])
+    model.load_state_dict(current_names(saved["model"]))
     optimizer.load_state_dict(saved["optimizer"])
     restore_env_snapshot(train_envs, saved["env_snapshot"] if "env_snapshot" in saved else saved["env_states"])
     tracker.load_state_dict({k: v.numpy() for k, v in saved["episode_tracker"].items()})

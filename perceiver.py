@@ -276,8 +276,8 @@ class DecisionPerceiver(nn.Module):
         self.encoder = AgentEncoder(config)
         self.cross_attn = LatentCrossAttention(config)
         # paper §II-B: no pooling anywhere; the N latent outputs are flattened, then joined with the ego
-        self.heads = PolicyValueMLPs(n_latents * latent_dim + ego_dim, n_actions, hidden)
-        init_orthogonal(self, self.heads)  # leaves the latents' U[0, 1] alone
+        self.policy_value = PolicyValueMLPs(n_latents * latent_dim + ego_dim, n_actions, hidden)
+        init_orthogonal(self, self.policy_value)  # leaves the latents' U[0, 1] alone
 
     def encode(self, ego, others, mask, need_weights=False):
         present = presence(mask)                          # (B, M) bool
@@ -293,7 +293,7 @@ class DecisionPerceiver(nn.Module):
 
     def forward(self, ego, others, mask):
         features, _ = self.encode(ego, others, mask)
-        return self.heads(features)
+        return self.policy_value(features)
 
     def attention_weights(self, ego, others, mask) -> torch.Tensor:
         """(B, n_latents, M): each latent's softmax weights over the agents, averaged over heads.

@@ -995,7 +995,7 @@ def test_perceiver_attention_is_explicit_softmax_qk_v():
         mine, _ = model.cross_attn(tokens, present)
         torch.testing.assert_close(mine, out, rtol=1e-5, atol=1e-5)
         torch.testing.assert_close(model.attention_weights(ego, others, mask), probs.mean(1), rtol=1e-5, atol=1e-6)
-        logits, value = model.heads(torch.cat([out.flatten(1), ego], dim=-1))
+        logits, value = model.policy_value(torch.cat([out.flatten(1), ego], dim=-1))
         logits_m, value_m = model(ego, others, mask)
         torch.testing.assert_close(logits_m, logits, rtol=1e-5, atol=1e-5)
         torch.testing.assert_close(value_m, value, rtol=1e-5, atol=1e-5)
@@ -1024,7 +1024,7 @@ def test_ego_attention_is_explicit_softmax_qk_v_with_the_ego_as_query_and_key():
             weights = scores.masked_fill(~present, float("-inf")).softmax(-1)
             heads.append(torch.einsum("bm,bmd->bd", weights, V))
         attended = (torch.cat(heads, dim=-1) @ model.combine.weight.T + ego_emb) / 2
-        logits, value = model.heads(attended)
+        logits, value = model.policy_value(attended)
         logits_m, value_m = model(ego, others, mask)
         torch.testing.assert_close(logits_m, logits, rtol=1e-5, atol=1e-5)
         torch.testing.assert_close(value_m, value, rtol=1e-5, atol=1e-5)
@@ -1118,9 +1118,9 @@ def test_initialisation_keeps_latents_and_fourier_layer():
     perceiver = DecisionPerceiver(N_ACTIONS)
     latents = perceiver.cross_attn.latents.detach()
     assert latents.min() >= 0 and latents.max() <= 1 and abs(latents.mean().item() - 0.5) < 0.05  # U[0, 1]
-    policy_out = perceiver.heads.policy_out.weight.detach()            # (9, 128), gain 0.01
+    policy_out = perceiver.policy_value.policy_out.weight.detach()            # (9, 128), gain 0.01
     torch.testing.assert_close(policy_out @ policy_out.T, 1e-4 * torch.eye(N_ACTIONS), rtol=0, atol=1e-8)
-    value_out = perceiver.heads.value_out.weight.detach()              # (1, 128), gain 1
+    value_out = perceiver.policy_value.value_out.weight.detach()              # (1, 128), gain 1
     assert abs(value_out.norm().item() - 1) < 1e-5
     Wq = perceiver.cross_attn.attn.in_proj_weight.detach()[:128]
     torch.testing.assert_close(Wq @ Wq.T, 2 * torch.eye(128), rtol=0, atol=1e-4)
@@ -1847,6 +1847,19 @@ def test_the_roundabout_is_the_papers_20_second_episode_and_the_others_keep_high
         train.prepare(train.Args(env="roundabout", duration=11, env_config={"duration": 20}, run_dir="unused"))
     with pytest.raises(train.UsageError, match=r"--duration must be a positive integer \(policy steps\), got 0"):
         train.prepare(train.Args(env="roundabout", duration=0, run_dir="unused"))
+
+
+def test_weights_saved_under_the_old_name_of_the_policy_value_mlps_still_load():
+    """Files written before the policy/value MLPs were named `policy_value` call them `heads`; they load
+    into today's networks weight for weight (the committed highway policy is one)."""
+    path = REPO / "policies/highway/policy.pt"
+    raw = torch.load(path, weights_only=True)["model"]
+    assert any(k.startswith("heads.") for k in raw) and not any(k.startswith("policy_value.") for k in raw)
+    model, _ = checkpoint.load_policy(path)
+    for key, tensor in raw.items():
+        assert torch.equal(model.state_dict()[key.replace("heads.", "policy_value.", 1)], tensor), key
+    assert checkpoint.current_names({"policy_value.x": 1, "encoder.heads.y": 2}) == {"policy_value.x": 1,
+                                                                                     "encoder.heads.y": 2}
 
 
 def test_the_roundabouts_duration_is_the_one_its_committed_evaluations_choose():

@@ -97,16 +97,20 @@ PRESET_HELP = {
 
 def flag(default, help: str, shown_default=None, paper: bool = False, **argparse_kwargs):
     """A dataclass field that is also a command-line flag: its default, its help text, the default --help
-    shows where `default` (None) alone would not say it, and argparse extras. paper=True marks one of the
-    paper's settings (PAPER_SETTINGS below: what a preset may change)."""
+    shows where `default` (None) alone would not say it, and argparse extras. paper=True marks a setting
+    of the learner that a preset may change (PAPER_SETTINGS below); its default is the paper's where the
+    paper gives one, else Stable-Baselines3's (the paper's PPO) or, for the position scale, which neither
+    gives, envs.py's."""
     return field(default=default, metadata={"help": help, "shown_default": shown_default, "paper": paper,
                                             **argparse_kwargs})
 
 
 @dataclass
 class Args:
-    """Every setting of a run, one command-line flag each. The paper's settings (§III-A; Stable-Baselines3's
-    defaults where the paper names none) are the defaults, marked paper=True."""
+    """Every setting of a run, one command-line flag each. The defaults are the paper's settings (§III-A),
+    Stable-Baselines3's where the paper names none or names SB3's (the learning rate, GAE λ, the clip
+    range, max_grad_norm, norm_adv_scope, clip_vloss, target_kl, anneal_lr), envs.py's position scale
+    where neither does; paper=True marks those a preset may change."""
 
     # the task
     env: str | None = flag(None, "scenario (required unless --resume)", choices=envs.SCENARIOS)
@@ -179,8 +183,8 @@ class Args:
     progress: bool = flag(True, "show a progress bar")
 
 
-# The paper's settings as a dict (the fields marked paper=True, with their defaults): a preset is a dict
-# of the same kind that replaces some of them.
+# The learner's settings a preset may change, at their defaults (the fields marked paper=True: the paper's
+# values, Stable-Baselines3's where it names none): a preset is a dict of the same kind that replaces some.
 PAPER_SETTINGS = {f.name: f.default for f in dataclasses.fields(Args) if f.metadata["paper"]}
 
 

@@ -85,8 +85,8 @@ class FullSelfAttention(nn.Module):
         self.fastpath = fastpath
         self.encoder = AgentEncoder(config)
         self.attn = nn.MultiheadAttention(latent_dim, n_heads, batch_first=True)
-        self.heads = PolicyValueMLPs(latent_dim + ego_dim, n_actions, hidden)
-        init_orthogonal(self, self.heads)
+        self.policy_value = PolicyValueMLPs(latent_dim + ego_dim, n_actions, hidden)
+        init_orthogonal(self, self.policy_value)
 
     def forward(self, ego, others, mask):
         present = presence(mask)                                  # (B, M)
@@ -100,7 +100,7 @@ class FullSelfAttention(nn.Module):
             torch.backends.mha.set_fastpath_enabled(default)
         weight = present.to(mixed.dtype).unsqueeze(-1)            # (B, M, 1)
         pooled = (mixed * weight).sum(1) / weight.sum(1).clamp(min=1.0)  # (B, M, D) -> (B, D)
-        return self.heads(torch.cat([pooled, ego], dim=-1))
+        return self.policy_value(torch.cat([pooled, ego], dim=-1))
 
 
 def build(name):

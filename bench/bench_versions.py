@@ -48,7 +48,7 @@ def train_once(tree: Path, env: str, steps: int, run_dir: Path, flags=()) -> dic
 
 
 def same_weights(a: Path, b: Path) -> bool:
-    first, second = (torch.load(p, weights_only=True)["model"] for p in (a, b))
+    first, second = (checkpoint.current_names(torch.load(p, weights_only=True)["model"]) for p in (a, b))
     return first.keys() == second.keys() and all(torch.equal(first[k], second[k]) for k in first)
 
 

@@ -77,7 +77,7 @@ def child(extra_env: dict, *argv: str) -> str:
 def train_weights(env: str, steps: int, run_dir: Path, extra_env: dict) -> dict:
     child(extra_env, "train.py", "--env", env, "--preset", "short-horizon", "--seed", "0",
           "--total-timesteps", str(steps), "--eval-episodes", "0", "--run-dir", str(run_dir), "--no-progress")
-    return torch.load(run_dir / "policy.pt", weights_only=True)["model"]
+    return checkpoint.current_names(torch.load(run_dir / "policy.pt", weights_only=True)["model"])
 
 
 def compare(a: dict, b: dict) -> dict:

@@ -47,7 +47,7 @@ def perceiver_extractor():
             net = DecisionPerceiver(n_actions)
             features_dim = net.config.n_latents * net.config.latent_dim + net.config.ego_dim
             super().__init__(observation_space, features_dim=features_dim)
-            del net.heads
+            del net.policy_value
             self.net = net
 
         def forward(self, obs):
