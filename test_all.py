@@ -5277,28 +5277,26 @@ def test_the_main_commands_report_says_how_far_its_run_is_and_refuses_another_ru
     assert summary["steps"] == 3_001_344 and summary["test"]["early_termination"] == pytest.approx(0.4)
     text = " ".join(block.split())
     assert text.startswith(f"{main_command.README_BEGIN} Run here to its end, 3,001,344 steps, 8.3 h"), text
-    # the alternative is the comparison grid's short-horizon DecisionPerceiver on the roundabout
-    (row,) = [r for r in json.loads(main_command.TABLES_SUMMARY.read_text()) if r["env"] == "roundabout"
-              and r["model"] == "decision_perceiver" and r["preset"] == "short-horizon"]
-    preset = (f"`--preset short-horizon` ({row['velocity_seed_mean']:.2f} m/s, "
-              f"{row['early_termination_seed_mean']:.1f} % after {row['global_step']:,} steps, {row['seeds']} seeds, "
-              f"{row['episodes']} test episodes in the comparison grid)")
+    # beside it, the same settings after 1e5 steps on the same task: the duration study's 20 s seeds
+    short = main_command.short_result()
+    assert short["seeds"] == 3 and short["steps"] == 101_376 and short["episodes"] == 200
+    shorter = (f"the same settings after 101,376 steps ({short['velocity']:.2f} m/s, {short['early_termination']:.1f} %, "
+               f"3 seeds, 200 test episodes each)")
     assert ("Test (500 greedy episodes, seeds 20000-20499): 6.10 m/s, 0.4 % early termination, against the paper's "
-            "9.95 m/s and 0 %. That is slower than keeping the lane (7.87 m/s): the paper's settings stay below "
-            f"that floor here; for a policy that drives, use {preset}.") in text, text
+            "9.95 m/s and 0 %. That is slower than keeping the lane (7.87 m/s).") in text, text
     assert "faster than keeping the lane (7.87 m/s), the first" not in text  # no evaluation was
     # the evaluations from the paper's steady state on (1.5e6 steps): the two at 2,001,504 and 3,001,344
     assert ("From 1.5e6 steps on, where the paper's attention networks are steady, its 2 evaluations ranged over "
             "6.00-6.00 m/s (mean 6.00).") in text, text
     # faster than keeping the lane, slower than the preset: it drives, and the preset is still the one to run
     _main_command_evaluation(run_dir, 3_001_345, 8.0, 0.0)
-    for velocity, verdict in ((8.5, f"It drives, faster than keeping the lane, but slower than {preset}, which a "
-                                    "user should run instead."),
-                              (row["velocity_seed_mean"], f"That is at least as fast as {preset}.")):
+    for velocity, verdict in ((8.5, f"It drives, faster than keeping the lane, but slower than {shorter}."),
+                              (short["velocity"], f"That is faster than keeping the lane and at least as fast as "
+                                                  f"{shorter}.")):
         (run_dir / "test.json").write_text(json.dumps({**test, "velocity_mean": velocity}))
         main_command.copy_run(run_dir, out)
         text = " ".join(main_command.report(out)[1].split())
-        assert verdict in text and "stay below that floor" not in text, text
+        assert verdict in text and "slower than keeping the lane" not in text, text
         assert "1 of the 6 were faster than keeping the lane (7.87 m/s), the first at 3,001,345 steps." in text, text
         # the steady-state range now spans two values: 6.0, 6.0 and the 8.0 at 3,001,345
         assert "its 3 evaluations ranged over 6.00-8.00 m/s (mean 6.67)." in text, text
@@ -5316,19 +5314,20 @@ def test_the_main_commands_report_says_how_far_its_run_is_and_refuses_another_ru
     assert not (tmp_path / "elsewhere").exists()
 
 
-def test_the_main_commands_alternative_is_the_grids_short_horizon_roundabout_decision_perceiver(tmp_path):
-    row = {"groups": "main", "env": "roundabout", "model": "decision_perceiver", "preset": "short-horizon",
-           "actions": "nine", "max_vehicles": None, "seeds": 3, "global_step": 101_376, "episodes": 200,
-           "velocity_seed_mean": 9.5, "early_termination_seed_mean": 1.5}
-    decoys = [{**row, "preset": "paper", "velocity_seed_mean": 1.0}, {**row, "model": "lffds"},
-              {**row, "env": "highway", "preset": "highway"}, {**row, "max_vehicles": 5}, {**row, "actions": "five"}]
-    path = tmp_path / "summary.json"
-    path.write_text(json.dumps(decoys + [row]))
-    assert main_command.short_horizon_result(path) == {"velocity": 9.5, "early_termination": 1.5, "seeds": 3,
-                                                       "steps": 101_376, "episodes": 200}
-    path.write_text(json.dumps(decoys))
-    assert main_command.short_horizon_result(path) is None
-    assert main_command.short_horizon_result(tmp_path / "absent.json") is None
+def test_the_main_commands_short_budget_twin_is_the_same_settings_on_the_same_task(tmp_path):
+    """Beside the main command's test: the 1e5-step runs of the same settings on the same 20 s roundabout,
+    their seed means; None without them."""
+    for seed, (velocity, early) in enumerate(((9.0, 0.01), (10.0, 0.0), (8.0, 0.02))):
+        run = tmp_path / f"s{seed}"
+        run.mkdir()
+        (run / "test.json").write_text(json.dumps({"velocity_mean": velocity, "early_termination_rate": early,
+                                                   "global_step": 101_376, "episodes": 200}))
+    assert main_command.short_result(tmp_path) == pytest.approx({"velocity": 9.0, "early_termination": 1.0,
+                                                                 "seeds": 3, "steps": 101_376, "episodes": 200})
+    assert main_command.short_result(tmp_path / "absent") is None
+    committed = main_command.short_result()
+    assert committed["seeds"] == 3 and all(json.loads(p.read_text())["env"] == "roundabout"
+                                           for p in main_command.SHORT_RUNS.glob("*/args.json"))
 
 
 def test_the_main_commands_committed_files_continue_an_unfinished_run_exactly(tmp_path, monkeypatch):

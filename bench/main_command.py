@@ -25,8 +25,8 @@ Writes to bench/results/main_command/ (--out):
                  final values and the fixed policies of bench/results/floors.json as lines
   summary.json   what the README block says, as numbers
 
-Beside its test the block names what a user would run instead: the `short-horizon` preset's roundabout
-DecisionPerceiver from the comparison grid (bench/results/tables/summary.json, 3 seeds of 1e5 steps).
+Beside its test the block sets the same settings after 1e5 steps on the same task: the roundabout
+duration study's seeds at 20 s (bench/results/roundabout_duration/d20/runs/*/test.json).
 """
 
 from __future__ import annotations
@@ -44,6 +44,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 import checkpoint  # noqa: E402
 import comparison  # noqa: E402  (bench/comparison.py, beside this script: its README block replacer)
+import envs  # noqa: E402
 import evaluate  # noqa: E402
 import floors  # noqa: E402  (bench/floors.py: the fixed policies' results)
 import train  # noqa: E402
@@ -59,7 +60,8 @@ PAPER_STEADY_STEP = 1_500_000  # paper §III-B: the attention networks reach the
 # settings that only say where and how a run is shown, not what it trains
 NOT_SETTINGS = ("run_dir", "resume", "progress")
 FLOOR_POLICIES = ("keep lane", "always faster", "stop and wait")
-TABLES_SUMMARY = ROOT / "bench" / "results" / "tables" / "summary.json"  # grid.py --budget tables
+# the same settings on the same task after 1e5 steps: the roundabout duration study's 3 seeds at 20 s
+SHORT_RUNS = ROOT / "bench" / "results" / "roundabout_duration" / f"d{envs.DURATION['roundabout']}" / "runs"
 README_BEGIN = "<!-- main command: written by `python bench/main_command.py --readme`; not by hand -->"
 README_END = "<!-- end of main command -->"
 
@@ -120,18 +122,16 @@ def roundabout_floors(path: Path = floors.RESULTS) -> dict:
             if env == "roundabout" and policy in FLOOR_POLICIES}
 
 
-def short_horizon_result(path: Path = TABLES_SUMMARY) -> dict | None:
-    """The alternative a user of the main command has: DecisionPerceiver on the roundabout with `--preset
-    short-horizon` in the comparison grid (seed-mean test velocity [m/s] and early termination [%], seeds,
-    steps, test episodes per seed), or None before the grid has it."""
-    if not path.is_file():
+def short_result(runs: Path = SHORT_RUNS) -> dict | None:
+    """What a thirtieth of the budget gives: the same settings on the same 20 s roundabout after 1e5 steps,
+    the duration study's seeds (seed-mean test velocity [m/s] and early termination [%], seeds, steps,
+    test episodes per seed), or None without them."""
+    tests = [json.loads(p.read_text()) for p in sorted(runs.glob("*/test.json"))] if runs.is_dir() else []
+    if not tests:
         return None
-    for row in json.loads(path.read_text()):
-        if (row["env"], row["model"], row["preset"], row["actions"], row["max_vehicles"]) == (
-                "roundabout", "decision_perceiver", "short-horizon", "nine", None):
-            return {"velocity": row["velocity_seed_mean"], "early_termination": row["early_termination_seed_mean"],
-                    "seeds": row["seeds"], "steps": row["global_step"], "episodes": row["episodes"]}
-    return None
+    return {"velocity": float(np.mean([t["velocity_mean"] for t in tests])),
+            "early_termination": 100 * float(np.mean([t["early_termination_rate"] for t in tests])),
+            "seeds": len(tests), "steps": min(t["global_step"] for t in tests), "episodes": tests[0]["episodes"]}
 
 
 def summarize(out: Path, floor: dict | None = None) -> dict:
@@ -209,9 +209,9 @@ def plot(out: Path, floor: dict) -> Path | None:
     return out / "curve.png"
 
 
-def readme_block(summary: dict, floor: dict, figure: str | None, instead: dict | None = None) -> str:
+def readme_block(summary: dict, floor: dict, figure: str | None, short: dict | None = None) -> str:
     """The README's paragraph on the main command's run, from summarize(); floor: the fixed policies
-    (roundabout_floors()); instead: the preset a user could run in its place (short_horizon_result())."""
+    (roundabout_floors()); short: the same settings after 1e5 steps (short_result())."""
     if not summary:
         return "\n".join([README_BEGIN, "Not run to its end here yet.", README_END])
     done = summary["steps"] >= summary["total_timesteps"]
@@ -244,17 +244,15 @@ def readme_block(summary: dict, floor: dict, figure: str | None, instead: dict |
         text += (f" Test ({test['episodes']} greedy episodes, seeds {test['seeds'][0]}-{test['seeds'][1]}): "
                  f"{test['velocity']:.2f} m/s, {test['early_termination']:.1f} % early termination, against the "
                  f"paper's {PAPER['velocity']} m/s and {PAPER['early_termination']:.0f} %.")
-        preset = (f"`--preset short-horizon` ({instead['velocity']:.2f} m/s, {instead['early_termination']:.1f} % "
-                  f"after {instead['steps']:,} steps, {instead['seeds']} seeds, {instead['episodes']} test episodes "
-                  f"in the comparison grid)" if instead else "`--preset short-horizon`")
+        shorter = (f"the same settings after {short['steps']:,} steps ({short['velocity']:.2f} m/s, "
+                   f"{short['early_termination']:.1f} %, {short['seeds']} seeds, {short['episodes']} test episodes "
+                   f"each)" if short else "")
         if "keep lane" in floor and test["velocity"] < floor["keep lane"][0]:
-            text += (f" That is slower than keeping the lane ({floor['keep lane'][0]:.2f} m/s): the paper's "
-                     f"settings stay below that floor here; for a policy that drives, use {preset}.")
-        elif instead and test["velocity"] < instead["velocity"]:
-            text += (f" It drives, faster than keeping the lane, but slower than {preset}, which a user "
-                     f"should run instead.")
-        elif instead:
-            text += f" That is at least as fast as {preset}."
+            text += f" That is slower than keeping the lane ({floor['keep lane'][0]:.2f} m/s)."
+        elif short and test["velocity"] < short["velocity"]:
+            text += f" It drives, faster than keeping the lane, but slower than {shorter}."
+        elif short:
+            text += f" That is faster than keeping the lane and at least as fast as {shorter}."
     elif not done:
         text += f" The paper reports {PAPER['velocity']} m/s and {PAPER['early_termination']:.0f} % after 3e6 steps."
     if summary.get("trained_policy"):
@@ -280,7 +278,7 @@ def report(out: Path = OUT) -> tuple[dict, str]:
     if summary:
         checkpoint.write_atomic(out / "summary.json", json.dumps(summary, indent=2) + "\n")
     shown = figure.resolve().relative_to(ROOT).as_posix() if figure and figure.resolve().is_relative_to(ROOT) else None
-    return summary, readme_block(summary, floor, shown, short_horizon_result())
+    return summary, readme_block(summary, floor, shown, short_result())
 
 
 def main(argv=None) -> int:
