@@ -253,6 +253,23 @@ def tested_in_full(spec: RunSpec, budget: Budget, run_dir: Path) -> bool:
             and test.get("episodes") == test_episodes_for(spec, budget))
 
 
+def other_task_runs(specs, out_dir: Path, extra_train_args=()) -> list[str]:
+    """The runs already in OUT whose episodes are not as long as those this call's new runs would train
+    on (train.py's resolved --duration, with the grid's extra flags): a grid of both would mix two tasks.
+    One line each; [] when every run there matches."""
+    found = []
+    for env in sorted({spec.env for spec in specs}):
+        given = vars(train.build_parser().parse_args(["--env", env, *extra_train_args]))
+        expected = train.prepare(train.Args(**{**given, "run_dir": str(out_dir / "unused")}))[0].duration
+        for spec in (s for s in specs if s.env == env):
+            path = out_dir / "runs" / spec.name / "args.json"
+            if path.is_file():
+                had = checkpoint.args_as_trained(json.loads(path.read_text()))["duration"]
+                if had != expected:
+                    found.append(f"{spec.name} has {had} s episodes, a new run {expected} s")
+    return found
+
+
 def trained_steps(run_dir: Path) -> int:
     """How far a run's checkpoint got (0 without a readable one)."""
     try:
@@ -664,6 +681,11 @@ def run_grid(args) -> int:
         done = sum(tested_in_full(spec, budget, out_dir / "runs" / spec.name) for spec in specs)
         print(f"{done} of {len(specs)} runs done; summary: {write_reports(specs, budget, out_dir)}", file=sys.stderr)
         return 0
+    if mixed := other_task_runs(specs, out_dir, extra):
+        print(f"grid.py: error: {out_dir} holds runs of another episode length, and one grid of both would mix "
+              f"two tasks ({'; '.join(mixed[:3])}{'; ...' if len(mixed) > 3 else ''}): give another --out, or "
+              f"--train-args '--duration N' to continue theirs", file=sys.stderr)
+        return 2
     out_dir.mkdir(parents=True, exist_ok=True)
     # The folder holds the budget's whole grid, of which this call may run a part (--scenarios, --models,
     # --seeds, --no-ablations): grid.json and the summary cover the whole, so that a part run last does

@@ -3383,6 +3383,23 @@ def test_grid_dry_run_estimates_the_training_left_from_its_own_finished_runs(tmp
     assert grid.time_left([], grid.BUDGETS["tables"], tmp_path, {}).endswith("tests not included): none")
 
 
+def test_grid_refuses_to_mix_the_11_and_20_second_roundabouts_in_one_folder(tmp_path, capsys):
+    """A grid folder of runs trained on highway-env's 11 s roundabout (their args.json name no duration)
+    is not continued with the 20 s default: one line, status 2, nothing run; with --duration 11 it is."""
+    out = tmp_path / "grid"
+    spec = grid.RunSpec("roundabout", "deepset", seed=0)
+    (out / "runs" / spec.name).mkdir(parents=True)
+    (out / "runs" / spec.name / "args.json").write_text(json.dumps({"env": "roundabout", "model": "deepset"}))
+    assert grid.other_task_runs([spec], out) == [f"{spec.name} has 11 s episodes, a new run 20 s"]
+    assert grid.other_task_runs([spec], out, ["--duration", "11"]) == []
+    assert grid.other_task_runs([spec], out, ["--env-config", '{"duration": 11}']) == []
+    code = grid.main(["--budget", "small", "--scenarios", "roundabout", "--models", "deepset", "--no-ablations",
+                      "--out", str(out), "--no-progress"])
+    err = capsys.readouterr().err
+    assert code == 2 and "holds runs of another episode length" in err and "11 s episodes, a new run 20 s" in err
+    assert sorted(p.name for p in out.iterdir()) == ["runs"]  # no grid.json written, nothing started
+
+
 def test_grid_runs_new_resumes_interrupted_retests_untested_and_skips_done_runs(tmp_path, monkeypatch, capsys):
     budget = grid.BUDGETS["tables"]
     spec = grid.RunSpec("roundabout", "lffds", seed=2)
