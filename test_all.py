@@ -1958,6 +1958,8 @@ def test_attention_plain_and_simulator_stock_run_end_to_end_through_both_clis(tm
     run = evaluate.load_run(run_dir)
     evaluate.play_with(run, simulator="fast", attention="folded")
     assert run.model.cross_attn.form == "folded" and run.env_kwargs()["config"]["accelerate"] is True
+    evaluate.play_with(run, simulator="stock")
+    assert run.env_kwargs()["config"]["accelerate"] is False and run.model.cross_attn.form == "folded"
     # before --attention existed every DecisionPerceiver ran folded; a model without the choice refuses it
     assert checkpoint.args_as_trained({"env": "highway", "model": "decision_perceiver"})["attention"] == "folded"
     assert checkpoint.model_from_args({"env": "highway", "model": "decision_perceiver"}).cross_attn.form == "folded"
