@@ -3385,6 +3385,13 @@ def test_grid_dry_run_estimates_the_training_left_from_its_own_finished_runs(tmp
     assert grid.time_left([], grid.BUDGETS["tables"], tmp_path, {}).endswith("tests not included): none")
 
 
+def test_grid_passes_its_simulator_to_every_new_run(tmp_path, capsys):
+    assert grid.main(["--budget", "small", "--scenarios", "roundabout", "--models", "deepset", "--no-ablations",
+                      "--simulator", "stock", "--out", str(tmp_path), "--dry-run"]) == 0
+    commands = [line for line in capsys.readouterr().out.splitlines() if "train.py" in line]
+    assert commands and all(shlex.split(c)[-2:] == ["--simulator", "stock"] for c in commands), commands
+
+
 def test_grid_refuses_to_mix_the_11_and_20_second_roundabouts_in_one_folder(tmp_path, capsys):
     """A grid folder of runs trained on highway-env's 11 s roundabout (their args.json name no duration)
     is not continued with the 20 s default: one line, status 2, nothing run; with --duration 11 it is."""
