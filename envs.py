@@ -100,10 +100,12 @@ LATERAL_ACTIONS = frozenset(LATERAL_SHIFT) | {"LANE_LEFT", "LANE_RIGHT"}
 #     20 s   8.95 ± 3.66       return 18.19 ± 1.02   0.3 %             9   <- chosen
 #     23 s   6.78 ± 3.43       return 20.28 ± 1.30   0.7 %            11
 # The other scenarios keep highway-env's own, whose returns match the paper's in scale (docs/design.md).
-DURATION = {"highway": 40, "highway-fast": 30, "intersection": 13, "roundabout": 20}
-# highway-env 1.12.1's own, which every run trained before the roundabout's change used (args.json without
-# a "duration"): `--env-config '{"duration": 11}'` or `--duration 11` gives roundabout-v0 as it ships.
-HIGHWAY_ENV_DURATION = {"highway": 40, "highway-fast": 30, "intersection": 13, "roundabout": 11}
+# highway-env's own (40, 30, 13 and 11 s), which every run trained before the roundabout's change used (args.json
+# without a "duration"): `--env-config '{"duration": 11}'` or `--duration 11` gives roundabout-v0 as it ships.
+HIGHWAY_ENV_DURATION = {name: base.default_config()["duration"] for name, base in (
+    ("highway", HighwayEnv), ("highway-fast", HighwayEnvFast), ("intersection", IntersectionEnv),
+    ("roundabout", RoundaboutEnv))}
+DURATION = {**HIGHWAY_ENV_DURATION, "roundabout": 20}
 
 # Target speeds of highway-env's five-action set per scenario; the nine-action grid is twice as fine.
 DEFAULT_TARGET_SPEEDS = {
