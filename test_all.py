@@ -1821,8 +1821,9 @@ def test_the_roundabout_is_the_papers_20_second_episode_and_the_others_keep_high
     stock = {"highway": HighwayEnv, "highway-fast": HighwayEnvFast, "intersection": IntersectionEnv,
              "roundabout": RoundaboutEnv}
     assert envs.DURATION["roundabout"] == 20
+    # highway-env 1.12.1's own lengths (the roundabout's 11 s is what the paper's returns rule out)
+    assert envs.HIGHWAY_ENV_DURATION == {"highway": 40, "highway-fast": 30, "intersection": 13, "roundabout": 11}
     for name, cls in stock.items():
-        assert envs.HIGHWAY_ENV_DURATION[name] == cls.default_config()["duration"], name
         assert envs.SCENARIO_CLASSES[name].default_config()["duration"] == envs.DURATION[name], name
         if name != "roundabout":
             assert envs.DURATION[name] == envs.HIGHWAY_ENV_DURATION[name], name
