@@ -13,12 +13,13 @@ import os
 
 # numpy's AVX-512 loops (x86-64-v4) for arcsin, arctan, tan, power and arctan2 differ from the C library's
 # in the last bit, and fastsim's compiled kernels call the C library's, so on such a CPU fastsim's guard
-# keeps the kernels off (fastsim._KERNELS_EXACT). So that the suite tests the kernels on every CPU, numpy
+# keeps the kernels off (fastsim.kernels._KERNELS_EXACT). So that the suite tests the kernels on every CPU, numpy
 # here takes its other loops, which call the C library; set before numpy loads, inherited by the CLI runs.
 _CPUINFO = open("/proc/cpuinfo").read().split() if os.path.exists("/proc/cpuinfo") else []
 if "avx512f" in _CPUINFO:
     os.environ.setdefault("NPY_DISABLE_CPU_FEATURES", "X86_V4 AVX512_ICL AVX512_SPR")
 
+import ast
 import collections
 import copy
 import csv
@@ -408,7 +409,7 @@ def test_bad_input_names_the_value_and_the_choices():
 
 
 # ==================================================================================================
-# fastsim.py: accelerated simulation, identical trajectories
+# fastsim/: accelerated simulation, identical trajectories
 # ==================================================================================================
 
 # --------------------------------------------------------------------------------------------------
@@ -503,11 +504,11 @@ def counting(calls: collections.Counter, key: str, f):
 
 def test_fast_code_paths_run(monkeypatch):
     """The filters are exercised (not a stock-against-stock comparison) and actually filter."""
-    monkeypatch.setattr(fastsim, "KERNELS", False)  # section 1's filters (the compiled frames have their own)
+    monkeypatch.setattr(fastsim.kernels, "KERNELS", False)  # section 1's filters (the compiled frames have their own)
     calls = collections.Counter()
-    monkeypatch.setattr(fastsim._Frame, "on_lane", counting(calls, "on_lane", fastsim._Frame.on_lane))
+    monkeypatch.setattr(fastsim.frame._Frame, "on_lane", counting(calls, "on_lane", fastsim.frame._Frame.on_lane))
     monkeypatch.setattr(RoadObject, "handle_collisions", counting(calls, "pairs", RoadObject.handle_collisions))
-    monkeypatch.setattr(fastsim._LaneTable, "cell", counting(calls, "cells", fastsim._LaneTable.cell))
+    monkeypatch.setattr(fastsim.network._LaneTable, "cell", counting(calls, "cells", fastsim.network._LaneTable.cell))
     env = envs.make_env("highway", seed=0, config={"vehicles_count": 30})
     n = len(env.unwrapped.road.vehicles)
     env.step(0)  # one policy step: 15 frames
@@ -758,7 +759,7 @@ def closest_lane_points(net, rng, n):
         for s in (0.0, lane.length / 2, lane.length, -3.0, lane.length + 3.0):
             for lat in (0.0, 2.0, -2.0, 6.0):
                 points.append(lane.position(s, lat))
-    points += [np.array([fastsim.CELL * i, fastsim.CELL * j]) for i in range(-3, 4) for j in range(-3, 4)]
+    points += [np.array([fastsim.network.CELL * i, fastsim.network.CELL * j]) for i in range(-3, 4) for j in range(-3, 4)]
     return points
 
 
@@ -1975,7 +1976,7 @@ def test_envs_imports_and_steps_without_numba():
     (on its numpy frames), as a user without numba gets."""
     code = ("import sys; sys.modules['numba'] = None\n"
             "import envs, fastsim\n"
-            "assert fastsim.numba is None\n"
+            "assert fastsim.kernels.numba is None\n"
             "env = envs.make_env('roundabout', seed=0)\n"
             "env.step(0); print('stepped', type(env.unwrapped.road).__name__)\n")
     result = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, timeout=120)
@@ -1990,7 +1991,7 @@ def test_the_ego_copy_is_verified_against_the_methods_as_they_read():
     assert now == envs.VERIFIED_ACT_FINGERPRINT, (
         f"NineActionVehicle's methods changed: make envs._act_without_action match them, run the lockstep "
         f"tests (-k 'identical or lockstep'), then set VERIFIED_ACT_FINGERPRINT = {now!r}")
-    assert envs.NineActionVehicle in fastsim._REGISTERED_ACTS
+    assert envs.NineActionVehicle in fastsim.known._REGISTERED_ACTS
 
 
 _EGO_AFTER_THREE_LEFT_FULL = """
@@ -2007,7 +2008,7 @@ for accelerate in (True, False):
         path.append([float(v) for v in (*env.unwrapped.vehicle.position, env.unwrapped.vehicle.heading)])
     out["fast" if accelerate else "stock"] = path
 import fastsim
-out["copy_registered"] = envs.NineActionVehicle in fastsim._REGISTERED_ACTS
+out["copy_registered"] = envs.NineActionVehicle in fastsim.known._REGISTERED_ACTS
 print(json.dumps(out))
 """
 
@@ -2016,8 +2017,8 @@ def test_an_edited_steering_control_changes_the_default_run_exactly_as_stock_hig
     """The student's case: in a scratch copy, steering_control edited to return 0.0. With fastsim on (the
     default) the ego must then drive exactly as stock highway-env drives it with the same edit, since the
     copy no longer matches the code it was verified against; unedited, both run the copy's path."""
-    for name in ("envs.py", "fastsim.py"):
-        shutil.copy(REPO / name, tmp_path / name)
+    shutil.copy(REPO / "envs.py", tmp_path / "envs.py")
+    shutil.copytree(REPO / "fastsim", tmp_path / "fastsim", ignore=shutil.ignore_patterns("__pycache__"))
     source = (tmp_path / "envs.py").read_text()
     head = "    def steering_control(self, target_lane_index) -> float:\n"
     assert source.count(head) == 1
@@ -3614,28 +3615,28 @@ def test_copies_run_for_known_classes():
     IntersectionIDMVehicle (it only adds constants), and envs.NineActionVehicle its registered copy of
     its own act() plus the copy of the Vehicle.step it inherits unchanged."""
     env = envs.make_env("highway", actions="five", seed=0, config={"vehicles_count": 10})
-    kinds = {type(v): fastsim._kind_of(type(v)) for v in env.unwrapped.road.vehicles}
-    assert kinds[IDMVehicle].act is fastsim._idm_act and kinds[IDMVehicle].step == 2
-    assert kinds[MDPVehicle].act is fastsim._controlled_act and kinds[MDPVehicle].step == 1
+    kinds = {type(v): fastsim.known._kind_of(type(v)) for v in env.unwrapped.road.vehicles}
+    assert kinds[IDMVehicle].act is fastsim.copies._idm_act and kinds[IDMVehicle].step == 2
+    assert kinds[MDPVehicle].act is fastsim.copies._controlled_act and kinds[MDPVehicle].step == 1
     for name in ("intersection", "roundabout"):
         env = envs.make_env(name, seed=0)
         traffic = {type(v) for v in env.unwrapped.road.vehicles} - {envs.NineActionVehicle}
         assert traffic
         for cls in traffic:
-            assert fastsim._kind_of(cls).act is fastsim._idm_act, cls
-    assert fastsim._kind_of(envs.NineActionVehicle).act is envs._act_without_action
-    assert fastsim._kind_of(envs.NineActionVehicle).step == 1
-    assert fastsim._kind_of(Obstacle).kinematic and fastsim._kind_of(Obstacle).step == 0
+            assert fastsim.known._kind_of(cls).act is fastsim.copies._idm_act, cls
+    assert fastsim.known._kind_of(envs.NineActionVehicle).act is envs._act_without_action
+    assert fastsim.known._kind_of(envs.NineActionVehicle).step == 1
+    assert fastsim.known._kind_of(Obstacle).kinematic and fastsim.known._kind_of(Obstacle).step == 0
 
 
 def test_copies_are_called(monkeypatch):
     """Count calls through the frame's dispatch: the IDM copy acts for every IDM vehicle, every frame, and
     with the compiled frames off (which otherwise move these vehicles) the copy of Vehicle.step moves them."""
-    monkeypatch.setattr(fastsim, "KERNELS", False)
+    monkeypatch.setattr(fastsim.kernels, "KERNELS", False)
     calls = collections.Counter()
-    monkeypatch.setattr(fastsim, "_vehicle_step", counting(calls, "step", fastsim._vehicle_step))
-    monkeypatch.setattr(fastsim, "_KIND_CACHE", {})
-    monkeypatch.setattr(fastsim, "_idm_act", counting(calls, "act", fastsim._idm_act))
+    monkeypatch.setattr(fastsim.copies, "_vehicle_step", counting(calls, "step", fastsim.copies._vehicle_step))
+    monkeypatch.setattr(fastsim.known, "_KIND_CACHE", {})
+    monkeypatch.setattr(fastsim.copies, "_idm_act", counting(calls, "act", fastsim.copies._idm_act))
     env = envs.make_env("roundabout", seed=0)
     road = env.unwrapped.road
     n_idm = sum(type(v) is IDMVehicle and not v.crashed for v in road.vehicles)
@@ -3649,10 +3650,10 @@ def test_ego_copy_runs_on_every_frame_but_the_action_frame(monkeypatch):
     (the action itself goes to the ego's own act(), before the first frame); with act() replaced, the
     replacement runs every frame."""
     calls = collections.Counter()
-    monkeypatch.setitem(fastsim._REGISTERED_ACTS, envs.NineActionVehicle,
+    monkeypatch.setitem(fastsim.known._REGISTERED_ACTS, envs.NineActionVehicle,
                         (counting(calls, "copy", envs._act_without_action),
-                         fastsim._REGISTERED_ACTS[envs.NineActionVehicle][1]))
-    monkeypatch.setattr(fastsim, "_KIND_CACHE", {})
+                         fastsim.known._REGISTERED_ACTS[envs.NineActionVehicle][1]))
+    monkeypatch.setattr(fastsim.known, "_KIND_CACHE", {})
     env = envs.make_env("roundabout", seed=0)
     env.step(envs.action_names("roundabout").index("RIGHT_HALF"))
     assert calls == {"copy": frames(env)}
@@ -3671,13 +3672,13 @@ class OwnNineActionSteering(envs.NineActionVehicle):
 
 
 def test_registered_copy_steps_aside_for_subclasses_and_patches(monkeypatch):
-    assert fastsim._kind_of(OwnNineActionSteering).act is None
+    assert fastsim.known._kind_of(OwnNineActionSteering).act is None
     original = envs.NineActionVehicle.steering_control
     monkeypatch.setattr(envs.NineActionVehicle, "steering_control", lambda self, index: 0.5 * original(self, index))
-    assert fastsim._kind_of(envs.NineActionVehicle).act is None  # the patched method must run
+    assert fastsim.known._kind_of(envs.NineActionVehicle).act is None  # the patched method must run
     lockstep("roundabout", "nine", 3, 4)  # and both envs give the patched result
     monkeypatch.undo()
-    assert fastsim._kind_of(envs.NineActionVehicle).act is envs._act_without_action
+    assert fastsim.known._kind_of(envs.NineActionVehicle).act is envs._act_without_action
 
 
 def test_register_act_rejects_what_it_cannot_run():
@@ -3694,14 +3695,14 @@ def test_register_act_rejects_what_it_cannot_run():
         with pytest.warns(UserWarning, match="NineActionVehicle's act, follow_road, steering_control are not the "
                                              "code its copy was verified against"):
             assert fastsim.register_act(envs.NineActionVehicle, envs._act_without_action, replaces, "0" * 64) is False
-        assert envs.NineActionVehicle not in fastsim._REGISTERED_ACTS
+        assert envs.NineActionVehicle not in fastsim.known._REGISTERED_ACTS
         env = envs.make_env("roundabout", seed=0)
         env.step(0)
-        assert fastsim._kind_of(envs.NineActionVehicle).act is None  # its own act() runs
+        assert fastsim.known._kind_of(envs.NineActionVehicle).act is None  # its own act() runs
         env.close()
     finally:
         assert fastsim.register_act(envs.NineActionVehicle, envs._act_without_action, replaces, fingerprint) is True
-    assert fastsim._kind_of(envs.NineActionVehicle).act is envs._act_without_action
+    assert fastsim.known._kind_of(envs.NineActionVehicle).act is envs._act_without_action
 
 
 # --------------------------------------------------------------------------------------------------
@@ -3759,11 +3760,11 @@ def vc_run_scene(build, n_frames, dt=1 / 15, check_kinds=None):
 
 
 def test_unknown_subclasses_get_stock_code():
-    assert fastsim._kind_of(OwnAcceleration).act is None
-    assert fastsim._kind_of(OwnAcceleration).step == 2  # its step is still IDMVehicle's
-    assert fastsim._kind_of(SpeedProperty).act is None and fastsim._kind_of(SpeedProperty).step == 0
-    assert not fastsim._kind_of(SpeedProperty).kinematic
-    assert not fastsim._kind_of(Truthy).kinematic
+    assert fastsim.known._kind_of(OwnAcceleration).act is None
+    assert fastsim.known._kind_of(OwnAcceleration).step == 2  # its step is still IDMVehicle's
+    assert fastsim.known._kind_of(SpeedProperty).act is None and fastsim.known._kind_of(SpeedProperty).step == 0
+    assert not fastsim.known._kind_of(SpeedProperty).kinematic
+    assert not fastsim.known._kind_of(Truthy).kinematic
     vc_run_scene(lambda: mixed_scene([IDMVehicle, OwnAcceleration, SpeedProperty, Truthy]), 30)
 
 
@@ -3814,10 +3815,10 @@ def test_class_constants_changed_at_run_time(monkeypatch):
     monkeypatch.setattr(IDMVehicle, "DISTANCE_WANTED", 7)
     monkeypatch.setattr(IDMVehicle, "COMFORT_ACC_MAX", 6)
     monkeypatch.setattr(IDMVehicle, "COMFORT_ACC_MIN", -3)
-    assert fastsim._stock_intact() and fastsim._kind_of(IDMVehicle).act is not None
+    assert fastsim.known._stock_intact() and fastsim.known._kind_of(IDMVehicle).act is not None
     vc_run_scene(lambda: mixed_scene([IDMVehicle]), 20)
     monkeypatch.setattr(IDMVehicle, "COMFORT_ACC_MAX", np.float32(6))  # == 6, but float32 arithmetic
-    assert not fastsim._stock_intact()
+    assert not fastsim.known._stock_intact()
     vc_run_scene(lambda: mixed_scene([IDMVehicle]), 5)
 
 
@@ -3838,7 +3839,7 @@ def test_odd_number_types_get_stock_code():
     so those vehicles are left to the stock code (and everything stays identical)."""
     road = odd_types_scene()
     fastsim.accelerate_road(road)
-    frame = fastsim._Frame(road, fastsim._Checks())
+    frame = road._frame(fastsim.known._Checks())
     # The acting copy reads positions only through lane.local_coordinates (memoised under their float64
     # values): a float32 position is fine there, not in the copy of Vehicle.step (item assignment).
     assert [frame.act_of(v) is None for v in road.vehicles[:8]] == [True] * 5 + [False, True, False]
@@ -3906,22 +3907,22 @@ def test_lane_copies_match_stock():
     """_local_coordinates (CircularLane's with its norm spelled out), _heading_at, and the memo key."""
     rng = np.random.default_rng(3)
     lanes = scenario_lanes()
-    kinds = {StraightLane: fastsim.STRAIGHT, SineLane: fastsim.SINE, CircularLane: fastsim.CIRCULAR}
+    kinds = {StraightLane: fastsim.lanes.STRAIGHT, SineLane: fastsim.lanes.SINE, CircularLane: fastsim.lanes.CIRCULAR}
     for lane in lanes:
         kind = kinds[type(lane)]
         points = [lane.position(s, lat) for s in (0.0, lane.length / 3, lane.length, -2.0)
                   for lat in (0.0, 1.5, -2.5)] + [rng.uniform(-120, 120, 2) for _ in range(20)]
         points += [np.array([0.0, 0.0]), np.array([-0.0, 0.0]), np.array([0.0, -0.0])]
-        if kind == fastsim.CIRCULAR:
+        if kind == fastsim.lanes.CIRCULAR:
             points.append(lane.center.astype(float).copy())
         for p in points:
             p = np.asarray(p, dtype=float)
-            expected, got = lane.local_coordinates(p), fastsim._local_coordinates(lane, kind, p)
+            expected, got = lane.local_coordinates(p), fastsim.lanes._local_coordinates(lane, kind, p)
             assert strict(got) == strict(expected), (type(lane).__name__, p)
             s = expected[0]
-            assert strict(fastsim._heading_at(lane, kind, s)) == strict(lane.heading_at(s))
-    assert fastsim._memo_key(lanes[0], 0.0, 1.0) != fastsim._memo_key(lanes[0], -0.0, 1.0)
-    assert fastsim._memo_key(lanes[0], 1.0, 0.0) != fastsim._memo_key(lanes[0], 1.0, -0.0)
+            assert strict(fastsim.lanes._heading_at(lane, kind, s)) == strict(lane.heading_at(s))
+    assert fastsim.lanes._memo_key(lanes[0], 0.0, 1.0) != fastsim.lanes._memo_key(lanes[0], -0.0, 1.0)
+    assert fastsim.lanes._memo_key(lanes[0], 1.0, 0.0) != fastsim.lanes._memo_key(lanes[0], 1.0, -0.0)
 
 
 @pytest.mark.parametrize("name", ["intersection", "roundabout", "highway"])
@@ -3931,7 +3932,7 @@ def test_closest_lane_with_frame_matches_stock(name):
     env = envs.make_env(name, seed=0, accelerate=True)
     road = env.unwrapped.road
     net = road.network
-    frame = fastsim._Frame(road, fastsim._Checks(), snapshot=False)
+    frame = road._frame(fastsim.known._Checks(), snapshot=False)
     rng = np.random.default_rng(4)
     points = [rng.uniform(-150, 150, 2) for _ in range(300)]
     for lane in net.lanes_list()[:40]:
@@ -3958,7 +3959,7 @@ def test_prediction_copy_matches_stock():
             env.step(1)
             for v in env.unwrapped.road.vehicles:
                 outcomes = []
-                for predict in (lambda: fastsim._predict_constant_speed(v, times, fastsim._known_lane_types()),
+                for predict in (lambda: fastsim.regulation._predict_constant_speed(v, times, fastsim.lanes._known_lane_types()),
                                 lambda: ControlledVehicle.predict_trajectory_constant_speed(v, times)):
                     try:
                         outcomes.append(strict(predict()))
@@ -3977,14 +3978,14 @@ def test_compiled_predictions_match_stock(monkeypatch):
     lane ends included; one kernel call a frame. A vehicle it leaves out is one the stock code fails on."""
     times = np.arange(0.25, 3, 0.25)
     calls = collections.Counter()
-    monkeypatch.setattr(fastsim, "_k_predictions", counting(calls, "kernel", fastsim._k_predictions))
+    monkeypatch.setattr(fastsim.kernels, "_k_predictions", counting(calls, "kernel", fastsim.kernels._k_predictions))
     compared = 0
     for name in ("intersection", "roundabout"):
         env = envs.make_env(name, seed=1)
         road = env.unwrapped.road
         for _ in range(6):
             env.step(1)
-            road._fastsim_predictions, road._fastsim_lane_types = {}, fastsim._known_lane_types()
+            road._fastsim_predictions, road._fastsim_lane_types = {}, fastsim.lanes._known_lane_types()
             try:
                 before = calls["kernel"]
                 fastsim.FastRegulatedRoad._compiled_predictions(road, 3, 0.25)
@@ -4020,17 +4021,17 @@ def test_compiled_apart_matrix_equals_the_numpy_one():
 
     def expected(a, reach):
         gaps = np.sqrt(((a[None, :, :, :] - a[:, None, :, :]) ** 2).sum(axis=-1))
-        slack = fastsim._slack(2 * float(np.abs(a).max(initial=0)) + float(np.abs(reach).max()))
+        slack = fastsim.lanes._slack(2 * float(np.abs(a).max(initial=0)) + float(np.abs(reach).max()))
         far = gaps > reach[:, None, None] + slack
         return far.all(axis=-1), ~far
 
-    apart, near = fastsim._k_apart(a, reach)
+    apart, near = fastsim.kernels._k_apart(a, reach)
     want_apart, want_near = expected(a, reach)
     assert apart.tobytes() == want_apart.tobytes() and near.tobytes() == want_near.tobytes()
     assert apart[4, 5] and apart[5, 4] and not apart[0, 1] and not apart[0, 2] and not apart.diagonal().any()
     assert not near[0, 3, 4] and near[3, 0, 4] and near[0, 2].all()  # (reach 5 against 6)
     a[3, 2, 1] = np.nan
-    apart, near = fastsim._k_apart(a, reach)
+    apart, near = fastsim.kernels._k_apart(a, reach)
     assert not apart.any() and near.all()
 
 
@@ -4043,7 +4044,7 @@ def test_conflict_matrix_matches_stock():
     for _ in range(8):
         env.step(2)
         road._fastsim_predictions = {}
-        road._fastsim_lane_types = fastsim._known_lane_types()
+        road._fastsim_lane_types = fastsim.lanes._known_lane_types()
         try:
             for v1 in road.vehicles:
                 for v2 in road.vehicles:
@@ -4129,9 +4130,9 @@ def test_rectangle_decision_matches_stock():
     decided = 0
     for rect1, rect2 in cases:
         expected = hw_utils.rotated_rectangles_intersect(rect1, rect2)
-        got = fastsim._rectangles_intersect(rect1, rect2)
+        got = fastsim.regulation._rectangles_intersect(rect1, rect2)
         assert type(got) is type(expected) and got == expected, (rect1, rect2)
-        decided += fastsim._corner_inside(rect1, rect2) is not None
+        decided += fastsim.regulation._corner_inside(rect1, rect2) is not None
     assert decided > 0.9 * len(cases)
 
 
@@ -4141,7 +4142,7 @@ def test_polygon_filter_only_drops_no_ops():
     rng = np.random.default_rng(6)
     net = RoadNetwork.straight_road_network(3, length=500.0)
     road = Road(network=net, np_random=np.random.RandomState(0))
-    checks = fastsim._Checks()
+    checks = fastsim.known._Checks()
     dropped = tried = 0
     for k in range(3000):
         a = IDMVehicle(road, rng.uniform(0, 50, 2), heading=float(rng.uniform(-4, 4)), speed=float(rng.uniform(-5, 30)))
@@ -4149,10 +4150,10 @@ def test_polygon_filter_only_drops_no_ops():
         b = IDMVehicle(road, a.position + offset, heading=float(rng.choice([a.heading, rng.uniform(-4, 4)])),
                        speed=float(rng.uniform(0, 30)))
         dt = 1 / 15
-        facts = fastsim._polygon_facts([a, b], dt, checks)
+        facts = fastsim.road._polygon_facts([a, b], dt, checks)
         assert facts[0] is not None and facts[1] is not None
         tried += 1
-        if fastsim._polygons_apart(facts[0], facts[1]):
+        if fastsim.road._polygons_apart(facts[0], facts[1]):
             dropped += 1
             intersecting, will_intersect, translation = hw_utils.are_polygons_intersecting(
                 a.polygon(), b.polygon(), a.velocity * dt, b.velocity * dt)
@@ -4168,32 +4169,33 @@ def test_polygon_filter_only_drops_no_ops():
 @pytest.fixture
 def batch_every_frame(monkeypatch):
     """Batch every frame, however few its vehicles (by default only frames of 16 or more are)."""
-    monkeypatch.setattr(fastsim, "BATCH_MIN_VEHICLES", 1)
-    monkeypatch.setattr(fastsim, "KERNELS", False)  # section 4's path, not the compiled frames
+    monkeypatch.setattr(fastsim.batched, "BATCH_MIN_VEHICLES", 1)
+    monkeypatch.setattr(fastsim.kernels, "KERNELS", False)  # section 4's path, not the compiled frames
 
 
 def count_batches(monkeypatch) -> collections.Counter:
-    monkeypatch.setattr(fastsim, "KERNELS", False)  # highway-v0's frames would be compiled
+    monkeypatch.setattr(fastsim.kernels, "KERNELS", False)  # highway-v0's frames would be compiled
     calls = collections.Counter()
-    for name in ("_batched_idm_acts", "_batched_steps", "_batched_closest_lanes", "_idm_act"):
-        monkeypatch.setattr(fastsim, name, counting(calls, name, getattr(fastsim, name)))
-    monkeypatch.setattr(fastsim, "_KIND_CACHE", {})  # kinds hold _idm_act itself: look them up again
+    for layer, name in ((fastsim.batched, "_batched_idm_acts"), (fastsim.batched, "_batched_steps"),
+                        (fastsim.batched, "_batched_closest_lanes"), (fastsim.copies, "_idm_act")):
+        monkeypatch.setattr(layer, name, counting(calls, name, getattr(layer, name)))
+    monkeypatch.setattr(fastsim.known, "_KIND_CACHE", {})  # kinds hold _idm_act itself: look them up again
     return calls
 
 
 def test_batch_preconditions_hold_on_this_machine():
     """Where these fail the batch is off (and the tests below would only test the copies)."""
-    assert fastsim._ARRAYS_EXACT and fastsim._DOT_RULE is not None
+    assert fastsim.batched._ARRAYS_EXACT and fastsim.batched._DOT_RULE is not None
 
 
 def test_highway_frames_are_batched(monkeypatch):
     calls = count_batches(monkeypatch)
     env = envs.make_env("highway", seed=0)
-    assert len(env.unwrapped.road.vehicles) >= fastsim.BATCH_MIN_VEHICLES
+    assert len(env.unwrapped.road.vehicles) >= fastsim.batched.BATCH_MIN_VEHICLES
     env.step(1)
     assert calls["_batched_idm_acts"] == calls["_batched_steps"] == calls["_batched_closest_lanes"] == 15
     assert calls["_idm_act"] == 0
-    monkeypatch.setattr(fastsim, "_ARRAYS_EXACT", False)  # the guard of _array_ufuncs_exact
+    monkeypatch.setattr(fastsim.batched, "_ARRAYS_EXACT", False)  # the guard of _array_ufuncs_exact
     env.step(1)
     assert calls["_batched_idm_acts"] == calls["_batched_steps"] == 15 and calls["_idm_act"] > 0
 
@@ -4206,7 +4208,7 @@ def test_batched_frames_identical_on_every_scenario(name, batch_every_frame, mon
     _, fast, _ = lockstep(name, "nine", 5, 4, per_frame=True)
     assert calls["_batched_idm_acts"] > 0 and calls["_batched_steps"] > 0
     # highway-fast's lanes run along the x axis: their closest lanes are batched too
-    axis_table = fast.unwrapped.road.network._axis_table(fastsim._ALL_LANE_TYPES)
+    axis_table = fast.unwrapped.road.network._axis_table(fastsim.lanes._ALL_LANE_TYPES)
     assert (axis_table is not None) == (name == "highway-fast")
 
 
@@ -4243,8 +4245,9 @@ def test_batched_scenes_identical(batch_every_frame):
     run_scene(collision_scene, frames=6)
 
 
-def switch_lockstep(monkeypatch, switch: str, seed: int, steps: int, reset_base: int, name: str = "highway") -> None:
-    """Two accelerated envs of scenario `name`, one with fastsim.<switch> on and one with it off, the
+def switch_lockstep(monkeypatch, layer, switch: str, seed: int, steps: int, reset_base: int,
+                    name: str = "highway") -> None:
+    """Two accelerated envs of scenario `name`, one with the fastsim layer's <switch> on and one with it off, the
     same actions for `steps` policy steps (an episode that ends resets both with seed reset_base + step):
     every attribute of every vehicle, with its type, after every step."""
     on, off = envs.make_env(name, seed=seed), envs.make_env(name, seed=seed)
@@ -4253,7 +4256,7 @@ def switch_lockstep(monkeypatch, switch: str, seed: int, steps: int, reset_base:
         action = int(rng.integers(on.action_space.n))
         outs = []
         for env, flag in ((on, True), (off, False)):
-            monkeypatch.setattr(fastsim, switch, flag)
+            monkeypatch.setattr(layer, switch, flag)
             outs.append(env.step(action))
             if outs[-1][2] or outs[-1][3]:
                 env.reset(seed=reset_base + t)
@@ -4264,20 +4267,20 @@ def switch_lockstep(monkeypatch, switch: str, seed: int, steps: int, reset_base:
 def test_batch_equals_the_copies_over_many_highway_steps(monkeypatch):
     """Two accelerated envs, one batched and one on the per-vehicle copies, 30 policy steps (450 frames,
     resets included): every attribute of every vehicle with its type."""
-    monkeypatch.setattr(fastsim, "KERNELS", False)
-    switch_lockstep(monkeypatch, "BATCH", seed=4, steps=30, reset_base=100)
+    monkeypatch.setattr(fastsim.kernels, "KERNELS", False)
+    switch_lockstep(monkeypatch, fastsim.batched, "BATCH", seed=4, steps=30, reset_base=100)
 
 
 def test_rows_the_batch_cannot_take_go_to_the_copies(monkeypatch):
     """No row exact (the dot product's guard), or a steering that is not finite: the copies decide those
     vehicles, and the frame stays stock's."""
-    monkeypatch.setattr(fastsim, "KERNELS", False)
-    monkeypatch.setattr(fastsim, "_dot", lambda a0, a1, b0, b1: (a0 * 0.0, np.zeros(a0.shape, dtype=bool)))
+    monkeypatch.setattr(fastsim.kernels, "KERNELS", False)
+    monkeypatch.setattr(fastsim.batched, "_dot", lambda a0, a1, b0, b1: (a0 * 0.0, np.zeros(a0.shape, dtype=bool)))
     lockstep("highway", "nine", 1, 1, per_frame=True)
     monkeypatch.undo()
-    monkeypatch.setattr(fastsim, "KERNELS", False)
-    real = fastsim._batch_steering
-    monkeypatch.setattr(fastsim, "_batch_steering", lambda *columns: real(*columns) * np.nan)
+    monkeypatch.setattr(fastsim.kernels, "KERNELS", False)
+    real = fastsim.batched._batch_steering
+    monkeypatch.setattr(fastsim.batched, "_batch_steering", lambda *columns: real(*columns) * np.nan)
     lockstep("highway", "nine", 2, 1, per_frame=True)
 
 
@@ -4291,7 +4294,7 @@ def count_kernels(monkeypatch) -> collections.Counter:
     and of section 4's paths."""
     calls = collections.Counter()
     for name in ("_k_idm_acts", "_k_motion", "_compiled_collisions", "_compiled_acts"):
-        real = getattr(fastsim, name)
+        real = getattr(fastsim.kernels, name)
 
         def wrapped(*args, _real=real, _name=name):
             result = _real(*args)
@@ -4301,34 +4304,34 @@ def count_kernels(monkeypatch) -> collections.Counter:
             else:
                 calls[_name + " ok"] += bool(result if type(result) is bool else result[0])
             return result
-        monkeypatch.setattr(fastsim, name, wrapped)
+        monkeypatch.setattr(fastsim.kernels, name, wrapped)
     for name in ("_batched_idm_acts", "_batched_steps"):
-        monkeypatch.setattr(fastsim, name, counting(calls, name, getattr(fastsim, name)))
+        monkeypatch.setattr(fastsim.batched, name, counting(calls, name, getattr(fastsim.batched, name)))
     return calls
 
 
 def test_kernel_preconditions_hold_on_this_machine():
     """numba is installed and its arcsin, arctan, tan, sin, cos, pow and % give numpy's bits here (where
     they do not, the compiled frames are off and the tests below compare section 4's path)."""
-    assert fastsim.numba is not None and fastsim._KERNELS_EXACT
+    assert fastsim.kernels.numba is not None and fastsim.kernels._KERNELS_EXACT
 
 
 def test_kernel_guard_turns_the_compiled_frames_off(monkeypatch):
     """_kernels_exact() says no when one function of the kernels (arcsin, arctan, tan, sin, cos, pow, %,
     x * x, arctan2) differs from numpy's by one ulp, or when np.dot fuses (a rule the kernels do not
     emulate)."""
-    assert fastsim._kernels_exact()
-    real = fastsim._k_functions
+    assert fastsim.kernels._kernels_exact()
+    real = fastsim.kernels._k_functions
     for row in range(9):
         def one_ulp_off(x, exponent, _row=row):
             out = real(x, exponent)
             out[_row, 7] = np.nextafter(out[_row, 7], np.inf)
             return out
-        monkeypatch.setattr(fastsim, "_k_functions", one_ulp_off)
-        assert not fastsim._kernels_exact(), row
-    monkeypatch.setattr(fastsim, "_k_functions", real)
-    monkeypatch.setattr(fastsim, "_DOT_RULE", "fused")
-    assert not fastsim._kernels_exact()
+        monkeypatch.setattr(fastsim.kernels, "_k_functions", one_ulp_off)
+        assert not fastsim.kernels._kernels_exact(), row
+    monkeypatch.setattr(fastsim.kernels, "_k_functions", real)
+    monkeypatch.setattr(fastsim.batched, "_DOT_RULE", "fused")
+    assert not fastsim.kernels._kernels_exact()
 
 
 def test_highway_frames_are_compiled(monkeypatch):
@@ -4337,7 +4340,7 @@ def test_highway_frames_are_compiled(monkeypatch):
     env.step(1)
     assert calls["_k_idm_acts"] == calls["_k_idm_acts ok"] == calls["_k_motion"] == calls["_k_motion ok"] == 15
     assert calls["_compiled_collisions ok"] == 15 and calls["_batched_idm_acts"] == calls["_batched_steps"] == 0
-    monkeypatch.setattr(fastsim, "_KERNELS_EXACT", False)  # the guard of _kernels_exact
+    monkeypatch.setattr(fastsim.kernels, "_KERNELS_EXACT", False)  # the guard of _kernels_exact
     env.step(1)
     assert calls["_k_idm_acts"] == 15 and calls["_batched_idm_acts"] == calls["_batched_steps"] == 15
 
@@ -4356,7 +4359,7 @@ def test_compiled_equals_batched_over_many_highway_steps(monkeypatch):
     """Two accelerated envs, one on the compiled frames and one on section 4's, 40 policy steps (600
     frames, resets included): every attribute of every vehicle with its type."""
     calls = count_kernels(monkeypatch)
-    switch_lockstep(monkeypatch, "KERNELS", seed=9, steps=40, reset_base=200)
+    switch_lockstep(monkeypatch, fastsim.kernels, "KERNELS", seed=9, steps=40, reset_base=200)
     assert calls["_k_idm_acts ok"] > 500 and calls["_batched_idm_acts"] > 500
 
 
@@ -4372,7 +4375,7 @@ def test_lane_kernels_equal_the_lane_methods():
               CircularLane([1.5, -2.0], 12.0, 3.0, -1.0, clockwise=False), CircularLane([0, 0], 7.0, -3.0, 3.0)]
     kinds = {type(lane) for lane in lanes}
     assert kinds == {StraightLane, SineLane, CircularLane}
-    rows = [fastsim._motion_row(lane, fastsim._LANE_KINDS[type(lane)], float(lane.length)) for lane in lanes]
+    rows = [fastsim.kernels._motion_row(lane, fastsim.lanes._LANE_KINDS[type(lane)], float(lane.length)) for lane in lanes]
     assert None not in rows
     table = np.array(rows)
     rng = np.random.default_rng(13)
@@ -4380,11 +4383,11 @@ def test_lane_kernels_equal_the_lane_methods():
         np.array(p) for p in ([0.0, 0.0], [-0.0, 0.0], [0.0, -0.0], [1.5, -2.0], [1e-300, 3.0], [2e4, -3e4])]
     for k, lane in enumerate(lanes):
         for p in points:
-            s, r = fastsim._k_lane_coords(table, k, *p.tolist())
+            s, r = fastsim.kernels._k_lane_coords(table, k, *p.tolist())
             want = lane.local_coordinates(p)
             assert (np.float64(s).tobytes(), np.float64(r).tobytes()) == tuple(np.float64(w).tobytes() for w in want), (lane, p)
             for longitudinal in (float(want[0]), 0.0, -0.0, 7.3, -55.5):
-                got = np.float64(fastsim._k_lane_heading(table, k, longitudinal)).tobytes()
+                got = np.float64(fastsim.kernels._k_lane_heading(table, k, longitudinal)).tobytes()
                 assert got == np.float64(lane.heading_at(longitudinal)).tobytes(), (lane, longitudinal)
 
 
@@ -4393,30 +4396,30 @@ def test_motion_lanes_refuse_what_the_kernel_cannot_compute():
     class, a lane class whose method was replaced since, or a NaN in the geometry gives None."""
     env = envs.make_env("roundabout", seed=0)
     network = env.unwrapped.road.network
-    frame = fastsim._Frame(env.unwrapped.road, fastsim._Checks(), snapshot=False)
-    assert fastsim._motion_lanes(network, frame.lane_types) is not None
+    frame = env.unwrapped.road._frame(fastsim.known._Checks(), snapshot=False)
+    assert fastsim.kernels._motion_lanes(network, frame.lane_types) is not None
     lane = network.lanes_list()[3]
     lane.local_coordinates = lane.local_coordinates  # an instance attribute shadowing the method
     network._fastsim_lanes = None  # (add_lane drops the tables; this test edits a lane in place)
-    assert fastsim._motion_lanes(network, frame.lane_types) is None
+    assert fastsim.kernels._motion_lanes(network, frame.lane_types) is None
     del lane.local_coordinates
     network._fastsim_lanes = None
-    assert fastsim._motion_lanes(network, frame.lane_types) is not None
+    assert fastsim.kernels._motion_lanes(network, frame.lane_types) is not None
     original = lane.length
     lane.length = math.nan
     network._fastsim_lanes = None
-    assert fastsim._motion_lanes(network, frame.lane_types) is None
+    assert fastsim.kernels._motion_lanes(network, frame.lane_types) is None
     lane.length = original
     network._fastsim_lanes = None
     known_class = type(lane)
     lane.__class__ = type("OtherLane", (known_class,), {})  # a lane class fastsim does not know
     network._fastsim_lanes = None
-    assert fastsim._motion_lanes(network, frame.lane_types) is None
+    assert fastsim.kernels._motion_lanes(network, frame.lane_types) is None
     lane.__class__ = known_class
     network._fastsim_lanes = None
-    assert fastsim._motion_lanes(network, frame.lane_types) is not None
+    assert fastsim.kernels._motion_lanes(network, frame.lane_types) is not None
     frame.lane_types = frozenset({StraightLane, SineLane})  # CircularLane's methods replaced
-    assert fastsim._motion_lanes(network, frame.lane_types) is None
+    assert fastsim.kernels._motion_lanes(network, frame.lane_types) is None
 
 
 def test_act_lanes_follow_the_lanes_attributes():
@@ -4426,23 +4429,23 @@ def test_act_lanes_follow_the_lanes_attributes():
     value the kernel cannot compute with exactly gives None."""
     env = envs.make_env("roundabout", seed=0)
     network = env.unwrapped.road.network
-    frame = fastsim._Frame(env.unwrapped.road, fastsim._Checks(), snapshot=False)
-    indexes, lanes, rows, row_of = fastsim._act_lanes(network, frame)
+    frame = env.unwrapped.road._frame(fastsim.known._Checks(), snapshot=False)
+    indexes, lanes, rows, row_of = fastsim.kernels._act_lanes(network, frame)
     for k, (_from, _to, _id) in enumerate(indexes):
         count = len(network.graph[_from][_to])
-        assert rows[k, fastsim.L_LEFT] == (row_of[(_from, _to, _id - 1)] if _id > 0 else -1)
-        assert rows[k, fastsim.L_RIGHT] == (row_of[(_from, _to, _id + 1)] if _id < count - 1 else -1)
+        assert rows[k, fastsim.kernels.L_LEFT] == (row_of[(_from, _to, _id - 1)] if _id > 0 else -1)
+        assert rows[k, fastsim.kernels.L_RIGHT] == (row_of[(_from, _to, _id + 1)] if _id < count - 1 else -1)
         same_segment = [j for j, index in enumerate(indexes) if index[:2] == (_from, _to)]
-        assert {rows[j, fastsim.L_SEGMENT] for j in same_segment} == {rows[k, fastsim.L_SEGMENT]}
-        assert rows[k, fastsim.L_WIDTH] == lanes[k].width and rows[k, fastsim.L_HAS_LIMIT] == (lanes[k].speed_limit is not None)
-    assert len({rows[k, fastsim.L_SEGMENT] for k in range(len(indexes))}) == len({i[:2] for i in indexes})
-    assert any(rows[:, fastsim.L_LEFT] >= 0)  # (the ring has two lanes)
+        assert {rows[j, fastsim.kernels.L_SEGMENT] for j in same_segment} == {rows[k, fastsim.kernels.L_SEGMENT]}
+        assert rows[k, fastsim.kernels.L_WIDTH] == lanes[k].width and rows[k, fastsim.kernels.L_HAS_LIMIT] == (lanes[k].speed_limit is not None)
+    assert len({rows[k, fastsim.kernels.L_SEGMENT] for k in range(len(indexes))}) == len({i[:2] for i in indexes})
+    assert any(rows[:, fastsim.kernels.L_LEFT] >= 0)  # (the ring has two lanes)
     lane = lanes[5]
     lane.width, lane.speed_limit, lane.forbidden = 3.25, 7.5, True
-    _, _, rows, _ = fastsim._act_lanes(network, frame)
-    assert (rows[5, fastsim.L_WIDTH], rows[5, fastsim.L_LIMIT], rows[5, fastsim.L_FORBIDDEN]) == (3.25, 7.5, 1.0)
+    _, _, rows, _ = fastsim.kernels._act_lanes(network, frame)
+    assert (rows[5, fastsim.kernels.L_WIDTH], rows[5, fastsim.kernels.L_LIMIT], rows[5, fastsim.kernels.L_FORBIDDEN]) == (3.25, 7.5, 1.0)
     lane.speed_limit = np.float32(7.5)  # float32 arithmetic: not the kernel's
-    assert fastsim._act_lanes(network, frame) is None
+    assert fastsim.kernels._act_lanes(network, frame) is None
 
 
 @pytest.mark.parametrize("name", ["roundabout", "intersection"])
@@ -4462,7 +4465,7 @@ def test_curved_scenario_steps_are_compiled_and_identical_to_stock(name, monkeyp
     assert calls["_k_idm_acts"] > calls["_k_idm_acts ok"] > 0  # some stops: lane ends, an ego in between
     assert one_by_one["copies"] <= calls["_k_motion"] / 10  # (impacts: a crash's frames)
     env = envs.make_env(name, seed=0)
-    monkeypatch.setattr(fastsim, "_KERNELS_EXACT", False)
+    monkeypatch.setattr(fastsim.kernels, "_KERNELS_EXACT", False)
     before = calls["_k_motion"], calls["_k_idm_acts"]
     env.step(1)
     assert (calls["_k_motion"], calls["_k_idm_acts"]) == before and one_by_one["copies"] >= 15
@@ -4472,7 +4475,7 @@ def test_curved_scenario_steps_are_compiled_and_identical_to_stock(name, monkeyp
 def test_copies_identical_on_curved_scenarios(name, monkeypatch):
     """The per-vehicle copies of Vehicle.step, which the compiled steps replaced on these scenarios, still
     give stock's frames (KERNELS off)."""
-    monkeypatch.setattr(fastsim, "KERNELS", False)
+    monkeypatch.setattr(fastsim.kernels, "KERNELS", False)
     lockstep(name, "nine", 4, 3, per_frame=True)
 
 
@@ -4480,7 +4483,7 @@ def test_compiled_steps_equal_the_copies_over_many_intersection_steps(monkeypatc
     """Two accelerated intersections, one on the compiled steps and one on the copies, 30 policy steps
     (resets included): every attribute of every vehicle with its type."""
     calls = count_kernels(monkeypatch)
-    switch_lockstep(monkeypatch, "KERNELS", seed=5, steps=30, reset_base=300, name="intersection")
+    switch_lockstep(monkeypatch, fastsim.kernels, "KERNELS", seed=5, steps=30, reset_base=300, name="intersection")
     assert calls["_k_motion ok"] > 300
 
 
@@ -4543,7 +4546,7 @@ def test_compiled_scenes_identical(monkeypatch):
     _collisions; without: the compiled filter, closing cars included), tied fronts and rears, MOBIL on a
     route's lane; and lanes that end, where the kernel stops for the copy, which follows next_lane, and
     then goes on."""
-    monkeypatch.setattr(fastsim, "BATCH_MIN_VEHICLES", 1)
+    monkeypatch.setattr(fastsim.batched, "BATCH_MIN_VEHICLES", 1)
     calls = count_kernels(monkeypatch)
     run_scene(lambda: straight_scene(probe=False), frames=12)
     run_scene(wild_scene, frames=8)
@@ -4569,7 +4572,7 @@ def test_fma_emulation_is_one_rounding_of_the_exact_value():
     b = rng.normal(0, 1, 3000) * 10.0 ** rng.integers(-8, 9, 3000)
     c = np.where(np.arange(3000) % 3 == 0, -(a * b), rng.normal(0, 1, 3000) * 10.0 ** rng.integers(-8, 9, 3000))
     c[1::7] = 0.0
-    got = fastsim._fma(a, b, c)
+    got = fastsim.batched._fma(a, b, c)
     exact = [float(fractions.Fraction(x) * fractions.Fraction(y) + fractions.Fraction(z)) for x, y, z in zip(a.tolist(), b.tolist(), c.tolist())]
     assert got.tobytes() == np.array(exact).tobytes()
 
@@ -4582,10 +4585,10 @@ def test_dot_rule_gives_numpys_dot_bits():
     a, b = rng.normal(0, 20, (5000, 2)), np.stack([np.cos(angles), np.sin(angles)], axis=1)
     a[:100] = 0.0  # equal velocities: an exact zero, whose sign np.dot decides (+0.0)
     a[100:200] = -0.0
-    got, exact = fastsim._dot(a[:, 0], a[:, 1], b[:, 0], b[:, 1])
+    got, exact = fastsim.batched._dot(a[:, 0], a[:, 1], b[:, 0], b[:, 1])
     assert exact.all()
     assert got.tobytes() == np.array([np.dot(x, y) for x, y in zip(a, b)]).tobytes()
-    if fastsim._DOT_RULE != "unfused":
+    if fastsim.batched._DOT_RULE != "unfused":
         assert got.tobytes() != (a[:, 0] * b[:, 0] + a[:, 1] * b[:, 1]).tobytes()
 
 
@@ -4598,12 +4601,12 @@ def test_axis_aligned_lane_coordinates_equal_stock():
     points = [rng.uniform(-100, 600, 2) for _ in range(300)] + [np.array([0.0, 0.0]), np.array([-0.0, 4.0]),
                                                                np.array([3.0, -0.0]), np.array([1e-300, 8.0])]
     for lane in lanes:
-        axis = fastsim._axis_aligned(lane)
+        axis = fastsim.lanes._axis_aligned(lane)
         assert axis is not None
         for p in points:
-            assert strict(fastsim._axis_coordinates(axis, *p.tolist())) == strict(lane.local_coordinates(p))
-    assert fastsim._axis_aligned(StraightLane([0, 0], [30, 40])) is None
-    assert fastsim._axis_coordinates(fastsim._axis_aligned(lanes[0]), math.inf, 0.0) is None
+            assert strict(fastsim.lanes._axis_coordinates(axis, *p.tolist())) == strict(lane.local_coordinates(p))
+    assert fastsim.lanes._axis_aligned(StraightLane([0, 0], [30, 40])) is None
+    assert fastsim.lanes._axis_coordinates(fastsim.lanes._axis_aligned(lanes[0]), math.inf, 0.0) is None
 
 
 def test_sorted_neighbour_search_equals_the_loop(monkeypatch):
@@ -4613,23 +4616,23 @@ def test_sorted_neighbour_search_equals_the_loop(monkeypatch):
     net = RoadNetwork.straight_road_network(2, length=100.0)
     road = Road(network=net, np_random=np.random.RandomState(0))
     rng = np.random.default_rng(11)
-    band = 4.0 / 2 + fastsim.NEIGHBOUR_MARGIN  # the on_lane test's |lateral| limit on a 4 m lane
+    band = 4.0 / 2 + fastsim.lanes.NEIGHBOUR_MARGIN  # the on_lane test's |lateral| limit on a 4 m lane
     for _ in range(40):
         x = float(rng.choice([-5.0, 10.0, 20.0, 20.0, 35.0, np.nextafter(35.0, 0.0), 100.0 + 5.0]))
         y = float(rng.choice([0.0, 4.0, 1.0, band, np.nextafter(band, 9.0), 4.0 + band]))
         road.vehicles.append(IDMVehicle(road, [x, y], heading=0.0, speed=5.0))
     road.vehicles.append(IDMVehicle(road, [20.0, 0.0], heading=0.0, speed=5.0))  # the same point as others
     fastsim.accelerate_road(road)
-    answers, bisected = [], fastsim._SORTED_LANE
+    answers, bisected = [], fastsim.frame._SORTED_LANE
     for limit in (bisected, 10**9):
-        monkeypatch.setattr(fastsim, "_SORTED_LANE", limit)
-        frame = fastsim._Frame(road, fastsim._Checks())
+        monkeypatch.setattr(fastsim.frame, "_SORTED_LANE", limit)
+        frame = road._frame(fastsim.known._Checks())
         answers.append([tuple(map(id, frame.neighbours_and_gap(v, lane)[:2])) + (frame.neighbours_and_gap(v, lane)[2],)
                         for v in road.vehicles for lane in net.lanes_dict()])
     assert answers[0] == answers[1]
     stock = [tuple(map(id, Road.neighbour_vehicles(road, v, lane))) for v in road.vehicles for lane in net.lanes_dict()]
     assert [answer[:2] for answer in answers[0]] == stock
-    assert len(fastsim._Frame(road, fastsim._Checks()).on_lane(net.get_lane(("0", "1", 0)))) >= bisected
+    assert len(road._frame(fastsim.known._Checks()).on_lane(net.get_lane(("0", "1", 0)))) >= bisected
     assert {type(gap) for answer in answers for *_, gap in answer} == {float, type(None)}
 
 
@@ -5485,8 +5488,6 @@ def test_every_readme_command_is_accepted_by_its_script(capsys):
 
 def _definition_span(path: Path, qualified: str) -> tuple[int, int]:
     """First and last line of a module-level (or class-level, 'Class.method') definition or assignment."""
-    import ast
-
     nodes = ast.parse(path.read_text()).body
     node = None
     for part in qualified.split("."):
@@ -5507,6 +5508,26 @@ def test_the_reading_path_links_to_the_lines_of_what_it_names():
         if "." not in name and name in ("plain", "forward", "folded"):
             qualified = f"LatentCrossAttention.{name}"
         assert _definition_span(ROOT / file, qualified) == (int(first), int(last)), (file, name)
+
+
+def test_fastsim_is_a_package_of_layers_each_importing_only_those_above_it():
+    """fastsim's docstring lists its files in import order; each file imports only files listed above it
+    (imports flow one way), every file of the package is listed, and no file but the tests passes about
+    1,000 lines."""
+    order = re.findall(r"^    (\w+)\.py ", fastsim.__doc__, re.M)
+    files = sorted(p.stem for p in (ROOT / "fastsim").glob("*.py") if p.stem != "__init__")
+    assert sorted(order) == files and len(order) == 9, order
+    for rank, name in enumerate(order):
+        tree = ast.parse((ROOT / "fastsim" / f"{name}.py").read_text())
+        imported = set()
+        for node in ast.walk(tree):
+            if isinstance(node, ast.ImportFrom) and node.level == 1:
+                imported |= {node.module} if node.module else {alias.name for alias in node.names}
+        assert imported <= set(order[:rank]), (name, imported - set(order[:rank]))
+    sources = [p for p in ROOT.rglob("*.py") if ".ci-venv" not in p.parts and "venv" not in p.parts]
+    long = {str(p.relative_to(ROOT)): n for p in sources if p.name != "test_all.py"
+            and (n := len(p.read_text().splitlines())) > 1000}
+    assert not long, long
 
 
 # ==================================================================================================

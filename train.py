@@ -127,7 +127,7 @@ class Args:
     duration: int | None = flag(None, "policy steps per episode (highway-env's \"duration\", seconds at 1 Hz)",
                                 "40 highway, 30 highway-fast, 13 intersection, 20 roundabout (the paper's; "
                                 "highway-env's own is 11)")
-    simulator: str = flag("fast", "fast: highway-env with fastsim.py's accelerated road (the same trajectories, "
+    simulator: str = flag("fast", "fast: highway-env with fastsim's accelerated road (the same trajectories, "
                                   "tested frame by frame); stock: highway-env's own code, untouched",
                           choices=envs.SIMULATORS)
     # the network's size (None: the model's own, the paper's)

@@ -6,12 +6,12 @@ ones): CPU per env step, in lockstep, one run.
     python bench/bench_batch.py --switch kernels --scenarios highway highway-fast   # section 5 against 4
 
 Two accelerated envs of one scenario, the same seed and random actions, step in turn (which goes first
-alternates): one with `fastsim.BATCH` on, one with it off. Each step's CPU time (this thread's, so a
+alternates): one with `fastsim.batched.BATCH` on, one with it off. Each step's CPU time (this thread's, so a
 loaded machine's waits do not count) is summed per variant; the ratio is copies / batched. Every step
 the rewards and the ego's position are compared by their bytes (test_all.py compares every attribute).
-`--min-vehicles` sets fastsim.BATCH_MIN_VEHICLES: 1 batches every frame, however few its vehicles,
+`--min-vehicles` sets fastsim.batched.BATCH_MIN_VEHICLES: 1 batches every frame, however few its vehicles,
 which is how the default threshold was chosen. Writes bench/results/batch.json. With `--switch kernels`
-the two envs differ in `fastsim.KERNELS` instead (compiled frames on; off: the batched frames), and the
+the two envs differ in `fastsim.kernels.KERNELS` instead (compiled frames on; off: the batched frames), and the
 result goes to bench/results/kernels.json.
 """
 
@@ -38,7 +38,9 @@ DEFAULT_STEPS = {"highway": 60, "highway-fast": 300, "intersection": 300, "round
 
 
 def measure(name: str, steps: int, seed: int, switch: str = "BATCH", on: str = "batched", off: str = "copies") -> dict:
-    """CPU ms per env step with fastsim.<switch> on (`on`) and off (`off`), the two envs in lockstep."""
+    """CPU ms per env step with the fastsim layer's <switch> (batched.BATCH or kernels.KERNELS) on (`on`) and
+    off (`off`), the two envs in lockstep."""
+    layer = fastsim.batched if switch == "BATCH" else fastsim.kernels
     pair = {True: envs.make_env(name, seed=seed), False: envs.make_env(name, seed=seed)}
     cpu = {True: 0.0, False: 0.0}
     rng = np.random.default_rng(seed)
@@ -48,7 +50,7 @@ def measure(name: str, steps: int, seed: int, switch: str = "BATCH", on: str = "
         rewards = {}
         for batch in ((True, False) if t % 2 else (False, True)):
             env = pair[batch]
-            setattr(fastsim, switch, batch)
+            setattr(layer, switch, batch)
             start = time.thread_time()
             _, rewards[batch], terminated, truncated, _ = env.step(action)
             cpu[batch] += time.thread_time() - start
@@ -56,9 +58,9 @@ def measure(name: str, steps: int, seed: int, switch: str = "BATCH", on: str = "
                 env.reset(seed=seed + 1000 * (t + 1))
         same_ego = pair[True].unwrapped.vehicle.position.tobytes() == pair[False].unwrapped.vehicle.position.tobytes()
         if np.float64(rewards[True]).tobytes() != np.float64(rewards[False]).tobytes() or not same_ego:
-            raise SystemExit(f"{name}: the runs with fastsim.{switch} on and off differ at step {t}")
+            raise SystemExit(f"{name}: the runs with {switch} on and off differ at step {t}")
         vehicles.append(len(pair[True].unwrapped.road.vehicles))
-    setattr(fastsim, switch, True)
+    setattr(layer, switch, True)
     return {"scenario": name, "steps": steps, "vehicles_mean": float(np.mean(vehicles)),
             f"{on}_cpu_ms_per_step": 1000 * cpu[True] / steps, f"{off}_cpu_ms_per_step": 1000 * cpu[False] / steps,
             "speedup": cpu[False] / cpu[True], "identical": True}
@@ -69,8 +71,8 @@ def main() -> None:
     parser.add_argument("--scenarios", nargs="+", default=list(DEFAULT_STEPS), choices=envs.SCENARIOS)
     parser.add_argument("--steps", type=int, help="policy steps per scenario (default: 60 on highway, 300 else)")
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--min-vehicles", type=int, default=fastsim.BATCH_MIN_VEHICLES,
-                        help=f"fastsim.BATCH_MIN_VEHICLES for this run (default {fastsim.BATCH_MIN_VEHICLES})")
+    parser.add_argument("--min-vehicles", type=int, default=fastsim.batched.BATCH_MIN_VEHICLES,
+                        help=f"fastsim.batched.BATCH_MIN_VEHICLES for this run (default {fastsim.batched.BATCH_MIN_VEHICLES})")
     parser.add_argument("--switch", choices=("batch", "kernels"), default="batch",
                         help="batch: batched frames against the copies; kernels: compiled frames against batched ones")
     parser.add_argument("--out", type=Path, default=None,
@@ -78,11 +80,11 @@ def main() -> None:
     args = parser.parse_args()
     switch = args.switch.upper()
     out = args.out or ROOT / "bench" / "results" / ("batch.json" if switch == "BATCH" else "kernels.json")
-    if switch == "KERNELS" and not fastsim._KERNELS_EXACT:
-        parser.error("the compiled frames are off on this machine (fastsim._KERNELS_EXACT is False): nothing to compare")
+    if switch == "KERNELS" and not fastsim.kernels._KERNELS_EXACT:
+        parser.error("the compiled frames are off on this machine (fastsim.kernels._KERNELS_EXACT is False): nothing to compare")
     if args.min_vehicles < 1:
         parser.error(f"--min-vehicles must be at least 1, got {args.min_vehicles}")
-    fastsim.BATCH_MIN_VEHICLES = args.min_vehicles
+    fastsim.batched.BATCH_MIN_VEHICLES = args.min_vehicles
     rows = []
     on, off = ("batched", "copies") if switch == "BATCH" else ("compiled", "batched")
     print(f"| scenario | vehicles | {on} CPU ms/step | {off} CPU ms/step | speed-up | identical |")

@@ -11,6 +11,7 @@ import collections
 import os
 import signal
 import sys
+from pathlib import Path
 
 import numpy as np
 
@@ -39,7 +40,7 @@ def main() -> None:
         own[(os.path.basename(code.co_filename), code.co_name)] += 1
         lines[(os.path.basename(code.co_filename), frame.f_lineno, code.co_name)] += 1
         f = frame
-        while f is not None and not f.f_code.co_filename.endswith("fastsim.py"):
+        while f is not None and "fastsim" not in Path(f.f_code.co_filename).parts:
             f = f.f_back
         inside[f.f_code.co_name if f is not None else "(outside fastsim)"] += 1
         if frame.f_back is not None:  # who called the function running
