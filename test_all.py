@@ -76,6 +76,7 @@ import glance  # noqa: E402
 import learning_study  # noqa: E402
 import main_command  # noqa: E402
 import mutation_sweep  # noqa: E402
+import intervals  # noqa: E402
 import own_best  # noqa: E402
 import roundabout_duration  # noqa: E402
 
@@ -4672,7 +4673,9 @@ def test_the_comparison_states_the_fixed_policies_for_scale_from_floors_json(tmp
         "; roundabout keep lane 8.50 m/s at 30.0 %.")
     assert comparison.floors_sentence(tmp_path / "none.json") == ""
     readme = (ROOT / "README.md").read_text()
-    committed = comparison.floors_sentence()
+    durations = comparison.comparison_cells(ROOT / "bench/results/tables", grid.BUDGETS["tables"],
+                                            comparison.ROUNDABOUT_GRID)[1]  # the README's: Table III at 20 s
+    committed = comparison.floors_sentence(durations=durations)
     assert "always faster 8.72 m/s at 49.5 %" in committed and " ".join(readme.split()).count(committed) == 1
 
 
@@ -4724,7 +4727,8 @@ def test_comparison_tables_give_seed_means_and_stds_beside_the_papers_values(tmp
     # one run in three cells (main, nine actions, M = 10), timed once
     _fake_tested_run(grid_dir, grid.RunSpec("highway", "decision_perceiver", seed=0), velocity=28.0, crashes=0,
                      minutes=90)
-    result = _run_script("bench/comparison.py", "--grid", grid_dir, timeout=120)
+    result = _run_script("bench/comparison.py", "--grid", grid_dir, "--roundabout-grid", "none", "--own-best", "none",
+                         timeout=120)
     assert result.returncode == 0, result.stderr
     numbers = json.loads((grid_dir / "comparison.json").read_text())
     main = numbers["main/roundabout"]
@@ -4753,30 +4757,106 @@ def test_comparison_tables_give_seed_means_and_stds_beside_the_papers_values(tmp
     assert (grid_dir / "fig3_velocity.png").stat().st_size > 10_000
 
 
+def test_table_three_reads_the_20_second_grid_in_place_of_the_tables_grids_11_second_roundabout(tmp_path):
+    """With the paper's 20 s roundabout grid (5 seeds at the paper's settings), Table III, its claims and
+    Fig. 3's roundabout come from it: the tables grid's 11 s roundabout cells are not read, a claim waits
+    for 5 seeds, the 3e6-step runs join Fig. 3 as their own panel; a run of another episode length in the
+    20 s grid is a clear error."""
+    tables, twenty = tmp_path / "tables", tmp_path / "tables_20s"
+    _fake_tested_run(tables, grid.RunSpec("roundabout", "deepset", seed=0), velocity=3.0, crashes=0)
+    _fake_tested_run(tables, grid.RunSpec("roundabout", "lffds", seed=0, preset="paper"), velocity=3.0, crashes=0)
+    for model in grid.MODELS:
+        for seed in range(4 if model == "lffds" else 5):
+            spec = grid.RunSpec("roundabout", model, seed=seed)
+            _fake_tested_run(twenty, spec, velocity=9.0 + seed / 10, crashes=seed)
+            (twenty / "runs" / spec.name / "args.json").write_text(json.dumps(
+                {"env": "roundabout", "model": model, "duration": 20, "preset": "paper", "seed": seed}))
+    budget = grid.BUDGETS["tables"]
+    found = comparison.results(tables, budget, twenty)
+    assert found["durations"]["roundabout"] == 20 and found["seeds"]["roundabout"] == 5
+    assert set(found["numbers"]) == {"main/roundabout"}  # no 11 s cell, no paper-settings cell
+    rows = found["numbers"]["main/roundabout"]
+    assert rows["deepset"]["velocity"]["per_seed"] == pytest.approx([9.0, 9.1, 9.2, 9.3, 9.4])
+    assert rows["lffds"]["seeds"] == 4
+    assert "**roundabout, the paper's settings**" in found["table"] and "11 s" not in found["table"]
+    early = next(c for c in found["claims"] if c["claim"].startswith("DecisionPerceiver terminates early"))
+    assert early["verdict"] == "not testable yet" and "LFFDS (4 of 5 seeds)" in early["why"]
+    assert "judged on highway-env's own" not in early["claim"]
+    # the 3e6-step runs: the main command's curve is DecisionPerceiver's, a panel of its own
+    long = comparison.long_roundabout_cells({"decision_perceiver": ROOT / "bench/results/main_command",
+                                             "deepset": tmp_path / "not run"})
+    assert list(long) == [("3e6", "roundabout", "decision_perceiver")]
+    assert comparison.plot_fig3({**found["cells"], **long}, tmp_path / "fig3.png", found["durations"]).is_file()
+    # without the 20 s grid the tables grid's own roundabout is read, labelled 11 s
+    alone = comparison.results(tables, budget)
+    assert alone["durations"]["roundabout"] == 11 and "main/roundabout" in alone["numbers"]
+    spec = grid.RunSpec("roundabout", "deepset", seed=0)
+    (twenty / "runs" / spec.name / "args.json").write_text(json.dumps({"env": "roundabout", "model": "deepset"}))
+    with pytest.raises(ValueError, match="a 11 s roundabout run in the paper's 20 s grid"):
+        comparison.results(tables, budget, twenty)
+
+
+def test_the_highway_claims_are_judged_on_each_networks_own_best_rows_beside_the_shared_presets(tmp_path):
+    """With bench/own_best.py's runs, Table I gets a row per network at the setting its evaluation returns
+    chose (named in the row), beside the shared preset's table, and the highway claims are judged on those
+    rows; while a chosen setting lacks seeds the claim waits and says the shared preset's verdict meanwhile."""
+    tables, out = tmp_path / "tables", tmp_path / "own_best"
+    budget = grid.BUDGETS["tables"]
+    for model in grid.MODELS:  # the shared preset (highway): DecisionPerceiver far ahead
+        for seed in (0, 1, 2):
+            _fake_tested_run(tables, grid.RunSpec("highway", model, seed=seed),
+                             velocity=(30.0 if model == "decision_perceiver" else 22.0) + seed / 10,
+                             crashes=0 if model == "decision_perceiver" else 20, eval_returns=(10.0, 10.0))
+        for preset in ("paper", "short-horizon"):  # DeepSet's best is the paper's settings, where it is fast
+            fast = model == "deepset" and preset == "paper"
+            _fake_tested_run(own_best.candidate_dir(out, "highway", preset, tables),
+                             grid.RunSpec("highway", model, seed=0), velocity=31.0 if fast else 20.0, crashes=0,
+                             eval_returns=(20.0, 20.0) if fast else (5.0, 5.0))
+    found = comparison.results(tables, budget, own_best_dir=out)
+    assert found["chosen"]["highway"] == {"deepset": "paper", "lffds": "highway", "ego_attention": "highway",
+                                          "decision_perceiver": "highway"}
+    assert found["numbers"]["own-best/highway"]["deepset"]["seeds"] == 1  # seeds 1-2 of its choice not run yet
+    assert "| DeepSet (`paper`) | 1 |" in found["table"] and "at its own best setting" in found["table"]
+    gains = next(c for c in found["claims"] if c["claim"].startswith("DecisionPerceiver gains 6.2 %"))
+    assert gains["verdict"] == "not testable yet" and gains["why"].startswith("waiting for DeepSet (1 of 3 seeds)")
+    assert "meanwhile at the shared preset: confirmed, velocity DecisionPerceiver − DeepSet: +8.00 m/s" in gains["why"]
+    # DeepSet's chosen setting on all three seeds, faster than DecisionPerceiver: the claim now fails
+    for seed in (1, 2):
+        _fake_tested_run(own_best.candidate_dir(out, "highway", "paper", tables), grid.RunSpec("highway", "deepset",
+                         seed=seed), velocity=31.0 + seed / 10, crashes=0, eval_returns=(20.0, 20.0))
+    found = comparison.results(tables, budget, own_best_dir=out)
+    gains = next(c for c in found["claims"] if c["claim"].startswith("DecisionPerceiver gains 6.2 %"))
+    assert gains["verdict"] == "contradicted" and "velocity DecisionPerceiver − DeepSet: -1.00 m/s" in gains["ours"]
+    # without own_best_dir the shared rows judge, as before
+    shared = comparison.results(tables, budget)
+    assert next(c for c in shared["claims"] if c["claim"].startswith("DecisionPerceiver gains 6.2 %"))["verdict"] == \
+        "confirmed"
+
+
 def test_t_quantiles_and_intervals_match_reference_values():
     """Student's t quantiles against the printed table; Welch's interval against the pooled t interval it
     equals for equal sizes and variances; the point claim's interval by hand."""
     for df, printed in ((1, 12.7062), (2, 4.3027), (4, 2.7764), (10, 2.2281), (30, 2.0423), (1000, 1.9623)):
-        assert comparison.t_quantile(0.975, df) == pytest.approx(printed, abs=2e-4), df
-    assert comparison.t_quantile(0.95, 3) == pytest.approx(2.3534, abs=2e-4)
+        assert intervals.t_quantile(0.975, df) == pytest.approx(printed, abs=2e-4), df
+    assert intervals.t_quantile(0.95, 3) == pytest.approx(2.3534, abs=2e-4)
     # equal n and variance: Welch's df = 2n - 2, se = sqrt(2 s^2 / n); here diff -1, se sqrt(2/3), df 4
-    difference, low, high = comparison.welch_interval([1.0, 2.0, 3.0], [2.0, 3.0, 4.0])
+    difference, low, high = intervals.welch_interval([1.0, 2.0, 3.0], [2.0, 3.0, 4.0])
     half = 2.7764451 * math.sqrt(2 / 3)
     assert (difference, low, high) == pytest.approx((-1.0, -1.0 - half, -1.0 + half), abs=1e-6)
     # unequal variances: Welch-Satterthwaite's df, by hand
     a, b = [27.0, 28.0, 29.0, 30.0], [20.0, 26.0]
     va, vb = np.var(a, ddof=1) / 4, np.var(b, ddof=1) / 2
     df = (va + vb) ** 2 / (va ** 2 / 3 + vb ** 2 / 1)
-    half = comparison.t_quantile(0.975, df) * math.sqrt(va + vb)
-    assert comparison.welch_interval(a, b) == pytest.approx((5.5, 5.5 - half, 5.5 + half))
-    assert comparison.welch_interval([5.0, 5.0], [4.0, 4.0]) == (1.0, 1.0, 1.0)  # no spread: the point
-    assert comparison.mean_interval([27.8, 28.0, 28.2]) == pytest.approx(
+    half = intervals.t_quantile(0.975, df) * math.sqrt(va + vb)
+    assert intervals.welch_interval(a, b) == pytest.approx((5.5, 5.5 - half, 5.5 + half))
+    assert intervals.welch_interval([5.0, 5.0], [4.0, 4.0]) == (1.0, 1.0, 1.0)  # no spread: the point
+    assert intervals.mean_interval([27.8, 28.0, 28.2]) == pytest.approx(
         (28.0, 28.0 - 4.30265 * 0.2 / math.sqrt(3), 28.0 + 4.30265 * 0.2 / math.sqrt(3)), abs=1e-4)
-    assert [comparison.direction_verdict(lo, hi) for lo, hi in ((0.1, 2), (-2, -0.1), (-1, 1), (0.0, 1))] == [
+    assert [intervals.direction_verdict(lo, hi) for lo, hi in ((0.1, 2), (-2, -0.1), (-1, 1), (0.0, 1))] == [
         "confirmed", "contradicted", "inconclusive", "inconclusive"]
-    assert comparison.combined_verdict(["confirmed", "confirmed"]) == "confirmed"
-    assert comparison.combined_verdict(["confirmed", "inconclusive"]) == "inconclusive"
-    assert comparison.combined_verdict(["inconclusive", "contradicted", "confirmed"]) == "contradicted"
+    assert intervals.combined_verdict(["confirmed", "confirmed"]) == "confirmed"
+    assert intervals.combined_verdict(["confirmed", "inconclusive"]) == "inconclusive"
+    assert intervals.combined_verdict(["inconclusive", "contradicted", "confirmed"]) == "contradicted"
 
 
 def test_the_claims_are_judged_only_on_full_cells_and_by_their_stated_rules(tmp_path):
@@ -4792,7 +4872,8 @@ def test_the_claims_are_judged_only_on_full_cells_and_by_their_stated_rules(tmp_
         _fake_tested_run(grid_dir, grid.RunSpec("roundabout", "deepset", seed=seed, preset="paper"), velocity=1.0, crashes=0)
         _fake_tested_run(grid_dir, grid.RunSpec("roundabout", "lffds", seed=seed, preset="paper"), velocity=4.0, crashes=0)
     _fake_tested_run(grid_dir, grid.RunSpec("highway", "ego_attention", seed=0), velocity=29.0, crashes=0)
-    result = _run_script("bench/comparison.py", "--grid", grid_dir, timeout=120)
+    result = _run_script("bench/comparison.py", "--grid", grid_dir, "--roundabout-grid", "none", "--own-best", "none",
+                         timeout=120)
     assert result.returncode == 0, result.stderr
     claims = json.loads((grid_dir / "comparison.json").read_text())["claims"]
     verdicts = [(c["scenario"], c["verdict"]) for c in claims]
@@ -4938,12 +5019,12 @@ def test_a_verdict_in_the_readme_is_its_interval_recomputed_from_the_committed_t
     seed_means = {model: [float(np.mean(json.loads((runs / f"highway__{model}__nine__mdefault__s{s}" / "test.json")
                                                    .read_text())["per_episode"]["velocity"])) for s in (0, 1, 2)]
                   for model in ("decision_perceiver", "deepset")}
-    difference, low, high = comparison.welch_interval(seed_means["decision_perceiver"], seed_means["deepset"])
+    difference, low, high = intervals.welch_interval(seed_means["decision_perceiver"], seed_means["deepset"])
     part = f"velocity DecisionPerceiver − DeepSet: {difference:+.2f} m/s [{low:+.2f}, {high:+.2f}]"
     readme = (REPO / "README.md").read_text()
     row = next(line for line in readme.splitlines() if line.startswith("| highway | DecisionPerceiver gains 6.2 %"))
     assert part in row, row
-    word = comparison.direction_verdict(low, high)
+    word = intervals.direction_verdict(low, high)
     assert word == ("confirmed" if low > 0 else "contradicted" if high < 0 else "inconclusive")
     # the claim's verdict is its parts' combined: confirmed only where this part is
     verdict = re.search(r"\| \*\*([a-z ]+)\*\*", row).group(1)
@@ -4961,7 +5042,8 @@ def test_the_ablations_tables_plots_and_claims_from_the_grids_action_set_and_sca
         for m, velocity in ((5, 30.0), (15, 21.0), (20, 16.8)):
             _fake_tested_run(grid_dir, grid.RunSpec("highway", "decision_perceiver", max_vehicles=m, seed=seed),
                              velocity=velocity, crashes=2 * seed)
-    result = _run_script("bench/comparison.py", "--grid", grid_dir, timeout=120)
+    result = _run_script("bench/comparison.py", "--grid", grid_dir, "--roundabout-grid", "none", "--own-best", "none",
+                         timeout=120)
     assert result.returncode == 0, result.stderr
     numbers = json.loads((grid_dir / "comparison.json").read_text())
     assert numbers["actions"]["nine"]["seeds"] == 3 and numbers["scalability"]["10"]["seeds"] == 2  # shared runs, 2 seeds
@@ -5000,7 +5082,8 @@ def test_the_ablations_tables_plots_and_claims_from_the_grids_action_set_and_sca
     steps, mean, std, seeds = curve
     assert steps.tolist() == [25_344, 50_688, 76_032, 126_720] and seeds == 2
     assert mean.tolist() == [10.0, 12.0, 13.0, 14.0] and std.tolist() == pytest.approx([0.0, 0.0, math.sqrt(0.5), 0.0])
-    result = _run_script("bench/comparison.py", "--grid", grid_dir, timeout=120)
+    result = _run_script("bench/comparison.py", "--grid", grid_dir, "--roundabout-grid", "none", "--own-best", "none",
+                         timeout=120)
     assert result.returncode == 0, result.stderr
     assert (grid_dir / "fig5_actions.png").stat().st_size > one_panel  # the training-return panel beside it
 
@@ -5115,7 +5198,7 @@ def test_the_readme_shows_what_the_committed_runs_give(tmp_path):
     committed without `comparison.py --readme`, or a number edited by hand, fails here."""
     budget = grid.BUDGETS["tables"]
     grid_dir = ROOT / "bench" / "results" / "tables"
-    found = comparison.results(grid_dir, budget)
+    found = comparison.results(grid_dir, budget, comparison.ROUNDABOUT_GRID, own_best.OUT)
     assert found["cells"], "no finished run of the tables budget is committed"
     figures = comparison.readme_figures(grid_dir)
     assert "fig3_velocity.png" in figures and all((ROOT / path).is_file() for path in figures.values())
@@ -5143,13 +5226,14 @@ def test_the_readme_status_bullets_quote_the_complete_cells():
     readme = (ROOT / "README.md").read_text()
     status = readme.split("**Status.**", 1)[1].split(comparison.README_BEGIN, 1)[0]
     found = json.loads((ROOT / "bench" / "results" / "tables" / "comparison.json").read_text())
-    seeds = len(grid.BUDGETS["tables"].seeds)
+    seeds = {"highway": len(grid.BUDGETS["tables"].seeds), "intersection": len(grid.BUDGETS["tables"].seeds),
+             "roundabout": len(comparison.ROUNDABOUT_SEEDS)}  # Table III: the 20 s grid's 5 seeds
     bullets = {m.group(1).lower(): m.group(2) for m in re.finditer(r"^- (\w+)(?:, [^(]*)? \(complete\): (.*?)(?=^- |\Z)",
                                                                      status, re.M | re.S)}
-    assert {"roundabout", "intersection"} <= set(bullets)
+    assert {"highway", "intersection"} <= set(bullets)
     for scenario, text in bullets.items():
         cells = found[f"main/{scenario}"]
-        assert all(cell["seeds"] == seeds for cell in cells.values()), f"{scenario} is not complete"
+        assert all(cell["seeds"] == seeds[scenario] for cell in cells.values()), f"{scenario} is not complete"
         allowed = {f"{cell[metric]['mean']:.{digits}f}" for cell in cells.values()
                    for metric, digits in (("velocity", 2), ("return", 2), ("early_termination", 1))}
         numbers = re.findall(r"(?<![\w.])\d+\.\d+(?![\w.])", text)

@@ -32,6 +32,7 @@ the claims (test_all.py checks that the committed README shows what the committe
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import sys
@@ -46,6 +47,8 @@ import envs  # noqa: E402
 import evaluate  # noqa: E402
 import floors  # noqa: E402  (bench/floors.py, beside this script)
 import grid  # noqa: E402
+import own_best  # noqa: E402  (bench/own_best.py and bench/intervals.py, beside this script)
+from intervals import combined_verdict, direction_verdict, mean_interval, welch_interval  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
 MODELS = grid.MODELS  # the paper's row order
@@ -69,16 +72,30 @@ PAPER = {
 # The `tables` grid's runs were trained before the roundabout became the paper's 20 s episode: every one
 # of them ran highway-env's own durations, the roundabout's 11 s (envs.HIGHWAY_ENV_DURATION).
 TABLES_DURATIONS = envs.HIGHWAY_ENV_DURATION
+# Table III on the paper's task: the 20 s roundabout, the paper's settings, 5 seeds per network
+# (python grid.py --budget tables --scenarios roundabout --preset paper --seeds 0 1 2 3 4 --no-ablations
+# --out bench/results/tables_20s). With it, Table III, Fig. 3's roundabout and the roundabout's claims
+# read these runs, and the tables grid's 11 s roundabout runs stay committed as highway-env's own task.
+ROUNDABOUT_GRID = ROOT / "bench" / "results" / "tables_20s"
+ROUNDABOUT_SEEDS = (0, 1, 2, 3, 4)
+# The roundabout to the paper's 3e6 steps, one seed per network (Fig. 3's roundabout at the paper's budget):
+# DecisionPerceiver's is the main command's run; the baselines' are `python train.py --env roundabout
+# --model MODEL`, committed in bench/results/roundabout_3e6/MODEL once they have run.
+LONG_ROUNDABOUT_RUNS = {"decision_perceiver": ROOT / "bench" / "results" / "main_command",
+                        **{m: ROOT / "bench" / "results" / "roundabout_3e6" / m
+                           for m in ("deepset", "lffds", "ego_attention")}}
 METRICS = (("velocity", "Velocity [m/s] ↑", "higher", 2, 0), ("return", "Return ↑", "higher", 2, 2),
            ("early_termination", "Early term. [%] ↓", "lower", 1, 4))
 
 
-def finished_runs(grid_dir: Path, budget: grid.Budget) -> dict[tuple, list[Path]]:
+def finished_runs(grid_dir: Path, budget: grid.Budget, seeds=None, scenarios=None,
+                  ablations: bool = True) -> dict[tuple, list[Path]]:
     """The run directories trained and tested in full, by cell: (group, env, model) for the comparison
     ("main", "paper-settings"), ("actions", env, action set) and ("scalability", env, M). A run that
-    several groups share (nine actions at the default M) is in each of their cells."""
+    several groups share (nine actions at the default M) is in each of their cells. seeds, scenarios,
+    ablations: the grid's (grid.build_grid's), where it ran other than the budget's."""
     cells: dict[tuple, list[Path]] = {}
-    for spec in grid.build_grid(budget):
+    for spec in grid.build_grid(budget, seeds=seeds, scenarios=scenarios, ablations=ablations):
         run_dir = grid_dir / "runs" / spec.name
         if not grid.tested_in_full(spec, budget, run_dir):
             continue
@@ -91,6 +108,64 @@ def finished_runs(grid_dir: Path, budget: grid.Budget) -> dict[tuple, list[Path]
                 key = (group, spec.env, spec.model)
             cells.setdefault(key, []).append(run_dir)
     return cells
+
+
+def roundabout_runs(grid_dir: Path, budget: grid.Budget) -> dict[tuple, list[Path]]:
+    """The finished runs of the 20 s roundabout grid (ROUNDABOUT_GRID's command), as the comparison's
+    ("main", "roundabout", model) cells: there the paper's settings are the main runs. A run whose
+    args.json names another episode length is a clear error, not a silent mix of tasks."""
+    paper = dataclasses.replace(budget, presets=dict.fromkeys(budget.presets, "paper"))
+    cells = finished_runs(grid_dir, paper, seeds=ROUNDABOUT_SEEDS, scenarios=("roundabout",), ablations=False)
+    cells = {key: run_dirs for key, run_dirs in cells.items() if key[0] == "main"}
+    for run_dirs in cells.values():
+        for run_dir in run_dirs:
+            duration = checkpoint.args_as_trained(json.loads((run_dir / "args.json").read_text()))["duration"]
+            if duration != envs.DURATION["roundabout"]:
+                raise ValueError(f"{run_dir}: a {duration} s roundabout run in the paper's "
+                                 f"{envs.DURATION['roundabout']} s grid")
+    return cells
+
+
+def comparison_cells(grid_dir: Path, budget: grid.Budget, roundabout_grid: Path | None = None) -> tuple[dict, dict, dict]:
+    """(cells, durations, seeds) of the comparison: the tables grid's runs, and with roundabout_grid (the
+    20 s grid) its runs in place of the tables grid's 11 s roundabout. durations: scenario -> the episode
+    length [s] its runs had; seeds: scenario -> how many training seeds a full cell has there."""
+    cells = finished_runs(grid_dir, budget)
+    durations, seeds = dict(TABLES_DURATIONS), dict.fromkeys(envs.SCENARIOS, len(budget.seeds))
+    if roundabout_grid is not None and (roundabout_grid / "runs").is_dir():
+        cells = {key: run_dirs for key, run_dirs in cells.items()
+                 if not (key[0] in ("main", "paper-settings") and key[1] == "roundabout")}
+        cells.update(roundabout_runs(roundabout_grid, budget))
+        durations["roundabout"], seeds["roundabout"] = envs.DURATION["roundabout"], len(ROUNDABOUT_SEEDS)
+    return cells, durations, seeds
+
+
+def own_best_cells(out: Path, tables: Path, budget: grid.Budget) -> tuple[dict, dict]:
+    """Each network at its own best setting (bench/own_best.py: chosen on evaluation episodes among the same
+    candidates for every network) on highway-v0 and the intersection: ("own-best", scenario, model) cells of
+    the chosen setting's finished runs on the budget's seeds, and the choices {scenario: {model: preset or
+    None while a candidate is unfinished}}."""
+    cells, chosen = {}, {}
+    for scenario, models in own_best.select(out, tables).items():
+        for model, row in models.items():
+            chosen.setdefault(scenario, {})[model] = preset = row["chosen"]
+            if preset is None:
+                continue
+            folder = own_best.candidate_dir(out, scenario, preset, tables)
+            runs = [own_best.candidate_run(folder, scenario, model, seed) for seed in budget.seeds]
+            runs = [d for d, seed in zip(runs, budget.seeds)
+                    if grid.tested_in_full(grid.RunSpec(scenario, model, seed=seed), budget, d)]
+            if runs:
+                cells[("own-best", scenario, model)] = runs
+    return cells, chosen
+
+
+def duration_note(scenario: str, durations: dict) -> str:
+    """", highway-env's own 11 s episode (the paper's is 20 s)" where the runs had another episode length
+    than the paper's task, else ""."""
+    if durations[scenario] == envs.DURATION[scenario]:
+        return ""
+    return f", highway-env's own {durations[scenario]} s episode (the paper's is {envs.DURATION[scenario]} s)"
 
 
 def seed_std(values, axis=None):
@@ -149,19 +224,26 @@ def mean_training_curve(run_dirs: list[Path]) -> tuple[np.ndarray, np.ndarray, n
     return np.array(steps), values.mean(axis=0), seed_std(values, axis=0), len(curves)  # values: (seeds, updates)
 
 
-def comparison_tables(cells: dict) -> tuple[str, dict]:
+def comparison_tables(cells: dict, durations: dict = TABLES_DURATIONS, chosen: dict | None = None) -> tuple[str, dict]:
+    """One table per (group, scenario): the shared preset's ("main"), each network at its own best
+    ("own-best", its setting named in the row: chosen[scenario][model]), the roundabout at the paper's
+    settings; the numbers behind them by "group/scenario"."""
     lines, numbers = [], {}
-    for group, scenario in [("main", s) for s in ("highway", "intersection", "roundabout")] + \
-                           [("paper-settings", "roundabout")]:
+    for group, scenario in [("main", "highway"), ("own-best", "highway"), ("main", "intersection"),
+                            ("own-best", "intersection"), ("main", "roundabout"), ("paper-settings", "roundabout")]:
         rows = {model: cell_numbers(cells[(group, scenario, model)]) for model in MODELS
                 if (group, scenario, model) in cells}
         if not rows:
             continue
         numbers[f"{group}/{scenario}"] = rows
         title = scenario + (" at the paper's settings" if group == "paper-settings" else "")
-        if TABLES_DURATIONS[scenario] != envs.DURATION[scenario]:
-            title += (f", highway-env's own {TABLES_DURATIONS[scenario]} s episode (the paper's is "
-                      f"{envs.DURATION[scenario]} s)")
+        if group == "main" and scenario != "roundabout" and any(("own-best", scenario, m) in cells for m in MODELS):
+            title += ", every network at the shared preset (DecisionPerceiver's)"
+        if group == "own-best":
+            title += ", each network at its own best setting (chosen on evaluation episodes; the claims' rows)"
+        title += duration_note(scenario, durations)
+        if scenario == "roundabout" and durations[scenario] == envs.DURATION[scenario]:
+            title += ", the paper's settings"  # the 20 s grid's main runs
         lines += [f"**{title}**", "",
                   "| Model | seeds | " + " | ".join(f"{label} | paper" for _, label, *_ in METRICS) + " |",
                   "|---|---:|" + "---:|---:|" * len(METRICS)]
@@ -177,15 +259,24 @@ def comparison_tables(cells: dict) -> tuple[str, dict]:
                 cells_text += [_with_std(text, row, key, digits),
                                f"{paper[paper_index]:.{digits}f} ± {paper[paper_index + 1]:.{digits}f}"]
             name = evaluate.MODEL_DISPLAY_NAMES[model]
+            if group == "own-best":
+                name += f" (`{chosen[scenario][model]}`)"
             lines.append(f"| {name} | {row['seeds']} | " + " | ".join(cells_text) + " |")
         lines.append("")
     return "\n".join(lines), numbers
 
 
-def plot_fig3(cells: dict, path: Path) -> Path | None:
-    """Velocity of the periodic evaluations against steps: mean over seeds, band ± std across seeds."""
+def long_roundabout_cells(runs: dict = LONG_ROUNDABOUT_RUNS) -> dict:
+    """The roundabout's 3e6-step runs that exist (an eval.csv), as ("3e6", "roundabout", model) cells."""
+    return {("3e6", "roundabout", model): [run_dir] for model, run_dir in runs.items()
+            if (run_dir / "eval.csv").is_file()}
+
+
+def plot_fig3(cells: dict, path: Path, durations: dict = TABLES_DURATIONS) -> Path | None:
+    """Velocity of the periodic evaluations against steps: mean over seeds, band ± std across seeds; a
+    last panel with the roundabout's 3e6-step runs where cells hold ("3e6", "roundabout", model)."""
     panels = [(group, s) for group, s in [("main", "highway"), ("main", "intersection"), ("main", "roundabout"),
-                                          ("paper-settings", "roundabout")]
+                                          ("paper-settings", "roundabout"), ("3e6", "roundabout")]
               if any((group, s, m) in cells for m in MODELS)]
     if not panels:
         return None
@@ -201,8 +292,11 @@ def plot_fig3(cells: dict, path: Path) -> Path | None:
             axis.plot(steps, mean, marker="o", markersize=3, color=color,
                       label=f"{evaluate.MODEL_DISPLAY_NAMES[model]} ({_seeds(len(run_dirs))})")
             axis.fill_between(steps, mean - std, mean + std, alpha=0.2, color=color)
-        eleven = f" ({TABLES_DURATIONS[scenario]} s)" if TABLES_DURATIONS[scenario] != envs.DURATION[scenario] else ""
-        axis.set_title(scenario + eleven + (", paper settings" if group == "paper-settings" else ""))
+        long = group == "3e6"  # the main command and the baselines' runs to the paper's budget
+        length = envs.DURATION[scenario] if long else durations[scenario]
+        seconds = f" ({length} s)" if length != envs.DURATION[scenario] else ""
+        axis.set_title(scenario + seconds + (", paper settings" if group == "paper-settings" else "")
+                       + (", to 3e6 steps" if long else ""))
         axis.xaxis.set_major_formatter(evaluate.format_steps)
         axis.set_xlabel("training steps")
         axis.set_ylabel("evaluation velocity [m/s]")
@@ -304,77 +398,6 @@ def plot_ablations(cells: dict, numbers: dict, budget: grid.Budget, out: Path) -
     return written
 
 
-# -- statistics: 95 % intervals over training seeds ------------------------------------------------------
-# A claim that compares two networks is judged on a 95 % interval of the difference of their seed means
-# (each seed's test mean is one observation: the seeds, not the episodes of one trained network, are the
-# independent repeats), by Welch's t, which allows the two networks different spreads and needs no
-# equal seed counts. With 3 seeds a bootstrap over seeds has only 10 distinct resamples, too few for an
-# interval, so Welch's t it is. A point claim (28.5 m/s) is consistent when it lies in the t interval
-# of the seed mean.
-
-LEVEL = 0.95
-
-
-def _t_cdf(x: float, df: float) -> float:
-    """Student's t distribution function at x >= 0: 1/2 plus the density's integral from 0 to x, by
-    Simpson's rule on 4,000 intervals (no SciPy)."""
-    log_norm = math.lgamma((df + 1) / 2) - math.lgamma(df / 2) - 0.5 * math.log(df * math.pi)
-    t = np.linspace(0.0, x, 4001)
-    density = np.exp(log_norm - (df + 1) / 2 * np.log1p(t * t / df))
-    h = x / 4000
-    return 0.5 + h / 3 * (density[0] + density[-1] + 4 * density[1:-1:2].sum() + 2 * density[2:-1:2].sum())
-
-
-def t_quantile(p: float, df: float) -> float:
-    """The p-quantile (0.5 < p < 1) of Student's t with df degrees of freedom (any real df > 0), by
-    bisection on _t_cdf to 1e-10."""
-    low, high = 0.0, 1.0
-    while _t_cdf(high, df) < p:
-        high *= 2
-    while high - low > 1e-10:
-        middle = (low + high) / 2
-        low, high = (middle, high) if _t_cdf(middle, df) < p else (low, middle)
-    return (low + high) / 2
-
-
-def mean_interval(values) -> tuple[float, float, float]:
-    """(mean, low, high): the LEVEL t interval of the mean of `values` (sample std, ddof 1)."""
-    values = np.asarray(values, dtype=float)
-    mean = float(values.mean())
-    if len(values) < 2:
-        return mean, -math.inf, math.inf
-    half = t_quantile((1 + LEVEL) / 2, len(values) - 1) * values.std(ddof=1) / math.sqrt(len(values))
-    return mean, mean - half, mean + half
-
-
-def welch_interval(a, b) -> tuple[float, float, float]:
-    """(difference, low, high): mean(a) - mean(b) and its LEVEL interval by Welch's t (each sample's own
-    variance, ddof 1; Welch-Satterthwaite degrees of freedom). Samples without spread give the point."""
-    a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
-    difference = float(a.mean() - b.mean())
-    if len(a) < 2 or len(b) < 2:
-        return difference, -math.inf, math.inf
-    va, vb = a.var(ddof=1) / len(a), b.var(ddof=1) / len(b)
-    if va + vb == 0:
-        return difference, difference, difference
-    df = (va + vb) ** 2 / (va ** 2 / (len(a) - 1) + vb ** 2 / (len(b) - 1))
-    half = t_quantile((1 + LEVEL) / 2, df) * math.sqrt(va + vb)
-    return difference, difference - half, difference + half
-
-
-def direction_verdict(low: float, high: float) -> str:
-    """A difference the paper says is positive: confirmed when its interval lies above 0, contradicted when
-    below, inconclusive when it holds 0."""
-    return "confirmed" if low > 0 else "contradicted" if high < 0 else "inconclusive"
-
-
-def combined_verdict(verdicts: list[str]) -> str:
-    """A claim of several parts: confirmed when every part is, contradicted when any part is, else inconclusive."""
-    if all(v == "confirmed" for v in verdicts):
-        return "confirmed"
-    return "contradicted" if "contradicted" in verdicts else "inconclusive"
-
-
 # -- the paper's claims about the comparison (§III-B: training, test), the ablations (§III-C), and the
 # conclusion's summary of them --------------------------------------------------------------------------
 
@@ -412,34 +435,44 @@ def _parts_claim(parts: list[dict]) -> tuple[str, str, str]:
     return "; ".join(p["text"] for p in parts), verdict, why
 
 
-def claims(numbers: dict, cells: dict, budget: grid.Budget, fixed: dict | None = None) -> list[dict]:
+def claims(numbers: dict, cells: dict, budget: grid.Budget, fixed: dict | None = None,
+           durations: dict = TABLES_DURATIONS, seeds: dict | None = None, judge_on: dict | None = None) -> list[dict]:
     """Every claim of the paper about the comparison, the ablations and its conclusion, judged on cells that
     have all the budget's seeds (scalability: its scalability seeds). Each: scenario, claim, paper (its
     number, and where the paper contradicts itself, which reading is judged), ours (each difference with
     its 95 % interval, Welch's t over seeds), verdict (confirmed, contradicted, inconclusive, not testable at
     this budget; or not testable yet while a cell lacks seeds), why. fixed: fixed_policy_runs(); a verdict
-    on cells holding such runs names them."""
+    on cells holding such runs names them. durations, seeds: comparison_cells()' episode lengths and full
+    cells' seed counts per scenario (default: the tables grid's). judge_on: scenario -> the group whose rows
+    judge its claims in place of "main" ("own-best": each network at its own best); while those cells
+    lack seeds, the claim waits and its why gives the shared preset's verdict meanwhile."""
     rows_out = []
-    seeds, scalability_seeds = len(budget.seeds), budget.scalability_seeds or len(budget.seeds)
+    judge_on = judge_on or {}
+    seeds = seeds or dict.fromkeys(envs.SCENARIOS, len(budget.seeds))
+    scalability_seeds = budget.scalability_seeds or len(budget.seeds)
 
-    def waiting_for(rows: dict, keys, full: int, label) -> str:
-        missing = [f"{label(k)} ({rows[k]['seeds'] if k in rows else 0} of {full} seeds)"
-                   for k in keys if k not in rows or rows[k]["seeds"] < full]
+    def waiting_for(rows: dict, keys, full, label) -> str:
+        """full: the seeds a cell needs, or a function of its key giving them."""
+        need = full if callable(full) else (lambda key: full)
+        missing = [f"{label(k)} ({rows[k]['seeds'] if k in rows else 0} of {need(k)} seeds)"
+                   for k in keys if k not in rows or rows[k]["seeds"] < need(k)]
         return "waiting for " + ", ".join(missing) if missing else ""
 
-    def judge_when_full(scenario, claim, paper, rows, keys, full, label, judge):
+    def judge_when_full(scenario, claim, paper, rows, keys, full, label, judge, meanwhile=None):
+        """meanwhile(): a sentence added to a waiting claim's why (or "")."""
         waiting = waiting_for(rows, keys, full, label)
         if waiting:
             rows_out.append(dict(scenario=scenario, claim=claim, paper=paper, ours="",
-                                 verdict="not testable yet", why=waiting))
+                                 verdict="not testable yet", why=waiting + (meanwhile() if meanwhile else "")))
             return
         ours, verdict, why = judge(rows)
         rows_out.append(dict(scenario=scenario, claim=claim, paper=paper, ours=ours, verdict=verdict, why=why))
 
-    def add(scenario, claim, paper, group, models, judge, cell_scenarios=None):
+    def add(scenario, claim, paper, group, models, judge, cell_scenarios=None, _shared=False):
         scenarios = cell_scenarios or [scenario]
+        groups = {s: group if _shared or group != "main" else judge_on.get(s, group) for s in scenarios}
         playing = [run for run in (fixed or {}).get("runs", [])
-                   if run["group"] == group and run["env"] in scenarios and run["model"] in models]
+                   if run["group"] == groups.get(run["env"]) and run["env"] in scenarios and run["model"] in models]
 
         def judge_and_name_fixed_runs(rows):
             ours, verdict, why = judge(rows)
@@ -448,17 +481,29 @@ def claims(numbers: dict, cells: dict, budget: grid.Budget, fixed: dict | None =
                     " play a fixed policy, episode for episode"
             return ours, verdict, why
         if cell_scenarios:  # a claim over several scenarios: rows keyed (scenario, model)
-            rows = {(s, m): numbers.get(f"{group}/{s}", {})[m] for s in scenarios for m in models
-                    if m in numbers.get(f"{group}/{s}", {})}
+            rows = {(s, m): numbers.get(f"{groups[s]}/{s}", {})[m] for s in scenarios for m in models
+                    if m in numbers.get(f"{groups[s]}/{s}", {})}
             keys = [(s, m) for s in scenarios for m in models]
             label = lambda key: f"{_name(key[1])} ({key[0]})"  # noqa: E731
+            full = lambda key: seeds[key[0]]  # noqa: E731
         else:
-            rows, keys, label = numbers.get(f"{group}/{scenario}", {}), models, _name
-        judge_when_full(scenario, claim, paper, rows, keys, seeds, label, judge_and_name_fixed_runs)
+            rows, keys, label = numbers.get(f"{groups[scenario]}/{scenario}", {}), models, _name
+            full = seeds[scenario]
+
+        def meanwhile() -> str:
+            """While the own-best cells wait: the claim judged on the shared preset's rows, if they are full."""
+            if _shared or all(g == group for g in groups.values()):
+                return ""
+            add(scenario, claim, paper, group, models, judge, cell_scenarios, _shared=True)
+            shared = rows_out.pop()
+            if shared["verdict"] == "not testable yet":
+                return ""
+            return (f"; meanwhile at the shared preset: {shared['verdict']}" + (f", {shared['ours']}" if shared["ours"] else ""))
+        judge_when_full(scenario, claim, paper, rows, keys, full, label, judge_and_name_fixed_runs, meanwhile)
 
     dp, ego, ds, lf = "decision_perceiver", "ego_attention", "deepset", "lffds"
-    eleven = "" if TABLES_DURATIONS["roundabout"] == envs.DURATION["roundabout"] else \
-        f" (judged on highway-env's own {TABLES_DURATIONS['roundabout']} s roundabout)"
+    eleven = "" if durations["roundabout"] == envs.DURATION["roundabout"] else \
+        f" (judged on highway-env's own {durations['roundabout']} s roundabout)"
 
     # -- highway (§III-B, Table I)
     def first_evaluation(rows):
@@ -523,14 +568,19 @@ def claims(numbers: dict, cells: dict, budget: grid.Budget, fixed: dict | None =
         "DeepSet 5 % faster, but Table III has DeepSet slower (9.77); judged as Table III has it: LFFDS faster",
         "main", [dp, ds, lf], roundabout)
 
+    long_models = [_name(m) for m in MODELS if ("3e6", "roundabout", m) in cells]  # long_roundabout_cells()
+    long_runs = ("these runs end at 1e5; of the 3e6-step runs, one seed each (Fig. 3's last panel), "
+                 + (f"{', '.join(long_models)} {'has' if len(long_models) == 1 else 'have'} run so far"
+                    if long_models else "none has run yet"))
+    paper_settings = "main" if durations["roundabout"] == envs.DURATION["roundabout"] else "paper-settings"
+
     def constant(rows):
-        return ("", "not testable at this budget",
-                "nearly constant through 3e6 steps of training; these runs end at 1e5")
+        return ("", "not testable at this budget", "nearly constant through 3e6 steps of training; " + long_runs)
     add("roundabout", "At the paper's settings DeepSet and LFFDS keep a nearly constant velocity through "
-        "training", "Fig. 3 (3e6 steps)", "paper-settings", [ds, lf], constant)
+        "training", "Fig. 3 (3e6 steps)", paper_settings, [ds, lf], constant)
 
     def top_at_3e6(rows):
-        return ("", "not testable at this budget", "a claim about 3e6 steps; these runs end at 1e5")
+        return ("", "not testable at this budget", "a claim about 3e6 steps; " + long_runs)
     add("roundabout", "DecisionPerceiver and Ego-attention reach the highest and second-highest velocities at "
         "3e6 steps", "Fig. 3. The paper contradicts itself: Table III has LFFDS fastest (10.07 against 9.95 "
         "and 9.33 m/s)", "main", [dp, ego], top_at_3e6)
@@ -542,13 +592,14 @@ def claims(numbers: dict, cells: dict, budget: grid.Budget, fixed: dict | None =
         part = _part(rows, "nine", "five", "return", label=lambda a: f"{a} actions")
         return part["text"], part["verdict"], "Welch's t over seeds on the test return"
     judge_when_full(scenario, "Nine actions give a higher accumulated reward than five", "Fig. 5",
-                    numbers.get("actions", {}), ["nine", "five"], seeds, lambda a: f"{a} actions", higher_return)
+                    numbers.get("actions", {}), ["nine", "five"], seeds[scenario], lambda a: f"{a} actions",
+                    higher_return)
 
     def steadier(rows):
         return ("", "not testable at this budget",
                 "spikes every 2e5 steps cannot show within 1e5 steps of training")
     judge_when_full(scenario, "Nine actions train more steadily; five show downward spikes every 2e5 steps",
-                    "Fig. 5", numbers.get("actions", {}), ["nine", "five"], seeds, lambda a: f"{a} actions",
+                    "Fig. 5", numbers.get("actions", {}), ["nine", "five"], seeds[scenario], lambda a: f"{a} actions",
                     steadier)
 
     ms = [str(m) for m in budget.max_vehicles_grid]
@@ -660,7 +711,7 @@ def fixed_policy_runs(cells: dict, path: Path = FLOORS_BY_SEED) -> dict:
         return {}
     found = []
     for (group, env, model), run_dirs in sorted(cells.items()):
-        if group not in ("main", "paper-settings"):
+        if group not in ("main", "own-best", "paper-settings"):
             continue
         for run_dir in run_dirs:
             test = json.loads((run_dir / "test.json").read_text())
@@ -688,7 +739,7 @@ def fixed_policy_sentence(found: dict) -> str:
 
 
 def _where(run: dict) -> str:
-    return run["env"] + (" at the paper's settings" if run["group"] == "paper-settings" else "")
+    return run["env"] + {"paper-settings": " at the paper's settings", "own-best": " at its own best"}.get(run["group"], "")
 
 
 def _fixed_runs_named(runs: list[dict]) -> str:
@@ -700,6 +751,22 @@ def _fixed_runs_named(runs: list[dict]) -> str:
     return "; ".join(", ".join(f"{model} seed{'s' if len(seeds) > 1 else ''} {', '.join(map(str, sorted(seeds)))}"
                                for model, seeds in models.items()) + f" ({policies})"
                      for policies, models in groups.items())
+
+
+def own_best_sentence(chosen: dict, cells: dict, budget: grid.Budget) -> str:
+    """How far bench/own_best.py is: the settings chosen and the cells with all seeds ("" without it)."""
+    if not chosen:
+        return ""
+    pairs = [(s, m) for s, models in chosen.items() for m in models]
+    picked = [(s, m) for s, m in pairs if chosen[s][m] is not None]
+    full = [(s, m) for s, m in picked if len(cells.get(("own-best", s, m), [])) == len(budget.seeds)]
+    names = "; ".join(f"{s} " + ", ".join(f"{_name(m)} `{chosen[s][m]}`" for m in chosen[s] if chosen[s][m])
+                      for s in chosen if any(chosen[s].values()))
+    return (f"Each network at its own best (`bench/own_best.py`: the candidates paper, short-horizon and highway "
+            f"at seed 0, the best mean return of the last two evaluations, on evaluation episodes): "
+            f"{len(picked)} of {len(pairs)} settings chosen" + (f" ({names})" if names else "")
+            + f", {len(full)} of them on all {len(budget.seeds)} seeds; the highway and intersection claims are "
+            f"judged on these rows.")
 
 
 def finished_count(cells: dict) -> int:
@@ -738,15 +805,23 @@ def readme_block(found: dict, budget: grid.Budget, figures: dict[str, str]) -> s
     """The results section the README shows, from results(): how far the grid is, Tables I-III and Fig. 3,
     the ablations and their figures, the claims. `figures`: file name -> path relative to the README."""
     table, ablations = found["table"], found["ablations"]
-    done = finished_count(found["cells"])
+    done = finished_count({key: runs for key, runs in found["cells"].items() if key[0] != "own-best"})
     specs = grid.build_grid(budget)
     episodes = "/".join(str(n) for n in sorted({grid.test_episodes_for(spec, budget) for spec in specs}))
-    intro = (f"Finished so far: {done} of the `{budget.name}` budget's {len(specs)} runs. Each row: mean ± sample "
+    runs = f"the `{budget.name}` budget's {len(specs)} runs"
+    if found["durations"]["roundabout"] == envs.DURATION["roundabout"]:  # the roundabout from the 20 s grid
+        specs = [s for s in specs if not (s.env == "roundabout" and set(s.groups) <= {"main", "paper-settings"})]
+        total = len(specs) + len(MODELS) * len(ROUNDABOUT_SEEDS)
+        runs = (f"{total} runs (the `{budget.name}` budget's, with the roundabout on the paper's "
+                f"{envs.DURATION['roundabout']} s episode: {len(ROUNDABOUT_SEEDS)} seeds per network at the paper's "
+                f"settings)")
+    intro = (f"Finished so far: {done} of {runs}. Each row: mean ± sample "
              f"std (ddof 1) across seeds (one seed: its mean alone) of each seed's test mean ({episodes} greedy episodes, "
              f"their env seeds from {evaluate.TEST_SEED_OFFSET} + the training seed on); best bold, second "
              f"underlined, among ours; the paper's value (500 episodes after 1e6 steps, 3e6 on the roundabout) "
-             f"beside it. " + floors_sentence() + " " + fixed_policy_sentence(found["fixed"]))
-    intro += " " + training_times_sentence(found["times"])
+             f"beside it. " + floors_sentence(durations=found["durations"]) + " " + fixed_policy_sentence(found["fixed"]))
+    intro += " " + own_best_sentence(found.get("chosen", {}), found["cells"], budget) + " " + \
+        training_times_sentence(found["times"])
     lines = [README_BEGIN, "", *textwrap.wrap(intro, 100), "", (table or "No comparison run has finished yet.").strip(), ""]
 
     def figure(name: str, caption: str) -> None:
@@ -773,16 +848,26 @@ def readme_block(found: dict, budget: grid.Budget, figures: dict[str, str]) -> s
     return "\n".join(lines)
 
 
-def results(grid_dir: Path, budget: grid.Budget) -> dict:
-    """Everything comparison.py writes, computed from the grid's finished runs."""
-    cells = finished_runs(grid_dir, budget)
-    table, numbers = comparison_tables(cells)
+def results(grid_dir: Path, budget: grid.Budget, roundabout_grid: Path | None = None,
+            own_best_dir: Path | None = None) -> dict:
+    """Everything comparison.py writes, computed from the grid's finished runs; with roundabout_grid (the
+    20 s grid, ROUNDABOUT_GRID) the roundabout from its runs, and the 3e6-step roundabout runs beside; with
+    own_best_dir (bench/own_best.py's OUT) each network at its own best on highway-v0 and the
+    intersection, the rows the claims there are judged on."""
+    cells, durations, seeds = comparison_cells(grid_dir, budget, roundabout_grid)
+    chosen, judge_on = {}, {}
+    if own_best_dir is not None:
+        best, chosen = own_best_cells(own_best_dir, grid_dir, budget)
+        cells.update(best)
+        judge_on = dict.fromkeys(own_best.SCENARIOS, "own-best")
+    long = long_roundabout_cells() if roundabout_grid is not None else {}
+    table, numbers = comparison_tables(cells, durations, chosen)
     ablations, ablation_numbers = ablation_tables(cells, budget)
     fixed = fixed_policy_runs(cells)
-    judged = claims({**numbers, **ablation_numbers}, cells, budget, fixed)
-    return {"cells": cells, "table": table, "numbers": numbers, "ablations": ablations,
-            "ablation_numbers": ablation_numbers, "claims": judged, "claims_md": claims_table(judged),
-            "times": training_times(cells), "fixed": fixed}
+    judged = claims({**numbers, **ablation_numbers}, {**cells, **long}, budget, fixed, durations, seeds, judge_on)
+    return {"cells": cells, "long": long, "durations": durations, "seeds": seeds, "chosen": chosen, "table": table,
+            "numbers": numbers, "ablations": ablations, "ablation_numbers": ablation_numbers, "claims": judged,
+            "claims_md": claims_table(judged), "times": training_times(cells), "fixed": fixed}
 
 
 def readme_figures(out: Path) -> dict[str, str]:
@@ -803,6 +888,13 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--grid", type=Path, default=ROOT / "bench" / "results" / "tables",
                         help="the grid's OUT folder")
+    parser.add_argument("--own-best", type=Path, default=own_best.OUT,
+                        help="bench/own_best.py's OUT: each network at its own best on highway-v0 and the "
+                             "intersection, the claims' rows there (default bench/results/own_best; 'none': the "
+                             "shared preset's rows)")
+    parser.add_argument("--roundabout-grid", type=Path, default=ROUNDABOUT_GRID,
+                        help="the paper's 20 s roundabout grid, read for Table III in place of --grid's roundabout "
+                             "(default bench/results/tables_20s; 'none': --grid's own)")
     parser.add_argument("--out", type=Path, default=None, help="where to write (default: the grid folder)")
     parser.add_argument("--readme", action="store_true",
                         help="also rewrite README.md's results block (OUT must be inside the repository)")
@@ -814,7 +906,11 @@ def main(argv=None) -> int:
         parser.error(f"--readme: OUT {out} is outside the repository {ROOT}, so the README cannot show its figures")
     out.mkdir(parents=True, exist_ok=True)
     budget = grid.BUDGETS["tables"]
-    found = results(args.grid, budget)
+    roundabout_grid = None if str(args.roundabout_grid) == "none" else args.roundabout_grid
+    if roundabout_grid is not None and not (roundabout_grid / "runs").is_dir():
+        parser.error(f"--roundabout-grid {roundabout_grid}: no runs/ folder there (or 'none' for --grid's own)")
+    own_best_dir = None if str(args.own_best) == "none" else args.own_best
+    found = results(args.grid, budget, roundabout_grid, own_best_dir)
     cells, ablation_numbers = found["cells"], found["ablation_numbers"]
     (out / "comparison.md").write_text(found["table"] + "\n")
     (out / "ablations.md").write_text((found["ablations"] or "No action-set or scalability run has finished yet.")
@@ -824,7 +920,7 @@ def main(argv=None) -> int:
                     "training_minutes": found["times"], "fixed_policy_runs": found["fixed"]}, indent=2) + "\n")
     (out / "claims.md").write_text(found["claims_md"] + "\n")
     plot_ablations(cells, ablation_numbers, budget, out)
-    figure = plot_fig3(cells, out / "fig3_velocity.png")
+    figure = plot_fig3({**cells, **found["long"]}, out / "fig3_velocity.png", found["durations"])
     if args.readme:
         readme = ROOT / "README.md"
         block = readme_block(found, budget, readme_figures(out))
