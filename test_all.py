@@ -5241,6 +5241,32 @@ def test_the_readme_status_bullets_quote_the_complete_cells():
         assert set(numbers) <= allowed, f"{scenario}: {sorted(set(numbers) - allowed)} are no cell's mean"
 
 
+def test_the_readme_status_counts_the_files_each_committed_grid_run_has():
+    """The Status paragraph says how many of the tables grid's runs have train.csv and machine.json, per
+    scenario the runs without them; Table III's and own_best's finished runs have all five files."""
+    tracked = subprocess.run(["git", "ls-files", "bench/results"], cwd=ROOT, capture_output=True, text=True)
+    files = set(tracked.stdout.split())
+    if not files:
+        pytest.skip("not a git checkout")
+    runs = sorted({path.split("/")[4] for path in files if path.startswith("bench/results/tables/runs/")})
+    has = {name: sum(f"bench/results/tables/runs/{run}/{name}" in files for run in runs)
+           for name in ("args.json", "eval.csv", "test.json", "train.csv", "machine.json")}
+    readme = " ".join((ROOT / "README.md").read_text().split())
+    per_env = {env: [r for r in runs if r.startswith(env + "__")] for env in ("roundabout", "intersection", "highway")}
+    assert (f"The grid's {len(runs)} runs: {len(per_env['roundabout'])} on the roundabout, "
+            f"{len(per_env['intersection'])} on the intersection, {len(per_env['highway'])} on highway-v0") in readme
+    assert has["args.json"] == has["eval.csv"] == has["test.json"] == len(runs)
+    assert f"{has['train.csv']} have `train.csv` and {has['machine.json']} `machine.json`" in readme
+    lacking = {env: sum(f"bench/results/tables/runs/{r}/train.csv" not in files for r in rs) for env, rs in per_env.items()}
+    assert (f"all {lacking['roundabout']} roundabout runs, {lacking['intersection']} on the intersection, "
+            f"{lacking['highway']} on the highway") in readme
+    for folder in ("bench/results/tables_20s", "bench/results/own_best"):
+        finished = {path.rsplit("/", 1)[0] for path in files if path.startswith(folder) and path.endswith("/test.json")}
+        for run in finished:
+            assert all(f"{run}/{name}" in files for name in has), run
+    assert "Table III's runs (`bench/results/tables_20s`) and `bench/results/own_best`'s have all five" in readme
+
+
 def test_the_readme_glance_tables_are_the_committed_files():
     """README.md's "Results at a glance" is bench/glance.py's rendering of the committed test.json and
     floors.json files: a number typed or edited by hand fails here."""
