@@ -22,7 +22,8 @@ Budgets:
   tables  the README's "Reproducing the paper": seeds 0 1 2; roundabout (1e5 steps) and intersection (2e5)
           with short-horizon, highway-v0 (1e5) with highway; the roundabout also at the paper's settings;
           the ablations on highway-v0, scalability with 2 seeds.
---preset sets one preset for every main run.
+--preset sets one preset for every main run (and drops the budget's second comparison at the
+paper's settings).
 A run shared by two groups (e.g. nine actions with the default M) is trained once.
 
 Every run is an ordinary train.py run directory under OUT/runs/<name>/, so it is independent and
@@ -600,7 +601,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--preset", choices=tuple(train.PRESETS), default=None,
                         help="one train.py preset for every main run, instead of the budget's (paper: paper; "
                              "small and tables: short-horizon on roundabout and intersection, highway on highway "
-                             "and highway-fast)")
+                             "and highway-fast), and no second comparison at the paper's settings")
     parser.add_argument("--train-args", default="", help="extra train.py flags for every new run, e.g. '--hidden 64'")
     parser.add_argument("--simulator", choices=envs.SIMULATORS, default=None,
                         help="train.py --simulator for every new run (default: train.py's, fast; the same "
@@ -643,8 +644,9 @@ def budget_from_args(args) -> Budget:
             changes[name] = getattr(args, name)
     if args.eval_every is not None:
         changes["eval_every"] = every(args.eval_every)
-    if args.preset is not None:
+    if args.preset is not None:  # one setting for every run: no second comparison at the paper's settings
         changes["presets"] = dict.fromkeys(budget.presets, args.preset)
+        changes["paper_settings_scenarios"] = ()
     return Budget(**{**asdict(budget), **changes})
 
 

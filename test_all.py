@@ -5003,13 +5003,17 @@ def test_own_best_chooses_each_networks_setting_on_its_evaluation_returns_and_pl
     assert (f"python grid.py --budget tables --scenarios highway --models decision_perceiver --preset highway "
             f"--seeds 1 2 --no-ablations --out {tables}") in commands
     assert not any("--models lffds --preset paper" in c for c in commands)  # done already
+    # the roundabout's check: its paper settings are Table III's 20 s runs, never the tables grid's 11 s ones
+    assert own_best.candidate_dir(out, "roundabout", "paper", tables, tmp_path / "20s") == tmp_path / "20s"
+    assert own_best.candidate_dir(out, "roundabout", "short-horizon", tables) == out / "roundabout" / "short-horizon"
     # every command is one grid.py accepts, and it names runs where select() looks for them
     for command in commands:
         argv = shlex.split(command)[2:]
         args = grid.parse_args(argv)
         specs = grid.build_grid(grid.budget_from_args(args), seeds=args.seeds, scenarios=args.scenarios,
                                 models=args.models, ablations=args.ablations)
-        assert all(spec.name == grid.RunSpec(spec.env, spec.model, seed=spec.seed).name for spec in specs)
+        assert all(spec.name == grid.RunSpec(spec.env, spec.model, seed=spec.seed).name for spec in specs), command
+        assert all(spec.groups == ("main",) for spec in specs), command  # --preset: no paper-settings copies
 
 
 def test_a_verdict_in_the_readme_is_its_interval_recomputed_from_the_committed_test_files():

@@ -96,7 +96,10 @@ def main() -> int:
     record = {"command": "python bench/bench_versions.py " + " ".join(sys.argv[1:]),
               "reference": args.reference, "steps_per_run": steps,
               "machine": {"cpus": os.cpu_count(), "processor": platform.processor() or platform.machine(),
-                          "python": platform.python_version(), "torch": torch.__version__},
+                          "python": platform.python_version(), "torch": torch.__version__,
+                          # both sides inherit it: on an AVX-512 CPU "X86_V4 AVX512_ICL AVX512_SPR" lets the
+                          # compiled frames run (docs/fastsim.md), for the reference and the current code alike
+                          "NPY_DISABLE_CPU_FEATURES": os.environ.get("NPY_DISABLE_CPU_FEATURES")},
               "summary": summary, "measurements": measurements}
     checkpoint.write_atomic(args.out, json.dumps(record, indent=2) + "\n")
     print(f"saved {args.out}")

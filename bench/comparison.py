@@ -140,18 +140,20 @@ def comparison_cells(grid_dir: Path, budget: grid.Budget, roundabout_grid: Path 
     return cells, durations, seeds
 
 
-def own_best_cells(out: Path, tables: Path, budget: grid.Budget) -> tuple[dict, dict]:
+def own_best_cells(out: Path, tables: Path, budget: grid.Budget, tables_20s: Path | None = None) -> tuple[dict, dict]:
     """Each network at its own best setting (bench/own_best.py: chosen on evaluation episodes among the same
-    candidates for every network) on highway-v0 and the intersection: ("own-best", scenario, model) cells of
-    the chosen setting's finished runs on the budget's seeds, and the choices {scenario: {model: preset or
-    None while a candidate is unfinished}}."""
+    candidates for every network) on highway-v0 and the intersection, and with tables_20s (Table III's grid)
+    the roundabout's check: ("own-best", scenario, model) cells of the chosen setting's finished runs on the
+    budget's seeds, and the choices {scenario: {model: preset or None while a candidate is unfinished}}."""
     cells, chosen = {}, {}
-    for scenario, models in own_best.select(out, tables).items():
+    for scenario, models in own_best.select(out, tables, tables_20s or out / "no 20 s grid").items():
+        if scenario == "roundabout" and tables_20s is None:
+            continue
         for model, row in models.items():
             chosen.setdefault(scenario, {})[model] = preset = row["chosen"]
             if preset is None:
                 continue
-            folder = own_best.candidate_dir(out, scenario, preset, tables)
+            folder = own_best.candidate_dir(out, scenario, preset, tables, tables_20s)
             runs = [own_best.candidate_run(folder, scenario, model, seed) for seed in budget.seeds]
             runs = [d for d, seed in zip(runs, budget.seeds)
                     if grid.tested_in_full(grid.RunSpec(scenario, model, seed=seed), budget, d)]
@@ -766,7 +768,8 @@ def own_best_sentence(chosen: dict, cells: dict, budget: grid.Budget) -> str:
             f"at seed 0, the best mean return of the last two evaluations, on evaluation episodes): "
             f"{len(picked)} of {len(pairs)} settings chosen" + (f" ({names})" if names else "")
             + f", {len(full)} of them on all {len(budget.seeds)} seeds; the highway and intersection claims are "
-            f"judged on these rows.")
+            f"judged on these rows" + ("; the roundabout's is a check, Table III keeping the paper's settings."
+                                        if "roundabout" in chosen else "."))
 
 
 def finished_count(cells: dict) -> int:
@@ -857,9 +860,9 @@ def results(grid_dir: Path, budget: grid.Budget, roundabout_grid: Path | None = 
     cells, durations, seeds = comparison_cells(grid_dir, budget, roundabout_grid)
     chosen, judge_on = {}, {}
     if own_best_dir is not None:
-        best, chosen = own_best_cells(own_best_dir, grid_dir, budget)
+        best, chosen = own_best_cells(own_best_dir, grid_dir, budget, roundabout_grid)
         cells.update(best)
-        judge_on = dict.fromkeys(own_best.SCENARIOS, "own-best")
+        judge_on = dict.fromkeys(own_best.JUDGED, "own-best")
     long = long_roundabout_cells() if roundabout_grid is not None else {}
     table, numbers = comparison_tables(cells, durations, chosen)
     ablations, ablation_numbers = ablation_tables(cells, budget)

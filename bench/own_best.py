@@ -5,10 +5,12 @@
 
 The `tables` grid gave every network DecisionPerceiver's preset (chosen on DecisionPerceiver alone). Here
 every network gets the same candidates, the paper's settings, `short-horizon` and `highway`, at the
-`tables` budget with seed 0, on highway-v0 and the intersection:
+`tables` budget with seed 0, on highway-v0 and the intersection, and as a check on the paper's 20 s
+roundabout, where the paper's settings are the shared setting of Table III:
 
   candidates   OUT/<scenario>/<preset>/runs/<run>   (grid.py --budget tables --preset P --seeds 0), except
-               the `tables` grid's own preset, whose seed-0 runs are reused from bench/results/tables
+               the shared setting's, whose seed-0 runs are reused: the `tables` grid's own preset from
+               bench/results/tables, the roundabout's paper settings from bench/results/tables_20s
   the rule     a candidate's score is the mean of its last two evaluations' return (eval.csv: greedy
                episodes on seeds + 10000 on, never the test seeds); the highest wins, a tie going to the
                earlier of CANDIDATES. Test episodes are not read.
@@ -33,13 +35,19 @@ import grid  # noqa: E402
 
 OUT = ROOT / "bench" / "results" / "own_best"
 TABLES = ROOT / "bench" / "results" / "tables"
+TABLES_20S = ROOT / "bench" / "results" / "tables_20s"  # Table III: the 20 s roundabout at the paper's settings
 CANDIDATES = ("paper", "short-horizon", "highway")  # the order also breaks ties
-SCENARIOS = ("highway", "intersection")
+SCENARIOS = ("highway", "intersection", "roundabout")
+JUDGED = ("highway", "intersection")  # whose claims are judged on the own-best rows; the roundabout is a check
 LAST_EVALUATIONS = 2
 
 
-def candidate_dir(out: Path, scenario: str, preset: str, tables: Path = TABLES) -> Path:
-    """The grid folder of one candidate: the tables grid itself for the preset it gave every network."""
+def candidate_dir(out: Path, scenario: str, preset: str, tables: Path = TABLES, tables_20s: Path = TABLES_20S) -> Path:
+    """The grid folder of one candidate: the shared setting's own grid where it ran already (the tables grid
+    for the preset it gave every network; Table III's grid for the roundabout's paper settings, the tables
+    grid's roundabout being highway-env's 11 s task)."""
+    if scenario == "roundabout":
+        return tables_20s if preset == "paper" else out / scenario / preset
     if preset == grid.BUDGETS["tables"].presets[scenario]:
         return tables
     return out / scenario / preset
@@ -59,20 +67,20 @@ def score(run_dir: Path, scenario: str) -> float | None:
     return sum(float(r["return_mean"]) for r in last) / len(last)
 
 
-def select(out: Path = OUT, tables: Path = TABLES) -> dict:
+def select(out: Path = OUT, tables: Path = TABLES, tables_20s: Path = TABLES_20S) -> dict:
     """{scenario: {model: {"scores": {preset: score or None}, "chosen": preset or None, "runs": folder}}}:
     chosen once every candidate is scored."""
     found = {}
     for scenario in SCENARIOS:
         for model in grid.MODELS:
-            scores = {p: score(candidate_run(candidate_dir(out, scenario, p, tables), scenario, model), scenario)
-                      for p in CANDIDATES}
+            scores = {p: score(candidate_run(candidate_dir(out, scenario, p, tables, tables_20s), scenario, model),
+                               scenario) for p in CANDIDATES}
             chosen = None
             if all(s is not None for s in scores.values()):
                 chosen = max(CANDIDATES, key=lambda p: (scores[p], -CANDIDATES.index(p)))
             found.setdefault(scenario, {})[model] = {
                 "scores": scores, "chosen": chosen,
-                "runs": _shown(candidate_dir(out, scenario, chosen, tables)) if chosen else None}
+                "runs": _shown(candidate_dir(out, scenario, chosen, tables, tables_20s)) if chosen else None}
     return found
 
 
@@ -80,24 +88,24 @@ def _shown(path: Path) -> str:
     return str(path.relative_to(ROOT)) if path.resolve().is_relative_to(ROOT) else str(path)
 
 
-def plan(out: Path = OUT, tables: Path = TABLES) -> list[str]:
+def plan(out: Path = OUT, tables: Path = TABLES, tables_20s: Path = TABLES_20S) -> list[str]:
     """The grid.py commands still to run: the missing candidates, then the chosen settings' seeds 1-2."""
     commands = []
-    chosen = select(out, tables)
+    chosen = select(out, tables, tables_20s)
 
     def command(scenario, models, preset, seeds, folder):
         return shlex.join(["python", "grid.py", "--budget", "tables", "--scenarios", scenario, "--models", *models,
                            "--preset", preset, "--seeds", *map(str, seeds), "--no-ablations", "--out", _shown(folder)])
     for scenario in SCENARIOS:
         for preset in CANDIDATES:
-            folder = candidate_dir(out, scenario, preset, tables)
+            folder = candidate_dir(out, scenario, preset, tables, tables_20s)
             missing = [m for m in grid.MODELS if score(candidate_run(folder, scenario, m), scenario) is None]
             if missing:
                 commands.append(command(scenario, missing, preset, [0], folder))
         for model, row in chosen[scenario].items():
             if row["chosen"] is None:
                 continue
-            folder = candidate_dir(out, scenario, row["chosen"], tables)
+            folder = candidate_dir(out, scenario, row["chosen"], tables, tables_20s)
             if any(score(candidate_run(folder, scenario, model, s), scenario) is None for s in (1, 2)):
                 commands.append(command(scenario, [model], row["chosen"], [1, 2], folder))
     return commands
