@@ -1865,6 +1865,24 @@ def test_weights_saved_under_the_old_name_of_the_policy_value_mlps_still_load():
                                                                                      "encoder.heads.y": 2}
 
 
+def test_table_threes_decision_perceiver_runs_repeat_the_duration_studys_20_second_runs():
+    """The duration was settled with `--env-config '{"duration": 20}'`; Table III's grid trains on today's
+    default `--env roundabout`. Same seeds, same task: the committed tests agree episode for episode."""
+    study = ROOT / "bench/results/roundabout_duration/d20/runs"
+    table = ROOT / "bench/results/tables_20s/runs"
+    compared = 0
+    for seed in (0, 1, 2):
+        name = f"roundabout__decision_perceiver__nine__mdefault__s{seed}"
+        if not (table / name / "test.json").is_file():
+            continue  # not run yet
+        old, new = (json.loads((d / name / "args.json").read_text()) for d in (study, table))
+        assert old["env_config"] == {"duration": 20} and old.get("duration") is None and new["duration"] == 20
+        tests = [json.loads((d / name / "test.json").read_text())["per_episode"] for d in (study, table)]
+        assert tests[0] == tests[1], seed
+        compared += 1
+    assert compared >= 1
+
+
 def test_the_roundabouts_duration_is_the_one_its_committed_evaluations_choose():
     """bench/roundabout_duration.py's table from the committed eval.csv files (evaluation episodes only):
     the same as committed, the one docs/design.md shows, and its choice is envs.DURATION's."""
