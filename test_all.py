@@ -4805,6 +4805,29 @@ def test_table_three_reads_the_20_second_grid_in_place_of_the_tables_grids_11_se
                                              "deepset": tmp_path / "not run"})
     assert list(long) == [("3e6", "roundabout", "decision_perceiver")]
     assert comparison.plot_fig3({**found["cells"], **long}, tmp_path / "fig3.png", found["durations"]).is_file()
+    # the 3e6 claims wait for every network's long run, then judge one run per network
+    assert [c["why"] for c in found["claims"] if "3e6" in c["claim"]] == [  # DecisionPerceiver's: the main command
+        "waiting for the tested 3e6-step runs of DeepSet, LFFDS, Ego-attention "
+        "(train.py's defaults on the roundabout, one seed, `--model` each)"]
+    rng = np.random.default_rng(0)
+    long = {}
+    for model, test_velocity, trend in (("deepset", 9.0, 0.0), ("lffds", 9.0, 1.0), ("ego_attention", 9.8, 0.0),
+                                        ("decision_perceiver", 10.0, 0.0)):
+        run_dir = tmp_path / "long" / model
+        run_dir.mkdir(parents=True)
+        for k in range(1, 31):  # 30 evaluations to 3e6 steps; LFFDS rises by 1 m/s per 1e6 steps
+            checkpoint.append_row(run_dir / "eval.csv", checkpoint.EVAL_FIELDS, {
+                "global_step": 100_000 * k, "velocity_mean": 9.0 + trend * k / 10 + rng.normal(0, 0.05)})
+        (run_dir / "test.json").write_text(json.dumps({"per_episode": {
+            "velocity": (test_velocity + rng.normal(0, 0.5, 500)).tolist()}}))
+        long[("3e6", "roundabout", model)] = [run_dir]
+    judged = {c["claim"]: c for c in comparison.claims(found["numbers"], {**found["cells"], **long}, budget,
+                                                        None, found["durations"], found["seeds"])}
+    assert judged["Ego-attention and DecisionPerceiver reach a steady state at 1.5e6 steps"]["verdict"] == "confirmed"
+    constant = judged["At the paper's settings DeepSet and LFFDS keep a nearly constant velocity through training"]
+    assert constant["verdict"] == "contradicted" and "velocity LFFDS, later − earlier evaluations: +1.49 m/s" in constant["ours"]
+    top = judged["DecisionPerceiver and Ego-attention reach the highest and second-highest velocities at 3e6 steps"]
+    assert top["verdict"] == "confirmed" and top["ours"].startswith("velocity DecisionPerceiver − DeepSet: +0.96 m/s")
     # without the 20 s grid the tables grid's own roundabout is read, labelled 11 s
     alone = comparison.results(tables, budget)
     assert alone["durations"]["roundabout"] == 11 and "main/roundabout" in alone["numbers"]
@@ -4897,7 +4920,7 @@ def test_the_claims_are_judged_only_on_full_cells_and_by_their_stated_rules(tmp_
     verdicts = [(c["scenario"], c["verdict"]) for c in claims]
     assert verdicts == [("highway", "contradicted")] + [("highway", "not testable yet")] * 4 + [
         ("intersection", "not testable yet")] * 2 + [("roundabout", "confirmed")] + [
-        ("roundabout", "not testable at this budget")] * 2 + [
+        ("roundabout", "not testable yet")] * 3 + [  # the 3e6 claims: no long run here
         ("highway", "not testable yet")] * 4 + [("all three", "not testable yet")] * 2, verdicts
     assert claims[0]["ours"].startswith("28.00 m/s [27.50, 28.50]") and "outside" in claims[0]["why"]
     assert claims[1]["why"] == "waiting for Ego-attention (1 of 3 seeds)"  # the full cell is not waited for

@@ -570,22 +570,48 @@ def claims(numbers: dict, cells: dict, budget: grid.Budget, fixed: dict | None =
         "DeepSet 5 % faster, but Table III has DeepSet slower (9.77); judged as Table III has it: LFFDS faster",
         "main", [dp, ds, lf], roundabout)
 
-    long_models = [_name(m) for m in MODELS if ("3e6", "roundabout", m) in cells]  # long_roundabout_cells()
-    long_runs = ("these runs end at 1e5; of the 3e6-step runs, one seed each (Fig. 3's last panel), "
-                 + (f"{', '.join(long_models)} {'has' if len(long_models) == 1 else 'have'} run so far"
-                    if long_models else "none has run yet"))
-    paper_settings = "main" if durations["roundabout"] == envs.DURATION["roundabout"] else "paper-settings"
+    # -- the roundabout at the paper's 3e6 steps: the long runs, one seed each (Fig. 3's last panel), not the
+    # 1e5 grid. One seed has no spread over seeds: these intervals are over one run's evaluations or test
+    # episodes, so they speak of that run, not of the network. They wait for every network's tested run.
+    long = {key[2]: cells[key][0] for key in cells if key[0] == "3e6"}
+    long_missing = [_name(m) for m in MODELS if m not in long or not (long[m] / "test.json").is_file()]
 
-    def constant(rows):
-        return ("", "not testable at this budget", "nearly constant through 3e6 steps of training; " + long_runs)
-    add("roundabout", "At the paper's settings DeepSet and LFFDS keep a nearly constant velocity through "
-        "training", "Fig. 3 (3e6 steps)", paper_settings, [ds, lf], constant)
+    def long_claim(claim, paper, judge):
+        if long_missing:
+            rows_out.append(dict(scenario="roundabout", claim=claim, paper=paper, ours="", verdict="not testable yet",
+                                 why="waiting for the tested 3e6-step runs of " + ", ".join(long_missing)
+                                     + " (train.py's defaults on the roundabout, one seed, `--model` each)"))
+        else:
+            ours, verdict, why = judge()
+            rows_out.append(dict(scenario="roundabout", claim=claim, paper=paper, ours=ours, verdict=verdict, why=why))
 
-    def top_at_3e6(rows):
-        return ("", "not testable at this budget", "a claim about 3e6 steps; " + long_runs)
-    add("roundabout", "DecisionPerceiver and Ego-attention reach the highest and second-highest velocities at "
-        "3e6 steps", "Fig. 3. The paper contradicts itself: Table III has LFFDS fastest (10.07 against 9.95 "
-        "and 9.33 m/s)", "main", [dp, ego], top_at_3e6)
+    def steady(models, start):
+        """Steady from `start` on: the later half of the run's evaluations minus the earlier half holds 0."""
+        parts = []
+        for m in models:
+            rows = [r for r in checkpoint.read_rows(long[m] / "eval.csv") if float(r["global_step"]) >= start]
+            v = np.array([float(r["velocity_mean"]) for r in rows])
+            difference, low, high = welch_interval(v[len(v) // 2:], v[:len(v) // 2])
+            parts.append((f"velocity {_name(m)}, later − earlier evaluations: {difference:+.2f} m/s "
+                          f"[{low:+.2f}, {high:+.2f}]", "confirmed" if low <= 0 <= high else "contradicted"))
+        return ("; ".join(text for text, _ in parts), combined_verdict([v for _, v in parts]),
+                f"steady where no change between the halves of the evaluations from {start:.1e} steps shows at "
+                f"95 % (Welch over one run's evaluations)")
+    long_claim("Ego-attention and DecisionPerceiver reach a steady state at 1.5e6 steps", "Fig. 3",
+               lambda: steady([ego, dp], 1.5e6))
+    long_claim("At the paper's settings DeepSet and LFFDS keep a nearly constant velocity through training",
+               "Fig. 3 (3e6 steps)", lambda: steady([ds, lf], 0))
+
+    def top_at_3e6():
+        tests = {m: json.loads((long[m] / "test.json").read_text())["per_episode"]["velocity"] for m in MODELS}
+        parts = [(top, other, *welch_interval(tests[top], tests[other])) for top in (dp, ego) for other in (ds, lf)]
+        return ("; ".join(f"velocity {_name(a)} − {_name(b)}: {d:+.2f} m/s [{lo:+.2f}, {hi:+.2f}]"
+                          for a, b, d, lo, hi in parts),
+                combined_verdict([direction_verdict(lo, hi) for *_, lo, hi in parts]),
+                "the 3e6-step runs' test episodes (Welch over episodes of one run per network)")
+    long_claim("DecisionPerceiver and Ego-attention reach the highest and second-highest velocities at 3e6 steps",
+               "Fig. 3. The paper contradicts itself: Table III has LFFDS fastest (10.07 against 9.95 and 9.33 m/s)",
+               top_at_3e6)
 
     # -- the ablations, on the ablation scenario (§III-C)
     scenario = budget.ablation_scenario
