@@ -5318,16 +5318,17 @@ def test_the_readme_glance_tables_are_the_committed_files():
     readme = (ROOT / "README.md").read_text()
     block = glance.readme_block()
     assert block in readme, "README.md's glance block is stale: run python bench/glance.py --readme"
-    assert glance.README_BEGIN in block and block.count("\n| floor: ") == 5  # the roundabout at 20 s and 11 s
-    # the 11 s main command's row is its 500-episode test, whatever the grid holds
-    main = json.loads((glance.RESULTS / "main_command_11s" / "test.json").read_text())
-    assert main["episodes"] == 500 and (f"| paper settings, 3e6 steps (seed 0, 500 test episodes) | 3e6 | "
-                                        f"{main['velocity_mean']:.2f} | {100 * main['early_termination_rate']:.1f} | "
-                                        f"{main['return_mean']:.2f} |") in block
-    # each roundabout table beside the floors of its own episode length: standing still earns 0.833 a step
-    twenty, eleven = block.split("**Roundabout**")[1].split("**Roundabout, highway-env's own 11 s**")
+    assert glance.README_BEGIN in block and block.count("\n| floor: ") == 4
+    # the roundabout table beside the floors of its own episode length (20 s): standing still earns 0.833 a step
+    twenty = block.split("**Roundabout**")[1].split("**Highway**")[0]
     assert "| floor: stop and wait / keep lane / always faster / random | — | 0.08 / " in twenty
-    assert " | 16.67 / " in twenty.split("| floor:")[1] and " | 9.17 / " in eleven.split("| floor:")[1]
+    assert " | 16.67 / " in twenty.split("| floor:")[1] and "11 s" not in twenty
+    # highway-env's own 11 s is docs/learning.md's: the 11 s main command there is its 500-episode test
+    main = json.loads((glance.RESULTS / "main_command_11s" / "test.json").read_text())
+    learning = " ".join((ROOT / "docs/learning.md").read_text().split())
+    assert main["episodes"] == 500 and (f"tested at {main['velocity_mean']:.2f} m/s with "
+                                        f"{100 * main['early_termination_rate']:.1f} % early termination over 500 "
+                                        f"episodes") in learning
 
 
 def test_the_glance_shows_the_study_until_the_grid_has_every_seed(tmp_path):

@@ -9,7 +9,7 @@ Every number comes from a results file of the repository, never from a hand-type
   study runs    bench/results/study/<plan>/<variant>__s<seed>/test.json (bench/learning_study.py), where
                 the grid has no such cell, or (marked †) until the grid's cell has all its seeds
   main command  bench/results/main_command/test.json (python train.py --env roundabout, 3e6 steps, the
-                paper's 20 s roundabout); main_command_11s/ the same command on highway-env's own 11 s
+                paper's 20 s roundabout; highway-env's own 11 s is docs/learning.md's)
   long run      bench/results/highway_1e6/ (python train.py --env highway --preset highway: 1e6
                 steps, seed 0): its row once tested, and below the tables what its
                 evaluations did, whether its early termination fell toward the paper's 0 %, and its curve
@@ -77,18 +77,6 @@ SCENARIOS = {
                      runs=tuple(f"roundabout_duration/d{PAPER_ROUNDABOUT}/runs/"
                                 f"roundabout__decision_perceiver__nine__mdefault__s{s}" for s in (0, 1, 2)))),
         "paper": ("3e6", "18.05"),
-        "floors": ("stop and wait", "keep lane", "always faster", "random"),
-    },
-    "roundabout:11s": {
-        "heading": ("**Roundabout, highway-env's own 11 s** (roundabout-v0 as it ships, `--duration 11`; the "
-                    "runs from before the roundabout became the paper's 20 s)"),
-        "rows": (Row("**`--preset short-horizon`**", "1e5", grid=("main", "roundabout", "decision_perceiver"),
-                     headline=True),
-                 Row("paper settings (this project, the `tables` grid's runs)", "1e5",
-                     grid=("paper-settings", "roundabout", "decision_perceiver")),
-                 Row("paper settings, 3e6 steps (seed 0, 500 test episodes)", "3e6", runs=("main_command_11s",),
-                     count_seeds=False)),
-        "paper": ("3e6", "(other task: 20 s)"),
         "floors": ("stop and wait", "keep lane", "always faster", "random"),
     },
     "highway": {
