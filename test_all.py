@@ -4828,6 +4828,10 @@ def test_table_three_reads_the_20_second_grid_in_place_of_the_tables_grids_11_se
     assert constant["verdict"] == "contradicted" and "velocity LFFDS, later − earlier evaluations: +1.49 m/s" in constant["ours"]
     top = judged["DecisionPerceiver and Ego-attention reach the highest and second-highest velocities at 3e6 steps"]
     assert top["verdict"] == "confirmed" and top["ours"].startswith("velocity DecisionPerceiver − DeepSet: +0.96 m/s")
+    # the CLI finds the 20 s grid beside --grid (GRID_20s) by itself
+    result = _run_script("bench/comparison.py", "--grid", tables, timeout=120)
+    assert result.returncode == 0, result.stderr
+    assert "**roundabout, the paper's settings**" in (tables / "comparison.md").read_text()
     # without the 20 s grid the tables grid's own roundabout is read, labelled 11 s
     alone = comparison.results(tables, budget)
     assert alone["durations"]["roundabout"] == 11 and "main/roundabout" in alone["numbers"]

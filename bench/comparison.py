@@ -917,13 +917,14 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--grid", type=Path, default=ROOT / "bench" / "results" / "tables",
                         help="the grid's OUT folder")
-    parser.add_argument("--own-best", type=Path, default=own_best.OUT,
+    parser.add_argument("--own-best", type=Path, default=None,
                         help="bench/own_best.py's OUT: each network at its own best on highway-v0 and the "
-                             "intersection, the claims' rows there (default bench/results/own_best; 'none': the "
-                             "shared preset's rows)")
-    parser.add_argument("--roundabout-grid", type=Path, default=ROUNDABOUT_GRID,
+                             "intersection, the claims' rows there (default: own_best/ beside --grid where it "
+                             "exists, bench/results/own_best for the committed runs; 'none': the shared preset's rows)")
+    parser.add_argument("--roundabout-grid", type=Path, default=None,
                         help="the paper's 20 s roundabout grid, read for Table III in place of --grid's roundabout "
-                             "(default bench/results/tables_20s; 'none': --grid's own)")
+                             "(default: GRID_20s beside --grid where it exists, bench/results/tables_20s for the "
+                             "committed runs; 'none': --grid's own)")
     parser.add_argument("--out", type=Path, default=None, help="where to write (default: the grid folder)")
     parser.add_argument("--readme", action="store_true",
                         help="also rewrite README.md's results block (OUT must be inside the repository)")
@@ -935,10 +936,14 @@ def main(argv=None) -> int:
         parser.error(f"--readme: OUT {out} is outside the repository {ROOT}, so the README cannot show its figures")
     out.mkdir(parents=True, exist_ok=True)
     budget = grid.BUDGETS["tables"]
-    roundabout_grid = None if str(args.roundabout_grid) == "none" else args.roundabout_grid
+    # the default companions of a grid folder: its 20 s roundabout grid and own_best/, beside it, where they exist
+    twenty, best = args.grid.parent / (args.grid.name + "_20s"), args.grid.parent / "own_best"
+    roundabout_grid = args.roundabout_grid or (twenty if (twenty / "runs").is_dir() else Path("none"))
+    roundabout_grid = None if str(roundabout_grid) == "none" else roundabout_grid
     if roundabout_grid is not None and not (roundabout_grid / "runs").is_dir():
         parser.error(f"--roundabout-grid {roundabout_grid}: no runs/ folder there (or 'none' for --grid's own)")
-    own_best_dir = None if str(args.own_best) == "none" else args.own_best
+    own_best_dir = args.own_best or (best if best.is_dir() else Path("none"))
+    own_best_dir = None if str(own_best_dir) == "none" else own_best_dir
     found = results(args.grid, budget, roundabout_grid, own_best_dir)
     cells, ablation_numbers = found["cells"], found["ablation_numbers"]
     (out / "comparison.md").write_text(found["table"] + "\n")
