@@ -76,6 +76,7 @@ import glance  # noqa: E402
 import learning_study  # noqa: E402
 import main_command  # noqa: E402
 import mutation_sweep  # noqa: E402
+import claims as paper_claims  # noqa: E402  (bench/claims.py)
 import intervals  # noqa: E402
 import own_best  # noqa: E402
 import roundabout_duration  # noqa: E402
@@ -4821,7 +4822,7 @@ def test_table_three_reads_the_20_second_grid_in_place_of_the_tables_grids_11_se
         (run_dir / "test.json").write_text(json.dumps({"per_episode": {
             "velocity": (test_velocity + rng.normal(0, 0.5, 500)).tolist()}}))
         long[("3e6", "roundabout", model)] = [run_dir]
-    judged = {c["claim"]: c for c in comparison.claims(found["numbers"], {**found["cells"], **long}, budget,
+    judged = {c["claim"]: c for c in paper_claims.claims(found["numbers"], {**found["cells"], **long}, budget,
                                                         None, found["durations"], found["seeds"])}
     assert judged["Ego-attention and DecisionPerceiver reach a steady state at 1.5e6 steps"]["verdict"] == "confirmed"
     constant = judged["At the paper's settings DeepSet and LFFDS keep a nearly constant velocity through training"]
@@ -4949,7 +4950,7 @@ def _claim_row(velocity, spread=0.0, early=0.0, ret=1.0, seeds=3):
 
 
 def _claim(numbers: dict, claim_start: str, cells=None, budget=None, fixed=None) -> dict:
-    judged = comparison.claims(numbers, cells or {}, budget or grid.BUDGETS["tables"], fixed)
+    judged = paper_claims.claims(numbers, cells or {}, budget or grid.BUDGETS["tables"], fixed)
     return next(c for c in judged if c["claim"].startswith(claim_start))
 
 
