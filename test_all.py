@@ -4791,7 +4791,7 @@ def test_table_three_reads_the_20_second_grid_in_place_of_the_tables_grids_11_se
             (twenty / "runs" / spec.name / "args.json").write_text(json.dumps(
                 {"env": "roundabout", "model": model, "duration": 20, "preset": "paper", "seed": seed}))
     budget = grid.BUDGETS["tables"]
-    found = comparison.results(tables, budget, twenty)
+    found = comparison.results(tables, budget, twenty, long_runs=True)  # the main command: the committed one
     assert found["durations"]["roundabout"] == 20 and found["seeds"]["roundabout"] == 5
     assert set(found["numbers"]) == {"main/roundabout"}  # no 11 s cell, no paper-settings cell
     rows = found["numbers"]["main/roundabout"]
@@ -4879,6 +4879,33 @@ def test_the_highway_claims_are_judged_on_each_networks_own_best_rows_beside_the
         "confirmed"
 
 
+def test_the_5e5_steps_claim_is_judged_on_the_1e6_step_highway_runs_evaluations(tmp_path):
+    """"Ego-attention needs 5e5 steps to match DecisionPerceiver": the first evaluation at which Ego-attention
+    reaches the lower end of the 95 % interval of DecisionPerceiver's evaluations, on the 1e6-step runs;
+    confirmed between 4e5 and 6e5 steps; waiting until both runs are tested."""
+    def long_run(name, velocities, tested=True):
+        run_dir = tmp_path / name
+        run_dir.mkdir()
+        for k, velocity in enumerate(velocities, 1):
+            checkpoint.append_row(run_dir / "eval.csv", checkpoint.EVAL_FIELDS,
+                                  {"global_step": 100_000 * k, "velocity_mean": velocity})
+        if tested:
+            (run_dir / "test.json").write_text("{}")
+        return [run_dir]
+    claim = "Ego-attention needs 5e5 steps to match DecisionPerceiver"
+    dp = long_run("dp", [28.6, 29.3, 29.2, 29.4, 29.5, 29.5, 29.4, 29.6, 29.7, 29.7])  # interval low 29.16
+    for ego, verdict, text in (([22.0, 24.0, 27.0, 28.0, 29.2, 29.5, 29.6, 29.6, 29.7, 29.7], "confirmed", "at 500,000 steps"),
+                               ([22.0, 29.3, 29.4, 29.5, 29.5, 29.6, 29.6, 29.6, 29.7, 29.7], "contradicted", "at 200,000 steps"),
+                               ([22.0] * 10, "contradicted", "never reaches")):
+        cells = {("1e6", "highway", "decision_perceiver"): dp,
+                 ("1e6", "highway", "ego_attention"): long_run(f"ego{verdict}{len(text)}", ego)}
+        judged = next(c for c in paper_claims.claims({}, cells, grid.BUDGETS["tables"]) if c["claim"] == claim)
+        assert judged["verdict"] == verdict and text in judged["ours"] and "29.16 m/s" in judged["ours"], judged
+    cells[("1e6", "highway", "ego_attention")] = long_run("unfinished", [22.0, 22.1], tested=False)
+    judged = next(c for c in paper_claims.claims({}, cells, grid.BUDGETS["tables"]) if c["claim"] == claim)
+    assert judged["verdict"] == "not testable yet" and "1e6-step run of Ego-attention" in judged["why"]
+
+
 def test_t_quantiles_and_intervals_match_reference_values():
     """Student's t quantiles against the printed table; Welch's interval against the pooled t interval it
     equals for equal sizes and variances; the point claim's interval by hand."""
@@ -4928,7 +4955,9 @@ def test_the_claims_are_judged_only_on_full_cells_and_by_their_stated_rules(tmp_
         ("roundabout", "not testable yet")] * 3 + [  # the 3e6 claims: no long run here
         ("highway", "not testable yet")] * 4 + [("all three", "not testable yet")] * 2, verdicts
     assert claims[0]["ours"].startswith("28.00 m/s [27.50, 28.50]") and "outside" in claims[0]["why"]
-    assert claims[1]["why"] == "waiting for Ego-attention (1 of 3 seeds)"  # the full cell is not waited for
+    assert claims[1]["why"].startswith("waiting for the tested 1e6-step run of DecisionPerceiver, Ego-attention")
+    assert claims[2]["why"].startswith("waiting for DeepSet (0 of 3 seeds), LFFDS (0 of 3 seeds), Ego-attention "
+                                       "(1 of 3 seeds)")  # the full cell is not waited for
     assert claims[7]["ours"] == ("early termination DecisionPerceiver − DeepSet: -5.0 % [-5.0, -5.0]; "
                                  "early termination DecisionPerceiver − LFFDS: -5.0 % [-5.0, -5.0]; "
                                  "velocity LFFDS − DecisionPerceiver: +0.20 m/s [+0.20, +0.20]")
@@ -4967,8 +4996,8 @@ def test_each_claims_rule_decides_at_its_boundary(tmp_path):
     # 3 seeds 28 ± s: the interval is 28 ± 4.303 s / sqrt(3) = 28 ± 2.484 s, so 0.5 needs s > 0.2013
     assert _claim_verdict({"main/highway": {dp: R(28.0, 0.21)}}, first) == "confirmed"
     assert _claim_verdict({"main/highway": {dp: R(28.0, 0.20)}}, first) == "contradicted"
-    later = "Ego-attention needs 5e5 steps"
-    assert _claim_verdict({"main/highway": {dp: R(28.0), ego: R(27.5)}}, later) == "not testable at this budget"
+    later = "Ego-attention needs 5e5 steps"  # the 1e5 cells cannot answer it: it waits for the 1e6-step runs
+    assert _claim_verdict({"main/highway": {dp: R(28.0), ego: R(27.5)}}, later) == "not testable yet"
     top = "DecisionPerceiver and Ego-attention rank first and second"
     ranked = {ds: R(27.0, early=3.0, ret=28.0), lf: R(26.0, early=4.0, ret=27.0),
               ego: R(27.9, early=2.0, ret=29.0), dp: R(28.0, early=1.0, ret=30.0)}
@@ -5248,7 +5277,7 @@ def test_the_readme_shows_what_the_committed_runs_give(tmp_path):
     committed without `comparison.py --readme`, or a number edited by hand, fails here."""
     budget = grid.BUDGETS["tables"]
     grid_dir = ROOT / "bench" / "results" / "tables"
-    found = comparison.results(grid_dir, budget, comparison.ROUNDABOUT_GRID, own_best.OUT)
+    found = comparison.results(grid_dir, budget, comparison.ROUNDABOUT_GRID, own_best.OUT, long_runs=True)
     assert found["cells"], "no finished run of the tables budget is committed"
     figures = comparison.readme_figures(grid_dir)
     assert "fig3_velocity.png" in figures and all((ROOT / path).is_file() for path in figures.values())

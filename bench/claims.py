@@ -142,13 +142,32 @@ def claims(numbers: dict, cells: dict, budget: grid.Budget, fixed: dict | None =
     add("highway", "DecisionPerceiver drives at 28.5 m/s from the first evaluation, at 1e5 steps",
         "28.5 m/s", "main", [dp], first_evaluation)
 
-    def ego_later(rows):
-        part = _part(rows, dp, ego, "velocity")
-        return (part["text"] + " at 1e5 steps", "not testable at this budget",
-                "whether Ego-attention matches by 5e5 steps needs runs to 1e6 steps: "
-                "bench/results/highway_1e6 and highway_1e6_ego_attention, one seed each, when both are tested")
-    add("highway", "Ego-attention needs 5e5 steps to match DecisionPerceiver", "5e5 steps", "main", [dp, ego],
-        ego_later)
+    def ego_later():
+        """The first evaluation at which Ego-attention's velocity reaches the lower end of the 95 % t
+        interval of DecisionPerceiver's evaluation velocities (all of them), on the 1e6-step highway runs."""
+        curves = {m: [(float(r["global_step"]), float(r["velocity_mean"]))
+                      for r in checkpoint.read_rows(long_highway[m] / "eval.csv")] for m in (dp, ego)}
+        _, low, _ = mean_interval([v for _, v in curves[dp]])
+        reached = next((step for step, v in curves[ego] if v >= low), None)
+        verdict = "confirmed" if reached is not None and 4e5 <= reached <= 6e5 else "contradicted"
+        last = curves[ego][-1]
+        return ((f"Ego-attention reaches DecisionPerceiver's evaluations ({low:.2f} m/s, the lower end of their "
+                 f"95 % interval) at {reached:,.0f} steps" if reached is not None else
+                 f"Ego-attention never reaches DecisionPerceiver's evaluations ({low:.2f} m/s, the lower end of "
+                 f"their 95 % interval): {last[1]:.2f} m/s at {last[0]:,.0f} steps"), verdict,
+                "one run each to 1e6 steps (`--preset highway`, seed 0), their 200-episode evaluations every 1e5; "
+                "confirmed where it first gets there between 4e5 and 6e5 steps")
+    long_highway = {key[2]: cells[key][0] for key in cells if key[:2] == ("1e6", "highway")}
+    untested = [_name(m) for m in (dp, ego) if m not in long_highway or not (long_highway[m] / "test.json").is_file()]
+    if untested:
+        rows_out.append(dict(scenario="highway", claim="Ego-attention needs 5e5 steps to match DecisionPerceiver",
+                             paper="5e5 steps", ours="", verdict="not testable yet",
+                             why=f"waiting for the tested 1e6-step run of {', '.join(untested)} (one seed each, "
+                                 f"`python train.py --env highway --preset highway`, `--model` each)"))
+    else:
+        ours, verdict, why = ego_later()
+        rows_out.append(dict(scenario="highway", claim="Ego-attention needs 5e5 steps to match DecisionPerceiver",
+                             paper="5e5 steps", ours=ours, verdict=verdict, why=why))
 
     def set_based_slower(rows):
         parts = [_part(rows, ego, m, "velocity") for m in (ds, lf)]

@@ -82,6 +82,10 @@ ROUNDABOUT_SEEDS = (0, 1, 2, 3, 4)
 # The roundabout to the paper's 3e6 steps, one seed per network (Fig. 3's roundabout at the paper's budget):
 # DecisionPerceiver's is the main command's run; the baselines' are `python train.py --env roundabout
 # --model MODEL`, committed in bench/results/roundabout_3e6/MODEL once they have run.
+# highway-v0 to the paper's 1e6 steps, one seed each (`python train.py --env highway --preset highway
+# [--model ego_attention]`): the runs that answer "Ego-attention needs 5e5 steps to match DecisionPerceiver".
+LONG_HIGHWAY_RUNS = {"decision_perceiver": ROOT / "bench" / "results" / "highway_1e6",
+                     "ego_attention": ROOT / "bench" / "results" / "highway_1e6_ego_attention"}
 LONG_ROUNDABOUT_RUNS = {"decision_perceiver": ROOT / "bench" / "results" / "main_command",
                         **{m: ROOT / "bench" / "results" / "roundabout_3e6" / m
                            for m in ("deepset", "lffds", "ego_attention")}}
@@ -273,6 +277,11 @@ def long_roundabout_cells(runs: dict = LONG_ROUNDABOUT_RUNS) -> dict:
     """The roundabout's 3e6-step runs that exist (an eval.csv), as ("3e6", "roundabout", model) cells."""
     return {("3e6", "roundabout", model): [run_dir] for model, run_dir in runs.items()
             if (run_dir / "eval.csv").is_file()}
+
+
+def long_highway_cells(runs: dict = LONG_HIGHWAY_RUNS) -> dict:
+    """highway-v0's 1e6-step runs that exist, as ("1e6", "highway", model) cells (claims.py's 5e5-steps claim)."""
+    return {("1e6", "highway", model): [run_dir] for model, run_dir in runs.items() if (run_dir / "eval.csv").is_file()}
 
 
 def plot_fig3(cells: dict, path: Path, durations: dict = TABLES_DURATIONS) -> Path | None:
@@ -573,18 +582,19 @@ def readme_block(found: dict, budget: grid.Budget, figures: dict[str, str]) -> s
 
 
 def results(grid_dir: Path, budget: grid.Budget, roundabout_grid: Path | None = None,
-            own_best_dir: Path | None = None) -> dict:
+            own_best_dir: Path | None = None, long_runs: bool = False) -> dict:
     """Everything comparison.py writes, computed from the grid's finished runs; with roundabout_grid (the
     20 s grid, ROUNDABOUT_GRID) the roundabout from its runs, and the 3e6-step roundabout runs beside; with
     own_best_dir (bench/own_best.py's OUT) each network at its own best on highway-v0 and the
-    intersection, the rows the claims there are judged on."""
+    intersection, the rows the claims there are judged on; with long_runs the committed runs to the paper's
+    budget (LONG_ROUNDABOUT_RUNS, LONG_HIGHWAY_RUNS) for Fig. 3's last panel and the claims they answer."""
     cells, durations, seeds = comparison_cells(grid_dir, budget, roundabout_grid)
     chosen, judge_on = {}, {}
     if own_best_dir is not None:
         best, chosen = own_best_cells(own_best_dir, grid_dir, budget, roundabout_grid)
         cells.update(best)
         judge_on = dict.fromkeys(own_best.JUDGED, "own-best")
-    long = long_roundabout_cells() if roundabout_grid is not None else {}
+    long = {**long_roundabout_cells(), **long_highway_cells()} if long_runs else {}
     table, numbers = comparison_tables(cells, durations, chosen)
     ablations, ablation_numbers = ablation_tables(cells, budget)
     fixed = fixed_policy_runs(cells)
@@ -640,7 +650,8 @@ def main(argv=None) -> int:
         parser.error(f"--roundabout-grid {roundabout_grid}: no runs/ folder there (or 'none' for --grid's own)")
     own_best_dir = args.own_best or (best if best.is_dir() else Path("none"))
     own_best_dir = None if str(own_best_dir) == "none" else own_best_dir
-    found = results(args.grid, budget, roundabout_grid, own_best_dir)
+    committed = args.grid.resolve() == (ROOT / "bench" / "results" / "tables").resolve()
+    found = results(args.grid, budget, roundabout_grid, own_best_dir, long_runs=committed)
     cells, ablation_numbers = found["cells"], found["ablation_numbers"]
     (out / "comparison.md").write_text(found["table"] + "\n")
     (out / "ablations.md").write_text((found["ablations"] or "No action-set or scalability run has finished yet.")
