@@ -31,9 +31,10 @@ the same bits; test_all.py compares each against stock highway-env, frame by fra
 Assumptions (all hold in highway-env 1.12.1): Vehicle.act() changes no vehicle's position, speed,
 heading or lane; lanes never move; a network's lanes change only through RoadNetwork.add_lane.
 
-Names with a leading underscore are the package's own, not an API. A layer calls another's through its
-module (`kernels._compiled_acts`, `copies._idm_act`): the reader sees which layer runs, and a test's
-monkeypatch of a layer reaches every caller.
+Names with a leading underscore are the package's own, not an API. The code of the three ways of running
+a frame (copies.py, batched.py, kernels.py) is called through its module (`copies._idm_act`,
+`kernels._compiled_acts`): the reader sees which of them runs, and a test's monkeypatch of one reaches
+every caller. The other files' names are imported directly.
 """
 
 from __future__ import annotations
