@@ -73,9 +73,9 @@ SCENARIOS = {
                     f"0-16 m/s)"),
         "rows": (Row("**paper settings**, the main command (seed 0, 500 test episodes)", "3e6",
                      runs=("main_command",), count_seeds=False, headline=True),
-                 Row(f"paper settings (`bench/results/roundabout_duration/d{PAPER_ROUNDABOUT}`)", "1e5",
-                     runs=tuple(f"roundabout_duration/d{PAPER_ROUNDABOUT}/runs/"
-                                f"roundabout__decision_perceiver__nine__mdefault__s{s}" for s in (0, 1, 2)))),
+                 Row("paper settings, Table III's runs (`bench/results/tables_20s`)", "1e5",
+                     runs=tuple(f"tables_20s/runs/roundabout__decision_perceiver__nine__mdefault__s{s}"
+                                for s in comparison.ROUNDABOUT_SEEDS))),
         "paper": ("3e6", "18.05"),
         "floors": ("stop and wait", "keep lane", "always faster", "random"),
     },
