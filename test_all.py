@@ -4725,6 +4725,10 @@ def test_the_comparison_names_the_runs_whose_test_is_a_fixed_policys_episode_for
         "checked on intersection, roundabout): intersection Ego-attention seed 1 (keep lane, always faster); "
         "roundabout at the paper's settings LFFDS seed 1 (stop and wait).")
     assert comparison.fixed_policy_runs(cells, tmp_path / "none.json") == {}
+    # a row counts at its own episode length: these 11 s roundabout rows say nothing of 20 s runs
+    twenty = comparison.fixed_policy_runs(cells, tmp_path / "floors_by_seed.json", {**comparison.TABLES_DURATIONS,
+                                                                                    "roundabout": 20})
+    assert [r["env"] for r in twenty["runs"]] == ["intersection"] and twenty["checked"] == ["intersection"]
     assert comparison.fixed_policy_sentence({"checked": ["highway"], "runs": []}).endswith("checked on highway): none.")
     # a digest tells one changed bit
     episodes = {"velocity": [8.7, 8.8], "return": [1.0, 2.0], "length": [10, 12], "early_termination": [True, False]}

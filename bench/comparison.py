@@ -443,14 +443,16 @@ def floors_sentence(path: Path = floors.RESULTS, durations: dict = None) -> str:
 FLOORS_BY_SEED = ROOT / "bench" / "results" / "floors_by_seed.json"
 
 
-def fixed_policy_runs(cells: dict, path: Path = FLOORS_BY_SEED) -> dict:
+def fixed_policy_runs(cells: dict, path: Path = FLOORS_BY_SEED, durations: dict = TABLES_DURATIONS) -> dict:
     """The comparison's runs whose test episodes are, episode for episode, a fixed policy's on the same
     test seeds (bench/floors.py --by-seed): {"checked": scenarios the file covers, "runs": [{group, env,
-    model, seed, policies}]}; {} without the file. Such a run learned nothing a fixed policy does not do."""
+    model, seed, policies}]}; {} without the file. Such a run learned nothing a fixed policy does not do.
+    durations: the cells' episode lengths per scenario; a row counts at its own (floors.row_duration)."""
     try:
         rows = json.loads(Path(path).read_text())["rows"]
     except (OSError, ValueError, KeyError):
         return {}
+    rows = [r for r in rows if r["env"] in durations and floors.row_duration(r) == durations[r["env"]]]
     found = []
     for (group, env, model), run_dirs in sorted(cells.items()):
         if group not in ("main", "own-best", "paper-settings"):
@@ -596,7 +598,7 @@ def results(grid_dir: Path, budget: grid.Budget, roundabout_grid: Path | None = 
     long = {**long_roundabout_cells(), **long_highway_cells()} if long_runs else {}
     table, numbers = comparison_tables(cells, durations, chosen)
     ablations, ablation_numbers = ablation_tables(cells, budget)
-    fixed = fixed_policy_runs(cells)
+    fixed = fixed_policy_runs(cells, durations=durations)
     judged = claims.claims({**numbers, **ablation_numbers}, {**cells, **long}, budget, fixed, durations, seeds,
                            judge_on)
     return {"cells": cells, "long": long, "durations": durations, "seeds": seeds, "chosen": chosen, "table": table,

@@ -3,6 +3,7 @@
     python bench/floors.py                                   # all four scenarios, 200 episodes each
     python bench/floors.py --envs roundabout --episodes 50
     python bench/floors.py --envs intersection roundabout --by-seed 0 1 2   # per training seed's test seeds
+    python bench/floors.py --envs roundabout --by-seed 0 1 2 3 4          # Table III's seeds (20 s; rows keep their length)
     python bench/floors.py --envs roundabout --duration 11   # roundabout-v0's own 11 s, beside the 20 s rows
 
 A trained policy is only worth reporting next to these. Each floor is played by evaluate.py's own
@@ -77,14 +78,18 @@ def episodes_digest(per_episode: dict) -> str:
     return hashlib.sha256(json.dumps(outcome, sort_keys=True).encode()).hexdigest()
 
 
-def measure_by_seed(env_name: str, policy: str, train_seed: int, episodes: int, n_envs: int) -> dict:
-    """A deterministic fixed policy on the test episodes of a run trained with train_seed."""
+def measure_by_seed(env_name: str, policy: str, train_seed: int, episodes: int, n_envs: int,
+                    duration: int | None = None) -> dict:
+    """A deterministic fixed policy on the test episodes of a run trained with train_seed (duration: the
+    episode length, None: the scenario's, envs.DURATION)."""
     model = fixed_policy(env_name, policy)
     first = TEST_SEED + train_seed
+    duration = duration or envs.DURATION[env_name]
     per_episode = evaluate.evaluate_policy(model, env_name, episodes=episodes, seed=first, n_envs=n_envs,
-                                           greedy=True)
+                                           greedy=True, env_config={"duration": duration})
     summary = evaluate.summarize(per_episode)
-    return {"env": env_name, "policy": policy, "actions": "nine", "train_seed": train_seed, "episodes": episodes,
+    return {"env": env_name, "duration": duration, "policy": policy, "actions": "nine", "train_seed": train_seed,
+            "episodes": episodes,
             "test_seeds": [first, first + episodes - 1], "velocity_mean": summary["velocity_mean"],
             "early_termination_rate": summary["early_termination_rate"], "digest": episodes_digest(per_episode)}
 
@@ -168,8 +173,10 @@ def main_by_seed(args, command: str) -> int:
     for env_name in args.envs:
         for policy in (p for p, action in POLICIES.items() if action is not None):
             for seed in args.by_seed:
-                row = {**measure_by_seed(env_name, policy, seed, args.episodes, args.n_envs), "command": command}
-                rows = [r for r in rows if (r["env"], r["policy"], r["train_seed"]) != (env_name, policy, seed)] + [row]
+                row = {**measure_by_seed(env_name, policy, seed, args.episodes, args.n_envs, args.duration),
+                       "command": command}
+                rows = [r for r in rows if (r["env"], r["policy"], r["train_seed"], row_duration(r))
+                        != (env_name, policy, seed, row["duration"])] + [row]
                 print(f"{env_name:13s} {policy:14s} seed {seed}  {row['velocity_mean']:6.2f} m/s  early termination "
                       f"{100 * row['early_termination_rate']:5.1f} %", flush=True)
                 temporary = out.with_name(out.name + ".tmp")
