@@ -4908,6 +4908,21 @@ def test_the_5e5_steps_claim_is_judged_on_the_1e6_step_highway_runs_evaluations(
     cells[("1e6", "highway", "ego_attention")] = long_run("unfinished", [22.0, 22.1], tested=False)
     judged = next(c for c in paper_claims.claims({}, cells, grid.BUDGETS["tables"]) if c["claim"] == claim)
     assert judged["verdict"] == "not testable yet" and "1e6-step run of Ego-attention" in judged["why"]
+    # "DeepSet and LFFDS converge slower than Ego-attention": the first evaluation reaching the lower end of
+    # the interval of a run's last 5; later than Ego-attention's for both, confirmed
+    slower = "DeepSet and LFFDS converge slower than Ego-attention"
+    cells = {("1e6", "highway", "ego_attention"): long_run("ego_fast", [25.0, 28.0, 29.0, 29.1, 29.0, 29.2, 29.1, 29.0, 29.1, 29.2]),
+             ("1e6", "highway", "deepset"): long_run("ds", [22.0, 23.0, 24.0, 25.0, 26.0, 27.0, 27.5, 27.6, 27.5, 27.6]),
+             ("1e6", "highway", "lffds"): long_run("lf", [22.0, 23.0, 24.0, 26.0, 27.0, 27.4, 27.6, 27.5, 27.6, 27.5])}
+    judged = next(c for c in paper_claims.claims({}, cells, grid.BUDGETS["tables"]) if c["claim"] == slower)
+    assert judged["verdict"] == "confirmed" and judged["ours"].startswith("Ego-attention converges at 400,000 steps")
+    assert "DeepSet converges at 700,000 steps" in judged["ours"], judged["ours"]
+    cells[("1e6", "highway", "lffds")] = long_run("lf_fast", [27.0] + [27.5] * 9)
+    judged = next(c for c in paper_claims.claims({}, cells, grid.BUDGETS["tables"]) if c["claim"] == slower)
+    assert judged["verdict"] == "contradicted" and "LFFDS converges at 200,000 steps" in judged["ours"]
+    del cells[("1e6", "highway", "deepset")]
+    judged = next(c for c in paper_claims.claims({}, cells, grid.BUDGETS["tables"]) if c["claim"] == slower)
+    assert judged["verdict"] == "not testable yet" and "1e6-step run of DeepSet" in judged["why"]
 
 
 def test_t_quantiles_and_intervals_match_reference_values():
@@ -4960,7 +4975,8 @@ def test_the_claims_are_judged_only_on_full_cells_and_by_their_stated_rules(tmp_
         ("highway", "not testable yet")] * 4 + [("all three", "not testable yet")] * 2, verdicts
     assert claims[0]["ours"].startswith("28.00 m/s [27.50, 28.50]") and "outside" in claims[0]["why"]
     assert claims[1]["why"].startswith("waiting for the tested 1e6-step run of DecisionPerceiver, Ego-attention")
-    assert claims[2]["why"].startswith("waiting for DeepSet (0 of 3 seeds), LFFDS (0 of 3 seeds), Ego-attention "
+    assert claims[2]["why"].startswith("waiting for the tested 1e6-step run of Ego-attention, DeepSet, LFFDS")
+    assert claims[3]["why"].startswith("waiting for DeepSet (0 of 3 seeds), LFFDS (0 of 3 seeds), Ego-attention "
                                        "(1 of 3 seeds)")  # the full cell is not waited for
     assert claims[7]["ours"] == ("early termination DecisionPerceiver − DeepSet: -5.0 % [-5.0, -5.0]; "
                                  "early termination DecisionPerceiver − LFFDS: -5.0 % [-5.0, -5.0]; "

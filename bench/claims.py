@@ -169,12 +169,30 @@ def claims(numbers: dict, cells: dict, budget: grid.Budget, fixed: dict | None =
         rows_out.append(dict(scenario="highway", claim="Ego-attention needs 5e5 steps to match DecisionPerceiver",
                              paper="5e5 steps", ours=ours, verdict=verdict, why=why))
 
-    def set_based_slower(rows):
-        parts = [_part(rows, ego, m, "velocity") for m in (ds, lf)]
-        return ("; ".join(p["text"] for p in parts) + " at 1e5 steps", "not testable at this budget",
-                "converging slower is a claim about the training curves up to 1e6 steps; these runs end at 1e5")
-    add("highway", "DeepSet and LFFDS converge slower than Ego-attention", "Fig. 3", "main", [ds, lf, ego],
-        set_based_slower)
+    def converged_at(model) -> tuple[float, float]:
+        """(step, plateau): the first evaluation reaching the lower end of the 95 % t interval of the run's
+        last 5 evaluations' velocities, and that lower end."""
+        curve = [(float(r["global_step"]), float(r["velocity_mean"]))
+                 for r in checkpoint.read_rows(long_highway[model] / "eval.csv")]
+        _, low, _ = mean_interval([v for _, v in curve[-5:]])
+        return next(step for step, v in curve if v >= low), low
+
+    def set_based_slower():
+        steps = {m: converged_at(m) for m in (ego, ds, lf)}
+        parts = [("confirmed" if steps[m][0] > steps[ego][0] else "inconclusive" if steps[m][0] == steps[ego][0]
+                  else "contradicted") for m in (ds, lf)]
+        return ("; ".join(f"{_name(m)} converges at {steps[m][0]:,.0f} steps ({steps[m][1]:.2f} m/s)" for m in (ego, ds, lf)),
+                combined_verdict(parts), "converged: the first evaluation reaching the lower end of the 95 % "
+                "interval of the run's last 5; one 1e6-step run each (`--preset highway`, seed 0)")
+    untested = [_name(m) for m in (ego, ds, lf) if m not in long_highway or not (long_highway[m] / "test.json").is_file()]
+    claim = "DeepSet and LFFDS converge slower than Ego-attention"
+    if untested:
+        rows_out.append(dict(scenario="highway", claim=claim, paper="Fig. 3", ours="", verdict="not testable yet",
+                             why=f"waiting for the tested 1e6-step run of {', '.join(untested)} (one seed each, "
+                                 f"`python train.py --env highway --preset highway`, `--model` each)"))
+    else:
+        ours, verdict, why = set_based_slower()
+        rows_out.append(dict(scenario="highway", claim=claim, paper="Fig. 3", ours=ours, verdict=verdict, why=why))
 
     def top_two(rows):
         return _parts_claim([_part(rows, top, other, key) for key in ("velocity", "return", "early_termination")

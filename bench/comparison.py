@@ -82,9 +82,10 @@ ROUNDABOUT_SEEDS = (0, 1, 2, 3, 4)
 # DecisionPerceiver's is the main command's run; the baselines' are `python train.py --env roundabout
 # --model MODEL`, committed in bench/results/roundabout_3e6/MODEL once they have run.
 # highway-v0 to the paper's 1e6 steps, one seed each (`python train.py --env highway --preset highway
-# [--model ego_attention]`): the runs that answer "Ego-attention needs 5e5 steps to match DecisionPerceiver".
+# --model M`): the runs that answer "Ego-attention needs 5e5 steps to match DecisionPerceiver" and "DeepSet and
+# LFFDS converge slower than Ego-attention".
 LONG_HIGHWAY_RUNS = {"decision_perceiver": ROOT / "bench" / "results" / "highway_1e6",
-                     "ego_attention": ROOT / "bench" / "results" / "highway_1e6_ego_attention"}
+                     **{m: ROOT / "bench" / "results" / f"highway_1e6_{m}" for m in ("deepset", "lffds", "ego_attention")}}
 LONG_ROUNDABOUT_RUNS = {"decision_perceiver": ROOT / "bench" / "results" / "main_command",
                         **{m: ROOT / "bench" / "results" / "roundabout_3e6" / m
                            for m in ("deepset", "lffds", "ego_attention")}}
