@@ -5120,8 +5120,8 @@ def test_a_verdict_in_the_readme_is_its_interval_recomputed_from_the_committed_t
                   for model in ("decision_perceiver", "deepset")}
     difference, low, high = intervals.welch_interval(seed_means["decision_perceiver"], seed_means["deepset"])
     part = f"velocity DecisionPerceiver − DeepSet: {difference:+.2f} m/s [{low:+.2f}, {high:+.2f}]"
-    readme = (REPO / "README.md").read_text()
-    row = next(line for line in readme.splitlines() if line.startswith("| highway | DecisionPerceiver gains 6.2 %"))
+    claims = (REPO / "bench/results/tables/claims.md").read_text()  # the README's claims table, linked
+    row = next(line for line in claims.splitlines() if line.startswith("| highway | DecisionPerceiver gains 6.2 %"))
     assert part in row, row
     word = intervals.direction_verdict(low, high)
     assert word == ("confirmed" if low > 0 else "contradicted" if high < 0 else "inconclusive")
@@ -5306,6 +5306,8 @@ def test_the_readme_shows_what_the_committed_runs_give(tmp_path):
     assert block in readme, "README.md's results block is stale: run python bench/comparison.py --readme"
     # the committed comparison.md is the same table (grid.py --report-only and comparison.py were rerun)
     assert (grid_dir / "comparison.md").read_text() == found["table"] + "\n"
+    assert (grid_dir / "claims.md").read_text() == found["claims_md"] + "\n"  # the files the README links
+    assert (grid_dir / "ablations.md").read_text() == found["ablations"] + "\n"
     assert comparison.replace_readme_block(readme, block) == readme
     assert comparison.replace_readme_block(readme, "X").count(comparison.README_BEGIN) == 0
     with pytest.raises(ValueError, match="README.md needs the line"):

@@ -564,22 +564,23 @@ def readme_block(found: dict, budget: grid.Budget, figures: dict[str, str]) -> s
             lines.extend([f"![{caption}]({figures[name]})", ""])
 
     figure("fig3_velocity.png", "Fig. 3: evaluation velocity against training steps")
-    if ablations:
-        lines.extend([ablations.strip(), ""])
+    if ablations and "ablations.md" in figures:
+        lines.extend([f"The ablations' test tables (Fig. 5's nine against five actions, input scalability): "
+                      f"[{figures['ablations.md']}]({figures['ablations.md']}).", ""])
     # the two ablation figures side by side, on one line
     pair = [f"![{caption}]({figures[name]})" for name, caption in (
         ("fig5_actions.png", "Fig. 5: training and evaluation return against training steps, nine and five actions"),
         ("scalability.png", "Input scalability: test velocity and early termination against M")) if name in figures]
     if pair:
         lines.extend([" ".join(pair), ""])
-    lines += [*textwrap.wrap("The paper's claims. A claim comparing networks is judged on the 95 % interval of "
-                             "each difference of seed means (Welch's t over the training seeds, each seed's test "
-                             "mean one observation): confirmed where it excludes 0 in the paper's direction, "
-                             "contradicted where it excludes 0 the other way, inconclusive where it holds 0; a "
-                             "claim of several parts is confirmed when all are, contradicted when any is. A "
-                             "claim about more steps, traffic or episodes than the runs have is not testable at "
-                             "this budget; one whose cells lack seeds waits (not testable yet):", 100),
-              "", found["claims_md"].strip(), "", README_END]
+    verdicts = [c["verdict"] for c in found["claims"]]
+    counts = ", ".join(f"{verdicts.count(v)} {v}" for v in dict.fromkeys(verdicts))
+    where = f"[{figures['claims.md']}]({figures['claims.md']})" if "claims.md" in figures else "claims.md"
+    lines += [*textwrap.wrap(f"The paper's claims, each with its 95 % interval and verdict ({counts}): {where}. A "
+                             "claim comparing networks is judged on the interval of each difference of seed means "
+                             "(Welch's t over the training seeds): confirmed where it excludes 0 in the paper's "
+                             "direction, contradicted where it excludes 0 the other way, inconclusive where it "
+                             "holds 0.", 100), "", README_END]
     return "\n".join(lines)
 
 
@@ -608,8 +609,9 @@ def results(grid_dir: Path, budget: grid.Budget, roundabout_grid: Path | None = 
 
 
 def readme_figures(out: Path) -> dict[str, str]:
-    """The figures comparison.py wrote to OUT, by name, relative to the README (OUT inside the repository)."""
-    names = ("fig3_velocity.png", "fig5_actions.png", "scalability.png")
+    """The figures and linked tables comparison.py wrote to OUT, by name, relative to the README (OUT inside
+    the repository)."""
+    names = ("fig3_velocity.png", "fig5_actions.png", "scalability.png", "ablations.md", "claims.md")
     return {name: (out / name).resolve().relative_to(ROOT).as_posix() for name in names if (out / name).is_file()}
 
 
