@@ -10,15 +10,6 @@ where a test only checks plumbing. Speed is measured in bench/, never asserted h
 from __future__ import annotations
 
 import os
-
-# numpy's AVX-512 loops (x86-64-v4) for arcsin, arctan, tan, power and arctan2 differ from the C library's
-# in the last bit, and fastsim's compiled kernels call the C library's, so on such a CPU fastsim's guard
-# keeps the kernels off (fastsim.kernels._KERNELS_EXACT). So that the suite tests the kernels on every CPU, numpy
-# here takes its other loops, which call the C library; set before numpy loads, inherited by the CLI runs.
-_CPUINFO = open("/proc/cpuinfo").read().split() if os.path.exists("/proc/cpuinfo") else []
-if "avx512f" in _CPUINFO:
-    os.environ.setdefault("NPY_DISABLE_CPU_FEATURES", "X86_V4 AVX512_ICL AVX512_SPR")
-
 import ast
 import collections
 import copy
@@ -4314,7 +4305,8 @@ def count_kernels(monkeypatch) -> collections.Counter:
     and of section 4's paths."""
     calls = collections.Counter()
     for name in ("_k_idm_acts", "_k_motion", "_compiled_collisions", "_compiled_acts"):
-        real = getattr(fastsim.kernels, name)
+        module = fastsim.kernels if name.startswith("_k_") else fastsim.compiled
+        real = getattr(module, name)
 
         def wrapped(*args, _real=real, _name=name):
             result = _real(*args)
@@ -4324,32 +4316,50 @@ def count_kernels(monkeypatch) -> collections.Counter:
             else:
                 calls[_name + " ok"] += bool(result if type(result) is bool else result[0])
             return result
-        monkeypatch.setattr(fastsim.kernels, name, wrapped)
+        monkeypatch.setattr(module, name, wrapped)
     for name in ("_batched_idm_acts", "_batched_steps"):
         monkeypatch.setattr(fastsim.batched, name, counting(calls, name, getattr(fastsim.batched, name)))
     return calls
 
 
 def test_kernel_preconditions_hold_on_this_machine():
-    """numba is installed and its arcsin, arctan, tan, sin, cos, pow and % give numpy's bits here (where
-    they do not, the compiled frames are off and the tests below compare section 4's path)."""
+    """numba is installed and its sin, cos and % give numpy's bits here (where they do not, the compiled
+    frames are off and the tests below compare section 4's path). This holds on an AVX-512 CPU too, whose
+    numpy has its own arcsin, arctan, tan, arctan2 and pow: the kernels leave those to numpy."""
     assert fastsim.kernels.numba is not None and fastsim.kernels._KERNELS_EXACT
 
 
+def test_kernels_call_no_function_whose_c_library_result_may_differ_from_numpys():
+    """No kernel calls arcsin, arctan, tan, arctan2 or pow (numpy's AVX-512 loops give other last bits
+    than the C library that compiled code calls): numpy computes them between the kernels."""
+    tree = ast.parse(Path(fastsim.kernels.__file__).read_text())
+    kernels = [f for f in tree.body if isinstance(f, ast.FunctionDef)
+               and any(isinstance(d, ast.Name) and d.id == "_jit" for d in f.decorator_list)]
+    assert len(kernels) >= 15
+    forbidden = {"arcsin", "arctan", "tan", "arctan2", "power", "asin", "atan", "atan2", "pow", "arccos", "exp", "log"}
+    for kernel in kernels:
+        for node in ast.walk(kernel):
+            assert not (isinstance(node, ast.Attribute) and node.attr in forbidden), (kernel.name, node.attr)
+            assert not (isinstance(node, ast.BinOp) and isinstance(node.op, ast.Pow)), kernel.name
+
+
 def test_kernel_guard_turns_the_compiled_frames_off(monkeypatch):
-    """_kernels_exact() says no when one function of the kernels (arcsin, arctan, tan, sin, cos, pow, %,
-    x * x, arctan2) differs from numpy's by one ulp, or when np.dot fuses (a rule the kernels do not
-    emulate)."""
+    """_kernels_exact() says no when one function of the kernels (sin, cos, %, x * x) differs from numpy's
+    by one ulp, when np.dot fuses (a rule the kernels do not emulate), or when numpy over an array is not
+    numpy on each float (the functions left to numpy run over arrays)."""
     assert fastsim.kernels._kernels_exact()
     real = fastsim.kernels._k_functions
-    for row in range(9):
-        def one_ulp_off(x, exponent, _row=row):
-            out = real(x, exponent)
+    for row in range(4):
+        def one_ulp_off(x, _row=row):
+            out = real(x)
             out[_row, 7] = np.nextafter(out[_row, 7], np.inf)
             return out
         monkeypatch.setattr(fastsim.kernels, "_k_functions", one_ulp_off)
         assert not fastsim.kernels._kernels_exact(), row
     monkeypatch.setattr(fastsim.kernels, "_k_functions", real)
+    monkeypatch.setattr(fastsim.batched, "_ARRAYS_EXACT", False)
+    assert not fastsim.kernels._kernels_exact()
+    monkeypatch.setattr(fastsim.batched, "_ARRAYS_EXACT", True)
     monkeypatch.setattr(fastsim.batched, "_DOT_RULE", "fused")
     assert not fastsim.kernels._kernels_exact()
 
@@ -4384,7 +4394,8 @@ def test_compiled_equals_batched_over_many_highway_steps(monkeypatch):
 
 
 def test_lane_kernels_equal_the_lane_methods():
-    """_k_lane_coords and _k_lane_heading against local_coordinates and heading_at, bit for bit, on every
+    """_k_lane_coords and _k_lane_heading (with numpy's arctan2 and arctan from _circular_angles and
+    _sine_atans) against local_coordinates and heading_at, bit for bit, on every
     lane of the roundabout and the intersection (straight lanes off the axes, sine lanes, arcs of both
     directions) and a few more, at points near and far, signed zeros included."""
     lanes = []
@@ -4395,7 +4406,7 @@ def test_lane_kernels_equal_the_lane_methods():
               CircularLane([1.5, -2.0], 12.0, 3.0, -1.0, clockwise=False), CircularLane([0, 0], 7.0, -3.0, 3.0)]
     kinds = {type(lane) for lane in lanes}
     assert kinds == {StraightLane, SineLane, CircularLane}
-    rows = [fastsim.kernels._motion_row(lane, fastsim.lanes._LANE_KINDS[type(lane)], float(lane.length)) for lane in lanes]
+    rows = [fastsim.compiled._motion_row(lane, fastsim.lanes._LANE_KINDS[type(lane)], float(lane.length)) for lane in lanes]
     assert None not in rows
     table = np.array(rows)
     rng = np.random.default_rng(13)
@@ -4403,11 +4414,14 @@ def test_lane_kernels_equal_the_lane_methods():
         np.array(p) for p in ([0.0, 0.0], [-0.0, 0.0], [0.0, -0.0], [1.5, -2.0], [1e-300, 3.0], [2e4, -3e4])]
     for k, lane in enumerate(lanes):
         for p in points:
-            s, r = fastsim.kernels._k_lane_coords(table, k, *p.tolist())
+            x, y = p.tolist()
+            angle = fastsim.kernels._circular_angles(table, np.array([k]), np.array([x]), np.array([y]))[0]
+            s, r = fastsim.kernels._k_lane_coords(table, k, x, y, angle)
             want = lane.local_coordinates(p)
             assert (np.float64(s).tobytes(), np.float64(r).tobytes()) == tuple(np.float64(w).tobytes() for w in want), (lane, p)
             for longitudinal in (float(want[0]), 0.0, -0.0, 7.3, -55.5):
-                got = np.float64(fastsim.kernels._k_lane_heading(table, k, longitudinal)).tobytes()
+                atan = fastsim.kernels._sine_atans(table, np.array([k]), np.array([longitudinal]))[0]
+                got = np.float64(fastsim.kernels._k_lane_heading(table, k, longitudinal, atan)).tobytes()
                 assert got == np.float64(lane.heading_at(longitudinal)).tobytes(), (lane, longitudinal)
 
 
@@ -4417,29 +4431,29 @@ def test_motion_lanes_refuse_what_the_kernel_cannot_compute():
     env = envs.make_env("roundabout", seed=0)
     network = env.unwrapped.road.network
     frame = env.unwrapped.road._frame(fastsim.known._Checks(), snapshot=False)
-    assert fastsim.kernels._motion_lanes(network, frame.lane_types) is not None
+    assert fastsim.compiled._motion_lanes(network, frame.lane_types) is not None
     lane = network.lanes_list()[3]
     lane.local_coordinates = lane.local_coordinates  # an instance attribute shadowing the method
     network._fastsim_lanes = None  # (add_lane drops the tables; this test edits a lane in place)
-    assert fastsim.kernels._motion_lanes(network, frame.lane_types) is None
+    assert fastsim.compiled._motion_lanes(network, frame.lane_types) is None
     del lane.local_coordinates
     network._fastsim_lanes = None
-    assert fastsim.kernels._motion_lanes(network, frame.lane_types) is not None
+    assert fastsim.compiled._motion_lanes(network, frame.lane_types) is not None
     original = lane.length
     lane.length = math.nan
     network._fastsim_lanes = None
-    assert fastsim.kernels._motion_lanes(network, frame.lane_types) is None
+    assert fastsim.compiled._motion_lanes(network, frame.lane_types) is None
     lane.length = original
     network._fastsim_lanes = None
     known_class = type(lane)
     lane.__class__ = type("OtherLane", (known_class,), {})  # a lane class fastsim does not know
     network._fastsim_lanes = None
-    assert fastsim.kernels._motion_lanes(network, frame.lane_types) is None
+    assert fastsim.compiled._motion_lanes(network, frame.lane_types) is None
     lane.__class__ = known_class
     network._fastsim_lanes = None
-    assert fastsim.kernels._motion_lanes(network, frame.lane_types) is not None
+    assert fastsim.compiled._motion_lanes(network, frame.lane_types) is not None
     frame.lane_types = frozenset({StraightLane, SineLane})  # CircularLane's methods replaced
-    assert fastsim.kernels._motion_lanes(network, frame.lane_types) is None
+    assert fastsim.compiled._motion_lanes(network, frame.lane_types) is None
 
 
 def test_act_lanes_follow_the_lanes_attributes():
@@ -4450,7 +4464,7 @@ def test_act_lanes_follow_the_lanes_attributes():
     env = envs.make_env("roundabout", seed=0)
     network = env.unwrapped.road.network
     frame = env.unwrapped.road._frame(fastsim.known._Checks(), snapshot=False)
-    indexes, lanes, rows, row_of = fastsim.kernels._act_lanes(network, frame)
+    indexes, lanes, rows, row_of = fastsim.compiled._act_lanes(network, frame)
     for k, (_from, _to, _id) in enumerate(indexes):
         count = len(network.graph[_from][_to])
         assert rows[k, fastsim.kernels.L_LEFT] == (row_of[(_from, _to, _id - 1)] if _id > 0 else -1)
@@ -4462,10 +4476,10 @@ def test_act_lanes_follow_the_lanes_attributes():
     assert any(rows[:, fastsim.kernels.L_LEFT] >= 0)  # (the ring has two lanes)
     lane = lanes[5]
     lane.width, lane.speed_limit, lane.forbidden = 3.25, 7.5, True
-    _, _, rows, _ = fastsim.kernels._act_lanes(network, frame)
+    _, _, rows, _ = fastsim.compiled._act_lanes(network, frame)
     assert (rows[5, fastsim.kernels.L_WIDTH], rows[5, fastsim.kernels.L_LIMIT], rows[5, fastsim.kernels.L_FORBIDDEN]) == (3.25, 7.5, 1.0)
     lane.speed_limit = np.float32(7.5)  # float32 arithmetic: not the kernel's
-    assert fastsim.kernels._act_lanes(network, frame) is None
+    assert fastsim.compiled._act_lanes(network, frame) is None
 
 
 @pytest.mark.parametrize("name", ["roundabout", "intersection"])
@@ -5728,7 +5742,7 @@ def test_fastsim_is_a_package_of_layers_each_importing_only_those_above_it():
     1,000 lines."""
     order = re.findall(r"^    (\w+)\.py ", fastsim.__doc__, re.M)
     files = sorted(p.stem for p in (ROOT / "fastsim").glob("*.py") if p.stem != "__init__")
-    assert sorted(order) == files and len(order) == 9, order
+    assert sorted(order) == files and len(order) == 10, order
     for rank, name in enumerate(order):
         tree = ast.parse((ROOT / "fastsim" / f"{name}.py").read_text())
         imported = set()

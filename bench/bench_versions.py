@@ -3,6 +3,7 @@ the very same weights.
 
     python bench/bench_versions.py --reference 5bfdff2                       # highway and intersection
     python bench/bench_versions.py --reference 5bfdff2 --envs roundabout highway-fast --rounds 3
+    python bench/bench_versions.py --reference 9210b48 --envs roundabout --train-args="--env-config={\"duration\": 20}"
 
 The reference commit is checked out into a temporary git worktree; the working tree is the current
 code. Per round and scenario both run `python train.py --env ENV --total-timesteps N --eval-episodes 0`
@@ -20,6 +21,7 @@ import argparse
 import json
 import os
 import platform
+import shlex
 import statistics
 import subprocess
 import sys
@@ -47,6 +49,13 @@ def train_once(tree: Path, env: str, steps: int, run_dir: Path, flags=()) -> dic
             "steps_per_s": saved["global_step"] / saved["wall_time_s"], "load_avg_1min": os.getloadavg()[0]}
 
 
+def compiled_frames(tree: Path) -> bool | None:
+    """Whether fastsim's compiled frames run in that tree's code on this machine (None: it has none)."""
+    probe = "import fastsim; k = getattr(fastsim, 'kernels', fastsim); print(getattr(k, '_KERNELS_EXACT', None))"
+    out = subprocess.run([sys.executable, "-c", probe], cwd=tree, capture_output=True, text=True).stdout.split()
+    return {"True": True, "False": False}.get(out[-1] if out else "", None)
+
+
 def same_weights(a: Path, b: Path) -> bool:
     first, second = (checkpoint.current_names(torch.load(p, weights_only=True)["model"]) for p in (a, b))
     return first.keys() == second.keys() and all(torch.equal(first[k], second[k]) for k in first)
@@ -58,15 +67,20 @@ def main() -> int:
     parser.add_argument("--envs", nargs="+", default=["highway", "intersection"], choices=envs.SCENARIOS)
     parser.add_argument("--updates", type=int, default=2, help="PPO updates per run (1,536 env steps each)")
     parser.add_argument("--rounds", type=int, default=2)
+    parser.add_argument("--train-args", default="", help="more train.py arguments for both sides, e.g. "
+                        "'--env-config={\"duration\": 20}' where the reference predates a default")
     parser.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "versions.json")
     args = parser.parse_args()
     steps = args.updates * PAPER_BATCH
-    measurements = []
+    flags = shlex.split(args.train_args)
+    measurements, compiled = [], {}
     with tempfile.TemporaryDirectory(prefix="bench_versions_") as scratch:
         reference = Path(scratch) / "reference"
         subprocess.run(["git", "worktree", "add", "--detach", str(reference), args.reference], cwd=ROOT, check=True,
                        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         try:
+            compiled = {"reference": compiled_frames(reference), "current": compiled_frames(ROOT)}
+            print(f"fastsim's compiled frames here: {compiled}", flush=True)
             for round_index in range(args.rounds):
                 for env in args.envs:
                     trees = [("reference", reference), ("current", ROOT)]
@@ -75,7 +89,7 @@ def main() -> int:
                     runs = {}
                     for name, tree in trees:
                         run_dir = Path(scratch) / f"{name}_{env}_{round_index}"
-                        runs[name] = {**train_once(tree, env, steps, run_dir), "policy": run_dir / "policy.pt"}
+                        runs[name] = {**train_once(tree, env, steps, run_dir, flags), "policy": run_dir / "policy.pt"}
                     row = {"env": env, "round": round_index, "first": trees[0][0],
                            "reference_steps_per_s": runs["reference"]["steps_per_s"],
                            "current_steps_per_s": runs["current"]["steps_per_s"],
@@ -94,7 +108,8 @@ def main() -> int:
                for env in args.envs}
     print(json.dumps(summary, indent=2))
     record = {"command": "python bench/bench_versions.py " + " ".join(sys.argv[1:]),
-              "reference": args.reference, "steps_per_run": steps,
+              "reference": args.reference, "steps_per_run": steps, "train_args": flags,
+              "compiled_frames": compiled,
               "machine": {"cpus": os.cpu_count(), "processor": platform.processor() or platform.machine(),
                           "python": platform.python_version(), "torch": torch.__version__,
                           # both sides inherit it: on an AVX-512 CPU "X86_V4 AVX512_ICL AVX512_SPR" lets the

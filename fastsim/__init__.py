@@ -19,7 +19,8 @@ The files are the layers, in import order (each imports only those above it):
     frame.py       what every vehicle of one Road.act() or Road.step() shares: positions, the vehicles on
                    each lane, the neighbour search
     batched.py     the copies' arithmetic over arrays of a frame's vehicles (`batched.BATCH`)
-    kernels.py     whole frames as numba kernels (`kernels.KERNELS`)
+    kernels.py     whole frames' arithmetic as numba kernels, and numpy's part between them (`kernels.KERNELS`)
+    compiled.py    compiled frames: the kernels' tables gathered from the road, their results stored back
     road.py        FastRoad: act() and step() pick the layer each frame can take; the collision filter
     regulation.py  FastRegulatedRoad: the intersection's road rules
 
@@ -32,9 +33,9 @@ Assumptions (all hold in highway-env 1.12.1): Vehicle.act() changes no vehicle's
 heading or lane; lanes never move; a network's lanes change only through RoadNetwork.add_lane.
 
 Names with a leading underscore are the package's own, not an API. The code of the three ways of running
-a frame (copies.py, batched.py, kernels.py) is called through its module (`copies._idm_act`,
-`kernels._compiled_acts`): the reader sees which of them runs, and a test's monkeypatch of one reaches
-every caller. The other files' names are imported directly.
+a frame (copies.py, batched.py, kernels.py with compiled.py) is called through its module
+(`copies._idm_act`, `compiled._compiled_acts`, `kernels._k_idm_acts`): the reader sees which of them
+runs, and a test's monkeypatch of one reaches every caller. The other files' names are imported directly.
 """
 
 from __future__ import annotations

@@ -49,7 +49,7 @@ BATCH = True  # False: no batched frames, every vehicle runs the per-vehicle cop
 
 
 def _array_ufuncs_exact() -> bool:
-    """Whether the ufuncs the batch uses give, over an array, the bits they give on each float alone
+    """Whether the ufuncs the batch (and the compiled frames) use give, over an array, the bits they give on each float alone
     (numpy's SIMD dispatch could in principle differ by length), and np.remainder equals Python's %."""
     rng = np.random.default_rng(12345)
     x = np.concatenate([rng.uniform(-1, 1, 256), rng.normal(0, 3, 256), rng.uniform(-40, 40, 256),
@@ -65,6 +65,9 @@ def _array_ufuncs_exact() -> bool:
         if np.power(positive, exponent).tobytes() != one_by_one.tobytes():
             return False
     if np.remainder(x, 2 * PI).tobytes() != np.array([v % (2 * PI) for v in x.tolist()]).tobytes():
+        return False
+    reverse = x[::-1].copy()  # arctan2 over arrays: compiled frames take CircularLane's phi from numpy
+    if np.arctan2(x, reverse).tobytes() != np.array([np.arctan2(v, w) for v, w in zip(x.tolist(), reverse.tolist())]).tobytes():
         return False
     return np.clip(x, -0.5, 0.5).tobytes() == np.array([clip(v, -0.5, 0.5) for v in x.tolist()]).tobytes()
 

@@ -3,10 +3,11 @@
 On a frame of any size on a network of known lanes (all four scenarios), the IDM vehicles' whole act(),
 every vehicle's motion and closest lane, the collision filter, and the road rules' predictions and
 pre-check run as numba kernels, vehicle by vehicle in the stock order: copies.py's statements on the
-same doubles (numba without fastmath fuses and reorders nothing; its C-library arcsin, arctan, tan, sin,
-cos and pow are checked against numpy's at import, and the kernels are off where one differs). An act
-the kernel cannot take (the ego's, a lane's end) runs its copy in between. `kernels.KERNELS = False`
-turns them off.
+same doubles (numba without fastmath fuses and reorders nothing). The functions whose C-library results
+may differ from numpy's (arcsin, arctan, tan, arctan2, pow) are numpy's, over arrays between the kernels;
+the C library's sin and cos are checked against numpy's at import, and the kernels are off where they
+differ. An act the kernel cannot take (the ego's, a lane's end) runs its copy in between.
+`kernels.KERNELS = False` turns them off.
 
 After batched.py a highway-v0 frame is still per-vehicle Python: MOBIL's lane decisions, the neighbour
 searches, gathering the batch, storing the motion, the collision filter; and the roundabout's and the
@@ -14,21 +15,30 @@ intersection's frames are too small for batched.py at all. Where every lane of t
 one (_motion_lanes: straight, sine, circular, on any road segments) and nothing odd is on the road, the
 kernels take a frame of any size:
 * Road.act(): the IDM vehicles' whole act(), vehicle by vehicle in the stock order, on arrays gathered
-  once (_k_idm_acts). It stops where a vehicle's act is not its to run: another class's copy (the
-  ego's), a target lane past its end (follow_road's next_lane walks the graph and may draw a random
-  road), MOBIL on a route that names its lane; that vehicle's copy runs in Python, and the kernel goes
-  on from the next one, reading the target lane the copy chose (_compiled_acts).
-* Road.step(): the motion and closest lanes (_k_motion), and _collisions' filter (_k_collision_pairs).
+  once (_k_idm_acts), with IDM's free-road powers taken by numpy beforehand for every ego an act can ask
+  about (_k_free_road) and the steering's arcsin, tan and arctan by numpy afterwards for all vehicles at
+  once (_acts_steering: no act reads another vehicle's steering). It stops where a vehicle's act is not
+  its to run: another class's copy (the ego's), a target lane past its end (follow_road's next_lane
+  walks the graph and may draw a random road), MOBIL on a route that names its lane; that vehicle's copy
+  runs in Python, and the kernel goes on from the next one, reading the target lane the copy chose
+  (_compiled_acts).
+* Road.step(): the motion (_k_motion, after numpy's arctan and tan of the slip angle), the closest lanes
+  (_closest_lanes: numpy's arctan2 on circular lanes and arctan on sine lanes between two kernels), and
+  _collisions' filter (_k_collision_pairs).
 * RegulatedRoad.enforce_road_rules(): the vehicles' predictions along their routes (_k_predictions)
   and the spherical pre-check of every pair (_k_apart).
 The kernels are copies.py's copies and _collisions' filter, statement for statement, on the same doubles
 (the comments name the code each block follows). What makes that exact:
 * numba compiles without fastmath: + - * / and comparisons are the IEEE operations Python does, none
   fused or reordered, and float % is Python's.
-* arcsin, arctan, tan, sin, cos and pow come from the C library in compiled code, where numpy may use
-  its own SIMD versions; np.power(x, 2) is x * x in numpy. _kernels_exact() checks all of it at import
-  on sampled doubles, and the compiled frames are off where any differs (the Intel VM of
-  bench/results/exactness_probe.json: libm's tan, arcsin, arctan and pow differ from numpy's there).
+* compiled code calls the C library's functions, where numpy may use its own SIMD versions: on the
+  Intel VM of bench/results/exactness_probe.json libm's tan, arcsin, arctan and pow differ from numpy's,
+  and on an AVX-512 CPU numpy's arcsin, arctan, tan, arctan2 and pow do too. So no kernel calls those
+  (a test reads the kernels' source): numpy computes them over arrays between the kernels, where
+  batched._ARRAYS_EXACT has checked that each gives, over an array, the bits it gives on each float the
+  stock code passes it. The kernels do call sin and cos (the C library's agree with numpy's on both
+  VMs), % and x * x (np.power(x, 2) is x * x in numpy); _kernels_exact() checks those at import on
+  sampled doubles, and the compiled frames are off where any differs.
 * desired_gap's np.dot must be the unfused rule (_DOT_RULE): no fused multiply-add to emulate.
 * a StraightLane's two np.dot are then the unfused rule for any direction, and CircularLane's norm
   is sqrt of that rule (_NORM_IS_SQRT_DOT): _k_lane_coords, _k_lane_heading and _k_lane_position
@@ -42,20 +52,14 @@ import math
 import operator
 
 import numpy as np
-from highway_env import utils
-from highway_env.road.road import RoadNetwork
-from highway_env.vehicle.objects import RoadObject
 
 try:
     import numba
 except ImportError:  # pragma: no cover - in requirements.txt; without it the compiled frames are off
     numba = None
 
-from . import batched, copies
-from .frame import _Frame
-from .known import _COLLISION_METHODS, _STOCK_IS_COLLIDING, _STOCK_POLYGONS_INTERSECTING, _Checks, _stock_collisions
-from .lanes import _EPS, _NORM_IS_SQRT_DOT, _NUMBER, CIRCULAR, PI, SINE, _slack
-from .network import FastRoadNetwork
+from . import batched
+from .lanes import _EPS, CIRCULAR, PI, SINE, _slack
 
 
 KERNELS = True  # False: no compiled frames (the tests compare both)
@@ -81,8 +85,15 @@ _k_slack = _jit(_slack)  # the filters' room for rounding, in the kernels
  V_ROUTE, V_COMFORT_ACC_MAX, V_COMFORT_ACC_MIN, V_DISTANCE_WANTED, V_TIME_WANTED, V_POLITENESS,
  V_MIN_ACC_GAIN, V_MAX_BRAKING_IMPOSED, V_LANE_CHANGE_DELAY, V_ACC_MAX, V_TAU_PURSUIT, V_KP_LATERAL,
  V_KP_HEADING, V_LENGTH, V_MAX_STEERING, V_COLUMNS) = range(27)
-# Columns of the acts' output: the target lane (a lane row), the timer reset, steering, acceleration.
-O_TARGET, O_RESET, O_STEERING, O_ACCELERATION, O_COLUMNS = range(5)
+# Columns of the acts' output: the target lane (a lane row), the timer reset, the acceleration, and
+# steering_control's first operands (its arcsin, tan and arctan are numpy's, _acts_steering): the
+# longitudinal position TAU_PURSUIT ahead on the target lane, the lane's heading there (a sine lane's
+# without its arctan term), and the clipped argument of the first arcsin.
+O_TARGET, O_RESET, O_ACCELERATION, O_AHEAD, O_HEADING, O_ARCSIN, O_COLUMNS = range(7)
+# The free-road term's slots per IDM vehicle (_k_free_road): itself, the vehicle behind it on its lane,
+# and behind it on its left and right lanes (MOBIL's old and new followers): the egos its acceleration
+# calls can take.
+FREE_ROAD_SLOTS = 4
 _IDM_COLUMNS = ("COMFORT_ACC_MAX", "COMFORT_ACC_MIN", "DISTANCE_WANTED", "TIME_WANTED", "POLITENESS",
                 "LANE_CHANGE_MIN_ACC_GAIN", "LANE_CHANGE_MAX_BRAKING_IMPOSED", "LANE_CHANGE_DELAY", "ACC_MAX",
                 "TAU_PURSUIT", "KP_LATERAL", "KP_HEADING", "LENGTH", "MAX_STEERING_ANGLE")
@@ -123,16 +134,16 @@ def _k_coords(lanes, lane, x, y):
 
 
 @_jit
-def _k_lane_coords(lanes, lane, x, y):
-    # lane.local_coordinates((x, y)) for a lane of _motion_lanes, by its kind (lane.py)
+def _k_lane_coords(lanes, lane, x, y, angle):
+    # lane.local_coordinates((x, y)) for a lane of _motion_lanes, by its kind (lane.py); angle: a circular
+    # lane's np.arctan2(dy, dx), from numpy (_circular_angles)
     kind = lanes[lane, L_KIND]
     if kind == CIRCULAR:
         # CircularLane.local_coordinates, np.linalg.norm(delta) being sqrt(delta.dot(delta)) (_NORM_IS_SQRT_DOT)
         # and delta.dot(delta) the unfused rule
         dx, dy = x - lanes[lane, L_CX], y - lanes[lane, L_CY]  # delta = position - self.center
         start_phase, radius, direction = lanes[lane, L_START_PHASE], lanes[lane, L_RADIUS], lanes[lane, L_DIRECTION]
-        phi = np.arctan2(dy, dx)
-        phi = start_phase + _k_wrap_to_pi(phi - start_phase)
+        phi = start_phase + _k_wrap_to_pi(angle - start_phase)  # phi = np.arctan2(delta[1], delta[0]), then
         r = np.sqrt((0.0 + dx * dx) + dy * dy)
         return direction * (phi - start_phase) * radius, direction * (radius - r)
     s, r = _k_coords(lanes, lane, x, y)  # StraightLane: two np.dot, the unfused rule for any direction
@@ -143,18 +154,25 @@ def _k_lane_coords(lanes, lane, x, y):
 
 
 @_jit
-def _k_lane_heading(lanes, lane, s):
-    # lane.heading_at(s) for a lane of _motion_lanes (_heading_at's formulas)
+def _k_circular_heading(lanes, lane, s):
+    # CircularLane.heading_at: phi = direction * s / radius + start_phase, psi = phi + pi / 2 * direction
+    direction = lanes[lane, L_DIRECTION]
+    phi = direction * s / lanes[lane, L_RADIUS] + lanes[lane, L_START_PHASE]
+    return phi + PI / 2 * direction
+
+
+@_jit
+def _k_lane_heading(lanes, lane, s, sine_atan):
+    # lane.heading_at(s) for a lane of _motion_lanes (_heading_at's formulas); sine_atan: a sine lane's
+    # np.arctan(amplitude * pulsation * np.cos(pulsation * s + phase)), from numpy (_sine_atans)
     kind = lanes[lane, L_KIND]
     if kind == CIRCULAR:
-        direction = lanes[lane, L_DIRECTION]
-        phi = direction * s / lanes[lane, L_RADIUS] + lanes[lane, L_START_PHASE]
-        return phi + PI / 2 * direction
+        return _k_circular_heading(lanes, lane, s)
     heading = lanes[lane, L_HEADING]
     if kind == SINE:
-        pulsation = lanes[lane, L_PULSATION]
-        return heading + np.arctan(lanes[lane, L_AMPLITUDE] * pulsation * np.cos(pulsation * s + lanes[lane, L_PHASE]))
+        return heading + sine_atan
     return heading
+
 
 
 @_jit
@@ -190,10 +208,8 @@ def _k_desired_gap(table, owner, ego, front):
 
 
 @_jit
-def _k_acceleration(table, lanes, s_all, owner, ego, front):
-    # _acceleration(owner, ego, front); stock returns 0 without an ego
-    if ego < 0:
-        return 0.0
+def _k_free_road_base(table, lanes, ego):
+    # _acceleration's max(ego.speed, 0) / abs(not_zero(target_speed)), the target clipped to ego.lane's limit
     target = table[ego, V_TARGET_SPEED]
     lane = int(table[ego, V_LANE])
     if lanes[lane, L_HAS_LIMIT]:
@@ -201,8 +217,45 @@ def _k_acceleration(table, lanes, s_all, owner, ego, front):
     speed = table[ego, V_SPEED]
     if 0 > speed:
         speed = 0.0  # max(speed, 0)
-    acceleration = table[owner, V_COMFORT_ACC_MAX] * (1 - (speed / abs(_k_not_zero(target))) ** table[owner, V_DELTA])
+    return speed / abs(_k_not_zero(target))
+
+
+@_jit
+def _k_free_road(table, lanes, s_all, on_all, bases, exponents, egos):
+    """The operands of _acceleration's np.power(base, owner.DELTA) for every ego an IDM vehicle's act can
+    ask about (FREE_ROAD_SLOTS: itself, and the vehicles behind it on its lane and on its side lanes, as
+    _k_mobil finds them), into bases, exponents and egos (-1: an empty slot, whose power is 1); numpy
+    then takes the powers (_acts_powers), since its pow may differ from the C library's."""
+    n = table.shape[0]
+    for i in range(n):
+        for k in range(FREE_ROAD_SLOTS):
+            bases[i, k], exponents[i, k], egos[i, k] = 1.0, 1.0, -1
+        if table[i, V_ACT] != 1.0:
+            continue
+        lane_i = int(table[i, V_LANE])
+        candidates = (i, _k_neighbours(s_all, on_all, i, lane_i)[1],
+                      _k_neighbours(s_all, on_all, i, int(lanes[lane_i, L_LEFT]))[1] if lanes[lane_i, L_LEFT] >= 0 else -1,
+                      _k_neighbours(s_all, on_all, i, int(lanes[lane_i, L_RIGHT]))[1] if lanes[lane_i, L_RIGHT] >= 0 else -1)
+        for k in range(FREE_ROAD_SLOTS):
+            ego = candidates[k]
+            if ego >= 0:
+                bases[i, k], exponents[i, k], egos[i, k] = _k_free_road_base(table, lanes, ego), table[i, V_DELTA], ego
+
+
+@_jit
+def _k_acceleration(table, lanes, s_all, powers, egos, owner, ego, front):
+    # _acceleration(owner, ego, front); stock returns 0 without an ego. The free-road power is numpy's,
+    # from the owner's slot for this ego (NaN where it has none: the caller leaves the act to the copy).
+    if ego < 0:
+        return 0.0
+    power = np.nan
+    for k in range(FREE_ROAD_SLOTS):
+        if egos[owner, k] == ego:
+            power = powers[owner, k]
+            break
+    acceleration = table[owner, V_COMFORT_ACC_MAX] * (1 - power)
     if front >= 0:
+        lane = int(table[ego, V_LANE])
         d = s_all[lane, front] - s_all[lane, ego]  # ego.lane_distance_to(front), on ego.lane
         ratio = _k_desired_gap(table, owner, ego, front) / _k_not_zero(d)
         acceleration -= table[owner, V_COMFORT_ACC_MAX] * (ratio * ratio)  # np.power(ratio, 2)
@@ -210,71 +263,59 @@ def _k_acceleration(table, lanes, s_all, owner, ego, front):
 
 
 @_jit
-def _k_mobil(table, lanes, s_all, on_all, i, lane_index):
-    # _mobil, without its route check (where the route names a lane, _k_idm_acts leaves the act to the copy)
+def _k_mobil(table, lanes, s_all, on_all, powers, egos, i, lane_index):
+    # _mobil, without its route check (where the route names a lane, _k_idm_acts leaves the act to the
+    # copy): (whether to change, whether every acceleration had its free-road power)
     new_preceding, new_following, _ = _k_neighbours(s_all, on_all, i, lane_index)
-    new_following_a = _k_acceleration(table, lanes, s_all, i, new_following, new_preceding)
-    new_following_pred_a = _k_acceleration(table, lanes, s_all, i, new_following, i)
+    new_following_a = _k_acceleration(table, lanes, s_all, powers, egos, i, new_following, new_preceding)
+    new_following_pred_a = _k_acceleration(table, lanes, s_all, powers, egos, i, new_following, i)
     if new_following_pred_a < -table[i, V_MAX_BRAKING_IMPOSED]:
-        return False
+        return False, not (np.isnan(new_following_a) or np.isnan(new_following_pred_a))
     old_preceding, old_following, _ = _k_neighbours(s_all, on_all, i, int(table[i, V_LANE]))
-    self_pred_a = _k_acceleration(table, lanes, s_all, i, i, new_preceding)
-    self_a = _k_acceleration(table, lanes, s_all, i, i, old_preceding)
-    old_following_a = _k_acceleration(table, lanes, s_all, i, old_following, i)
-    old_following_pred_a = _k_acceleration(table, lanes, s_all, i, old_following, old_preceding)
+    self_pred_a = _k_acceleration(table, lanes, s_all, powers, egos, i, i, new_preceding)
+    self_a = _k_acceleration(table, lanes, s_all, powers, egos, i, i, old_preceding)
+    old_following_a = _k_acceleration(table, lanes, s_all, powers, egos, i, old_following, i)
+    old_following_pred_a = _k_acceleration(table, lanes, s_all, powers, egos, i, old_following, old_preceding)
     jerk = (self_pred_a - self_a + table[i, V_POLITENESS] * (
         new_following_pred_a - new_following_a + old_following_pred_a - old_following_a))
-    return not jerk < table[i, V_MIN_ACC_GAIN]
+    return not jerk < table[i, V_MIN_ACC_GAIN], not (
+        np.isnan(new_following_a) or np.isnan(new_following_pred_a) or np.isnan(self_pred_a) or np.isnan(self_a)
+        or np.isnan(old_following_a) or np.isnan(old_following_pred_a))
 
 
 @_jit
-def _k_steering(table, lanes, i, target_lane, s_t, r_t):
-    # steering_control (lateral_offset 0) and IDMVehicle.act's np.clip of it
-    speed, heading = table[i, V_SPEED], table[i, V_HEADING]
-    lane_future_heading = _k_lane_heading(lanes, target_lane, s_t + speed * table[i, V_TAU_PURSUIT])
-    lateral_speed_command = -table[i, V_KP_LATERAL] * r_t
-    speed = _k_not_zero(speed)
-    heading_command = np.arcsin(_k_clip(lateral_speed_command / speed, -1.0, 1.0))
-    heading_ref = lane_future_heading + _k_clip(heading_command, -PI / 4, PI / 4)
-    heading_rate_command = table[i, V_KP_HEADING] * _k_wrap_to_pi(heading_ref - heading)
-    slip_angle = np.arcsin(_k_clip(table[i, V_LENGTH] / 2 / speed * heading_rate_command, -1.0, 1.0))
-    steering_angle = np.arctan(2 * np.tan(slip_angle))
-    limit = table[i, V_MAX_STEERING]
-    return _k_clip(_k_clip(steering_angle, -limit, limit), -limit, limit)
-
-
-@_jit
-def _k_lane_positions(table, lanes):
+def _k_lane_positions(table, lanes, angles, s_all, r_all, on_all):
     """Every vehicle's coordinates on every lane, and whether it is on the lane for the neighbour search
     (AbstractLane.on_lane with margin 1, width_at being the width): (ok, s, r, on), each (lanes, vehicles).
+    angles: _circular_angles of the vehicles on every lane. Written into s_all, r_all, on_all (arrays the
+    caller made: a kernel that returns an array makes numba unpickle its type on every call); returns ok.
     ok is False where a number of the table is not finite, or an IDM vehicle's ACC_MAX or
     MAX_STEERING_ANGLE is not positive (the clip bounds: the sign of a zero result would be numpy's)."""
     n, n_lanes = table.shape[0], lanes.shape[0]
-    s_all = np.empty((n_lanes, n))
-    r_all = np.empty((n_lanes, n))
-    on_all = np.zeros((n_lanes, n), np.bool_)
     if not np.isfinite(table).all():
-        return False, s_all, r_all, on_all
+        return False
     for v in range(n):
         if table[v, V_ACT] == 1.0 and not (table[v, V_ACC_MAX] > 0 and table[v, V_MAX_STEERING] > 0):
-            return False, s_all, r_all, on_all
+            return False
     for lane in range(n_lanes):
         half = lanes[lane, L_WIDTH] / 2 + 1.0  # width / 2 + margin
         rear, front = -lanes[lane, L_VEHICLE_LENGTH], lanes[lane, L_LENGTH] + lanes[lane, L_VEHICLE_LENGTH]
         for v in range(n):
-            s, r = _k_lane_coords(lanes, lane, table[v, V_X], table[v, V_Y])
+            s, r = _k_lane_coords(lanes, lane, table[v, V_X], table[v, V_Y], angles[lane, v])
             s_all[lane, v], r_all[lane, v] = s, r
             on_all[lane, v] = abs(r) <= half and rear <= s < front
-    return True, s_all, r_all, on_all
+    return True
 
 
 @_jit
-def _k_idm_acts(table, lanes, s_all, r_all, on_all, out, start):
-    """The act() of the vehicles from `start` on, in order, into `out` (rows of O_TARGET, O_RESET,
-    O_STEERING, O_ACCELERATION; O_TARGET holds every vehicle's target lane on entry). Returns the first
+def _k_idm_acts(table, lanes, s_all, r_all, on_all, powers, egos, out, start):
+    """The act() of the vehicles from `start` on, in order, into `out` (rows of O_COLUMNS; O_TARGET holds
+    every vehicle's target lane on entry), all of it but the steering's arcsin, tan and arctan, which
+    numpy and _k_steering compute from O_AHEAD, O_HEADING and O_ARCSIN afterwards (_acts_steering; no other vehicle's
+    act reads a steering). powers, egos: _k_free_road's slots with numpy's powers. Returns the first
     vehicle whose act() the kernel leaves to its copy, its row of `out` untouched (a vehicle of another
-    class, a target lane past its end, which needs network.next_lane, MOBIL on a route's lane, or a
-    result that is not finite), or the number of vehicles when it did them all."""
+    class, a target lane past its end, which needs network.next_lane, MOBIL on a route's lane, an
+    acceleration that is not finite or lacks its power), or the number of vehicles when it did them all."""
     n = table.shape[0]
     for i in range(start, n):
         if table[i, V_ACT] == 0.0:
@@ -313,64 +354,101 @@ def _k_idm_acts(table, lanes, s_all, r_all, on_all, out, start):
                         continue
                     if table[i, V_ROUTE] == 1.0:
                         return i  # _mobil's route check reads lane ids: the copy's
-                    if _k_mobil(table, lanes, s_all, on_all, i, candidate):
+                    change, complete = _k_mobil(table, lanes, s_all, on_all, powers, egos, i, candidate)
+                    if not complete:
+                        return i
+                    if change:
                         new_target = candidate
-        # _idm_control: steering towards the target lane, IDM on the current and the target lane
-        steering = _k_steering(table, lanes, i, new_target, s_all[new_target, i], r_all[new_target, i])
+        # _idm_control: IDM on the current and the target lane
         front, _, _ = _k_neighbours(s_all, on_all, i, lane_i)
-        a = _k_acceleration(table, lanes, s_all, i, i, front)
+        a = _k_acceleration(table, lanes, s_all, powers, egos, i, i, front)
         if lane_i != new_target:
             front, _, _ = _k_neighbours(s_all, on_all, i, new_target)
-            target_a = _k_acceleration(table, lanes, s_all, i, i, front)
+            target_a = _k_acceleration(table, lanes, s_all, powers, egos, i, i, front)
             if target_a < a:
                 a = target_a  # min(acceleration, target_idm_acceleration)
         acceleration = _k_clip(a, -table[i, V_ACC_MAX], table[i, V_ACC_MAX])
-        if not (np.isfinite(steering) and np.isfinite(acceleration)):
+        if not np.isfinite(acceleration):
             return i
-        out[i, O_TARGET], out[i, O_RESET], out[i, O_STEERING], out[i, O_ACCELERATION] = \
-            new_target, reset, steering, acceleration
+        # steering_control (lateral_offset 0) up to its first arcsin: lane_future_heading (a sine lane's
+        # without its arctan term) and np.clip(lateral_speed_command / not_zero(speed), -1, 1)
+        ahead = s_all[new_target, i] + table[i, V_SPEED] * table[i, V_TAU_PURSUIT]
+        heading = lanes[new_target, L_HEADING]
+        if lanes[new_target, L_KIND] == CIRCULAR:
+            heading = _k_circular_heading(lanes, new_target, ahead)
+        lateral_speed_command = -table[i, V_KP_LATERAL] * r_all[new_target, i]
+        out[i, O_TARGET], out[i, O_RESET], out[i, O_ACCELERATION] = new_target, reset, acceleration
+        out[i, O_AHEAD], out[i, O_HEADING] = ahead, heading
+        out[i, O_ARCSIN] = _k_clip(lateral_speed_command / _k_not_zero(table[i, V_SPEED]), -1.0, 1.0)
     return n
 
 
 @_jit
-def _k_motion(motion, lanes, dt):
-    """Vehicle.step's bicycle model after clip_actions, then on_state_update's closest lane, for rows of
-    (steering, acceleration, speed, heading, x, y, LENGTH / 2) and lanes of _motion_lanes:
-    (ok, rows of (x, y, heading, speed), closest lanes)."""
-    n = motion.shape[0]
-    out = np.empty((n, 4))
-    closest = np.empty(n, np.int64)
-    if not np.isfinite(motion).all():
-        return False, out, closest
-    for i in range(n):
-        steering, acceleration, speed, heading = motion[i, 0], motion[i, 1], motion[i, 2], motion[i, 3]
+def _k_steering(table, out, heading_command, slip_arcsin):
+    """steering_control between its two arcsin, for every row: from heading_command = np.arcsin of
+    O_ARCSIN and the lane's heading O_HEADING (both complete: numpy's), into slip_arcsin the clipped
+    argument of np.arcsin(...) that gives the slip angle."""
+    for i in range(table.shape[0]):
+        heading_ref = out[i, O_HEADING] + _k_clip(heading_command[i], -PI / 4, PI / 4)
+        heading_rate_command = table[i, V_KP_HEADING] * _k_wrap_to_pi(heading_ref - table[i, V_HEADING])
+        speed = _k_not_zero(table[i, V_SPEED])
+        slip_arcsin[i] = _k_clip(table[i, V_LENGTH] / 2 / speed * heading_rate_command, -1.0, 1.0)
+
+
+@_jit
+def _k_motion(motion, beta, dt, out):
+    """Vehicle.step's bicycle model after clip_actions, for rows of (steering, acceleration, speed, heading,
+    x, y, LENGTH / 2) and beta = np.arctan(1 / 2 * np.tan(steering)) from numpy (its arctan and tan may
+    differ from the C library's): into out, rows of (x, y, heading, speed); False where a number is not
+    finite."""
+    if not (np.isfinite(motion).all() and np.isfinite(beta).all()):
+        return False
+    for i in range(motion.shape[0]):
+        acceleration, speed, heading = motion[i, 1], motion[i, 2], motion[i, 3]
         x, y, half_length = motion[i, 4], motion[i, 5], motion[i, 6]
-        beta = np.arctan(1 / 2 * np.tan(steering))
-        angle = heading + beta
+        angle = heading + beta[i]
         new_x = x + speed * np.cos(angle) * dt
         new_y = y + speed * np.sin(angle) * dt
-        new_heading = heading + speed * np.sin(beta) / half_length * dt
+        new_heading = heading + speed * np.sin(beta[i]) / half_length * dt
         out[i, 0], out[i, 1], out[i, 2] = new_x, new_y, new_heading
         out[i, 3] = speed + acceleration * dt
-        # RoadNetwork.get_closest_lane_index: the first lane of the smallest distance_with_heading
+        if not (np.isfinite(new_x) and np.isfinite(new_y) and np.isfinite(new_heading) and np.isfinite(out[i, 3])):
+            return False
+    return True
+
+
+@_jit
+def _k_coordinates(lanes, x, y, angles, s_all, r_all):
+    """Every point's coordinates on every lane of _motion_lanes into s_all, r_all (lanes, points);
+    angles: _circular_angles of the points."""
+    for lane in range(lanes.shape[0]):
+        for i in range(x.shape[0]):
+            s_all[lane, i], r_all[lane, i] = _k_lane_coords(lanes, lane, x[i], y[i], angles[lane, i])
+
+
+@_jit
+def _k_closest_lanes(lanes, s_all, r_all, headings, sine_atans, closest):
+    """on_state_update's RoadNetwork.get_closest_lane_index for every vehicle at its coordinates s_all,
+    r_all (lanes, vehicles) and heading: the first lane of the smallest distance_with_heading, into
+    closest; sine_atans: _sine_atans at s_all. False where a distance is not finite."""
+    for i in range(headings.shape[0]):
         best, best_distance = -1, 0.0
         for lane in range(lanes.shape[0]):
-            s, r = _k_lane_coords(lanes, lane, new_x, new_y)
+            s, r = s_all[lane, i], r_all[lane, i]
             over, under = s - lanes[lane, L_LENGTH], 0 - s
             if 0 > over:
                 over = 0.0
             if 0 > under:
                 under = 0.0
             distance = abs(r) + over + under
-            distance = distance + 1.0 * abs(_k_wrap_to_pi(new_heading - _k_lane_heading(lanes, lane, s)))
+            heading_at = _k_lane_heading(lanes, lane, s, sine_atans[lane, i])
+            distance = distance + 1.0 * abs(_k_wrap_to_pi(headings[i] - heading_at))
             if not np.isfinite(distance):
-                return False, out, closest
+                return False
             if best < 0 or distance < best_distance:
                 best, best_distance = lane, distance
         closest[i] = best
-        if not (np.isfinite(new_x) and np.isfinite(new_y) and np.isfinite(new_heading) and np.isfinite(out[i, 3])):
-            return False, out, closest
-    return True, out, closest
+    return True
 
 
 @_jit
@@ -406,17 +484,17 @@ def _k_polygons_apart(xa, ya, ca, sa, la, wa, dxa, dya, xb, yb, cb, sb, lb, wb, 
 
 
 @_jit
-def _k_collision_pairs(facts, dt):
+def _k_collision_pairs(facts, dt, pairs):
     """_collisions' filter for vehicles only (no objects), every pair (i, j > i) in the stock order:
     (ok, the pairs whose handle_collisions may do something, as rows (i, j)); not ok where a fact is not
     finite. facts rows: (x, y, heading, speed, diagonal / 2, LENGTH / 2, WIDTH / 2, check_collisions,
     collidable). A pair is dropped when handle_collisions returns at once (neither checks collisions, or
     one is not collidable), when the spherical pre-check of _is_colliding holds by more than the slack,
-    or when _polygons_apart proves it."""
+    or when _polygons_apart proves it. The pairs go into the first rows of pairs (n * (n - 1) / 2 rows);
+    returns their number, or -1 where a fact is not finite."""
     n = facts.shape[0]
-    pairs = np.empty((n * (n - 1) // 2, 2), np.int64)
     if not np.isfinite(facts).all():
-        return False, pairs
+        return -1
     # One slack for the frame, as _collisions computes it: _slack(the largest coordinate, twice the
     # largest half diagonal, the largest move).
     slack = _k_slack(np.abs(facts[:, :2]).max() + 2 * facts[:, 4].max() + np.abs(facts[:, 3] * dt).max())
@@ -436,7 +514,7 @@ def _k_collision_pairs(facts, dt):
                 continue
             pairs[count, 0], pairs[count, 1] = i, j
             count += 1
-    return True, pairs[:count]
+    return count
 
 
 @_jit
@@ -459,23 +537,27 @@ def _k_lane_position(lanes, lane, s):
 
 
 @_jit
-def _k_predictions(lanes, vehicles, routes, route_lengths, times):
+def _k_predictions(lanes, vehicles, routes, route_lengths, times, angles, sine_lanes):
     """_predict_constant_speed for rows of (x, y, speed, lane) and their routes (rows of lanes with
     route_head's lane ids filled in, -1 where the graph has no such lane; route_lengths of them each),
-    lanes of _motion_lanes: (done, positions (vehicles, times, 2), headings (vehicles, times)). done[i] is
-    False where the prediction reaches a lane the graph lacks (the stock code raises there) or a number
-    is not finite."""
+    lanes of _motion_lanes, angles: _circular_angles of each vehicle on its lane: (done, positions
+    (vehicles, times, 2), headings (vehicles, times), longitudinal positions (vehicles, times)). done[i]
+    is False where the prediction reaches a lane the graph lacks (the stock code raises there) or a
+    number is not finite. On a sine lane the heading lacks its arctan term, and sine_lanes (vehicles,
+    times) holds the lane (else -1) for _predictions to add it."""
     m, n_times = vehicles.shape[0], times.shape[0]
     positions = np.empty((m, n_times, 2))
     headings = np.empty((m, n_times))
+    longitudinals = np.zeros((m, n_times))
     done = np.zeros(m, np.bool_)
+    sine_lanes[:, :] = -1
     if not np.isfinite(times).all():
-        return done, positions, headings
+        return done, positions, headings, longitudinals
     for i in range(m):
         if not (np.isfinite(vehicles[i]).all() and routes[i, 0] >= 0):
             continue
         # coordinates = vehicle.lane.local_coordinates(vehicle.position)
-        s_0, _ = _k_lane_coords(lanes, int(vehicles[i, 3]), vehicles[i, 0], vehicles[i, 1])
+        s_0, _ = _k_lane_coords(lanes, int(vehicles[i, 3]), vehicles[i, 0], vehicles[i, 1], angles[i])
         done[i] = True
         for t in range(n_times):
             # RoadNetwork.position_heading_along_route(route, coordinates[0] + speed * t, 0, lane_index)
@@ -492,12 +574,15 @@ def _k_predictions(lanes, vehicles, routes, route_lengths, times):
                 done[i] = False
                 break
             x, y = _k_lane_position(lanes, lane, longitudinal)
-            heading = _k_lane_heading(lanes, lane, longitudinal)
+            heading = _k_lane_heading(lanes, lane, longitudinal, 0.0)  # a sine lane's without its arctan
+            if lanes[lane, L_KIND] == SINE:
+                sine_lanes[i, t] = lane
             if not (np.isfinite(x) and np.isfinite(y) and np.isfinite(heading)):
                 done[i] = False
                 break
             positions[i, t, 0], positions[i, t, 1], headings[i, t] = x, y, heading
-    return done, positions, headings
+            longitudinals[i, t] = longitudinal
+    return done, positions, headings, longitudinals
 
 
 @_jit
@@ -530,47 +615,163 @@ def _k_apart(a, reach):
 
 
 @_jit
-def _k_functions(x, exponent):
-    """arcsin, arctan, tan, sin, cos, pow, %, x * x and arctan2 as the kernels compute them, for
-    _kernels_exact."""
-    out = np.empty((9, x.size))
+def _k_functions(x):
+    """sin, cos, % and x * x as the kernels compute them, for _kernels_exact."""
+    out = np.empty((4, x.size))
     for i in range(x.size):
         v = x[i]
-        out[0, i] = np.arcsin(_k_clip(v, -1.0, 1.0))
-        out[1, i] = np.arctan(v)
-        out[2, i] = np.tan(v)
-        out[3, i] = np.sin(v)
-        out[4, i] = np.cos(v)
-        out[5, i] = (abs(v) + 1e-3) ** exponent[i]
-        out[6, i] = v % (2 * PI)
-        out[7, i] = v * v
-        out[8, i] = np.arctan2(v, x[x.size - 1 - i])  # both arguments of all signs and sizes
+        out[0, i] = np.sin(v)
+        out[1, i] = np.cos(v)
+        out[2, i] = v % (2 * PI)
+        out[3, i] = v * v
     return out
 
 
 def _kernels_exact() -> bool:
-    """Whether the kernels' functions give numpy's bits here (one float at a time, as the copies call
-    them), Python's % and np.power(x, 2); False also without numba, or when np.dot fuses (the kernels'
-    dot products and CircularLane's norm are the unfused rule)."""
+    """Whether the C library's sin and cos, which the kernels call, give numpy's bits here (one float at a
+    time, as the copies call them), and % and x * x Python's % and np.power(x, 2); False also without
+    numba, or when np.dot fuses (the kernels' dot products and CircularLane's norm are the unfused rule),
+    or where numpy's ufuncs over arrays are not its ufuncs on each float (batched._ARRAYS_EXACT: the
+    functions the kernels leave to numpy run over arrays)."""
     if numba is None or batched._DOT_RULE != "unfused" or not batched._ARRAYS_EXACT:
         return False
     rng = np.random.default_rng(2025)
     x = np.concatenate([rng.uniform(-1, 1, 2000), rng.normal(0, 3, 2000), rng.uniform(-40, 40, 2000),
                         [0.0, -0.0, 1.0, -1.0, 0.5, 1e-300, PI / 4, -PI / 4]])
-    exponent = np.concatenate([np.full(3000, 4.0), rng.uniform(3.5, 4.5, x.size - 3000)])
     try:
-        out = _k_functions(x, exponent)
+        out = _k_functions(x)
     except Exception:  # pragma: no cover - a numba that cannot compile here: the batched frames
         return False
     xs = x.tolist()
-    expected = [np.arcsin(np.clip(x, -1, 1)), np.arctan(x), np.tan(x), np.sin(x), np.cos(x),
-                np.array([np.power(abs(v) + 1e-3, e) for v, e in zip(xs, exponent.tolist())]),
-                np.array([v % (2 * PI) for v in xs]), np.array([np.power(v, 2) for v in xs]),
-                np.array([np.arctan2(v, w) for v, w in zip(xs, xs[::-1])])]
+    expected = [np.sin(x), np.cos(x), np.array([v % (2 * PI) for v in xs]), np.array([np.power(v, 2) for v in xs])]
     return all(row.tobytes() == np.asarray(want, dtype=float).tobytes() for row, want in zip(out, expected))
 
 
 _KERNELS_EXACT = _kernels_exact()
+
+
+# numpy's part of a compiled frame. arcsin, arctan, tan, arctan2 and pow are never called in a kernel:
+# their C-library results may differ from numpy's (on an AVX-512 CPU numpy has its own vector loops for
+# them, bench/results/exactness_probe.json), so numpy computes them over arrays between the kernels, and
+# batched._ARRAYS_EXACT checks at import that over an array each gives the bits it gives on each float
+# alone, as the stock code calls it.
+
+
+def _circular_angles(lanes, lane, x, y):
+    """CircularLane.local_coordinates' phi = np.arctan2(delta[1], delta[0]), delta = position - center,
+    for points (x, y) each on its lane row `lane` (arrays of one shape); 0 where the lane is not circular."""
+    angles = np.zeros(np.shape(x))
+    circular = lanes[lane, L_KIND] == CIRCULAR
+    if circular.any():
+        rows = lanes[lane[circular]]
+        angles[circular] = np.arctan2(y[circular] - rows[:, L_CY], x[circular] - rows[:, L_CX])
+    return angles
+
+
+def _sine_atans(lanes, lane, s):
+    """SineLane.heading_at's np.arctan(amplitude * pulsation * np.cos(pulsation * s + phase)) at
+    longitudinal positions s each on its lane row `lane` (arrays of one shape); 0 where not a sine lane."""
+    atans = np.zeros(np.shape(s))
+    sine = lanes[lane, L_KIND] == SINE
+    if sine.any():
+        rows = lanes[lane[sine]]
+        pulsation = rows[:, L_PULSATION]
+        atans[sine] = np.arctan(rows[:, L_AMPLITUDE] * pulsation * np.cos(pulsation * s[sine] + rows[:, L_PHASE]))
+    return atans
+
+
+_CURVED = {}  # id(lane table) -> (the table, its circular rows' columns, its sine rows' columns)
+
+
+def _curved_rows(lanes):
+    """(circular rows, their centres' y and x as columns), (sine rows, amplitude, pulsation, phase as
+    columns) of a lane table, memoised by identity (the memo holds the table, so its id is not reused)."""
+    entry = _CURVED.get(id(lanes))
+    if entry is None or entry[0] is not lanes:
+        if len(_CURVED) > 64:
+            _CURVED.clear()
+        kinds = lanes[:, L_KIND]
+        circular, sine = np.flatnonzero(kinds == CIRCULAR), np.flatnonzero(kinds == SINE)
+        entry = _CURVED[id(lanes)] = (
+            lanes, (circular, lanes[circular, L_CY, None], lanes[circular, L_CX, None]),
+            (sine, lanes[sine, L_AMPLITUDE, None], lanes[sine, L_PULSATION, None], lanes[sine, L_PHASE, None]))
+    return entry[1], entry[2]
+
+
+def _every_circular_angle(lanes, x, y) -> np.ndarray:
+    """_circular_angles of every point (x, y: 1-d) on every lane: (lanes, points), 0 off circular lanes."""
+    angles = np.zeros((lanes.shape[0], x.shape[0]))
+    (circular, cy, cx), _ = _curved_rows(lanes)
+    if circular.size:
+        angles[circular] = np.arctan2(y - cy, x - cx)
+    return angles
+
+
+def _every_sine_atan(lanes, s_all) -> np.ndarray:
+    """_sine_atans at every lane's longitudinal positions s_all (lanes, points), 0 off sine lanes."""
+    atans = np.zeros(s_all.shape)
+    _, (sine, amplitude, pulsation, phase) = _curved_rows(lanes)
+    if sine.size:
+        atans[sine] = np.arctan(amplitude * pulsation * np.cos(pulsation * s_all[sine] + phase))
+    return atans
+
+
+def _acts_steering(table, lanes, out) -> np.ndarray:
+    """steering_control and IDMVehicle.act's clip, for every row of _k_idm_acts' output (read only where
+    the kernel computed the act): numpy's arcsin, tan and arctan, _k_steering's arithmetic between them,
+    the copies' operations in their order."""
+    heading_command = np.arcsin(out[:, O_ARCSIN])
+    if _curved_rows(lanes)[1][0].size:  # lane_future_heading: a sine lane's heading + its arctan term
+        target = out[:, O_TARGET].astype(np.int64)
+        sine = lanes[target, L_KIND] == SINE
+        if sine.any():
+            out[sine, O_HEADING] = out[sine, O_HEADING] + _sine_atans(lanes, target[sine], out[sine, O_AHEAD])
+    slip_arcsin = np.empty(table.shape[0])
+    _k_steering(table, out, heading_command, slip_arcsin)
+    steering_angle = np.arctan(2 * np.tan(np.arcsin(slip_arcsin)))
+    limit = table[:, V_MAX_STEERING]
+    return np.clip(np.clip(steering_angle, -limit, limit), -limit, limit)
+
+
+def _closest_lanes(lanes, x, y, headings) -> np.ndarray | None:
+    """on_state_update's closest lane of every vehicle at its new (x, y, heading) (contiguous 1-d arrays),
+    as lane rows; None where a distance is not finite."""
+    n_lanes, n = lanes.shape[0], x.shape[0]
+    s_all, r_all, closest = np.empty((n_lanes, n)), np.empty((n_lanes, n)), np.empty(n, np.int64)
+    _k_coordinates(lanes, x, y, _every_circular_angle(lanes, x, y), s_all, r_all)
+    if not _k_closest_lanes(lanes, s_all, r_all, headings, _every_sine_atan(lanes, s_all), closest):
+        return None
+    return closest
+
+
+def _predictions(lanes, vehicles, routes, route_lengths, times):
+    """_k_predictions (done, positions, headings) for rows of (x, y, speed, lane), a sine lane's headings
+    completed by numpy's arctan."""
+    angles = _circular_angles(lanes, vehicles[:, 3].astype(np.int64), vehicles[:, 0], vehicles[:, 1])
+    sine_lanes = np.empty((vehicles.shape[0], times.shape[0]), np.int64)
+    done, positions, headings, longitudinals = _k_predictions(lanes, vehicles, routes, route_lengths, times,
+                                                              angles, sine_lanes)
+    sine = sine_lanes >= 0
+    if sine.any():
+        headings[sine] = headings[sine] + _sine_atans(lanes, sine_lanes[sine], longitudinals[sine])
+    return done, positions, headings
+
+
+def _lane_positions(table, lanes):
+    """_k_lane_positions of the act table's vehicles (ok, s, r, on)."""
+    x, y = np.ascontiguousarray(table[:, V_X]), np.ascontiguousarray(table[:, V_Y])
+    shape = (lanes.shape[0], table.shape[0])
+    s_all, r_all, on_all = np.empty(shape), np.empty(shape), np.zeros(shape, np.bool_)
+    return _k_lane_positions(table, lanes, _every_circular_angle(lanes, x, y), s_all, r_all, on_all), s_all, r_all, on_all
+
+
+def _free_road_powers(table, lanes, s_all, on_all):
+    """(powers, egos): _k_free_road's slots, their np.power(base, DELTA) taken by numpy."""
+    n = table.shape[0]
+    bases, exponents = np.empty((n, FREE_ROAD_SLOTS)), np.empty((n, FREE_ROAD_SLOTS))
+    egos = np.empty((n, FREE_ROAD_SLOTS), np.int64)
+    _k_free_road(table, lanes, s_all, on_all, bases, exponents, egos)
+    return np.power(bases, exponents), egos
 
 
 def _warm_up() -> None:
@@ -582,283 +783,17 @@ def _warm_up() -> None:
     lanes[0, L_LENGTH], lanes[0, L_LEFT], lanes[0, L_RIGHT] = 100.0, -1.0, -1.0
     table = np.ones((1, V_COLUMNS))
     table[0, V_LANE] = table[0, V_TARGET] = 0.0
-    _k_idm_acts(table, lanes, *_k_lane_positions(table, lanes)[1:], np.zeros((1, O_COLUMNS)), 0)
-    _k_motion(np.zeros((1, 7)) + 1.0, lanes, 0.1)
-    _k_predictions(lanes, np.zeros((1, 4)), np.zeros((1, 1), np.int64), np.ones(1, np.int64), np.ones(2))
+    _, s_all, r_all, on_all = _lane_positions(table, lanes)
+    out = np.zeros((1, O_COLUMNS))
+    _k_idm_acts(table, lanes, s_all, r_all, on_all, *_free_road_powers(table, lanes, s_all, on_all), out, 0)
+    _acts_steering(table, lanes, out)
+    _k_motion(np.zeros((1, 7)) + 1.0, np.zeros(1), 0.1, np.empty((1, 4)))
+    _closest_lanes(lanes, np.ones(1), np.ones(1), np.ones(1))
+    _predictions(lanes, np.zeros((1, 4)), np.zeros((1, 1), np.int64), np.ones(1, np.int64), np.ones(2))
     _k_apart(np.zeros((2, 2, 2)), np.ones(2))
-    _k_collision_pairs(np.ones((2, 9)), 0.1)
+    _k_collision_pairs(np.ones((2, 9)), 0.1, np.empty((1, 2), np.int64))
     _k_polygons_apart(*[1.0] * 16)
 
 
 if _KERNELS_EXACT:
     _warm_up()
-
-
-def _motion_row(lane, kind: int, length: float) -> list | None:
-    """The lane's row of the table _k_motion reads, or None where a number is not a finite float (or an
-    int, or an int64 start below 2**53, which convert exactly) or an array not a 2-vector."""
-    def vector(a):
-        if type(a) is not np.ndarray or a.shape != (2,) or a.dtype not in (np.float64, np.int64):
-            return None
-        values = a.tolist()
-        return values if all(abs(v) < 2**53 for v in values) else None  # (NaN fails too)
-
-    row = [0.0] * L_COLUMNS
-    row[L_KIND], row[L_LENGTH] = kind, length
-    if kind == CIRCULAR:
-        center, numbers = vector(lane.center), (lane.radius, lane.start_phase, lane.direction)
-        if center is None or not all(type(n) in _NUMBER for n in numbers):
-            return None
-        row[L_CX], row[L_CY] = center
-        row[L_RADIUS], row[L_START_PHASE], row[L_DIRECTION] = map(float, numbers)
-    else:
-        start, direction, lateral = vector(lane.start), vector(lane.direction), vector(lane.direction_lateral)
-        if start is None or direction is None or lateral is None or lane.direction.dtype != np.float64 \
-                or lane.direction_lateral.dtype != np.float64 or type(lane.heading) not in _NUMBER:
-            return None
-        row[L_SX], row[L_SY], row[L_C0], row[L_C1], row[L_L0], row[L_L1] = start + direction + lateral
-        row[L_HEADING] = float(lane.heading)
-        if kind == SINE:
-            numbers = (lane.amplitude, lane.pulsation, lane.phase)
-            if not all(type(n) in _NUMBER for n in numbers):
-                return None
-            row[L_AMPLITUDE], row[L_PULSATION], row[L_PHASE] = map(float, numbers)
-    return row if all(math.isfinite(v) for v in row) else None
-
-
-def _motion_lanes(network, lane_types: frozenset):
-    """(lane indexes, lanes, their rows for the kernels, {lane index: row}) when every lane of the network
-    is a StraightLane, SineLane or CircularLane running highway-env's own methods (its class in
-    lane_types) on numbers _motion_row takes, else None. Kept on the network until add_lane."""
-    indexes, lanes, _, facts = network._lane_table()
-    cached = network.__dict__.get("_fastsim_motion_lanes")
-    if cached is None or cached[0] is not network._fastsim_lanes:
-        found = None
-        rows = [_motion_row(lane, kind, length) if kind else None for lane, (_, kind, length, _) in zip(lanes, facts)]
-        kinds = [kind for _, kind, _, _ in facts]
-        if lanes and None not in rows and (CIRCULAR not in kinds or _NORM_IS_SQRT_DOT):
-            row_of = {index: k for k, index in enumerate(indexes)}
-            found = (indexes, lanes, np.array(rows, dtype=float), row_of, frozenset(type(lane) for lane in lanes))
-        cached = network.__dict__["_fastsim_motion_lanes"] = (network._fastsim_lanes, found)
-    found = cached[1]
-    if found is None or not found[4] <= lane_types:
-        return None  # (a lane class whose methods were replaced since)
-    return found[:4]
-
-
-_LANE_ATTRIBUTES = operator.attrgetter("width", "speed_limit", "VEHICLE_LENGTH", "forbidden")
-
-
-def _act_lanes(network, frame: _Frame):
-    """(lane indexes, lanes, the lane table, {lane index: row}) for _k_idm_acts: _motion_lanes' rows with
-    each lane's side lanes and road segment (kept on the network until add_lane), and its width, speed
-    limit, forbidden flag and VEHICLE_LENGTH, read now (the rows are rebuilt when one of them is not the
-    object it was); None where _motion_lanes refuses the network or an attribute is not a number the
-    kernel computes with exactly."""
-    if type(network).side_lanes is not RoadNetwork.side_lanes:
-        return None
-    motion = _motion_lanes(network, frame.lane_types)
-    if motion is None:
-        return None
-    indexes, lanes, motion_rows, row_of = motion
-    cached = network.__dict__.get("_fastsim_act_lanes")
-    if cached is None or cached[0] is not motion_rows:
-        rows = motion_rows.copy()
-        segments = {}
-        found = (indexes, lanes, rows, row_of)
-        for k, index in enumerate(indexes):
-            side = RoadNetwork.side_lanes(network, index)  # id - 1, then id + 1, on the same segment
-            left = [row_of.get(s) for s in side if s[2] == index[2] - 1]
-            right = [row_of.get(s) for s in side if s[2] == index[2] + 1]
-            if None in left or None in right:
-                found = None  # a side lane the graph does not hold
-                break
-            rows[k, L_LEFT], rows[k, L_RIGHT] = (left or [-1])[0], (right or [-1])[0]
-            rows[k, L_SEGMENT] = segments.setdefault(index[:2], len(segments))
-        cached = network.__dict__["_fastsim_act_lanes"] = [motion_rows, found, None, None]
-    found = cached[1]
-    if found is None:
-        return None
-    values = list(map(_LANE_ATTRIBUTES, found[1]))
-    flat = [value for lane_values in values for value in lane_values]
-    if cached[2] is None or not all(map(operator.is_, flat, cached[2])):
-        indexes, lanes, rows, row_of = found
-        rows = rows.copy()
-        for k, (width, limit, vehicle_length, forbidden) in enumerate(values):
-            if (type(width) not in _NUMBER or type(vehicle_length) not in _NUMBER or type(forbidden) is not bool
-                    or (limit is not None and (type(limit) not in _NUMBER or not limit > 0))):
-                return None
-            rows[k, L_WIDTH], rows[k, L_VEHICLE_LENGTH], rows[k, L_FORBIDDEN] = width, vehicle_length, forbidden
-            rows[k, L_HAS_LIMIT], rows[k, L_LIMIT] = limit is not None, 0.0 if limit is None else limit
-        if not np.isfinite(rows).all():
-            return None
-        cached[2], cached[3] = flat, (indexes, lanes, rows, row_of)
-    return cached[3]
-
-
-def _acts_compilable(vehicles: list) -> bool:
-    """Whether Road.act() may compile this frame's IDM vehicles' acts, whatever their number."""
-    return batched.BATCH and KERNELS and _KERNELS_EXACT and len(vehicles) >= 1
-
-
-def _compiled_acts(road, frame: _Frame, acts: list) -> bool:
-    """Road.act() with the IDM vehicles' acts compiled (_k_idm_acts) and the other copies run in Python
-    where they come in the road's order (the ego's copy, or an IDM vehicle's that the kernel leaves to
-    it); False, with nothing changed, where the frame does not qualify (then the copies run)."""
-    vehicles = road.vehicles
-    if not (KERNELS and _KERNELS_EXACT) or road.objects or not frame.fast_neighbours or frame.points is None:
-        return False
-    network = frame.network
-    lanes = _act_lanes(network, frame) if isinstance(network, FastRoadNetwork) else None
-    if lanes is None:
-        return False
-    indexes, lane_objects, lane_table, row_of = lanes
-    rows, constants = [], {}
-    no_constants = [1.0] * len(_IDM_COLUMNS)  # (read only as an IDM vehicle's own constants)
-    for v, act, (x, y) in zip(vehicles, acts, frame.points):
-        k = frame.kin(v)
-        if not k or not frame.is_controlled(v):
-            return False
-        lane, target = row_of.get(v.lane_index), row_of.get(v.target_lane_index)
-        if lane is None or target is None or v.lane is not lane_objects[lane]:
-            return False
-        # V_X, V_Y, V_SPEED, V_HEADING, V_TARGET_SPEED (a number: act_of checked it for every copy), ...
-        row = [x, y, k.speed, k.heading, v.target_speed]
-        route = v.route  # None, or a list of lane indexes (MOBIL reads route[0][2])
-        plain_route = route is None or (type(route) is list and (
-            not route or (type(route[0]) is tuple and len(route[0]) == 3)))
-        if act is copies._idm_act and type(v.enable_lane_change) is bool and plain_route:
-            cls = type(v)
-            values = constants.get(cls)
-            if values is None:
-                values = constants[cls] = list(_GET_IDM_COLUMNS(cls))
-            # ... V_TIMER, V_DELTA, V_LANE, V_TARGET, V_ACT (0: crashed, its act returns at once),
-            # V_LANE_CHANGE, V_ROUTE, then the class constants
-            row += [v.timer, v.DELTA, lane, target, 0.0 if v.crashed else 1.0, v.enable_lane_change,
-                    bool(route) and route[0][2] is not None]
-            row += values
-        else:
-            row += [0.0, 0.0, lane, target, -1.0, 0.0, 0.0]  # its copy runs in Python
-            row += no_constants
-        rows.append(row)
-    table = np.array(rows, dtype=float)
-    ok, s_all, r_all, on_all = _k_lane_positions(table, lane_table)
-    if not ok:
-        return False
-    out = np.zeros((len(rows), O_COLUMNS))
-    out[:, O_TARGET] = table[:, V_TARGET]
-    start = 0
-    while start < len(rows):
-        stop = start
-        if rows[start][V_ACT] != -1.0:
-            stop = _k_idm_acts(table, lane_table, s_all, r_all, on_all, out, start)
-            _store_acts(vehicles[start:stop], rows[start:stop], out[start:stop].tolist(), indexes)
-            if stop == len(rows):
-                break
-        # The copy of the vehicle the kernel stopped at (or that it never takes), in the road's order;
-        # the kernel then goes on from the next one, reading this one's target lane as their acts would.
-        v = vehicles[stop]
-        acts[stop](v, frame)
-        target = row_of.get(v.target_lane_index)
-        if target is None:  # (a lane of another network): the copies take the rest of the frame
-            for v, act in zip(vehicles[stop + 1:], acts[stop + 1:]):
-                act(v, frame)
-            break
-        out[stop, O_TARGET] = target
-        start = stop + 1
-    return True
-
-
-def _store_acts(vehicles: list, rows: list, out: list, indexes: list) -> None:
-    """What _k_idm_acts decided for these vehicles (their table rows, their rows of its output), stored
-    as their acts would."""
-    for v, row, (target, reset, steering, acceleration) in zip(vehicles, rows, out):
-        if row[V_ACT] != 1.0:
-            continue  # crashed: IDMVehicle.act returns at once
-        if target != row[V_TARGET]:
-            v.target_lane_index = indexes[int(target)]
-        if reset:
-            v.timer = 0
-        v.action = {"steering": np.float64(steering), "acceleration": np.float64(acceleration)}
-
-
-def _steps_compilable(vehicles: list) -> bool:
-    """Whether Road.step() may compile this frame's motion and collision filter, whatever
-    the number of vehicles: with the roundabout's 5 and the intersection's 8 a step costs 1.2x less CPU
-    than on the copies (bench/results/kernels_small_frames.json)."""
-    return batched.BATCH and KERNELS and _KERNELS_EXACT and batched._ARRAYS_EXACT and len(vehicles) >= 1
-
-
-def _compiled_steps(road, hows: list, dt, frame: _Frame) -> list | None:
-    """_batched_steps with the bicycle model and the closest lanes compiled (_k_motion): the vehicles'
-    new (x, y, heading, speed) as floats; None, with nothing changed, where the frame does not qualify."""
-    vehicles = road.vehicles
-    if not (KERNELS and _KERNELS_EXACT and frame.fast_closest) or road.record_history:
-        return None
-    network = frame.network
-    lanes = _motion_lanes(network, frame.lane_types) if isinstance(network, FastRoadNetwork) else None
-    if lanes is None or len({id(v.position) for v in vehicles}) != len(vehicles):
-        return None
-    indexes, lane_objects, lane_table, _ = lanes
-    motion, clipped = [], []
-    for v in vehicles:
-        if v.impact is not None or v.road is not road:
-            return None
-        steering, acceleration = batched._clipped_action(v)  # stored below, in the stock order
-        clipped.append((steering, acceleration))
-        x, y = v.position.tolist()
-        motion.append((steering, acceleration, float(v.speed), float(v.heading), x, y, v.LENGTH / 2))
-    ok, out, closest = _k_motion(np.array(motion, dtype=float), lane_table, float(dt))
-    if not ok:
-        return None
-    states = out.tolist()
-    for v, how, (steering, acceleration), (x, y, heading, speed), lane in zip(
-            vehicles, hows, clipped, states, closest.tolist()):
-        if how == 2:
-            v.timer += dt  # IDMVehicle.step
-        action = v.action
-        action["steering"], action["acceleration"] = steering, acceleration
-        position = v.position
-        position[0], position[1] = x, y
-        v.heading = np.float64(heading)
-        v.speed = np.float64(speed) if type(v.speed) is np.float64 else speed  # speed += acceleration * dt
-        v.lane_index = indexes[lane]
-        v.lane = lane_objects[lane]
-    return states
-
-
-def _compiled_collisions(road, dt, checks: _Checks, states: list | None = None) -> bool:
-    """Road.step's pair loop for a road of vehicles only, the filter of _collisions compiled
-    (_k_collision_pairs); False, with nothing done, where a vehicle's collision code or numbers are not
-    the stock ones (then _collisions runs). states: the (x, y, heading, speed) _compiled_steps just
-    stored, if it moved the vehicles (numbers that pass the checks here)."""
-    vehicles = road.vehicles
-    if (not (KERNELS and _KERNELS_EXACT) or road.objects or not checks.intact or type(dt) not in _NUMBER
-            or RoadObject._is_colliding is not _STOCK_IS_COLLIDING
-            or utils.are_polygons_intersecting is not _STOCK_POLYGONS_INTERSECTING):
-        return False
-    facts, known = [], {}  # class -> its collision code and polygon are the stock ones
-    for v, state in zip(vehicles, states or [None] * len(vehicles)):
-        # _collisions' and _polygon_facts' conditions, for every vehicle
-        cls = type(v)
-        stock = known.get(cls)
-        if stock is None:
-            stock = known[cls] = _stock_collisions(v) and checks.kind(cls).polygon
-        if not (stock and _COLLISION_METHODS.isdisjoint(vars(v)) and v.LENGTH > 0 and v.WIDTH > 0):
-            return False
-        if state is None:
-            position, heading, speed = v.position, v.heading, v.speed
-            if not (type(position) is np.ndarray and position.shape == (2,) and type(heading) in _NUMBER
-                    and type(speed) in _NUMBER):
-                return False
-            x, y = position.tolist()
-        else:
-            x, y, heading, speed = state
-        facts.append((x, y, heading, speed, float(v.diagonal) / 2, v.LENGTH / 2, v.WIDTH / 2,
-                      bool(v.check_collisions), bool(v.collidable)))
-    ok, pairs = _k_collision_pairs(np.array(facts, dtype=float), float(dt))
-    if not ok:
-        return False
-    for i, j in pairs.tolist():
-        vehicles[i].handle_collisions(vehicles[j], dt)
-    return True

@@ -20,7 +20,7 @@ from highway_env.road.road import RoadNetwork
 from highway_env.vehicle.controller import ControlledVehicle
 from highway_env.vehicle.kinematics import Vehicle
 
-from . import kernels
+from . import compiled, kernels
 from .known import _stock_intact
 from .lanes import _FLOAT64, _NUMBER, CIRCULAR, SINE, _heading_at, _known_lane_types, _lane_kind, _slack
 from .network import FastRoadNetwork
@@ -172,14 +172,14 @@ class FastRegulatedRoad(RegulatedRoad, FastRoad):
 
     def _compiled_predictions(self, horizon, step) -> None:
         """Put every vehicle's prediction that _predict_constant_speed would copy in the cache, by one
-        call of kernels._k_predictions on the network's lanes where it takes them (the rest: _prediction)."""
+        call of kernels._predictions on the network's lanes where it takes them (the rest: _prediction)."""
         network, lane_types, cache = self.network, self._fastsim_lane_types, self._fastsim_predictions
         if (not (kernels.KERNELS and kernels._KERNELS_EXACT) or not lane_types or cache is None
                 or not isinstance(network, FastRoadNetwork)
                 or type(network).position_heading_along_route is not _STOCK_ALONG_ROUTE
                 or type(network).get_lane is not _STOCK_GET_LANE):
             return
-        lanes = kernels._motion_lanes(network, lane_types)
+        lanes = compiled._motion_lanes(network, lane_types)
         if lanes is None:
             return
         _, lane_objects, lane_table, row_of = lanes
@@ -213,9 +213,9 @@ class FastRegulatedRoad(RegulatedRoad, FastRoad):
         table = np.full((len(routes), max(map(len, routes))), -1, dtype=np.int64)
         for k, heads in enumerate(routes):
             table[k, :len(heads)] = heads
-        done, positions, headings = kernels._k_predictions(lane_table, np.array(rows, dtype=float), table,
-                                                   np.array([len(heads) for heads in routes], dtype=np.int64),
-                                                   np.arange(step, horizon, step))
+        done, positions, headings = kernels._predictions(lane_table, np.array(rows, dtype=float), table,
+                                                 np.array([len(heads) for heads in routes], dtype=np.int64),
+                                                 np.arange(step, horizon, step))
         for v, ok, array, values in zip(chosen, done.tolist(), positions, headings.tolist()):
             if ok:
                 cache[(v, horizon, step)] = tuple(array), tuple(values), array

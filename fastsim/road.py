@@ -1,6 +1,6 @@
 """FastRoad: highway-env's Road, each frame run by the first layer that can take it; the collision filter.
 
-act(): the compiled acts (kernels.py) where every vehicle has a copy, else the batched acts (batched.py)
+act(): the compiled acts (compiled.py, kernels.py) where every vehicle has a copy, else the batched acts (batched.py)
 where the frame is big enough, else each vehicle's copy (copies.py) or its own act(). step(): the same
 choice for the motion, then the collision filter.
 
@@ -22,7 +22,7 @@ from highway_env import utils
 from highway_env.road.road import Road
 from highway_env.vehicle.objects import RoadObject
 
-from . import batched, copies, kernels
+from . import batched, compiled, copies, kernels
 from .frame import _Frame
 from .known import _COLLISION_METHODS, _STOCK_IS_COLLIDING, _STOCK_POLYGONS_INTERSECTING, _Checks, _stock_collisions
 from .lanes import _NUMBER, _memo_of, _slack
@@ -162,10 +162,10 @@ class FastRoad(Road):
             if not frame.intact:
                 super().act()  # something fastsim relies on was replaced: the stock loop
                 return
-            compilable, batchable = kernels._acts_compilable(self.vehicles), batched._acts_batchable(self.vehicles)
+            compilable, batchable = compiled._acts_compilable(self.vehicles), batched._acts_batchable(self.vehicles)
             acts = [frame.act_of(vehicle) for vehicle in self.vehicles] if compilable or batchable else ()
-            if acts and None not in acts and compilable and kernels._compiled_acts(self, frame, acts):
-                pass  # the IDM vehicles' acts compiled (kernels.py)
+            if acts and None not in acts and compilable and compiled._compiled_acts(self, frame, acts):
+                pass  # the IDM vehicles' acts compiled (compiled.py)
             elif acts and None not in acts and batchable:
                 # Every vehicle runs a copy: the lateral decisions in order, then the IDM vehicles'
                 # steering and acceleration in one batch (batched.py).
@@ -210,15 +210,15 @@ class FastRoad(Road):
         frame = self._frame(checks, snapshot=False)
         closest = frame.fast_closest
         batchable = frame.intact and batched._steps_batchable(self.vehicles)
-        compilable = frame.intact and kernels._steps_compilable(self.vehicles)
+        compilable = frame.intact and compiled._steps_compilable(self.vehicles)
         hows = [frame.step_of(vehicle, dt) for vehicle in self.vehicles] if batchable or compilable else ()
-        states = kernels._compiled_steps(self, hows, dt, frame) if hows and 0 not in hows else None
+        states = compiled._compiled_steps(self, hows, dt, frame) if hows and 0 not in hows else None
         moved = states is not None or (bool(hows) and 0 not in hows and batchable
                                        and batched._batched_steps(self.vehicles, hows, dt, frame, closest))
         if not moved:
             self._step_one_by_one(dt, frame, closest)
         vehicles, everything = self.vehicles, self.vehicles + self.objects
-        if vehicles and len(everything) >= 2 and not (compilable and kernels._compiled_collisions(self, dt, checks, states)):
+        if vehicles and len(everything) >= 2 and not (compilable and compiled._compiled_collisions(self, dt, checks, states)):
             _collisions(vehicles, everything, dt, checks if frame.intact else None)
 
     def _step_one_by_one(self, dt: float, frame: _Frame, closest: bool) -> None:
