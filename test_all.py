@@ -4325,28 +4325,93 @@ def count_kernels(monkeypatch) -> collections.Counter:
 def test_kernel_preconditions_hold_on_this_machine():
     """numba is installed and its sin, cos and % give numpy's bits here (where they do not, the compiled
     frames are off and the tests below compare section 4's path). This holds on an AVX-512 CPU too, whose
-    numpy has its own arcsin, arctan, tan, arctan2 and pow: the kernels leave those to numpy."""
+    numpy has its own arcsin, arctan, tan, arctan2 and pow: there the kernels leave those to numpy
+    (_LIBM_EXACT False). FASTSIM_EXPECT_LIBM=1, set by the test that runs these tests with numpy's
+    C-library loops, asserts that the kernels then call the C library themselves."""
     assert fastsim.kernels.numba is not None and fastsim.kernels._KERNELS_EXACT
+    if os.environ.get("FASTSIM_EXPECT_LIBM") == "1":
+        assert fastsim.kernels._LIBM_EXACT
 
 
-def test_kernels_call_no_function_whose_c_library_result_may_differ_from_numpys():
-    """No kernel calls arcsin, arctan, tan, arctan2 or pow (numpy's AVX-512 loops give other last bits
-    than the C library that compiled code calls): numpy computes them between the kernels."""
+def test_kernels_call_the_c_librarys_arcsin_arctan_tan_arctan2_and_pow_only_where_it_gives_numpys_bits():
+    """Only the `_k_libm_` kernels call arcsin, arctan, tan, arctan2 or pow (where numpy has its own
+    AVX-512 loops their last bits differ from the C library's that compiled code calls), and every other
+    kernel calls a `_k_libm_` one only under `if libm` (_LIBM_EXACT, checked at import), never passing
+    libm=True itself."""
     tree = ast.parse(Path(fastsim.kernels.__file__).read_text())
     kernels = [f for f in tree.body if isinstance(f, ast.FunctionDef)
                and any(isinstance(d, ast.Name) and d.id == "_jit" for d in f.decorator_list)]
-    assert len(kernels) >= 15
+    libm_kernels = {f.name for f in kernels if f.name.startswith("_k_libm_")}
+    assert len(kernels) >= 20 and len(libm_kernels) >= 5
     forbidden = {"arcsin", "arctan", "tan", "arctan2", "power", "asin", "atan", "atan2", "pow", "arccos", "exp", "log"}
+
+    def visit(node, under_libm, kernel):
+        if isinstance(node, ast.If):
+            guarded = any(isinstance(n, ast.Name) and n.id == "libm" for n in ast.walk(node.test))
+            visit(node.test, under_libm, kernel)
+            for child in node.body:
+                visit(child, under_libm or guarded, kernel)
+            for child in node.orelse:
+                visit(child, under_libm, kernel)
+            return
+        assert not (isinstance(node, ast.Attribute) and node.attr in forbidden), (kernel, node.attr)
+        assert not (isinstance(node, ast.BinOp) and isinstance(node.op, ast.Pow)), kernel
+        if isinstance(node, ast.Call) and isinstance(node.func, ast.Name):
+            assert node.func.id not in libm_kernels or under_libm, (kernel, node.func.id)
+            assert not any(isinstance(a, ast.Constant) and a.value is True for a in node.args), (kernel, node.func.id)
+        for child in ast.iter_child_nodes(node):
+            visit(child, under_libm, kernel)
+
     for kernel in kernels:
-        for node in ast.walk(kernel):
-            assert not (isinstance(node, ast.Attribute) and node.attr in forbidden), (kernel.name, node.attr)
-            assert not (isinstance(node, ast.BinOp) and isinstance(node.op, ast.Pow)), kernel.name
+        if kernel.name not in libm_kernels:
+            visit(kernel, False, kernel.name)
+    assert fastsim.kernels._LIBM_EXACT == fastsim.kernels._libm_exact()
+
+
+@pytest.mark.parametrize("name", ["highway", "roundabout", "intersection"])
+def test_compiled_frames_with_numpys_arcsin_arctan_tan_arctan2_and_pow_identical_to_stock(name, monkeypatch):
+    """With the kernels leaving those five functions to numpy (_LIBM_EXACT off, as on an AVX-512 CPU: the
+    machine's own mode may be the other), every frame compiled, against stock frame by frame."""
+    monkeypatch.setattr(fastsim.kernels, "_LIBM_EXACT", False)
+    calls = count_kernels(monkeypatch)
+    lockstep(name, "nine", 2, 2 if name == "highway" else 4, per_frame=True)
+    assert calls["_compiled_acts ok"] == calls["_compiled_acts"] == calls["_k_motion ok"] > 0
+
+
+def test_compiled_frames_with_the_c_librarys_functions_identical_to_stock():
+    """The other mode: the kernels calling the C library's arcsin, arctan, tan, arctan2 and pow. Where
+    they give numpy's bits, the suite's other tests run in this mode already; where they do not (an
+    AVX-512 CPU), the compiled frames' tests run again in a child process whose numpy takes its other
+    loops, which call the C library (NPY_DISABLE_CPU_FEATURES; numpy's and stock highway-env's last bits
+    change with it there), and assert that mode."""
+    if fastsim.kernels._LIBM_EXACT:
+        pytest.skip("this machine's default mode: the other compiled-frame tests cover it")
+    environment = {**os.environ, "NPY_DISABLE_CPU_FEATURES": "X86_V4 AVX512_ICL AVX512_SPR",
+                   "FASTSIM_EXPECT_LIBM": "1", "SDL_VIDEODRIVER": "offscreen"}
+    selection = ("test_kernel_preconditions_hold_on_this_machine or test_compiled_highway_identical_to_stock"
+                 " or test_curved_scenario_steps_are_compiled_and_identical_to_stock or test_lane_kernels_equal"
+                 " or test_compiled_predictions_match_stock or test_compiled_scenes_identical"
+                 " or test_kernel_guard_turns_the_compiled_frames_off")
+    result = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", str(ROOT / "test_all.py"),
+                             "-k", selection], cwd=ROOT, env=environment, capture_output=True, text=True, timeout=900)
+    assert result.returncode == 0, result.stdout[-3000:]
+    assert re.search(r"\b(\d+) passed", result.stdout) and int(re.search(r"\b(\d+) passed", result.stdout).group(1)) >= 8
 
 
 def test_kernel_guard_turns_the_compiled_frames_off(monkeypatch):
     """_kernels_exact() says no when one function of the kernels (sin, cos, %, x * x) differs from numpy's
     by one ulp, when np.dot fuses (a rule the kernels do not emulate), or when numpy over an array is not
-    numpy on each float (the functions left to numpy run over arrays)."""
+    numpy on each float (the functions left to numpy run over arrays); _libm_exact() says no when one of
+    the C library's arcsin, arctan, tan, pow, arctan2 does (then numpy computes those)."""
+    real_libm = fastsim.kernels._k_libm_functions
+    for row in range(5):
+        def libm_one_ulp_off(x, exponent, _row=row):
+            out = real_libm(x, exponent)
+            out[_row, 7] = np.nextafter(out[_row, 7], np.inf)
+            return out
+        monkeypatch.setattr(fastsim.kernels, "_k_libm_functions", libm_one_ulp_off)
+        assert not fastsim.kernels._libm_exact(), row
+    monkeypatch.setattr(fastsim.kernels, "_k_libm_functions", real_libm)
     assert fastsim.kernels._kernels_exact()
     real = fastsim.kernels._k_functions
     for row in range(4):
@@ -4415,14 +4480,15 @@ def test_lane_kernels_equal_the_lane_methods():
     for k, lane in enumerate(lanes):
         for p in points:
             x, y = p.tolist()
-            angle = fastsim.kernels._circular_angles(table, np.array([k]), np.array([x]), np.array([y]))[0]
-            s, r = fastsim.kernels._k_lane_coords(table, k, x, y, angle)
             want = lane.local_coordinates(p)
-            assert (np.float64(s).tobytes(), np.float64(r).tobytes()) == tuple(np.float64(w).tobytes() for w in want), (lane, p)
-            for longitudinal in (float(want[0]), 0.0, -0.0, 7.3, -55.5):
-                atan = fastsim.kernels._sine_atans(table, np.array([k]), np.array([longitudinal]))[0]
-                got = np.float64(fastsim.kernels._k_lane_heading(table, k, longitudinal, atan)).tobytes()
-                assert got == np.float64(lane.heading_at(longitudinal)).tobytes(), (lane, longitudinal)
+            for libm in {False, fastsim.kernels._LIBM_EXACT}:  # numpy's arctan2 and arctan; the kernel's where exact
+                angle = fastsim.kernels._circular_angles(table, np.array([k]), np.array([x]), np.array([y]))[0]
+                s, r = fastsim.kernels._k_lane_coords(table, k, x, y, angle, libm)
+                assert (np.float64(s).tobytes(), np.float64(r).tobytes()) == tuple(np.float64(w).tobytes() for w in want), (lane, p)
+                for longitudinal in (float(want[0]), 0.0, -0.0, 7.3, -55.5):
+                    atan = fastsim.kernels._sine_atans(table, np.array([k]), np.array([longitudinal]))[0]
+                    got = np.float64(fastsim.kernels._k_lane_heading(table, k, longitudinal, atan, libm)).tobytes()
+                    assert got == np.float64(lane.heading_at(longitudinal)).tobytes(), (lane, longitudinal)
 
 
 def test_motion_lanes_refuse_what_the_kernel_cannot_compute():

@@ -3,7 +3,7 @@ the very same weights.
 
     python bench/bench_versions.py --reference 5bfdff2                       # highway and intersection
     python bench/bench_versions.py --reference 5bfdff2 --envs roundabout highway-fast --rounds 3
-    python bench/bench_versions.py --reference 9210b48 --envs roundabout --train-args="--env-config={\"duration\": 20}"
+    python bench/bench_versions.py --reference 9210b48 --envs roundabout --train-args "--env-config='{\"duration\": 20}'"
 
 The reference commit is checked out into a temporary git worktree; the working tree is the current
 code. Per round and scenario both run `python train.py --env ENV --total-timesteps N --eval-episodes 0`
@@ -67,8 +67,8 @@ def main() -> int:
     parser.add_argument("--envs", nargs="+", default=["highway", "intersection"], choices=envs.SCENARIOS)
     parser.add_argument("--updates", type=int, default=2, help="PPO updates per run (1,536 env steps each)")
     parser.add_argument("--rounds", type=int, default=2)
-    parser.add_argument("--train-args", default="", help="more train.py arguments for both sides, e.g. "
-                        "'--env-config={\"duration\": 20}' where the reference predates a default")
+    parser.add_argument("--train-args", default="", help="more train.py arguments for both sides, split as a shell "
+                        "would, e.g. \"--env-config='{\\\"duration\\\": 20}'\" where the reference predates a default")
     parser.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "versions.json")
     args = parser.parse_args()
     steps = args.updates * PAPER_BATCH

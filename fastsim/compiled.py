@@ -181,10 +181,11 @@ def _compiled_acts(road, frame: _Frame, acts: list) -> bool:
             row += no_constants
         rows.append(row)
     table = np.array(rows, dtype=float)
-    ok, s_all, r_all, on_all = kernels._lane_positions(table, lane_table)
+    libm = kernels._LIBM_EXACT  # the kernels call the C library's arcsin, ... pow (else numpy does)
+    ok, s_all, r_all, on_all = kernels._lane_positions(table, lane_table, libm)
     if not ok:
         return False
-    powers, egos = kernels._free_road_powers(table, lane_table, s_all, on_all)
+    powers, egos = kernels._free_road_powers(table, lane_table, s_all, on_all, libm)
     out = np.zeros((len(rows), O_COLUMNS))
     out[:, O_TARGET] = table[:, V_TARGET]
     done = []  # the rows whose acts the kernel computed: their steering follows, after the loop
@@ -192,7 +193,7 @@ def _compiled_acts(road, frame: _Frame, acts: list) -> bool:
     while start < len(rows):
         stop = start
         if rows[start][V_ACT] != -1.0:
-            stop = kernels._k_idm_acts(table, lane_table, s_all, r_all, on_all, powers, egos, out, start)
+            stop = kernels._k_idm_acts(table, lane_table, s_all, r_all, on_all, powers, egos, out, start, libm)
             _store_acts(vehicles[start:stop], rows[start:stop], out[start:stop].tolist(), indexes)
             done += [k for k in range(start, stop) if rows[k][V_ACT] == 1.0]
             if stop == len(rows):
@@ -209,7 +210,7 @@ def _compiled_acts(road, frame: _Frame, acts: list) -> bool:
         out[stop, O_TARGET] = target
         start = stop + 1
     if done:  # (no act reads another vehicle's action: storing them last changes nothing)
-        steering = kernels._acts_steering(table, lane_table, out).tolist()
+        steering = kernels._acts_steering(table, lane_table, out, libm).tolist()
         for k in done:
             vehicles[k].action = {"steering": np.float64(steering[k]), "acceleration": np.float64(out[k, O_ACCELERATION])}
     return True
@@ -255,11 +256,13 @@ def _compiled_steps(road, hows: list, dt, frame: _Frame) -> list | None:
         x, y = v.position.tolist()
         motion.append((steering, acceleration, float(v.speed), float(v.heading), x, y, v.LENGTH / 2))
     motion = np.array(motion, dtype=float)
-    beta = np.arctan(1 / 2 * np.tan(motion[:, 0]))  # numpy's, as Vehicle.step's np.arctan and np.tan
+    libm = kernels._LIBM_EXACT
+    # Vehicle.step's slip angle: numpy's np.arctan and np.tan, unless the kernel's C library gives their bits
+    beta = kernels._UNREAD[0] if libm else np.arctan(1 / 2 * np.tan(motion[:, 0]))
     out = np.empty((len(vehicles), 4))
-    if not kernels._k_motion(motion, beta, float(dt), out):
+    if not kernels._k_motion(motion, beta, float(dt), out, libm):
         return None
-    closest = kernels._closest_lanes(lane_table, out[:, 0].copy(), out[:, 1].copy(), out[:, 2].copy())
+    closest = kernels._closest_lanes(lane_table, out, libm)
     if closest is None:
         return None
     states = out.tolist()

@@ -4,9 +4,10 @@ On a frame of any size on a network of known lanes (all four scenarios), the IDM
 every vehicle's motion and closest lane, the collision filter, and the road rules' predictions and
 pre-check run as numba kernels, vehicle by vehicle in the stock order: copies.py's statements on the
 same doubles (numba without fastmath fuses and reorders nothing). The functions whose C-library results
-may differ from numpy's (arcsin, arctan, tan, arctan2, pow) are numpy's, over arrays between the kernels;
-the C library's sin and cos are checked against numpy's at import, and the kernels are off where they
-differ. An act the kernel cannot take (the ego's, a lane's end) runs its copy in between.
+may differ from numpy's (arcsin, arctan, tan, arctan2, pow) are the C library's, in the `_k_libm_`
+kernels, where they give numpy's bits on this CPU (_LIBM_EXACT, checked at import), else numpy's, over
+arrays between the kernels (an AVX-512 CPU); the C library's sin and cos are checked against numpy's at
+import, and the kernels are off where they differ. An act the kernel cannot take (the ego's, a lane's end) runs its copy in between.
 `kernels.KERNELS = False` turns them off.
 
 After batched.py a highway-v0 frame is still per-vehicle Python: MOBIL's lane decisions, the neighbour
@@ -15,16 +16,16 @@ intersection's frames are too small for batched.py at all. Where every lane of t
 one (_motion_lanes: straight, sine, circular, on any road segments) and nothing odd is on the road, the
 kernels take a frame of any size:
 * Road.act(): the IDM vehicles' whole act(), vehicle by vehicle in the stock order, on arrays gathered
-  once (_k_idm_acts), with IDM's free-road powers taken by numpy beforehand for every ego an act can ask
-  about (_k_free_road) and the steering's arcsin, tan and arctan by numpy afterwards for all vehicles at
-  once (_acts_steering: no act reads another vehicle's steering). It stops where a vehicle's act is not
+  once (_k_idm_acts); without _LIBM_EXACT, IDM's free-road powers are numpy's, taken beforehand for every
+  ego an act can ask about (_k_free_road), and the steering's arcsin, tan and arctan numpy's, afterwards
+  for all vehicles at once (_acts_steering: no act reads another vehicle's steering). It stops where a vehicle's act is not
   its to run: another class's copy (the ego's), a target lane past its end (follow_road's next_lane
   walks the graph and may draw a random road), MOBIL on a route that names its lane; that vehicle's copy
   runs in Python, and the kernel goes on from the next one, reading the target lane the copy chose
   (_compiled_acts).
-* Road.step(): the motion (_k_motion, after numpy's arctan and tan of the slip angle), the closest lanes
-  (_closest_lanes: numpy's arctan2 on circular lanes and arctan on sine lanes between two kernels), and
-  _collisions' filter (_k_collision_pairs).
+* Road.step(): the motion (_k_motion; without _LIBM_EXACT after numpy's arctan and tan of the slip
+  angle), the closest lanes (_closest_lanes; without _LIBM_EXACT numpy's arctan2 on circular lanes and
+  arctan on sine lanes between two kernels), and _collisions' filter (_k_collision_pairs).
 * RegulatedRoad.enforce_road_rules(): the vehicles' predictions along their routes (_k_predictions)
   and the spherical pre-check of every pair (_k_apart).
 The kernels are copies.py's copies and _collisions' filter, statement for statement, on the same doubles
@@ -33,12 +34,14 @@ The kernels are copies.py's copies and _collisions' filter, statement for statem
   fused or reordered, and float % is Python's.
 * compiled code calls the C library's functions, where numpy may use its own SIMD versions: on the
   Intel VM of bench/results/exactness_probe.json libm's tan, arcsin, arctan and pow differ from numpy's,
-  and on an AVX-512 CPU numpy's arcsin, arctan, tan, arctan2 and pow do too. So no kernel calls those
-  (a test reads the kernels' source): numpy computes them over arrays between the kernels, where
-  batched._ARRAYS_EXACT has checked that each gives, over an array, the bits it gives on each float the
-  stock code passes it. The kernels do call sin and cos (the C library's agree with numpy's on both
-  VMs), % and x * x (np.power(x, 2) is x * x in numpy); _kernels_exact() checks those at import on
-  sampled doubles, and the compiled frames are off where any differs.
+  and on an AVX-512 CPU numpy's arcsin, arctan, tan, arctan2 and pow do too. So only the `_k_libm_`
+  kernels call those five, and only under `libm`, which the callers read from _LIBM_EXACT (_libm_exact()
+  compares them with numpy's at import; a test reads the kernels' source for the rule). Without it numpy
+  computes them over arrays between the kernels, where batched._ARRAYS_EXACT has checked that each
+  gives, over an array, the bits it gives on each float the stock code passes it. Every kernel may call
+  sin and cos (the C library's agree with numpy's on both VMs), % and x * x (np.power(x, 2) is x * x in
+  numpy); _kernels_exact() checks those at import on sampled doubles, and the compiled frames are off
+  where any differs.
 * desired_gap's np.dot must be the unfused rule (_DOT_RULE): no fused multiply-add to emulate.
 * a StraightLane's two np.dot are then the unfused rule for any direction, and CircularLane's norm
   is sqrt of that rule (_NORM_IS_SQRT_DOT): _k_lane_coords, _k_lane_heading and _k_lane_position
@@ -88,8 +91,9 @@ _k_slack = _jit(_slack)  # the filters' room for rounding, in the kernels
 # Columns of the acts' output: the target lane (a lane row), the timer reset, the acceleration, and
 # steering_control's first operands (its arcsin, tan and arctan are numpy's, _acts_steering): the
 # longitudinal position TAU_PURSUIT ahead on the target lane, the lane's heading there (a sine lane's
-# without its arctan term), and the clipped argument of the first arcsin.
-O_TARGET, O_RESET, O_ACCELERATION, O_AHEAD, O_HEADING, O_ARCSIN, O_COLUMNS = range(7)
+# without its arctan term), and the clipped argument of the first arcsin; the steering itself where the
+# kernel computes it (libm).
+O_TARGET, O_RESET, O_ACCELERATION, O_AHEAD, O_HEADING, O_ARCSIN, O_STEERING, O_COLUMNS = range(8)
 # The free-road term's slots per IDM vehicle (_k_free_road): itself, the vehicle behind it on its lane,
 # and behind it on its left and right lanes (MOBIL's old and new followers): the egos its acceleration
 # calls can take.
@@ -133,16 +137,45 @@ def _k_coords(lanes, lane, x, y):
     return 0.0 + dx * lanes[lane, L_C0] + dy * lanes[lane, L_C1], 0.0 + dx * lanes[lane, L_L0] + dy * lanes[lane, L_L1]
 
 
+# The kernels that call the C library's arcsin, arctan, tan, arctan2 or pow: only these (a test reads the
+# source), and only where `libm` (_LIBM_EXACT: those functions give numpy's bits on this CPU). Elsewhere
+# numpy computes them over arrays between the kernels ("numpy's part", below).
+
+
 @_jit
-def _k_lane_coords(lanes, lane, x, y, angle):
-    # lane.local_coordinates((x, y)) for a lane of _motion_lanes, by its kind (lane.py); angle: a circular
-    # lane's np.arctan2(dy, dx), from numpy (_circular_angles)
+def _k_libm_arctan2(y, x):
+    return np.arctan2(y, x)
+
+
+@_jit
+def _k_libm_sine_atan(lanes, lane, s):
+    # SineLane.heading_at's arctan term
+    pulsation = lanes[lane, L_PULSATION]
+    return np.arctan(lanes[lane, L_AMPLITUDE] * pulsation * np.cos(pulsation * s + lanes[lane, L_PHASE]))
+
+
+@_jit
+def _k_libm_power(base, exponent):
+    return base ** exponent  # np.power
+
+
+@_jit
+def _k_libm_beta(steering):
+    return np.arctan(1 / 2 * np.tan(steering))  # Vehicle.step's slip angle
+
+
+@_jit
+def _k_lane_coords(lanes, lane, x, y, angle, libm):
+    # lane.local_coordinates((x, y)) for a lane of _motion_lanes, by its kind (lane.py); a circular lane's
+    # np.arctan2(dy, dx) is the C library's where libm, else angle, numpy's (_circular_angles)
     kind = lanes[lane, L_KIND]
     if kind == CIRCULAR:
         # CircularLane.local_coordinates, np.linalg.norm(delta) being sqrt(delta.dot(delta)) (_NORM_IS_SQRT_DOT)
         # and delta.dot(delta) the unfused rule
         dx, dy = x - lanes[lane, L_CX], y - lanes[lane, L_CY]  # delta = position - self.center
         start_phase, radius, direction = lanes[lane, L_START_PHASE], lanes[lane, L_RADIUS], lanes[lane, L_DIRECTION]
+        if libm:
+            angle = _k_libm_arctan2(dy, dx)
         phi = start_phase + _k_wrap_to_pi(angle - start_phase)  # phi = np.arctan2(delta[1], delta[0]), then
         r = np.sqrt((0.0 + dx * dx) + dy * dy)
         return direction * (phi - start_phase) * radius, direction * (radius - r)
@@ -162,14 +195,17 @@ def _k_circular_heading(lanes, lane, s):
 
 
 @_jit
-def _k_lane_heading(lanes, lane, s, sine_atan):
-    # lane.heading_at(s) for a lane of _motion_lanes (_heading_at's formulas); sine_atan: a sine lane's
-    # np.arctan(amplitude * pulsation * np.cos(pulsation * s + phase)), from numpy (_sine_atans)
+def _k_lane_heading(lanes, lane, s, sine_atan, libm):
+    # lane.heading_at(s) for a lane of _motion_lanes (_heading_at's formulas); a sine lane's
+    # np.arctan(amplitude * pulsation * np.cos(pulsation * s + phase)) is the C library's where libm, else
+    # sine_atan, numpy's (_sine_atans)
     kind = lanes[lane, L_KIND]
     if kind == CIRCULAR:
         return _k_circular_heading(lanes, lane, s)
     heading = lanes[lane, L_HEADING]
     if kind == SINE:
+        if libm:
+            sine_atan = _k_libm_sine_atan(lanes, lane, s)
         return heading + sine_atan
     return heading
 
@@ -243,16 +279,20 @@ def _k_free_road(table, lanes, s_all, on_all, bases, exponents, egos):
 
 
 @_jit
-def _k_acceleration(table, lanes, s_all, powers, egos, owner, ego, front):
-    # _acceleration(owner, ego, front); stock returns 0 without an ego. The free-road power is numpy's,
-    # from the owner's slot for this ego (NaN where it has none: the caller leaves the act to the copy).
+def _k_acceleration(table, lanes, s_all, powers, egos, owner, ego, front, libm):
+    # _acceleration(owner, ego, front); stock returns 0 without an ego. The free-road power is the C
+    # library's where libm, else numpy's from the owner's slot for this ego (NaN where it has none: the
+    # caller leaves the act to the copy).
     if ego < 0:
         return 0.0
     power = np.nan
-    for k in range(FREE_ROAD_SLOTS):
-        if egos[owner, k] == ego:
-            power = powers[owner, k]
-            break
+    if libm:
+        power = _k_libm_power(_k_free_road_base(table, lanes, ego), table[owner, V_DELTA])
+    else:
+        for k in range(FREE_ROAD_SLOTS):
+            if egos[owner, k] == ego:
+                power = powers[owner, k]
+                break
     acceleration = table[owner, V_COMFORT_ACC_MAX] * (1 - power)
     if front >= 0:
         lane = int(table[ego, V_LANE])
@@ -263,19 +303,19 @@ def _k_acceleration(table, lanes, s_all, powers, egos, owner, ego, front):
 
 
 @_jit
-def _k_mobil(table, lanes, s_all, on_all, powers, egos, i, lane_index):
+def _k_mobil(table, lanes, s_all, on_all, powers, egos, i, lane_index, libm):
     # _mobil, without its route check (where the route names a lane, _k_idm_acts leaves the act to the
     # copy): (whether to change, whether every acceleration had its free-road power)
     new_preceding, new_following, _ = _k_neighbours(s_all, on_all, i, lane_index)
-    new_following_a = _k_acceleration(table, lanes, s_all, powers, egos, i, new_following, new_preceding)
-    new_following_pred_a = _k_acceleration(table, lanes, s_all, powers, egos, i, new_following, i)
+    new_following_a = _k_acceleration(table, lanes, s_all, powers, egos, i, new_following, new_preceding, libm)
+    new_following_pred_a = _k_acceleration(table, lanes, s_all, powers, egos, i, new_following, i, libm)
     if new_following_pred_a < -table[i, V_MAX_BRAKING_IMPOSED]:
         return False, not (np.isnan(new_following_a) or np.isnan(new_following_pred_a))
     old_preceding, old_following, _ = _k_neighbours(s_all, on_all, i, int(table[i, V_LANE]))
-    self_pred_a = _k_acceleration(table, lanes, s_all, powers, egos, i, i, new_preceding)
-    self_a = _k_acceleration(table, lanes, s_all, powers, egos, i, i, old_preceding)
-    old_following_a = _k_acceleration(table, lanes, s_all, powers, egos, i, old_following, i)
-    old_following_pred_a = _k_acceleration(table, lanes, s_all, powers, egos, i, old_following, old_preceding)
+    self_pred_a = _k_acceleration(table, lanes, s_all, powers, egos, i, i, new_preceding, libm)
+    self_a = _k_acceleration(table, lanes, s_all, powers, egos, i, i, old_preceding, libm)
+    old_following_a = _k_acceleration(table, lanes, s_all, powers, egos, i, old_following, i, libm)
+    old_following_pred_a = _k_acceleration(table, lanes, s_all, powers, egos, i, old_following, old_preceding, libm)
     jerk = (self_pred_a - self_a + table[i, V_POLITENESS] * (
         new_following_pred_a - new_following_a + old_following_pred_a - old_following_a))
     return not jerk < table[i, V_MIN_ACC_GAIN], not (
@@ -284,7 +324,24 @@ def _k_mobil(table, lanes, s_all, on_all, powers, egos, i, lane_index):
 
 
 @_jit
-def _k_lane_positions(table, lanes, angles, s_all, r_all, on_all):
+def _k_libm_steering(table, lanes, i, target_lane, s_t, r_t):
+    # steering_control (lateral_offset 0) and IDMVehicle.act's np.clip of it, its arcsin, tan and arctan the
+    # C library's
+    speed, heading = table[i, V_SPEED], table[i, V_HEADING]
+    lane_future_heading = _k_lane_heading(lanes, target_lane, s_t + speed * table[i, V_TAU_PURSUIT], 0.0, True)
+    lateral_speed_command = -table[i, V_KP_LATERAL] * r_t
+    speed = _k_not_zero(speed)
+    heading_command = np.arcsin(_k_clip(lateral_speed_command / speed, -1.0, 1.0))
+    heading_ref = lane_future_heading + _k_clip(heading_command, -PI / 4, PI / 4)
+    heading_rate_command = table[i, V_KP_HEADING] * _k_wrap_to_pi(heading_ref - heading)
+    slip_angle = np.arcsin(_k_clip(table[i, V_LENGTH] / 2 / speed * heading_rate_command, -1.0, 1.0))
+    steering_angle = np.arctan(2 * np.tan(slip_angle))
+    limit = table[i, V_MAX_STEERING]
+    return _k_clip(_k_clip(steering_angle, -limit, limit), -limit, limit)
+
+
+@_jit
+def _k_lane_positions(table, lanes, angles, s_all, r_all, on_all, libm):
     """Every vehicle's coordinates on every lane, and whether it is on the lane for the neighbour search
     (AbstractLane.on_lane with margin 1, width_at being the width): (ok, s, r, on), each (lanes, vehicles).
     angles: _circular_angles of the vehicles on every lane. Written into s_all, r_all, on_all (arrays the
@@ -301,18 +358,19 @@ def _k_lane_positions(table, lanes, angles, s_all, r_all, on_all):
         half = lanes[lane, L_WIDTH] / 2 + 1.0  # width / 2 + margin
         rear, front = -lanes[lane, L_VEHICLE_LENGTH], lanes[lane, L_LENGTH] + lanes[lane, L_VEHICLE_LENGTH]
         for v in range(n):
-            s, r = _k_lane_coords(lanes, lane, table[v, V_X], table[v, V_Y], angles[lane, v])
+            s, r = _k_lane_coords(lanes, lane, table[v, V_X], table[v, V_Y], angles[lane, v], libm)
             s_all[lane, v], r_all[lane, v] = s, r
             on_all[lane, v] = abs(r) <= half and rear <= s < front
     return True
 
 
 @_jit
-def _k_idm_acts(table, lanes, s_all, r_all, on_all, powers, egos, out, start):
+def _k_idm_acts(table, lanes, s_all, r_all, on_all, powers, egos, out, start, libm):
     """The act() of the vehicles from `start` on, in order, into `out` (rows of O_COLUMNS; O_TARGET holds
-    every vehicle's target lane on entry), all of it but the steering's arcsin, tan and arctan, which
-    numpy and _k_steering compute from O_AHEAD, O_HEADING and O_ARCSIN afterwards (_acts_steering; no other vehicle's
-    act reads a steering). powers, egos: _k_free_road's slots with numpy's powers. Returns the first
+    every vehicle's target lane on entry). Where libm, all of it, the steering into O_STEERING; else all
+    but the steering's arcsin, tan and arctan, which numpy and _k_steering compute from O_AHEAD, O_HEADING
+    and O_ARCSIN afterwards (_acts_steering; no other vehicle's act reads a steering), and powers, egos
+    are _k_free_road's slots with numpy's powers. Returns the first
     vehicle whose act() the kernel leaves to its copy, its row of `out` untouched (a vehicle of another
     class, a target lane past its end, which needs network.next_lane, MOBIL on a route's lane, an
     acceleration that is not finite or lacks its power), or the number of vehicles when it did them all."""
@@ -354,22 +412,27 @@ def _k_idm_acts(table, lanes, s_all, r_all, on_all, powers, egos, out, start):
                         continue
                     if table[i, V_ROUTE] == 1.0:
                         return i  # _mobil's route check reads lane ids: the copy's
-                    change, complete = _k_mobil(table, lanes, s_all, on_all, powers, egos, i, candidate)
+                    change, complete = _k_mobil(table, lanes, s_all, on_all, powers, egos, i, candidate, libm)
                     if not complete:
                         return i
                     if change:
                         new_target = candidate
         # _idm_control: IDM on the current and the target lane
         front, _, _ = _k_neighbours(s_all, on_all, i, lane_i)
-        a = _k_acceleration(table, lanes, s_all, powers, egos, i, i, front)
+        a = _k_acceleration(table, lanes, s_all, powers, egos, i, i, front, libm)
         if lane_i != new_target:
             front, _, _ = _k_neighbours(s_all, on_all, i, new_target)
-            target_a = _k_acceleration(table, lanes, s_all, powers, egos, i, i, front)
+            target_a = _k_acceleration(table, lanes, s_all, powers, egos, i, i, front, libm)
             if target_a < a:
                 a = target_a  # min(acceleration, target_idm_acceleration)
         acceleration = _k_clip(a, -table[i, V_ACC_MAX], table[i, V_ACC_MAX])
         if not np.isfinite(acceleration):
             return i
+        if libm:
+            steering = _k_libm_steering(table, lanes, i, new_target, s_all[new_target, i], r_all[new_target, i])
+            if not np.isfinite(steering):
+                return i
+            out[i, O_STEERING] = steering
         # steering_control (lateral_offset 0) up to its first arcsin: lane_future_heading (a sine lane's
         # without its arctan term) and np.clip(lateral_speed_command / not_zero(speed), -1, 1)
         ahead = s_all[new_target, i] + table[i, V_SPEED] * table[i, V_TAU_PURSUIT]
@@ -396,20 +459,23 @@ def _k_steering(table, out, heading_command, slip_arcsin):
 
 
 @_jit
-def _k_motion(motion, beta, dt, out):
+def _k_motion(motion, beta, dt, out, libm):
     """Vehicle.step's bicycle model after clip_actions, for rows of (steering, acceleration, speed, heading,
-    x, y, LENGTH / 2) and beta = np.arctan(1 / 2 * np.tan(steering)) from numpy (its arctan and tan may
-    differ from the C library's): into out, rows of (x, y, heading, speed); False where a number is not
-    finite."""
+    x, y, LENGTH / 2); the slip angle np.arctan(1 / 2 * np.tan(steering)) is the C library's where libm,
+    else beta, numpy's: into out, rows of (x, y, heading, speed); False where a number is not finite."""
     if not (np.isfinite(motion).all() and np.isfinite(beta).all()):
         return False
     for i in range(motion.shape[0]):
         acceleration, speed, heading = motion[i, 1], motion[i, 2], motion[i, 3]
         x, y, half_length = motion[i, 4], motion[i, 5], motion[i, 6]
-        angle = heading + beta[i]
+        if libm:
+            slip = _k_libm_beta(motion[i, 0])
+        else:
+            slip = beta[i]
+        angle = heading + slip
         new_x = x + speed * np.cos(angle) * dt
         new_y = y + speed * np.sin(angle) * dt
-        new_heading = heading + speed * np.sin(beta[i]) / half_length * dt
+        new_heading = heading + speed * np.sin(slip) / half_length * dt
         out[i, 0], out[i, 1], out[i, 2] = new_x, new_y, new_heading
         out[i, 3] = speed + acceleration * dt
         if not (np.isfinite(new_x) and np.isfinite(new_y) and np.isfinite(new_heading) and np.isfinite(out[i, 3])):
@@ -418,31 +484,36 @@ def _k_motion(motion, beta, dt, out):
 
 
 @_jit
-def _k_coordinates(lanes, x, y, angles, s_all, r_all):
-    """Every point's coordinates on every lane of _motion_lanes into s_all, r_all (lanes, points);
-    angles: _circular_angles of the points."""
+def _k_coordinates(lanes, states, angles, s_all, r_all):
+    """Every vehicle's coordinates on every lane of _motion_lanes at its new (x, y) = states[i, :2], into
+    s_all, r_all (lanes, vehicles); angles: _circular_angles of the points (numpy's arctan2)."""
     for lane in range(lanes.shape[0]):
-        for i in range(x.shape[0]):
-            s_all[lane, i], r_all[lane, i] = _k_lane_coords(lanes, lane, x[i], y[i], angles[lane, i])
+        for i in range(states.shape[0]):
+            s_all[lane, i], r_all[lane, i] = _k_lane_coords(lanes, lane, states[i, 0], states[i, 1], angles[lane, i], False)
 
 
 @_jit
-def _k_closest_lanes(lanes, s_all, r_all, headings, sine_atans, closest):
-    """on_state_update's RoadNetwork.get_closest_lane_index for every vehicle at its coordinates s_all,
-    r_all (lanes, vehicles) and heading: the first lane of the smallest distance_with_heading, into
-    closest; sine_atans: _sine_atans at s_all. False where a distance is not finite."""
-    for i in range(headings.shape[0]):
+def _k_closest_lanes(lanes, states, s_all, r_all, sine_atans, closest, libm):
+    """on_state_update's RoadNetwork.get_closest_lane_index for every vehicle at its new (x, y, heading) =
+    states[i, :3]: the first lane of the smallest distance_with_heading, into closest. Where libm the
+    coordinates and headings are computed here, the C library's; else s_all, r_all come from
+    _k_coordinates and sine_atans from numpy (_every_sine_atan). False where a distance is not finite."""
+    for i in range(states.shape[0]):
         best, best_distance = -1, 0.0
         for lane in range(lanes.shape[0]):
-            s, r = s_all[lane, i], r_all[lane, i]
+            if libm:
+                s, r = _k_lane_coords(lanes, lane, states[i, 0], states[i, 1], 0.0, libm)
+                heading_at = _k_lane_heading(lanes, lane, s, 0.0, libm)
+            else:
+                s, r = s_all[lane, i], r_all[lane, i]
+                heading_at = _k_lane_heading(lanes, lane, s, sine_atans[lane, i], libm)
             over, under = s - lanes[lane, L_LENGTH], 0 - s
             if 0 > over:
                 over = 0.0
             if 0 > under:
                 under = 0.0
             distance = abs(r) + over + under
-            heading_at = _k_lane_heading(lanes, lane, s, sine_atans[lane, i])
-            distance = distance + 1.0 * abs(_k_wrap_to_pi(headings[i] - heading_at))
+            distance = distance + 1.0 * abs(_k_wrap_to_pi(states[i, 2] - heading_at))
             if not np.isfinite(distance):
                 return False
             if best < 0 or distance < best_distance:
@@ -537,7 +608,7 @@ def _k_lane_position(lanes, lane, s):
 
 
 @_jit
-def _k_predictions(lanes, vehicles, routes, route_lengths, times, angles, sine_lanes):
+def _k_predictions(lanes, vehicles, routes, route_lengths, times, angles, sine_lanes, libm):
     """_predict_constant_speed for rows of (x, y, speed, lane) and their routes (rows of lanes with
     route_head's lane ids filled in, -1 where the graph has no such lane; route_lengths of them each),
     lanes of _motion_lanes, angles: _circular_angles of each vehicle on its lane: (done, positions
@@ -557,7 +628,7 @@ def _k_predictions(lanes, vehicles, routes, route_lengths, times, angles, sine_l
         if not (np.isfinite(vehicles[i]).all() and routes[i, 0] >= 0):
             continue
         # coordinates = vehicle.lane.local_coordinates(vehicle.position)
-        s_0, _ = _k_lane_coords(lanes, int(vehicles[i, 3]), vehicles[i, 0], vehicles[i, 1], angles[i])
+        s_0, _ = _k_lane_coords(lanes, int(vehicles[i, 3]), vehicles[i, 0], vehicles[i, 1], angles[i], libm)
         done[i] = True
         for t in range(n_times):
             # RoadNetwork.position_heading_along_route(route, coordinates[0] + speed * t, 0, lane_index)
@@ -574,8 +645,8 @@ def _k_predictions(lanes, vehicles, routes, route_lengths, times, angles, sine_l
                 done[i] = False
                 break
             x, y = _k_lane_position(lanes, lane, longitudinal)
-            heading = _k_lane_heading(lanes, lane, longitudinal, 0.0)  # a sine lane's without its arctan
-            if lanes[lane, L_KIND] == SINE:
+            heading = _k_lane_heading(lanes, lane, longitudinal, 0.0, libm)  # without numpy's arctan term
+            if lanes[lane, L_KIND] == SINE and not libm:
                 sine_lanes[i, t] = lane
             if not (np.isfinite(x) and np.isfinite(y) and np.isfinite(heading)):
                 done[i] = False
@@ -650,11 +721,47 @@ def _kernels_exact() -> bool:
 _KERNELS_EXACT = _kernels_exact()
 
 
-# numpy's part of a compiled frame. arcsin, arctan, tan, arctan2 and pow are never called in a kernel:
-# their C-library results may differ from numpy's (on an AVX-512 CPU numpy has its own vector loops for
-# them, bench/results/exactness_probe.json), so numpy computes them over arrays between the kernels, and
-# batched._ARRAYS_EXACT checks at import that over an array each gives the bits it gives on each float
-# alone, as the stock code calls it.
+@_jit
+def _k_libm_functions(x, exponent):
+    """arcsin, arctan, tan, pow and arctan2 as the C library computes them in the kernels, for _libm_exact."""
+    out = np.empty((5, x.size))
+    for i in range(x.size):
+        v = x[i]
+        out[0, i] = np.arcsin(_k_clip(v, -1.0, 1.0))
+        out[1, i] = np.arctan(v)
+        out[2, i] = np.tan(v)
+        out[3, i] = _k_libm_power(abs(v) + 1e-3, exponent[i])
+        out[4, i] = _k_libm_arctan2(v, x[x.size - 1 - i])  # both arguments of all signs and sizes
+    return out
+
+
+def _libm_exact() -> bool:
+    """Whether the C library's arcsin, arctan, tan, pow and arctan2 give numpy's bits here (one float at a
+    time, as the copies call them) on 6,000 sampled doubles: then the kernels call them themselves (the
+    `_k_libm_` kernels), else numpy computes them between the kernels. On an AVX-512 CPU numpy's own
+    vector loops for them give other last bits."""
+    if not _KERNELS_EXACT:
+        return False
+    rng = np.random.default_rng(2025)
+    x = np.concatenate([rng.uniform(-1, 1, 2000), rng.normal(0, 3, 2000), rng.uniform(-40, 40, 2000),
+                        [0.0, -0.0, 1.0, -1.0, 0.5, 1e-300, PI / 4, -PI / 4]])
+    exponent = np.concatenate([np.full(3000, 4.0), rng.uniform(3.5, 4.5, x.size - 3000)])
+    out = _k_libm_functions(x, exponent)
+    xs = x.tolist()
+    expected = [np.arcsin(np.clip(x, -1, 1)), np.arctan(x), np.tan(x),
+                np.array([np.power(abs(v) + 1e-3, e) for v, e in zip(xs, exponent.tolist())]),
+                np.array([np.arctan2(v, w) for v, w in zip(xs, xs[::-1])])]
+    return all(row.tobytes() == np.asarray(want, dtype=float).tobytes() for row, want in zip(out, expected))
+
+
+_LIBM_EXACT = _libm_exact()
+
+
+# numpy's part of a compiled frame, where _LIBM_EXACT is False: arcsin, arctan, tan, arctan2 and pow over
+# arrays between the kernels (their C-library results differ from numpy's there: on an AVX-512 CPU numpy
+# has its own vector loops for them). batched._ARRAYS_EXACT checks at import that over an array each gives
+# the bits it gives on each float alone, as the stock code calls it. Each function below takes `libm`
+# (read from _LIBM_EXACT by the caller) and skips numpy's work where the kernels call the C library.
 
 
 def _circular_angles(lanes, lane, x, y):
@@ -716,10 +823,12 @@ def _every_sine_atan(lanes, s_all) -> np.ndarray:
     return atans
 
 
-def _acts_steering(table, lanes, out) -> np.ndarray:
+def _acts_steering(table, lanes, out, libm: bool) -> np.ndarray:
     """steering_control and IDMVehicle.act's clip, for every row of _k_idm_acts' output (read only where
-    the kernel computed the act): numpy's arcsin, tan and arctan, _k_steering's arithmetic between them,
-    the copies' operations in their order."""
+    the kernel computed the act): the kernel's own where libm, else numpy's arcsin, tan and arctan with
+    _k_steering's arithmetic between them, the copies' operations in their order."""
+    if libm:
+        return out[:, O_STEERING]
     heading_command = np.arcsin(out[:, O_ARCSIN])
     if _curved_rows(lanes)[1][0].size:  # lane_future_heading: a sine lane's heading + its arctan term
         target = out[:, O_TARGET].astype(np.int64)
@@ -733,43 +842,59 @@ def _acts_steering(table, lanes, out) -> np.ndarray:
     return np.clip(np.clip(steering_angle, -limit, limit), -limit, limit)
 
 
-def _closest_lanes(lanes, x, y, headings) -> np.ndarray | None:
-    """on_state_update's closest lane of every vehicle at its new (x, y, heading) (contiguous 1-d arrays),
-    as lane rows; None where a distance is not finite."""
-    n_lanes, n = lanes.shape[0], x.shape[0]
-    s_all, r_all, closest = np.empty((n_lanes, n)), np.empty((n_lanes, n)), np.empty(n, np.int64)
-    _k_coordinates(lanes, x, y, _every_circular_angle(lanes, x, y), s_all, r_all)
-    if not _k_closest_lanes(lanes, s_all, r_all, headings, _every_sine_atan(lanes, s_all), closest):
+_UNREAD = np.zeros((1, 1))  # an argument a kernel does not read in its mode
+
+
+def _closest_lanes(lanes, states, libm: bool) -> np.ndarray | None:
+    """on_state_update's closest lane of every vehicle at its new (x, y, heading) = states[i, :3], as lane
+    rows: one kernel where libm, else numpy's arctan2 and arctan between two; None where a distance is
+    not finite."""
+    closest = np.empty(states.shape[0], np.int64)
+    if libm:
+        s_all = r_all = atans = _UNREAD
+    else:
+        shape = (lanes.shape[0], states.shape[0])
+        s_all, r_all = np.empty(shape), np.empty(shape)
+        _k_coordinates(lanes, states, _every_circular_angle(lanes, states[:, 0], states[:, 1]), s_all, r_all)
+        atans = _every_sine_atan(lanes, s_all)
+    if not _k_closest_lanes(lanes, states, s_all, r_all, atans, closest, libm):
         return None
     return closest
 
 
-def _predictions(lanes, vehicles, routes, route_lengths, times):
+def _predictions(lanes, vehicles, routes, route_lengths, times, libm: bool):
     """_k_predictions (done, positions, headings) for rows of (x, y, speed, lane), a sine lane's headings
-    completed by numpy's arctan."""
-    angles = _circular_angles(lanes, vehicles[:, 3].astype(np.int64), vehicles[:, 0], vehicles[:, 1])
+    completed by numpy's arctan unless libm."""
+    lane = vehicles[:, 3].astype(np.int64)
+    angles = np.zeros(lane.shape) if libm else _circular_angles(lanes, lane, vehicles[:, 0], vehicles[:, 1])
     sine_lanes = np.empty((vehicles.shape[0], times.shape[0]), np.int64)
     done, positions, headings, longitudinals = _k_predictions(lanes, vehicles, routes, route_lengths, times,
-                                                              angles, sine_lanes)
+                                                              angles, sine_lanes, libm)
     sine = sine_lanes >= 0
     if sine.any():
         headings[sine] = headings[sine] + _sine_atans(lanes, sine_lanes[sine], longitudinals[sine])
     return done, positions, headings
 
 
-def _lane_positions(table, lanes):
+def _lane_positions(table, lanes, libm: bool):
     """_k_lane_positions of the act table's vehicles (ok, s, r, on)."""
-    x, y = np.ascontiguousarray(table[:, V_X]), np.ascontiguousarray(table[:, V_Y])
     shape = (lanes.shape[0], table.shape[0])
     s_all, r_all, on_all = np.empty(shape), np.empty(shape), np.zeros(shape, np.bool_)
-    return _k_lane_positions(table, lanes, _every_circular_angle(lanes, x, y), s_all, r_all, on_all), s_all, r_all, on_all
+    if libm:
+        angles = s_all  # (unread)
+    else:
+        angles = _every_circular_angle(lanes, np.ascontiguousarray(table[:, V_X]), np.ascontiguousarray(table[:, V_Y]))
+    return _k_lane_positions(table, lanes, angles, s_all, r_all, on_all, libm), s_all, r_all, on_all
 
 
-def _free_road_powers(table, lanes, s_all, on_all):
-    """(powers, egos): _k_free_road's slots, their np.power(base, DELTA) taken by numpy."""
+def _free_road_powers(table, lanes, s_all, on_all, libm: bool):
+    """(powers, egos): _k_free_road's slots, their np.power(base, DELTA) taken by numpy (unread where
+    libm: the kernel takes the C library's pow)."""
     n = table.shape[0]
     bases, exponents = np.empty((n, FREE_ROAD_SLOTS)), np.empty((n, FREE_ROAD_SLOTS))
     egos = np.empty((n, FREE_ROAD_SLOTS), np.int64)
+    if libm:
+        return bases, egos
     _k_free_road(table, lanes, s_all, on_all, bases, exponents, egos)
     return np.power(bases, exponents), egos
 
@@ -783,13 +908,14 @@ def _warm_up() -> None:
     lanes[0, L_LENGTH], lanes[0, L_LEFT], lanes[0, L_RIGHT] = 100.0, -1.0, -1.0
     table = np.ones((1, V_COLUMNS))
     table[0, V_LANE] = table[0, V_TARGET] = 0.0
-    _, s_all, r_all, on_all = _lane_positions(table, lanes)
-    out = np.zeros((1, O_COLUMNS))
-    _k_idm_acts(table, lanes, s_all, r_all, on_all, *_free_road_powers(table, lanes, s_all, on_all), out, 0)
-    _acts_steering(table, lanes, out)
-    _k_motion(np.zeros((1, 7)) + 1.0, np.zeros(1), 0.1, np.empty((1, 4)))
-    _closest_lanes(lanes, np.ones(1), np.ones(1), np.ones(1))
-    _predictions(lanes, np.zeros((1, 4)), np.zeros((1, 1), np.int64), np.ones(1, np.int64), np.ones(2))
+    for libm in (False, True):
+        _, s_all, r_all, on_all = _lane_positions(table, lanes, libm)
+        out = np.zeros((1, O_COLUMNS))
+        _k_idm_acts(table, lanes, s_all, r_all, on_all, *_free_road_powers(table, lanes, s_all, on_all, libm), out, 0, libm)
+        _acts_steering(table, lanes, out, libm)
+        _k_motion(np.zeros((1, 7)) + 1.0, np.zeros(1), 0.1, np.empty((1, 4)), libm)
+        _closest_lanes(lanes, np.ones((1, 4)), libm)
+        _predictions(lanes, np.zeros((1, 4)), np.zeros((1, 1), np.int64), np.ones(1, np.int64), np.ones(2), libm)
     _k_apart(np.zeros((2, 2, 2)), np.ones(2))
     _k_collision_pairs(np.ones((2, 9)), 0.1, np.empty((1, 2), np.int64))
     _k_polygons_apart(*[1.0] * 16)

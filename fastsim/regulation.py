@@ -215,7 +215,7 @@ class FastRegulatedRoad(RegulatedRoad, FastRoad):
             table[k, :len(heads)] = heads
         done, positions, headings = kernels._predictions(lane_table, np.array(rows, dtype=float), table,
                                                  np.array([len(heads) for heads in routes], dtype=np.int64),
-                                                 np.arange(step, horizon, step))
+                                                 np.arange(step, horizon, step), kernels._LIBM_EXACT)
         for v, ok, array, values in zip(chosen, done.tolist(), positions, headings.tolist()):
             if ok:
                 cache[(v, horizon, step)] = tuple(array), tuple(values), array
