@@ -259,11 +259,10 @@ def _compiled_steps(road, hows: list, dt, frame: _Frame) -> list | None:
     libm = kernels._LIBM_EXACT
     # Vehicle.step's slip angle: numpy's np.arctan and np.tan, unless the kernel's C library gives their bits
     beta = kernels._UNREAD[0] if libm else np.arctan(1 / 2 * np.tan(motion[:, 0]))
-    out = np.empty((len(vehicles), 4))
-    if not kernels._k_motion(motion, beta, float(dt), out, libm):
+    out, closest = np.empty((len(vehicles), 4)), np.empty(len(vehicles), np.int64)
+    if not kernels._k_motion(motion, beta, float(dt), out, lane_table, closest, libm):
         return None
-    closest = kernels._closest_lanes(lane_table, out, libm)
-    if closest is None:
+    if not libm and not kernels._closest_lanes(lane_table, out, closest):
         return None
     states = out.tolist()
     for v, how, (steering, acceleration), (x, y, heading, speed), lane in zip(

@@ -459,10 +459,12 @@ def _k_steering(table, out, heading_command, slip_arcsin):
 
 
 @_jit
-def _k_motion(motion, beta, dt, out, libm):
+def _k_motion(motion, beta, dt, out, lanes, closest, libm):
     """Vehicle.step's bicycle model after clip_actions, for rows of (steering, acceleration, speed, heading,
     x, y, LENGTH / 2); the slip angle np.arctan(1 / 2 * np.tan(steering)) is the C library's where libm,
-    else beta, numpy's: into out, rows of (x, y, heading, speed); False where a number is not finite."""
+    else beta, numpy's: into out, rows of (x, y, heading, speed). Where libm also on_state_update's closest
+    lanes into closest (_k_closest_lanes, in the same call; else numpy's part comes first,
+    _closest_lanes). False where a number is not finite."""
     if not (np.isfinite(motion).all() and np.isfinite(beta).all()):
         return False
     for i in range(motion.shape[0]):
@@ -480,6 +482,8 @@ def _k_motion(motion, beta, dt, out, libm):
         out[i, 3] = speed + acceleration * dt
         if not (np.isfinite(new_x) and np.isfinite(new_y) and np.isfinite(new_heading) and np.isfinite(out[i, 3])):
             return False
+    if libm:
+        return _k_closest_lanes(lanes, out, out, out, out, closest, libm)  # (s_all, r_all, sine_atans unread)
     return True
 
 
@@ -842,24 +846,18 @@ def _acts_steering(table, lanes, out, libm: bool) -> np.ndarray:
     return np.clip(np.clip(steering_angle, -limit, limit), -limit, limit)
 
 
-_UNREAD = np.zeros((1, 1))  # an argument a kernel does not read in its mode
+_UNREAD = np.zeros((1, 1))  # arguments a kernel does not read in its mode
+_UNREAD_INDEXES = np.zeros((1, 1), np.int64)
 
 
-def _closest_lanes(lanes, states, libm: bool) -> np.ndarray | None:
+def _closest_lanes(lanes, states, closest) -> bool:
     """on_state_update's closest lane of every vehicle at its new (x, y, heading) = states[i, :3], as lane
-    rows: one kernel where libm, else numpy's arctan2 and arctan between two; None where a distance is
-    not finite."""
-    closest = np.empty(states.shape[0], np.int64)
-    if libm:
-        s_all = r_all = atans = _UNREAD
-    else:
-        shape = (lanes.shape[0], states.shape[0])
-        s_all, r_all = np.empty(shape), np.empty(shape)
-        _k_coordinates(lanes, states, _every_circular_angle(lanes, states[:, 0], states[:, 1]), s_all, r_all)
-        atans = _every_sine_atan(lanes, s_all)
-    if not _k_closest_lanes(lanes, states, s_all, r_all, atans, closest, libm):
-        return None
-    return closest
+    rows into closest, with numpy's arctan2 and arctan between two kernels (where libm, _k_motion finds
+    them itself); False where a distance is not finite."""
+    shape = (lanes.shape[0], states.shape[0])
+    s_all, r_all = np.empty(shape), np.empty(shape)
+    _k_coordinates(lanes, states, _every_circular_angle(lanes, states[:, 0], states[:, 1]), s_all, r_all)
+    return _k_closest_lanes(lanes, states, s_all, r_all, _every_sine_atan(lanes, s_all), closest, False)
 
 
 def _predictions(lanes, vehicles, routes, route_lengths, times, libm: bool):
@@ -890,11 +888,11 @@ def _lane_positions(table, lanes, libm: bool):
 def _free_road_powers(table, lanes, s_all, on_all, libm: bool):
     """(powers, egos): _k_free_road's slots, their np.power(base, DELTA) taken by numpy (unread where
     libm: the kernel takes the C library's pow)."""
+    if libm:
+        return _UNREAD, _UNREAD_INDEXES
     n = table.shape[0]
     bases, exponents = np.empty((n, FREE_ROAD_SLOTS)), np.empty((n, FREE_ROAD_SLOTS))
     egos = np.empty((n, FREE_ROAD_SLOTS), np.int64)
-    if libm:
-        return bases, egos
     _k_free_road(table, lanes, s_all, on_all, bases, exponents, egos)
     return np.power(bases, exponents), egos
 
@@ -913,8 +911,8 @@ def _warm_up() -> None:
         out = np.zeros((1, O_COLUMNS))
         _k_idm_acts(table, lanes, s_all, r_all, on_all, *_free_road_powers(table, lanes, s_all, on_all, libm), out, 0, libm)
         _acts_steering(table, lanes, out, libm)
-        _k_motion(np.zeros((1, 7)) + 1.0, np.zeros(1), 0.1, np.empty((1, 4)), libm)
-        _closest_lanes(lanes, np.ones((1, 4)), libm)
+        _k_motion(np.zeros((1, 7)) + 1.0, np.zeros(1), 0.1, np.empty((1, 4)), lanes, np.empty(1, np.int64), libm)
+        _closest_lanes(lanes, np.ones((1, 4)), np.empty(1, np.int64))
         _predictions(lanes, np.zeros((1, 4)), np.zeros((1, 1), np.int64), np.ones(1, np.int64), np.ones(2), libm)
     _k_apart(np.zeros((2, 2, 2)), np.ones(2))
     _k_collision_pairs(np.ones((2, 9)), 0.1, np.empty((1, 2), np.int64))
