@@ -4404,7 +4404,10 @@ def test_kernel_guard_turns_the_compiled_frames_off(monkeypatch):
     numpy on each float (the functions left to numpy run over arrays); _libm_exact() says no when one of
     the C library's arcsin, arctan, tan, pow, arctan2 does (then numpy computes those)."""
     real_libm = fastsim.kernels._k_libm_functions
-    for row in range(5):
+    assert fastsim.kernels._libm_exact() == fastsim.kernels._LIBM_EXACT
+    # (where the C library's five differ from numpy's anyway, the child process of
+    # test_compiled_frames_with_the_c_librarys_functions_identical_to_stock runs this loop)
+    for row in range(5 if fastsim.kernels._LIBM_EXACT else 0):
         def libm_one_ulp_off(x, exponent, _row=row):
             out = real_libm(x, exponent)
             out[_row, 7] = np.nextafter(out[_row, 7], np.inf)

@@ -7,8 +7,8 @@ same doubles (numba without fastmath fuses and reorders nothing). The functions 
 may differ from numpy's (arcsin, arctan, tan, arctan2, pow) are the C library's, in the `_k_libm_`
 kernels, where they give numpy's bits on this CPU (_LIBM_EXACT, checked at import), else numpy's, over
 arrays between the kernels (an AVX-512 CPU); the C library's sin and cos are checked against numpy's at
-import, and the kernels are off where they differ. An act the kernel cannot take (the ego's, a lane's end) runs its copy in between.
-`kernels.KERNELS = False` turns them off.
+import, and the kernels are off where they differ. An act the kernel cannot take (the ego's, a lane's
+end) runs its copy in between. `kernels.KERNELS = False` turns them off.
 
 After batched.py a highway-v0 frame is still per-vehicle Python: MOBIL's lane decisions, the neighbour
 searches, gathering the batch, storing the motion, the collision filter; and the roundabout's and the
@@ -18,8 +18,8 @@ kernels take a frame of any size:
 * Road.act(): the IDM vehicles' whole act(), vehicle by vehicle in the stock order, on arrays gathered
   once (_k_idm_acts); without _LIBM_EXACT, IDM's free-road powers are numpy's, taken beforehand for every
   ego an act can ask about (_k_free_road), and the steering's arcsin, tan and arctan numpy's, afterwards
-  for all vehicles at once (_acts_steering: no act reads another vehicle's steering). It stops where a vehicle's act is not
-  its to run: another class's copy (the ego's), a target lane past its end (follow_road's next_lane
+  for all vehicles at once (_acts_steering: no act reads another vehicle's steering). It stops where a
+  vehicle's act is not its to run: another class's copy (the ego's), a target lane past its end (follow_road's next_lane
   walks the graph and may draw a random road), MOBIL on a route that names its lane; that vehicle's copy
   runs in Python, and the kernel goes on from the next one, reading the target lane the copy chose
   (_compiled_acts).
@@ -210,7 +210,6 @@ def _k_lane_heading(lanes, lane, s, sine_atan, libm):
     return heading
 
 
-
 @_jit
 def _k_neighbours(s_all, on_all, vehicle, lane):
     # _Frame.neighbours_and_gap's loop: (front, rear, s_front - s) on `lane`, -1 for none; the
@@ -261,7 +260,7 @@ def _k_free_road(table, lanes, s_all, on_all, bases, exponents, egos):
     """The operands of _acceleration's np.power(base, owner.DELTA) for every ego an IDM vehicle's act can
     ask about (FREE_ROAD_SLOTS: itself, and the vehicles behind it on its lane and on its side lanes, as
     _k_mobil finds them), into bases, exponents and egos (-1: an empty slot, whose power is 1); numpy
-    then takes the powers (_acts_powers), since its pow may differ from the C library's."""
+    then takes the powers (_free_road_powers), since its pow may differ from the C library's."""
     n = table.shape[0]
     for i in range(n):
         for k in range(FREE_ROAD_SLOTS):
@@ -343,10 +342,10 @@ def _k_libm_steering(table, lanes, i, target_lane, s_t, r_t):
 @_jit
 def _k_lane_positions(table, lanes, angles, s_all, r_all, on_all, libm):
     """Every vehicle's coordinates on every lane, and whether it is on the lane for the neighbour search
-    (AbstractLane.on_lane with margin 1, width_at being the width): (ok, s, r, on), each (lanes, vehicles).
-    angles: _circular_angles of the vehicles on every lane. Written into s_all, r_all, on_all (arrays the
-    caller made: a kernel that returns an array makes numba unpickle its type on every call); returns ok.
-    ok is False where a number of the table is not finite, or an IDM vehicle's ACC_MAX or
+    (AbstractLane.on_lane with margin 1, width_at being the width), into s_all, r_all, on_all, each
+    (lanes, vehicles): arrays the caller made (a kernel that returns an array makes numba unpickle its
+    type on every call). angles: _circular_angles of the vehicles on every lane (unread where libm).
+    Returns ok, False where a number of the table is not finite, or an IDM vehicle's ACC_MAX or
     MAX_STEERING_ANGLE is not positive (the clip bounds: the sign of a zero result would be numpy's)."""
     n, n_lanes = table.shape[0], lanes.shape[0]
     if not np.isfinite(table).all():
@@ -433,16 +432,17 @@ def _k_idm_acts(table, lanes, s_all, r_all, on_all, powers, egos, out, start, li
             if not np.isfinite(steering):
                 return i
             out[i, O_STEERING] = steering
-        # steering_control (lateral_offset 0) up to its first arcsin: lane_future_heading (a sine lane's
-        # without its arctan term) and np.clip(lateral_speed_command / not_zero(speed), -1, 1)
-        ahead = s_all[new_target, i] + table[i, V_SPEED] * table[i, V_TAU_PURSUIT]
-        heading = lanes[new_target, L_HEADING]
-        if lanes[new_target, L_KIND] == CIRCULAR:
-            heading = _k_circular_heading(lanes, new_target, ahead)
-        lateral_speed_command = -table[i, V_KP_LATERAL] * r_all[new_target, i]
+        else:
+            # steering_control (lateral_offset 0) up to its first arcsin: lane_future_heading (a sine
+            # lane's without its arctan term) and np.clip(lateral_speed_command / not_zero(speed), -1, 1)
+            ahead = s_all[new_target, i] + table[i, V_SPEED] * table[i, V_TAU_PURSUIT]
+            heading = lanes[new_target, L_HEADING]
+            if lanes[new_target, L_KIND] == CIRCULAR:
+                heading = _k_circular_heading(lanes, new_target, ahead)
+            lateral_speed_command = -table[i, V_KP_LATERAL] * r_all[new_target, i]
+            out[i, O_AHEAD], out[i, O_HEADING] = ahead, heading
+            out[i, O_ARCSIN] = _k_clip(lateral_speed_command / _k_not_zero(table[i, V_SPEED]), -1.0, 1.0)
         out[i, O_TARGET], out[i, O_RESET], out[i, O_ACCELERATION] = new_target, reset, acceleration
-        out[i, O_AHEAD], out[i, O_HEADING] = ahead, heading
-        out[i, O_ARCSIN] = _k_clip(lateral_speed_command / _k_not_zero(table[i, V_SPEED]), -1.0, 1.0)
     return n
 
 
@@ -560,9 +560,8 @@ def _k_polygons_apart(xa, ya, ca, sa, la, wa, dxa, dya, xb, yb, cb, sb, lb, wb, 
 
 @_jit
 def _k_collision_pairs(facts, dt, pairs):
-    """_collisions' filter for vehicles only (no objects), every pair (i, j > i) in the stock order:
-    (ok, the pairs whose handle_collisions may do something, as rows (i, j)); not ok where a fact is not
-    finite. facts rows: (x, y, heading, speed, diagonal / 2, LENGTH / 2, WIDTH / 2, check_collisions,
+    """_collisions' filter for vehicles only (no objects), every pair (i, j > i) in the stock order: the
+    pairs whose handle_collisions may do something, as rows (i, j). facts rows: (x, y, heading, speed, diagonal / 2, LENGTH / 2, WIDTH / 2, check_collisions,
     collidable). A pair is dropped when handle_collisions returns at once (neither checks collisions, or
     one is not collidable), when the spherical pre-check of _is_colliding holds by more than the slack,
     or when _polygons_apart proves it. The pairs go into the first rows of pairs (n * (n - 1) / 2 rows);
@@ -702,6 +701,14 @@ def _k_functions(x):
     return out
 
 
+def _sample_doubles() -> np.ndarray:
+    """The 6,008 doubles the import checks compare functions on: small, moderate and large, of both
+    signs, signed zeros and a few exact values."""
+    rng = np.random.default_rng(2025)
+    return np.concatenate([rng.uniform(-1, 1, 2000), rng.normal(0, 3, 2000), rng.uniform(-40, 40, 2000),
+                           [0.0, -0.0, 1.0, -1.0, 0.5, 1e-300, PI / 4, -PI / 4]])
+
+
 def _kernels_exact() -> bool:
     """Whether the C library's sin and cos, which the kernels call, give numpy's bits here (one float at a
     time, as the copies call them), and % and x * x Python's % and np.power(x, 2); False also without
@@ -710,9 +717,7 @@ def _kernels_exact() -> bool:
     functions the kernels leave to numpy run over arrays)."""
     if numba is None or batched._DOT_RULE != "unfused" or not batched._ARRAYS_EXACT:
         return False
-    rng = np.random.default_rng(2025)
-    x = np.concatenate([rng.uniform(-1, 1, 2000), rng.normal(0, 3, 2000), rng.uniform(-40, 40, 2000),
-                        [0.0, -0.0, 1.0, -1.0, 0.5, 1e-300, PI / 4, -PI / 4]])
+    x = _sample_doubles()
     try:
         out = _k_functions(x)
     except Exception:  # pragma: no cover - a numba that cannot compile here: the batched frames
@@ -741,15 +746,13 @@ def _k_libm_functions(x, exponent):
 
 def _libm_exact() -> bool:
     """Whether the C library's arcsin, arctan, tan, pow and arctan2 give numpy's bits here (one float at a
-    time, as the copies call them) on 6,000 sampled doubles: then the kernels call them themselves (the
+    time, as the copies call them) on _sample_doubles(): then the kernels call them themselves (the
     `_k_libm_` kernels), else numpy computes them between the kernels. On an AVX-512 CPU numpy's own
     vector loops for them give other last bits."""
     if not _KERNELS_EXACT:
         return False
-    rng = np.random.default_rng(2025)
-    x = np.concatenate([rng.uniform(-1, 1, 2000), rng.normal(0, 3, 2000), rng.uniform(-40, 40, 2000),
-                        [0.0, -0.0, 1.0, -1.0, 0.5, 1e-300, PI / 4, -PI / 4]])
-    exponent = np.concatenate([np.full(3000, 4.0), rng.uniform(3.5, 4.5, x.size - 3000)])
+    x = _sample_doubles()
+    exponent = np.concatenate([np.full(3000, 4.0), np.random.default_rng(2026).uniform(3.5, 4.5, x.size - 3000)])
     out = _k_libm_functions(x, exponent)
     xs = x.tolist()
     expected = [np.arcsin(np.clip(x, -1, 1)), np.arctan(x), np.tan(x),
@@ -764,8 +767,18 @@ _LIBM_EXACT = _libm_exact()
 # numpy's part of a compiled frame, where _LIBM_EXACT is False: arcsin, arctan, tan, arctan2 and pow over
 # arrays between the kernels (their C-library results differ from numpy's there: on an AVX-512 CPU numpy
 # has its own vector loops for them). batched._ARRAYS_EXACT checks at import that over an array each gives
-# the bits it gives on each float alone, as the stock code calls it. Each function below takes `libm`
-# (read from _LIBM_EXACT by the caller) and skips numpy's work where the kernels call the C library.
+# the bits it gives on each float alone, as the stock code calls it. The functions below that take `libm`
+# (read from _LIBM_EXACT by the caller) skip numpy's work where the kernels call the C library.
+
+
+def _circular_phi(cx, cy, x, y):
+    # CircularLane.local_coordinates: phi = np.arctan2(delta[1], delta[0]), delta = position - self.center
+    return np.arctan2(y - cy, x - cx)
+
+
+def _sine_term(amplitude, pulsation, phase, s):
+    # SineLane.heading_at: np.arctan(self.amplitude * self.pulsation * np.cos(self.pulsation * s + self.phase))
+    return np.arctan(amplitude * pulsation * np.cos(pulsation * s + phase))
 
 
 def _circular_angles(lanes, lane, x, y):
@@ -775,7 +788,7 @@ def _circular_angles(lanes, lane, x, y):
     circular = lanes[lane, L_KIND] == CIRCULAR
     if circular.any():
         rows = lanes[lane[circular]]
-        angles[circular] = np.arctan2(y[circular] - rows[:, L_CY], x[circular] - rows[:, L_CX])
+        angles[circular] = _circular_phi(rows[:, L_CX], rows[:, L_CY], x[circular], y[circular])
     return angles
 
 
@@ -786,8 +799,7 @@ def _sine_atans(lanes, lane, s):
     sine = lanes[lane, L_KIND] == SINE
     if sine.any():
         rows = lanes[lane[sine]]
-        pulsation = rows[:, L_PULSATION]
-        atans[sine] = np.arctan(rows[:, L_AMPLITUDE] * pulsation * np.cos(pulsation * s[sine] + rows[:, L_PHASE]))
+        atans[sine] = _sine_term(rows[:, L_AMPLITUDE], rows[:, L_PULSATION], rows[:, L_PHASE], s[sine])
     return atans
 
 
@@ -814,7 +826,7 @@ def _every_circular_angle(lanes, x, y) -> np.ndarray:
     angles = np.zeros((lanes.shape[0], x.shape[0]))
     (circular, cy, cx), _ = _curved_rows(lanes)
     if circular.size:
-        angles[circular] = np.arctan2(y - cy, x - cx)
+        angles[circular] = _circular_phi(cx, cy, x, y)
     return angles
 
 
@@ -823,7 +835,7 @@ def _every_sine_atan(lanes, s_all) -> np.ndarray:
     atans = np.zeros(s_all.shape)
     _, (sine, amplitude, pulsation, phase) = _curved_rows(lanes)
     if sine.size:
-        atans[sine] = np.arctan(amplitude * pulsation * np.cos(pulsation * s_all[sine] + phase))
+        atans[sine] = _sine_term(amplitude, pulsation, phase, s_all[sine])
     return atans
 
 
