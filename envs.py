@@ -30,12 +30,15 @@ import contextlib
 import functools
 import multiprocessing
 import signal
+import os
 import time
+import traceback
 
 import gymnasium as gym
 import numpy as np
 import torch
 from gymnasium import spaces
+from gymnasium.vector.utils import batch_space, concatenate, create_empty_array, iterate
 from highway_env import utils
 from highway_env.envs.common.action import DiscreteMetaAction
 from highway_env.envs.common.observation import ObservationType
@@ -565,8 +568,8 @@ def make_env(name: str, actions: str = "nine", max_vehicles: int | None = None, 
 
 
 def _worker_env(name: str, seed: int | None, kwargs: dict) -> gym.Env:
-    """Builds a worker process's env (and, once, an env in the main process: AsyncVectorEnv reads the
-    spaces from it, so the process settings below apply to worker processes only)."""
+    """Builds a worker process's env (and, once, an env in the main process: WorkerProcessVectorEnv reads
+    the spaces from it, so the process settings below apply to worker processes only)."""
     if multiprocessing.parent_process() is not None:
         # Ctrl-C reaches every process of the terminal's process group and Slurm's SIGTERM every process
         # of the job. The main process handles both (train.py first writes a checkpoint, which needs the
@@ -577,23 +580,35 @@ def _worker_env(name: str, seed: int | None, kwargs: dict) -> gym.Env:
     return make_env(name, seed=seed, **kwargs)
 
 
+def default_workers(n_envs: int) -> int:
+    """Worker processes for n_envs envs: two per CPU core this process may use, at most one per env.
+    (24 processes on 2 cores spend time switching and passing messages: 4 train 1.2x faster.)"""
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    return max(1, min(n_envs, 2 * cores))
+
+
 def make_vec_env(name: str, n_envs: int, seed: int | None = None, asynchronous: bool = True,
-                 **make_env_kwargs) -> gym.vector.VectorEnv:
+                 workers: int | None = None, **make_env_kwargs) -> gym.vector.VectorEnv:
     """n_envs copies of a scenario, env i seeded with seed + i, autoreset in SAME_STEP mode.
 
-    asynchronous: each env in its own worker process (WorkerProcessVectorEnv), else all in this process.
+    asynchronous: the envs in worker processes (WorkerProcessVectorEnv; `workers` of them, each stepping
+    its share in turn, default_workers(n_envs) when None), else all in this process (SyncVectorEnv).
+    Either way every env gives the same observations, rewards and infos.
     SAME_STEP: when an episode ends, the returned observation is already the next episode's first one
     and info["final_obs"] (masked by info["_final_obs"]) holds the last one, for bootstrapping at truncation.
     """
     _check_choice("scenario", name, SCENARIOS)
     if isinstance(n_envs, bool) or not isinstance(n_envs, (int, np.integer)) or n_envs < 1:
         raise ValueError(f"n_envs must be an integer >= 1, got {n_envs!r}")
+    if workers is not None and (isinstance(workers, bool) or not isinstance(workers, (int, np.integer))
+                                or not 1 <= workers <= n_envs):
+        raise ValueError(f"workers must be an integer from 1 to n_envs ({n_envs}), got {workers!r}")
     make_env_kwargs.pop("seed", None)
     seeds = [None if seed is None else seed + i for i in range(n_envs)]
     mode = gym.vector.AutoresetMode.SAME_STEP
     if asynchronous:
         env_fns = [functools.partial(_worker_env, name, env_seed, make_env_kwargs) for env_seed in seeds]
-        return WorkerProcessVectorEnv(env_fns, autoreset_mode=mode)
+        return WorkerProcessVectorEnv(env_fns, workers or default_workers(n_envs))
     env_fns = [functools.partial(make_env, name, seed=env_seed, **make_env_kwargs) for env_seed in seeds]
     return gym.vector.SyncVectorEnv(env_fns, autoreset_mode=mode)
 
@@ -607,25 +622,142 @@ class WorkerDiedError(RuntimeError):
 _DEAD_PIPE_ERRORS = (EOFError, BrokenPipeError, ConnectionResetError)
 
 
-class WorkerProcessVectorEnv(gym.vector.AsyncVectorEnv):
-    """gymnasium's AsyncVectorEnv, plus what a long run needs: a worker that dies is a WorkerDiedError
-    naming it (not a pipe error), and close() kills the workers where asking them would wait forever."""
+def _worker(pipe, parent_pipe, env_fns: list) -> None:
+    """A worker process: builds its share of the envs, then answers the main process's commands, stepping
+    its envs one after another. SAME_STEP autoreset as gymnasium's AsyncVectorEnv worker does it: an env
+    whose episode ends is reset at once, its last observation and info go in final_obs and final_info."""
+    parent_pipe.close()
+    worker_envs = [env_fn() for env_fn in env_fns]
+    last_obs = [None] * len(worker_envs)  # what a reset that leaves an env out (reset_mask) returns for it
+    while True:
+        command, data = pipe.recv()
+        try:
+            if command == "reset":
+                seeds, options, reset_mask = data
+                reply = []
+                for i, env in enumerate(worker_envs):
+                    info = {}
+                    if reset_mask[i]:
+                        last_obs[i], info = env.reset(seed=seeds[i], options=options)
+                    reply.append((last_obs[i], info))
+            elif command == "step":
+                reply = []
+                for i, (env, action) in enumerate(zip(worker_envs, data)):
+                    obs, reward, terminated, truncated, info = env.step(action)
+                    if terminated or truncated:
+                        reset_obs, reset_info = env.reset()
+                        obs, info = reset_obs, {"final_info": info, "final_obs": obs, **reset_info}
+                    last_obs[i] = obs
+                    reply.append((obs, reward, terminated, truncated, info))
+            elif command == "call":
+                name, args, kwargs = data
+                attributes = [env.get_wrapper_attr(name) for env in worker_envs]
+                reply = [a(*args, **kwargs) if callable(a) else a for a in attributes]
+            elif command == "set_attr":
+                name, values = data
+                for env, value in zip(worker_envs, values):
+                    env.set_wrapper_attr(name, value)
+                reply = None
+            elif command == "close":
+                for env in worker_envs:
+                    env.close()
+                pipe.send((True, None))
+                return
+            else:
+                raise ValueError(f"unknown worker command {command!r}")
+        except Exception as error:  # sent to the main process, which raises it
+            error.add_note("(in an environment worker process)\n" + traceback.format_exc())
+            try:
+                pipe.send((False, error))
+            except Exception:  # an error that cannot be pickled
+                pipe.send((False, RuntimeError(traceback.format_exc())))
+            continue
+        pipe.send((True, reply))
 
-    def reset(self, **kwargs):
+
+class WorkerProcessVectorEnv(gym.vector.VectorEnv):
+    """num_envs envs in `workers` processes, each stepping its contiguous share of them in turn, with
+    what gymnasium's AsyncVectorEnv gives in SAME_STEP mode: the same observations, rewards and infos
+    (each env's info added in env order, `_add_info`), final_obs and final_info, reset's reset_mask.
+    Plus what a long run needs: a worker that dies is a WorkerDiedError naming it (not a pipe error),
+    and close() kills the workers where asking them would wait forever."""
+
+    def __init__(self, env_fns: list, workers: int):
+        self.num_envs = len(env_fns)
+        probe = env_fns[0]()  # the spaces and the metadata, read once in this process
+        self.metadata = {**probe.metadata, "autoreset_mode": gym.vector.AutoresetMode.SAME_STEP}
+        self.render_mode = probe.render_mode
+        self.single_observation_space, self.single_action_space = probe.observation_space, probe.action_space
+        probe.close()
+        self.observation_space = batch_space(self.single_observation_space, self.num_envs)
+        self.action_space = batch_space(self.single_action_space, self.num_envs)
+        # shares[w]: the env indices worker w steps, contiguous, sizes differing by at most one
+        self.shares = [share.tolist() for share in np.array_split(np.arange(self.num_envs), workers)]
+        self.parent_pipes, self.processes = [], []
+        for w, share in enumerate(self.shares):
+            parent_pipe, child_pipe = multiprocessing.Pipe()
+            process = multiprocessing.Process(
+                target=_worker, name=f"Worker<{type(self).__name__}>-{w}", daemon=True,
+                args=(child_pipe, parent_pipe, [env_fns[i] for i in share]))
+            process.start()
+            child_pipe.close()
+            self.parent_pipes.append(parent_pipe)
+            self.processes.append(process)
+
+    def _split(self, per_env: list) -> list[list]:
+        """One item per env -> each worker's share of the items."""
+        return [[per_env[i] for i in share] for share in self.shares]
+
+    def _command(self, command: str, per_worker: list) -> list:
+        """Send each worker the command with its item of per_worker; returns the replies' items, one per
+        env in env order (none for set_attr). Every worker's reply is read before an error is raised."""
         with self._reporting_dead_workers():
-            return super().reset(**kwargs)
+            for pipe, data in zip(self.parent_pipes, per_worker):
+                pipe.send((command, data))
+            replies = [pipe.recv() for pipe in self.parent_pipes]
+        for ok, reply in replies:
+            if not ok:
+                raise reply
+        return [item for _, reply in replies if reply is not None for item in reply]
+
+    def _batched(self, observations: list, infos: list) -> tuple:
+        """Per-env observations and infos -> the batched observation and info dict, as gymnasium's."""
+        batched_infos = {}
+        for i, info in enumerate(infos):
+            batched_infos = self._add_info(batched_infos, info, i)
+        empty = create_empty_array(self.single_observation_space, self.num_envs)
+        return concatenate(self.single_observation_space, observations, empty), batched_infos
+
+    def reset(self, *, seed: int | list[int | None] | None = None, options: dict | None = None):
+        if seed is None or isinstance(seed, (int, np.integer)):
+            seed = [None if seed is None else seed + i for i in range(self.num_envs)]
+        if len(seed) != self.num_envs:
+            raise ValueError(f"seed must be an int or a list of {self.num_envs} seeds, got {len(seed)}")
+        options = dict(options or {})
+        reset_mask = [bool(m) for m in options.pop("reset_mask", np.ones(self.num_envs, dtype=bool))]
+        if len(reset_mask) != self.num_envs:
+            raise ValueError(f"options['reset_mask'] must have {self.num_envs} entries, got {len(reset_mask)}")
+        per_worker = [(seeds, options, mask) for seeds, mask in zip(self._split(seed), self._split(reset_mask))]
+        results = self._command("reset", per_worker)
+        return self._batched([obs for obs, _ in results], [info for _, info in results])
 
     def step(self, actions):
-        with self._reporting_dead_workers():
-            return super().step(actions)
+        results = self._command("step", self._split(list(iterate(self.action_space, actions))))
+        observations, infos = self._batched([r[0] for r in results], [r[4] for r in results])
+        rewards = np.array([r[1] for r in results], dtype=np.float64)
+        terminations = np.array([r[2] for r in results], dtype=np.bool_)
+        truncations = np.array([r[3] for r in results], dtype=np.bool_)
+        return observations, rewards, terminations, truncations, infos
 
-    def call(self, name, *args, **kwargs):
-        with self._reporting_dead_workers():
-            return super().call(name, *args, **kwargs)
+    def call(self, name: str, *args, **kwargs) -> tuple:
+        return tuple(self._command("call", [(name, args, kwargs)] * len(self.shares)))
 
-    def set_attr(self, name, values):
-        with self._reporting_dead_workers():
-            return super().set_attr(name, values)
+    def set_attr(self, name: str, values) -> None:
+        if not isinstance(values, (list, tuple)):
+            values = [values] * self.num_envs
+        if len(values) != self.num_envs:
+            raise ValueError(f"set_attr needs one value per env ({self.num_envs}), got {len(values)}")
+        self._command("set_attr", [(name, share) for share in self._split(list(values))])
 
     @contextlib.contextmanager
     def _reporting_dead_workers(self):
@@ -641,20 +773,20 @@ class WorkerProcessVectorEnv(gym.vector.AsyncVectorEnv):
         dead = [f"worker {i} (exit code {p.exitcode})" for i, p in enumerate(self.processes) if p.exitcode is not None]
         return f"an environment worker process died: {', '.join(dead) or 'a worker'}"
 
-    def close_extras(self, timeout=None, terminate: bool = False) -> None:
-        """terminate (after an error), or a dead worker: kill the workers instead of asking them to close.
-        SIGKILL, since they ignore SIGTERM (see _worker_env)."""
+    def close_extras(self, terminate: bool = False, **kwargs) -> None:
+        """Ask each worker to close its envs; after an error (terminate), or with a dead worker, kill
+        them instead: SIGKILL, since they ignore SIGTERM (see _worker_env)."""
         if not terminate and all(p.exitcode is None for p in self.processes):
-            super().close_extras(timeout=timeout)
-            return
+            try:
+                self._command("close", [None] * len(self.shares))
+            except Exception:  # a worker died, or failed to close its envs
+                terminate = True
         for process in self.processes:
-            if process.is_alive():
+            if terminate and process.is_alive():
                 process.kill()
-        for pipe in self.parent_pipes:
-            if pipe is not None:
-                pipe.close()
-        for process in self.processes:
             process.join()
+        for pipe in self.parent_pipes:
+            pipe.close()
 
 
 @atexit.register  # registered after multiprocessing's own exit hook, so it runs before it

@@ -390,6 +390,75 @@ def test_vector_env_returns_final_obs_when_an_episode_ends():
         vec.close()
 
 
+def _same(a, b) -> bool:
+    """a and b hold the same values with the same types, arrays compared by dtype, shape and bytes."""
+    if type(a) is not type(b):
+        return False
+    if isinstance(a, dict):
+        return a.keys() == b.keys() and all(_same(a[k], b[k]) for k in a)
+    if isinstance(a, (list, tuple)):
+        return len(a) == len(b) and all(map(_same, a, b))
+    if isinstance(a, np.ndarray):
+        if a.dtype != b.dtype or a.shape != b.shape:
+            return False
+        return all(map(_same, a.ravel(), b.ravel())) if a.dtype == object else a.tobytes() == b.tobytes()
+    return pickle.dumps(a) == pickle.dumps(b)
+
+
+def _vector_steps(vec, steps: int) -> list:
+    """A vector env's results over a reset, random steps, a partial reset (reset_mask) and one more step;
+    the info keys highway-env draws at random on every reset (an unseeded action sample and the rewards
+    computed from it) only for the envs that were not reset."""
+    def comparable(result, reset):
+        *arrays, info = result
+        info = dict(info)
+        if "action" in info:
+            info["action"] = info["action"][~reset]
+        if "rewards" in info:
+            info["rewards"] = {name: values[~reset] for name, values in info["rewards"].items()}
+        return arrays, info
+
+    rng = np.random.default_rng(1)
+    results = [comparable(vec.reset(seed=3), np.ones(vec.num_envs, dtype=bool))]
+    for _ in range(steps):
+        step = vec.step(rng.integers(0, vec.single_action_space.n, size=vec.num_envs))
+        results.append(comparable(step, step[2] | step[3]))
+    mask = np.arange(vec.num_envs) % 2 == 0
+    results.append(comparable(vec.reset(seed=[7 + i for i in range(vec.num_envs)], options={"reset_mask": mask}),
+                              mask))
+    step = vec.step(rng.integers(0, vec.single_action_space.n, size=vec.num_envs))
+    results.append(comparable(step, step[2] | step[3]))
+    results.append([env.np_random.bit_generator.state for env in vec.call("unwrapped")])
+    return results
+
+
+def test_worker_processes_step_the_envs_as_one_process_does_whatever_their_number():
+    """5 roundabout envs in 1, 2 or 5 worker processes (each stepping its share in turn) against all five in
+    this process (gymnasium's SyncVectorEnv): the same observations, rewards, endings, infos (final_obs
+    and final_info included), partial resets, and RNG states, over episodes that end and restart."""
+    def run(**kwargs):
+        with envs.closing(envs.make_vec_env("roundabout", n_envs=5, seed=3, max_vehicles=4, **kwargs)) as vec:
+            return vec, _vector_steps(vec, 25)
+    reference_env, reference = run(asynchronous=False)
+    assert isinstance(reference_env, gym.vector.SyncVectorEnv)
+    for workers in (1, 2, 5):
+        vec, results = run(workers=workers)
+        assert isinstance(vec, envs.WorkerProcessVectorEnv) and len(vec.processes) == workers
+        assert sorted(i for share in vec.shares for i in share) == list(range(5))
+        assert [i for i, (a, b) in enumerate(zip(reference, results)) if not _same(a, b)] == [], workers
+    assert any("final_obs" in info for _, info in reference[1:-1]), "no episode ended: final_obs unchecked"
+
+
+def test_an_error_in_a_worker_is_raised_in_the_main_process():
+    with envs.closing(envs.make_vec_env("roundabout", n_envs=3, seed=0, workers=2)) as vec:
+        vec.reset(seed=0)
+        with pytest.raises(KeyError) as error:
+            vec.step(np.array([0, 0, 99]))  # no action 99: the env in worker 1 raises
+        assert "in an environment worker process" in "".join(getattr(error.value, "__notes__", []))
+    with pytest.raises(ValueError, match=r"workers must be an integer from 1 to n_envs \(3\), got 4"):
+        envs.make_vec_env("roundabout", n_envs=3, workers=4)
+
+
 def test_bad_input_names_the_value_and_the_choices():
     with pytest.raises(ValueError, match=r"unknown scenario 'highwy'.*highway, highway-fast, intersection, roundabout"):
         envs.make_env("highwy")
@@ -2179,6 +2248,18 @@ def test_the_seed_decides_the_initial_network(tmp_path, monkeypatch):
     assert not all(torch.equal(first[k], other[k]) for k in other)
 
 
+def test_training_is_the_same_in_this_process_and_in_any_number_of_env_workers(tmp_path):
+    """3 envs stepped here, by 1 worker process or by 3: the same weights after 3 updates."""
+    torch.set_num_threads(1)
+    weights = []
+    for n, envs_where in enumerate(({"async_envs": False}, {"async_envs": True, "env_workers": 1},
+                                    {"async_envs": True, "env_workers": 3})):
+        run = train.train(_args(tmp_path / str(n), n_envs=3, total_timesteps=144, seed=2, **envs_where))
+        weights.append(checkpoint.load_checkpoint(Path(run) / "checkpoint.pt")["model"])
+    for other in weights[1:]:
+        assert all(torch.equal(weights[0][k], other[k]) for k in weights[0])
+
+
 @pytest.mark.parametrize("async_envs", [False, True])  # True: worker processes
 def test_resume_is_exact(tmp_path, async_envs):
     torch.set_num_threads(1)
@@ -2280,6 +2361,7 @@ def test_resume_with_a_different_env_or_model_is_a_clear_error(tmp_path, capsys)
     (["--env", "roundabout", "--actions", "seven"], "invalid choice: 'seven' (choose from 'nine', 'five')"),
     (["--env", "roundabout", "--total-timesteps", "0"], "--total-timesteps must be a positive integer"),
     (["--env", "roundabout", "--n-envs", "-2"], "--n-envs must be a positive integer"),
+    (["--env", "roundabout", "--n-envs", "4", "--env-workers", "5"], "--env-workers must be from 1 to --n-envs (4), got 5"),
     (["--env", "roundabout", "--num-steps", "0"], "--num-steps must be a positive integer"),
     (["--env", "roundabout", "--eval-every", "0"], "--eval-every must be a positive integer"),
     (["--env", "roundabout", "--total-timesteps", "1.5"], "not an integer"),

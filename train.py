@@ -61,7 +61,7 @@ import ppo
 EVAL_SEED_OFFSET = 10_000  # periodic evaluation uses seed + 10_000 onwards (evaluate.py tests from + 20_000)
 # Settings a resumed run may change; every other one must stay what the run was started with.
 RESUMABLE_CHANGES = ("total_timesteps", "eval_every", "eval_episodes", "eval_envs", "checkpoint_minutes",
-                     "device", "async_envs", "torch_threads", "progress")
+                     "device", "async_envs", "env_workers", "torch_threads", "progress")
 
 # --------------------------------------------------------------------------------------------------
 # 1. Settings
@@ -169,7 +169,7 @@ class Args:
     eval_every: int = flag(100_000, "environment steps between evaluations (each followed by a checkpoint)",
                            paper=True)
     eval_episodes: int = flag(200, "greedy episodes per evaluation (0: checkpoints only)", paper=True)
-    eval_envs: int | None = flag(None, "worker processes for evaluation", "min(n_envs, episodes)")
+    eval_envs: int | None = flag(None, "environments for evaluation", "min(n_envs, episodes)")
     # run control
     seed: int = flag(0, "seed of the network, the sampling, and env i (seed + i)")
     run_dir: str | None = flag(None, "run directory", "runs/{env}__{model}__{seed}__{time}")
@@ -178,6 +178,8 @@ class Args:
     checkpoint_minutes: float = flag(5.0, "also write a checkpoint after the first update this many minutes "
                                           "after the last one (0: only with evaluations)")
     async_envs: bool = flag(True, "environments in worker processes (--no-async-envs: in this process)")
+    env_workers: int | None = flag(None, "worker processes; each steps its share of the n_envs environments in "
+                                         "turn (the results are the same for any number)", "min(n_envs, 2 x CPU cores)")
     device: str = flag("cpu", "torch device for the network (cpu, cuda, ...)")
     torch_threads: int = flag(1, "torch threads of this process (the env workers use 1 each)")
     progress: bool = flag(True, "show a progress bar")
@@ -239,7 +241,7 @@ def train(args: Args) -> str:
     # ---- environments, network, optimizer, rollout storage ----
     # StopSignals first, so that the env workers start with the signals handled
     with StopSignals() as stop, envs.closing(envs.make_vec_env(
-            args.env, args.n_envs, seed=args.seed, asynchronous=args.async_envs,
+            args.env, args.n_envs, seed=args.seed, asynchronous=args.async_envs, workers=args.env_workers,
             **checkpoint.env_kwargs_from_args(asdict(args)))) as train_envs:
         run_dir.mkdir(parents=True, exist_ok=True)
         checkpoint.write_atomic(run_dir / "args.json", json.dumps(asdict(args), indent=2) + "\n")
@@ -516,6 +518,8 @@ def check_args(args: Args) -> None:
     for name in ("eval_envs", "max_vehicles", *baselines.SIZE_NAMES):
         if getattr(args, name) is not None and getattr(args, name) < 1:
             raise UsageError(f"{_flag_name(name)} must be a positive integer, got {getattr(args, name)}")
+    if args.env_workers is not None and not 1 <= args.env_workers <= args.n_envs:
+        raise UsageError(f"--env-workers must be from 1 to --n-envs ({args.n_envs}), got {args.env_workers}")
     if args.eval_episodes < 0:
         raise UsageError(f"--eval-episodes must be >= 0 (0: no evaluation), got {args.eval_episodes}")
     for name in ("learning_rate", "clip_coef", "max_grad_norm"):
