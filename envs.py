@@ -582,7 +582,8 @@ def _worker_env(name: str, seed: int | None, kwargs: dict) -> gym.Env:
 
 def default_workers(n_envs: int) -> int:
     """Worker processes for n_envs envs: two per CPU core this process may use, at most one per env.
-    (24 processes on 2 cores spend time switching and passing messages: 4 train 1.2x faster.)"""
+    (24 processes of one env each, on 2 cores, spend time waking and passing messages: 4 of 6 envs each
+    train 1.09x faster on the intersection, 1.15x on the roundabout; bench/README.md.)"""
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
     return max(1, min(n_envs, 2 * cores))
 

@@ -809,7 +809,8 @@ def parse_args(argv=None) -> argparse.Namespace:
                              "trained network (e.g. an earlier report folder) is skipped with a note")
     parser.add_argument("--episodes", type=int, default=500,
                         help="test episodes per run (paper: 500; 0 = none, e.g. for videos only)")
-    parser.add_argument("--n-envs", type=int, default=os.cpu_count() or 1, help="worker processes")
+    parser.add_argument("--n-envs", type=int, default=os.cpu_count() or 1,
+                        help="environments played at once, in worker processes")
     parser.add_argument("--sample", action="store_true", help="sample actions instead of the greedy argmax")
     parser.add_argument("--out", type=Path, default=None,
                         help="folder for the combined table and plots (default: <runs' common parent>/report)")
