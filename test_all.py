@@ -4385,6 +4385,7 @@ def test_rows_the_batch_cannot_take_go_to_the_copies(monkeypatch):
 def count_kernels(monkeypatch) -> collections.Counter:
     """Calls of the kernels (and how many said "ok": for _k_idm_acts, went through to the last vehicle)
     and of section 4's paths."""
+    monkeypatch.setattr(fastsim.compiled, "NUMPY_ACTS_MIN_VEHICLES", 1)  # every frame's acts, in both modes
     calls = collections.Counter()
     for name in ("_k_idm_acts", "_k_motion", "_compiled_collisions", "_compiled_acts"):
         module = fastsim.kernels if name.startswith("_k_") else fastsim.compiled
@@ -4458,6 +4459,29 @@ def test_compiled_frames_with_numpys_arcsin_arctan_tan_arctan2_and_pow_identical
     calls = count_kernels(monkeypatch)
     lockstep(name, "nine", 2, 2 if name == "highway" else 4, per_frame=True)
     assert calls["_compiled_acts ok"] == calls["_compiled_acts"] == calls["_k_motion ok"] > 0
+
+
+def test_frames_of_few_vehicles_act_on_the_copies_where_numpy_computes_the_five_functions(monkeypatch):
+    """With numpy computing arcsin, ... pow (_LIBM_EXACT off), the intersection's frames of fewer than
+    NUMPY_ACTS_MIN_VEHICLES vehicles run their acts on the copies and the others compiled, their steps
+    compiled either way, identical to stock; with the C library's in the kernels any frame's acts compile."""
+    monkeypatch.setattr(fastsim.kernels, "_LIBM_EXACT", False)
+    calls = count_kernels(monkeypatch)
+    monkeypatch.setattr(fastsim.compiled, "NUMPY_ACTS_MIN_VEHICLES", 6)
+    sizes = collections.Counter()
+    real = fastsim.compiled._acts_compilable
+
+    def recording(vehicles):
+        answer = real(vehicles)
+        sizes[len(vehicles) >= 6, answer] += 1
+        return answer
+    monkeypatch.setattr(fastsim.compiled, "_acts_compilable", recording)
+    lockstep("intersection", "nine", 2, 8, per_frame=True)
+    assert set(sizes) == {(True, True), (False, False)}, sizes  # both kinds of frame, each on its path
+    # the small frames' steps compiled too (a crash's frames step on the copies)
+    assert calls["_compiled_acts"] == sizes[True, True] and calls["_k_motion ok"] > calls["_compiled_acts"]
+    monkeypatch.setattr(fastsim.kernels, "_LIBM_EXACT", True)
+    assert real([object()]) == (fastsim.kernels._KERNELS_EXACT and fastsim.kernels.KERNELS)
 
 
 def test_compiled_frames_with_the_c_librarys_functions_identical_to_stock():

@@ -135,9 +135,18 @@ def _act_lanes(network, frame: _Frame):
     return cached[3]
 
 
+# Where numpy computes arcsin, ... pow between the kernels (kernels._LIBM_EXACT False, an AVX-512 CPU), a
+# frame's compiled acts cost a dozen numpy calls more, whatever its size: on the roundabout's frames of
+# 5 vehicles the copies ran 1.11x faster per env step, while on the intersection's (8 on average) the
+# compiled acts stayed ahead (bench/README.md). There, frames of fewer vehicles act on the copies.
+NUMPY_ACTS_MIN_VEHICLES = 6
+
+
 def _acts_compilable(vehicles: list) -> bool:
-    """Whether Road.act() may compile this frame's IDM vehicles' acts, whatever their number."""
-    return batched.BATCH and kernels.KERNELS and kernels._KERNELS_EXACT and len(vehicles) >= 1
+    """Whether Road.act() may compile this frame's IDM vehicles' acts: any number of them where the kernels
+    call the C library's functions, NUMPY_ACTS_MIN_VEHICLES or more where numpy computes them."""
+    minimum = 1 if kernels._LIBM_EXACT else NUMPY_ACTS_MIN_VEHICLES
+    return batched.BATCH and kernels.KERNELS and kernels._KERNELS_EXACT and len(vehicles) >= minimum
 
 
 def _compiled_acts(road, frame: _Frame, acts: list) -> bool:
