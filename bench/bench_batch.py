@@ -12,7 +12,9 @@ the rewards and the ego's position are compared by their bytes (test_all.py comp
 `--min-vehicles` sets fastsim.batched.BATCH_MIN_VEHICLES: 1 batches every frame, however few its vehicles,
 which is how the default threshold was chosen. Writes bench/results/batch.json. With `--switch kernels`
 the two envs differ in `fastsim.kernels.KERNELS` instead (compiled frames on; off: the batched frames), and the
-result goes to bench/results/kernels.json.
+result goes to bench/results/kernels.json. With `--switch numpy_acts` (where numpy computes arcsin, ...
+pow between the kernels) they differ in `fastsim.compiled.NUMPY_ACTS_MIN_VEHICLES`: as it is (frames of
+fewer vehicles act on the copies) against 1 (every frame's acts compiled).
 """
 
 from __future__ import annotations
@@ -37,10 +39,18 @@ import fastsim  # noqa: E402
 DEFAULT_STEPS = {"highway": 60, "highway-fast": 300, "intersection": 300, "roundabout": 300}
 
 
+# --switch: the fastsim module and its setting the two envs differ in, and that setting's value for each
+# (True: the env whose rate is the "on" column)
+SWITCHES = {"BATCH": (fastsim.batched, "BATCH", {True: True, False: False}),
+            "KERNELS": (fastsim.kernels, "KERNELS", {True: True, False: False}),
+            "NUMPY_ACTS": (fastsim.compiled, "NUMPY_ACTS_MIN_VEHICLES",
+                           {True: fastsim.compiled.NUMPY_ACTS_MIN_VEHICLES, False: 1})}
+
+
 def measure(name: str, steps: int, seed: int, switch: str = "BATCH", on: str = "batched", off: str = "copies") -> dict:
-    """CPU ms per env step with the fastsim layer's <switch> (batched.BATCH or kernels.KERNELS) on (`on`) and
-    off (`off`), the two envs in lockstep."""
-    layer = fastsim.batched if switch == "BATCH" else fastsim.kernels
+    """CPU ms per env step with the fastsim setting of SWITCHES[switch] on (`on`) and off (`off`), the two
+    envs in lockstep."""
+    layer, attribute, values = SWITCHES[switch]
     pair = {True: envs.make_env(name, seed=seed), False: envs.make_env(name, seed=seed)}
     cpu = {True: 0.0, False: 0.0}
     rng = np.random.default_rng(seed)
@@ -50,7 +60,7 @@ def measure(name: str, steps: int, seed: int, switch: str = "BATCH", on: str = "
         rewards = {}
         for batch in ((True, False) if t % 2 else (False, True)):
             env = pair[batch]
-            setattr(layer, switch, batch)
+            setattr(layer, attribute, values[batch])
             start = time.thread_time()
             _, rewards[batch], terminated, truncated, _ = env.step(action)
             cpu[batch] += time.thread_time() - start
@@ -60,7 +70,7 @@ def measure(name: str, steps: int, seed: int, switch: str = "BATCH", on: str = "
         if np.float64(rewards[True]).tobytes() != np.float64(rewards[False]).tobytes() or not same_ego:
             raise SystemExit(f"{name}: the runs with {switch} on and off differ at step {t}")
         vehicles.append(len(pair[True].unwrapped.road.vehicles))
-    setattr(layer, switch, True)
+    setattr(layer, attribute, values[True])
     return {"scenario": name, "steps": steps, "vehicles_mean": float(np.mean(vehicles)),
             f"{on}_cpu_ms_per_step": 1000 * cpu[True] / steps, f"{off}_cpu_ms_per_step": 1000 * cpu[False] / steps,
             "speedup": cpu[False] / cpu[True], "identical": True}
@@ -73,20 +83,26 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--min-vehicles", type=int, default=fastsim.batched.BATCH_MIN_VEHICLES,
                         help=f"fastsim.batched.BATCH_MIN_VEHICLES for this run (default {fastsim.batched.BATCH_MIN_VEHICLES})")
-    parser.add_argument("--switch", choices=("batch", "kernels"), default="batch",
-                        help="batch: batched frames against the copies; kernels: compiled frames against batched ones")
+    parser.add_argument("--switch", choices=("batch", "kernels", "numpy_acts"), default="batch",
+                        help="batch: batched frames against the copies; kernels: compiled frames against batched "
+                             "ones; numpy_acts: compiled.NUMPY_ACTS_MIN_VEHICLES as it is against 1 (every frame's "
+                             "acts compiled)")
     parser.add_argument("--out", type=Path, default=None,
                         help="result file (default bench/results/batch.json, or kernels.json with --switch kernels)")
     args = parser.parse_args()
     switch = args.switch.upper()
-    out = args.out or ROOT / "bench" / "results" / ("batch.json" if switch == "BATCH" else "kernels.json")
-    if switch == "KERNELS" and not fastsim.kernels._KERNELS_EXACT:
+    out = args.out or ROOT / "bench" / "results" / f"{switch.lower()}.json"
+    if switch != "BATCH" and not fastsim.kernels._KERNELS_EXACT:
         parser.error("the compiled frames are off on this machine (fastsim.kernels._KERNELS_EXACT is False): nothing to compare")
+    if switch == "NUMPY_ACTS" and fastsim.kernels._LIBM_EXACT:
+        parser.error("the kernels call the C library's functions on this machine (fastsim.kernels._LIBM_EXACT): "
+                     "NUMPY_ACTS_MIN_VEHICLES does not apply, nothing to compare")
     if args.min_vehicles < 1:
         parser.error(f"--min-vehicles must be at least 1, got {args.min_vehicles}")
     fastsim.batched.BATCH_MIN_VEHICLES = args.min_vehicles
     rows = []
-    on, off = ("batched", "copies") if switch == "BATCH" else ("compiled", "batched")
+    on, off = {"BATCH": ("batched", "copies"), "KERNELS": ("compiled", "batched"),
+               "NUMPY_ACTS": ("small_acts_on_copies", "all_acts_compiled")}[switch]
     print(f"| scenario | vehicles | {on} CPU ms/step | {off} CPU ms/step | speed-up | identical |")
     print("|---|---:|---:|---:|---:|---|")
     for name in args.scenarios:

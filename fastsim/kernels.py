@@ -8,7 +8,8 @@ may differ from numpy's (arcsin, arctan, tan, arctan2, pow) are the C library's,
 kernels, where they give numpy's bits on this CPU (_LIBM_EXACT, checked at import), else numpy's, over
 arrays between the kernels (an AVX-512 CPU); the C library's sin and cos are checked against numpy's at
 import, and the kernels are off where they differ. An act the kernel cannot take (the ego's, a lane's
-end) runs its copy in between. `kernels.KERNELS = False` turns them off.
+end) runs its copy in between. `kernels.KERNELS = False` turns them off. (Without _LIBM_EXACT, frames
+of fewer than compiled.NUMPY_ACTS_MIN_VEHICLES vehicles act on the copies: numpy's part costs more there.)
 
 After batched.py a highway-v0 frame is still per-vehicle Python: MOBIL's lane decisions, the neighbour
 searches, gathering the batch, storing the motion, the collision filter; and the roundabout's and the
