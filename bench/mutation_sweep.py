@@ -457,6 +457,10 @@ FAULTS = (
           "                                new_target = lane_i\n                                break",
           "                                break",
           tests="(compiled or kernel) and not c_librarys"),
+    Fault("fastsim/compiled.py",  # the small frames' acts on the copies must still be decided by size
+          "    minimum = 1 if kernels._LIBM_EXACT else NUMPY_ACTS_MIN_VEHICLES",
+          "    minimum = 1",
+          tests="few_vehicles or (compiled and not c_librarys)"),
     Fault("fastsim/compiled.py",
           "            v.timer = 0\n",
           "            v.timer = 0.0\n",
