@@ -4476,10 +4476,15 @@ def test_frames_of_few_vehicles_act_on_the_copies_where_numpy_computes_the_five_
         sizes[len(vehicles) >= 6, answer] += 1
         return answer
     monkeypatch.setattr(fastsim.compiled, "_acts_compilable", recording)
-    lockstep("intersection", "nine", 2, 8, per_frame=True)
-    assert set(sizes) == {(True, True), (False, False)}, sizes  # both kinds of frame, each on its path
+    # frame by frame nothing spawns or leaves: 2 initial vehicles give frames of fewer than 6, 10 of more
+    # (make_env's first, unseeded reset counts too: its frames take their path by the same rule)
+    lockstep("intersection", "nine", 2, 4, config={"initial_vehicle_count": 2}, per_frame=True)
+    small = dict(sizes)
+    lockstep("intersection", "nine", 2, 4, per_frame=True)
+    assert small.get((False, False), 0) >= 60 and sizes[True, True] >= 60, sizes
+    assert set(sizes) == {(True, True), (False, False)}, sizes  # each kind of frame on its path
     # the small frames' steps compiled too (a crash's frames step on the copies)
-    assert calls["_compiled_acts"] == sizes[True, True] and calls["_k_motion ok"] > calls["_compiled_acts"]
+    assert calls["_compiled_acts"] == sizes[True, True] and calls["_k_motion ok"] > sizes[True, True]
     monkeypatch.setattr(fastsim.kernels, "_LIBM_EXACT", True)
     assert real([object()]) == (fastsim.kernels._KERNELS_EXACT and fastsim.kernels.KERNELS)
 
