@@ -5062,15 +5062,25 @@ def test_the_highway_claims_are_judged_on_each_networks_own_best_rows_beside_the
     assert found["numbers"]["own-best/highway"]["deepset"]["seeds"] == 1  # seeds 1-2 of its choice not run yet
     assert "| DeepSet (`paper`) | 1 |" in found["table"] and "at its own best setting" in found["table"]
     gains = next(c for c in found["claims"] if c["claim"].startswith("DecisionPerceiver gains 6.2 %"))
-    assert gains["verdict"] == "not testable yet" and gains["why"].startswith("waiting for DeepSet (1 of 3 seeds)")
+    assert gains["verdict"] == "not testable yet"
+    assert gains["why"].startswith("waiting for DecisionPerceiver (3 of 5 seeds), DeepSet (1 of 5 seeds), "
+                                   "LFFDS (3 of 5 seeds); meanwhile")
     assert "meanwhile at the shared preset: confirmed, velocity DecisionPerceiver − DeepSet: +8.00 m/s" in gains["why"]
-    # DeepSet's chosen setting on all three seeds, faster than DecisionPerceiver: the claim now fails
-    for seed in (1, 2):
-        _fake_tested_run(own_best.candidate_dir(out, "highway", "paper", tables), grid.RunSpec("highway", "deepset",
+    # DeepSet's chosen setting on all five seeds, faster than DecisionPerceiver, whose own best is the tables
+    # grid's preset: its seeds 3-4 beside the candidates, the tables grid keeping its seeds 0-2
+    for seed in (1, 2, 3, 4):
+        _fake_tested_run(own_best.seed_folder(out, "highway", "paper", seed, tables), grid.RunSpec("highway", "deepset",
                          seed=seed), velocity=31.0 + seed / 10, crashes=0, eval_returns=(20.0, 20.0))
+    for model, seed in [(m, s) for m in ("lffds", "ego_attention", "decision_perceiver") for s in (3, 4)]:
+        assert own_best.seed_folder(out, "highway", "highway", seed, tables) == out / "highway" / "highway"
+        _fake_tested_run(out / "highway" / "highway", grid.RunSpec("highway", model, seed=seed),
+                         velocity=(30.0 if model == "decision_perceiver" else 22.0) + seed / 10,
+                         crashes=0 if model == "decision_perceiver" else 20, eval_returns=(10.0, 10.0))
     found = comparison.results(tables, budget, own_best_dir=out)
+    assert found["numbers"]["own-best/highway"]["decision_perceiver"]["train_seeds"] == [0, 1, 2, 3, 4]
     gains = next(c for c in found["claims"] if c["claim"].startswith("DecisionPerceiver gains 6.2 %"))
     assert gains["verdict"] == "contradicted" and "velocity DecisionPerceiver − DeepSet: -1.00 m/s" in gains["ours"]
+    assert found["numbers"]["main/highway"]["decision_perceiver"]["seeds"] == 3  # the shared rows: the tables grid
     # without own_best_dir the shared rows judge, as before
     shared = comparison.results(tables, budget)
     assert next(c for c in shared["claims"] if c["claim"].startswith("DecisionPerceiver gains 6.2 %"))["verdict"] == \
@@ -5292,6 +5302,13 @@ def test_own_best_chooses_each_networks_setting_on_its_evaluation_returns_and_pl
     assert (f"python grid.py --budget tables --scenarios highway --models decision_perceiver --preset highway "
             f"--seeds 1 2 --no-ablations --out {tables}") in commands
     assert not any("--models lffds --preset paper" in c for c in commands)  # done already
+    # then seeds 3-4, after every network's seeds 1-2; the tables grid keeps its own seeds 0-2, so its
+    # preset's further seeds go beside the candidates
+    later = (f"python grid.py --budget tables --scenarios highway --models decision_perceiver --preset highway "
+             f"--seeds 3 4 --no-ablations --out {out / 'highway' / 'highway'}")
+    assert later in commands
+    assert commands.index(later) > max(i for i, c in enumerate(commands) if "--seeds 1 2" in c)
+    assert own_best.seed_folder(out, "highway", "paper", 3, tables) == out / "highway" / "paper"
     # the roundabout's check: its paper settings are Table III's 20 s runs, never the tables grid's 11 s ones
     assert own_best.candidate_dir(out, "roundabout", "paper", tables, tmp_path / "20s") == tmp_path / "20s"
     assert own_best.candidate_dir(out, "roundabout", "short-horizon", tables) == out / "roundabout" / "short-horizon"

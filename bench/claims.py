@@ -63,7 +63,8 @@ def _parts_claim(parts: list[dict]) -> tuple[str, str, str]:
 
 
 def claims(numbers: dict, cells: dict, budget: grid.Budget, fixed: dict | None = None,
-           durations: dict = envs.HIGHWAY_ENV_DURATION, seeds: dict | None = None, judge_on: dict | None = None) -> list[dict]:
+           durations: dict = envs.HIGHWAY_ENV_DURATION, seeds: dict | None = None, judge_on: dict | None = None,
+           judge_seeds: int | None = None) -> list[dict]:
     """Every claim of the paper about the comparison, the ablations and its conclusion, judged on cells that
     have all the budget's seeds (scalability: its scalability seeds). Each: scenario, claim, paper (its
     number, and where the paper contradicts itself, which reading is judged), ours (each difference with
@@ -72,7 +73,8 @@ def claims(numbers: dict, cells: dict, budget: grid.Budget, fixed: dict | None =
     on cells holding such runs names them. durations, seeds: comparison_cells()' episode lengths and full
     cells' seed counts per scenario (default: the tables grid's). judge_on: scenario -> the group whose rows
     judge its claims in place of "main" ("own-best": each network at its own best); while those cells
-    lack seeds, the claim waits and its why gives the shared preset's verdict meanwhile."""
+    lack seeds (judge_seeds of them, default: the scenario's count), the claim waits and its why gives the
+    shared preset's verdict meanwhile."""
     rows_out = []
     judge_on = judge_on or {}
     seeds = seeds or dict.fromkeys(envs.SCENARIOS, len(budget.seeds))
@@ -98,6 +100,10 @@ def claims(numbers: dict, cells: dict, budget: grid.Budget, fixed: dict | None =
     def add(scenario, claim, paper, group, models, judge, cell_scenarios=None, _shared=False):
         scenarios = cell_scenarios or [scenario]
         groups = {s: group if _shared or group != "main" else judge_on.get(s, group) for s in scenarios}
+
+        def need(s) -> int:
+            """The seeds a full cell has in scenario s: judge_seeds where judge_on's group judges it."""
+            return judge_seeds if judge_seeds and groups[s] != group else seeds[s]
         playing = [run for run in (fixed or {}).get("runs", [])
                    if run["group"] == groups.get(run["env"]) and run["env"] in scenarios and run["model"] in models]
 
@@ -112,10 +118,10 @@ def claims(numbers: dict, cells: dict, budget: grid.Budget, fixed: dict | None =
                     if m in numbers.get(f"{groups[s]}/{s}", {})}
             keys = [(s, m) for s in scenarios for m in models]
             label = lambda key: f"{_name(key[1])} ({key[0]})"  # noqa: E731
-            full = lambda key: seeds[key[0]]  # noqa: E731
+            full = lambda key: need(key[0])  # noqa: E731
         else:
             rows, keys, label = numbers.get(f"{groups[scenario]}/{scenario}", {}), models, _name
-            full = seeds[scenario]
+            full = need(scenario)
 
         def meanwhile() -> str:
             """While the own-best cells wait: the claim judged on the shared preset's rows, if they are full."""

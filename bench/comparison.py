@@ -148,8 +148,8 @@ def comparison_cells(grid_dir: Path, budget: grid.Budget, roundabout_grid: Path 
 def own_best_cells(out: Path, tables: Path, budget: grid.Budget, tables_20s: Path | None = None) -> tuple[dict, dict]:
     """Each network at its own best setting (bench/own_best.py: chosen on evaluation episodes among the same
     candidates for every network) on highway-v0 and the intersection, and with tables_20s (Table III's grid)
-    the roundabout's check: ("own-best", scenario, model) cells of the chosen setting's finished runs on the
-    budget's seeds, and the choices {scenario: {model: preset or None while a candidate is unfinished}}."""
+    the roundabout's check: ("own-best", scenario, model) cells of the chosen setting's finished runs on
+    own_best.SEEDS, and the choices {scenario: {model: preset or None while a candidate is unfinished}}."""
     cells, chosen = {}, {}
     for scenario, models in own_best.select(out, tables, tables_20s or out / "no 20 s grid").items():
         if scenario == "roundabout" and tables_20s is None:
@@ -158,9 +158,9 @@ def own_best_cells(out: Path, tables: Path, budget: grid.Budget, tables_20s: Pat
             chosen.setdefault(scenario, {})[model] = preset = row["chosen"]
             if preset is None:
                 continue
-            folder = own_best.candidate_dir(out, scenario, preset, tables, tables_20s)
-            runs = [own_best.candidate_run(folder, scenario, model, seed) for seed in budget.seeds]
-            runs = [d for d, seed in zip(runs, budget.seeds)
+            runs = [own_best.candidate_run(own_best.seed_folder(out, scenario, preset, seed, tables, tables_20s),
+                                           scenario, model, seed) for seed in own_best.SEEDS]
+            runs = [d for d, seed in zip(runs, own_best.SEEDS)
                     if grid.tested_in_full(grid.RunSpec(scenario, model, seed=seed), budget, d)]
             if runs:
                 cells[("own-best", scenario, model)] = runs
@@ -493,13 +493,13 @@ def own_best_sentence(chosen: dict, cells: dict, budget: grid.Budget) -> str:
         return ""
     pairs = [(s, m) for s, models in chosen.items() for m in models]
     picked = [(s, m) for s, m in pairs if chosen[s][m] is not None]
-    full = [(s, m) for s, m in picked if len(cells.get(("own-best", s, m), [])) == len(budget.seeds)]
+    full = [(s, m) for s, m in picked if len(cells.get(("own-best", s, m), [])) == len(own_best.SEEDS)]
     names = "; ".join(f"{s} " + ", ".join(f"{_name(m)} `{chosen[s][m]}`" for m in chosen[s] if chosen[s][m])
                       for s in chosen if any(chosen[s].values()))
     return (f"Each network at its own best (`bench/own_best.py`: the candidates paper, short-horizon and highway "
             f"at seed 0, the best mean return of the last two evaluations, on evaluation episodes): "
             f"{len(picked)} of {len(pairs)} settings chosen" + (f" ({names})" if names else "")
-            + f", {len(full)} of them on all {len(budget.seeds)} seeds; the highway and intersection claims are "
+            + f", {len(full)} of them on all {len(own_best.SEEDS)} seeds; the highway and intersection claims are "
             f"judged on these rows" + ("; the roundabout's is a check, Table III keeping the paper's settings."
                                         if "roundabout" in chosen else "."))
 
@@ -602,7 +602,7 @@ def results(grid_dir: Path, budget: grid.Budget, roundabout_grid: Path | None = 
     ablations, ablation_numbers = ablation_tables(cells, budget)
     fixed = fixed_policy_runs(cells, durations=durations)
     judged = claims.claims({**numbers, **ablation_numbers}, {**cells, **long}, budget, fixed, durations, seeds,
-                           judge_on)
+                           judge_on, judge_seeds=len(own_best.SEEDS))
     return {"cells": cells, "long": long, "durations": durations, "seeds": seeds, "chosen": chosen, "table": table,
             "numbers": numbers, "ablations": ablations, "ablation_numbers": ablation_numbers, "claims": judged,
             "claims_md": claims_table(judged), "times": training_times(cells), "fixed": fixed}

@@ -14,7 +14,10 @@ roundabout, where the paper's settings are the shared setting of Table III:
   the rule     a candidate's score is the mean of its last two evaluations' return (eval.csv: greedy
                episodes on seeds + 10000 on, never the test seeds); the highest wins, a tie going to the
                earlier of CANDIDATES. Test episodes are not read.
-  then         the chosen setting on seeds 1 and 2 (seed 0 is the candidate run), in the same folder
+  then         the chosen setting on seeds 1-4 (seed 0 is the candidate run), in the same folder: five seeds,
+               the rule where a run costs 20 minutes or less (one at the `tables` budget takes about 10 here);
+               seeds 1-2 of every network first, then seeds 3-4. The tables grid holds only its
+               own seeds 0-2, so its preset's seeds 3-4 go to OUT/<scenario>/<preset>
 
 Writes OUT/selection.json with --select (OUT: bench/results/own_best): per scenario and network, each
 candidate's score, the chosen preset and the folder its seeds go to.
@@ -40,6 +43,8 @@ CANDIDATES = ("paper", "short-horizon", "highway")  # the order also breaks ties
 SCENARIOS = ("highway", "intersection", "roundabout")
 JUDGED = ("highway", "intersection")  # whose claims are judged on the own-best rows; the roundabout is a check
 LAST_EVALUATIONS = 2
+SEEDS = (0, 1, 2, 3, 4)  # of each network's chosen setting; seed 0 is its candidate run
+SEED_ROUNDS = ((1, 2), (3, 4))  # the plan's order: every network's seeds 1-2, then its seeds 3-4
 
 
 def candidate_dir(out: Path, scenario: str, preset: str, tables: Path = TABLES, tables_20s: Path = TABLES_20S) -> Path:
@@ -55,6 +60,16 @@ def candidate_dir(out: Path, scenario: str, preset: str, tables: Path = TABLES, 
 
 def candidate_run(folder: Path, scenario: str, model: str, seed: int = 0) -> Path:
     return folder / "runs" / grid.RunSpec(scenario, model, seed=seed).name
+
+
+def seed_folder(out: Path, scenario: str, preset: str, seed: int, tables: Path = TABLES,
+                tables_20s: Path = TABLES_20S) -> Path:
+    """The grid folder of one seed of a setting: candidate_dir, except that the tables grid keeps only its own
+    seeds, so the further seeds of its preset go to OUT/<scenario>/<preset>."""
+    folder = candidate_dir(out, scenario, preset, tables, tables_20s)
+    if folder == tables and seed not in grid.BUDGETS["tables"].seeds:
+        return out / scenario / preset
+    return folder
 
 
 def score(run_dir: Path, scenario: str) -> float | None:
@@ -89,25 +104,43 @@ def _shown(path: Path) -> str:
 
 
 def plan(out: Path = OUT, tables: Path = TABLES, tables_20s: Path = TABLES_20S) -> list[str]:
-    """The grid.py commands still to run: the missing candidates, then the chosen settings' seeds 1-2."""
-    commands = []
+    """The grid.py commands still to run: on the judged scenarios the missing candidates, then the chosen
+    settings' seeds 1-2; the same on the roundabout (a check); then every chosen setting's seeds 3-4."""
     chosen = select(out, tables, tables_20s)
 
     def command(scenario, models, preset, seeds, folder):
         return shlex.join(["python", "grid.py", "--budget", "tables", "--scenarios", scenario, "--models", *models,
                            "--preset", preset, "--seeds", *map(str, seeds), "--no-ablations", "--out", _shown(folder)])
-    for scenario in SCENARIOS:
+
+    def candidates(scenario) -> list[str]:
+        commands = []
         for preset in CANDIDATES:
             folder = candidate_dir(out, scenario, preset, tables, tables_20s)
             missing = [m for m in grid.MODELS if score(candidate_run(folder, scenario, m), scenario) is None]
             if missing:
                 commands.append(command(scenario, missing, preset, [0], folder))
+        return commands
+
+    def chosen_seeds(scenario, seeds) -> list[str]:
+        commands = []
         for model, row in chosen[scenario].items():
             if row["chosen"] is None:
                 continue
-            folder = candidate_dir(out, scenario, row["chosen"], tables, tables_20s)
-            if any(score(candidate_run(folder, scenario, model, s), scenario) is None for s in (1, 2)):
-                commands.append(command(scenario, [model], row["chosen"], [1, 2], folder))
+            by_folder = {}  # folder -> the seeds still to run there
+            for seed in seeds:
+                folder = seed_folder(out, scenario, row["chosen"], seed, tables, tables_20s)
+                if score(candidate_run(folder, scenario, model, seed), scenario) is None:
+                    by_folder.setdefault(folder, []).append(seed)
+            commands += [command(scenario, [model], row["chosen"], missing, folder)
+                         for folder, missing in by_folder.items()]
+        return commands
+
+    first, then = SEED_ROUNDS
+    commands = []
+    for scenario in (*JUDGED, "roundabout"):
+        commands += candidates(scenario) + chosen_seeds(scenario, first)
+    for scenario in SCENARIOS:
+        commands += chosen_seeds(scenario, then)
     return commands
 
 
