@@ -101,7 +101,7 @@ def claims(numbers: dict, cells: dict, budget: grid.Budget, fixed: dict | None =
         scenarios = cell_scenarios or [scenario]
         groups = {s: group if _shared or group != "main" else judge_on.get(s, group) for s in scenarios}
 
-        def need(s) -> int:
+        def full_count(s) -> int:
             """The seeds a full cell has in scenario s: judge_seeds where judge_on's group judges it."""
             return judge_seeds if judge_seeds and groups[s] != group else seeds[s]
         playing = [run for run in (fixed or {}).get("runs", [])
@@ -118,10 +118,10 @@ def claims(numbers: dict, cells: dict, budget: grid.Budget, fixed: dict | None =
                     if m in numbers.get(f"{groups[s]}/{s}", {})}
             keys = [(s, m) for s in scenarios for m in models]
             label = lambda key: f"{_name(key[1])} ({key[0]})"  # noqa: E731
-            full = lambda key: need(key[0])  # noqa: E731
+            full = lambda key: full_count(key[0])  # noqa: E731
         else:
             rows, keys, label = numbers.get(f"{groups[scenario]}/{scenario}", {}), models, _name
-            full = need(scenario)
+            full = full_count(scenario)
 
         def meanwhile() -> str:
             """While the own-best cells wait: the claim judged on the shared preset's rows, if they are full."""

@@ -431,6 +431,18 @@ FAULTS = (
           "+ [_part(rows, lf, m, \"velocity\") for m in (ds, ego)])",
           "+ [_part(rows, lf, m, \"velocity\") for m in (ego,)])",
           tests="claim or comparison"),
+    Fault("bench/claims.py",  # the own-best claims wait for own_best.SEEDS, not the tables grid's count
+          "return judge_seeds if judge_seeds and groups[s] != group else seeds[s]",
+          "return seeds[s]",
+          tests="own_best"),
+    Fault("bench/own_best.py",  # the tables grid keeps its own seeds: its preset's seeds 3-4 go elsewhere
+          "if folder == tables and seed not in grid.BUDGETS[\"tables\"].seeds:",
+          "if folder == tables and seed not in (0, 1, 2, 3, 4):",
+          tests="own_best"),
+    Fault("bench/own_best.py",  # every network's seeds 1-2 before any seeds 3-4
+          "commands += candidates(scenario) + chosen_seeds(scenario, first)",
+          "commands += candidates(scenario) + chosen_seeds(scenario, first + then)",
+          tests="own_best"),
     Fault("fastsim/batched.py",
           "free = comfort_acc_max * (1 - np.power(np.where(0 > speed, 0.0, speed) / "
           "np.abs(_not_zero(target)), delta))",
