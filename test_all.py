@@ -4414,11 +4414,40 @@ def test_kernel_preconditions_hold_on_this_machine():
     assert fastsim.kernels.numba is not None and fastsim.kernels._KERNELS_EXACT
     if os.environ.get("FASTSIM_EXPECT_LIBM") == "1":
         assert fastsim.kernels._LIBM_EXACT
+    assert fastsim.numpy_loops.REACHED == (os.environ.get("FASTSIM_NUMPY_LOOPS") != "0")
+
+
+def test_the_kernels_five_functions_are_numpys_own_loops_called_from_compiled_code(monkeypatch):
+    """numpy_loops reads each ufunc's float64 loop from numpy's C struct and the kernels call it one float at
+    a time: on this numpy every loop is reached, and the kernels' arcsin, arctan, tan, pow and arctan2 give
+    numpy's bits on every sampled float, where the C library's (which compiled code calls otherwise) may
+    not: on an AVX-512 CPU they differ. A misread struct, a signature the ufunc lacks or an object that is
+    not a ufunc reads as None, and then nothing is called."""
+    loops, kernels = fastsim.numpy_loops, fastsim.kernels
+    assert loops.REACHED
+    x = kernels._sample_doubles()
+    exponent = np.random.default_rng(7).uniform(3.5, 4.5, x.size)
+    out = kernels._k_libm_functions(x, exponent)
+    xs, others = x.tolist(), x[::-1].tolist()
+    numpy_each = [[np.arcsin(min(max(v, -1.0), 1.0)) for v in xs], [np.arctan(v) for v in xs], [np.tan(v) for v in xs],
+                  [np.power(abs(v) + 1e-3, e) for v, e in zip(xs, exponent.tolist())],
+                  [np.arctan2(v, w) for v, w in zip(xs, others)]]
+    for row, want in zip(out, numpy_each):
+        assert row.tobytes() == np.array(want, dtype=float).tobytes()
+    c_library = [[math.asin(min(max(v, -1.0), 1.0)) for v in xs], [math.atan(v) for v in xs], [math.tan(v) for v in xs],
+                 [math.pow(abs(v) + 1e-3, e) for v, e in zip(xs, exponent.tolist())],
+                 [math.atan2(v, w) for v, w in zip(xs, others)]]
+    print("floats where the C library's differ from numpy's:", [int((np.array(c) != np.array(n)).sum())
+                                                                for c, n in zip(c_library, numpy_each)])
+    assert loops.loop_address(np.arctan2, "ff->f") not in (None, loops.loop_address(np.arctan2, "dd->d"))
+    assert loops.loop_address(np.arctan2, "qq->q") is None and loops.loop_address(np.add.reduce, "dd->d") is None
+    monkeypatch.setattr(loops, "_HEADER", loops._HEADER + 8)  # a struct read one field off
+    assert all(loops.loop_address(*entry) is None for entry in loops.FUNCTIONS.values())
 
 
 def test_kernels_call_the_c_librarys_arcsin_arctan_tan_arctan2_and_pow_only_where_it_gives_numpys_bits():
-    """Only the `_k_libm_` kernels call arcsin, arctan, tan, arctan2 or pow (where numpy has its own
-    AVX-512 loops their last bits differ from the C library's that compiled code calls), and every other
+    """Only the `_k_libm_` kernels compute arcsin, arctan, tan, arctan2 or pow (numpy's own loops through
+    numpy_loops, or the C library's, whose last bits differ where numpy has its own AVX-512 loops), and every other
     kernel calls a `_k_libm_` one only under `if libm` (_LIBM_EXACT, checked at import), never passing
     libm=True itself."""
     tree = ast.parse(Path(fastsim.kernels.__file__).read_text())
@@ -4490,15 +4519,15 @@ def test_frames_of_few_vehicles_act_on_the_copies_where_numpy_computes_the_five_
 
 
 def test_compiled_frames_with_the_c_librarys_functions_identical_to_stock():
-    """The other mode: the kernels calling the C library's arcsin, arctan, tan, arctan2 and pow. Where
-    they give numpy's bits, the suite's other tests run in this mode already; where they do not (an
-    AVX-512 CPU), the compiled frames' tests run again in a child process whose numpy takes its other
-    loops, which call the C library (NPY_DISABLE_CPU_FEATURES; numpy's and stock highway-env's last bits
-    change with it there), and assert that mode."""
-    if fastsim.kernels._LIBM_EXACT:
-        pytest.skip("this machine's default mode: the other compiled-frame tests cover it")
-    environment = {**os.environ, "NPY_DISABLE_CPU_FEATURES": "X86_V4 AVX512_ICL AVX512_SPR",
-                   "FASTSIM_EXPECT_LIBM": "1", "SDL_VIDEODRIVER": "offscreen"}
+    """The fallback: the kernels calling the C library's arcsin, arctan, tan, arctan2 and pow, as where
+    numpy's loops cannot be read (FASTSIM_NUMPY_LOOPS=0). The compiled frames' tests run again in a child
+    process in that mode; on an AVX-512 CPU, whose numpy has its own loops for those five, its numpy takes
+    its other loops, which call the C library (NPY_DISABLE_CPU_FEATURES; numpy's and stock highway-env's
+    last bits change with it there), so that the mode is exact and asserted."""
+    features = getattr(getattr(np, "_core", np.core), "_multiarray_umath").__cpu_features__
+    environment = {**os.environ, "FASTSIM_NUMPY_LOOPS": "0", "SDL_VIDEODRIVER": "offscreen"}
+    if features.get("AVX512_SKX"):
+        environment.update(NPY_DISABLE_CPU_FEATURES="X86_V4 AVX512_ICL AVX512_SPR", FASTSIM_EXPECT_LIBM="1")
     selection = ("test_kernel_preconditions_hold_on_this_machine or test_compiled_highway_identical_to_stock"
                  " or test_curved_scenario_steps_are_compiled_and_identical_to_stock or test_lane_kernels_equal"
                  " or test_compiled_predictions_match_stock or test_compiled_scenes_identical"
@@ -5939,7 +5968,7 @@ def test_fastsim_is_a_package_of_layers_each_importing_only_those_above_it():
     1,000 lines."""
     order = re.findall(r"^    (\w+)\.py ", fastsim.__doc__, re.M)
     files = sorted(p.stem for p in (ROOT / "fastsim").glob("*.py") if p.stem != "__init__")
-    assert sorted(order) == files and len(order) == 10, order
+    assert sorted(order) == files and len(order) == 11, order
     for rank, name in enumerate(order):
         tree = ast.parse((ROOT / "fastsim" / f"{name}.py").read_text())
         imported = set()

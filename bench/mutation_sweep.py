@@ -443,6 +443,14 @@ FAULTS = (
           "commands += candidates(scenario) + chosen_seeds(scenario, first)",
           "commands += candidates(scenario) + chosen_seeds(scenario, first + then)",
           tests="own_best"),
+    Fault("fastsim/numpy_loops.py",  # the loop's result, not its first operand
+          "return builder.load(builder.gep(cells, [ir.Constant(i64, nin)]))",
+          "return builder.load(builder.gep(cells, [ir.Constant(i64, 0)]))",
+          tests="five_functions_are_numpys"),
+    Fault("fastsim/numpy_loops.py",  # the float64 loop, not the ufunc's first (half-precision) one
+          "    index = ufunc.types.index(signature)\n",
+          "    index = 0\n",
+          tests="five_functions_are_numpys"),
     Fault("fastsim/batched.py",
           "free = comfort_acc_max * (1 - np.power(np.where(0 > speed, 0.0, speed) / "
           "np.abs(_not_zero(target)), delta))",

@@ -19,6 +19,7 @@ The files are the layers, in import order (each imports only those above it):
     frame.py       what every vehicle of one Road.act() or Road.step() shares: positions, the vehicles on
                    each lane, the neighbour search
     batched.py     the copies' arithmetic over arrays of a frame's vehicles (`batched.BATCH`)
+    numpy_loops.py numpy's own loops for arcsin, arctan, tan, arctan2 and power, callable from the kernels
     kernels.py     whole frames' arithmetic as numba kernels, and numpy's part between them (`kernels.KERNELS`)
     compiled.py    compiled frames: the kernels' tables gathered from the road, their results stored back
     road.py        FastRoad: act() and step() pick the layer each frame can take; the collision filter

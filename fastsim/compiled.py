@@ -135,7 +135,8 @@ def _act_lanes(network, frame: _Frame):
     return cached[3]
 
 
-# Where numpy computes arcsin, ... pow between the kernels (kernels._LIBM_EXACT False, an AVX-512 CPU), a
+# Where numpy computes arcsin, ... pow between the kernels (kernels._LIBM_EXACT False: numpy's own loops
+# out of reach, as on a numpy of another layout, and the C library's differing from them, as on AVX-512), a
 # frame's compiled acts cost a dozen numpy calls more, whatever its size: on the roundabout's frames of
 # 5 vehicles the copies ran 1.11x faster per env step, while on the intersection's (8 on average) the
 # compiled acts stayed ahead (bench/README.md). There, frames of fewer vehicles act on the copies.

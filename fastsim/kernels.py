@@ -4,10 +4,11 @@ On a frame of any size on a network of known lanes (all four scenarios), the IDM
 every vehicle's motion and closest lane, the collision filter, and the road rules' predictions and
 pre-check run as numba kernels, vehicle by vehicle in the stock order: copies.py's statements on the
 same doubles (numba without fastmath fuses and reorders nothing). The functions whose C-library results
-may differ from numpy's (arcsin, arctan, tan, arctan2, pow) are the C library's, in the `_k_libm_`
-kernels, where they give numpy's bits on this CPU (_LIBM_EXACT, checked at import), else numpy's, over
-arrays between the kernels (an AVX-512 CPU); the C library's sin and cos are checked against numpy's at
-import, and the kernels are off where they differ. An act the kernel cannot take (the ego's, a lane's
+may differ from numpy's (arcsin, arctan, tan, arctan2, pow) are computed only in the `_k_libm_` kernels,
+by numpy's own float64 loops called from the compiled code (numpy_loops.py; the C library's where those
+cannot be read), where they give numpy's bits (_LIBM_EXACT, checked at import), else by numpy over
+arrays between the kernels; the C library's sin and cos are checked against numpy's at import, and the
+kernels are off where they differ. An act the kernel cannot take (the ego's, a lane's
 end) runs its copy in between. `kernels.KERNELS = False` turns them off. (Without _LIBM_EXACT, frames
 of fewer than compiled.NUMPY_ACTS_MIN_VEHICLES vehicles act on the copies: numpy's part costs more there.)
 
@@ -36,8 +37,9 @@ The kernels are copies.py's copies and _collisions' filter, statement for statem
 * compiled code calls the C library's functions, where numpy may use its own SIMD versions: on the
   Intel VM of bench/results/exactness_probe.json libm's tan, arcsin, arctan and pow differ from numpy's,
   and on an AVX-512 CPU numpy's arcsin, arctan, tan, arctan2 and pow do too. So only the `_k_libm_`
-  kernels call those five, and only under `libm`, which the callers read from _LIBM_EXACT (_libm_exact()
-  compares them with numpy's at import; a test reads the kernels' source for the rule). Without it numpy
+  kernels compute those five, with numpy's own loops (numpy_loops.py), and only under `libm`, which the
+  callers read from _LIBM_EXACT (_libm_exact() compares them with numpy's at import; a test reads the
+  kernels' source for the rule). Without it numpy
   computes them over arrays between the kernels, where batched._ARRAYS_EXACT has checked that each
   gives, over an array, the bits it gives on each float the stock code passes it. Every kernel may call
   sin and cos (the C library's agree with numpy's on both VMs), % and x * x (np.power(x, 2) is x * x in
@@ -62,7 +64,7 @@ try:
 except ImportError:  # pragma: no cover - in requirements.txt; without it the compiled frames are off
     numba = None
 
-from . import batched
+from . import batched, numpy_loops
 from .lanes import _EPS, CIRCULAR, PI, SINE, _slack
 
 
@@ -138,37 +140,38 @@ def _k_coords(lanes, lane, x, y):
     return 0.0 + dx * lanes[lane, L_C0] + dy * lanes[lane, L_C1], 0.0 + dx * lanes[lane, L_L0] + dy * lanes[lane, L_L1]
 
 
-# The kernels that call the C library's arcsin, arctan, tan, arctan2 or pow: only these (a test reads the
-# source), and only where `libm` (_LIBM_EXACT: those functions give numpy's bits on this CPU). Elsewhere
+# The kernels that compute arcsin, arctan, tan, arctan2 or pow, by numpy's own loops (numpy_loops.py: the
+# C library's where those cannot be read): only these (a test reads the source), and only where `libm`
+# (_LIBM_EXACT: the functions they call give numpy's bits here; the name is older than numpy_loops). Elsewhere
 # numpy computes them over arrays between the kernels ("numpy's part", below).
 
 
 @_jit
 def _k_libm_arctan2(y, x):
-    return np.arctan2(y, x)
+    return numpy_loops.arctan2(y, x)
 
 
 @_jit
 def _k_libm_sine_atan(lanes, lane, s):
     # SineLane.heading_at's arctan term
     pulsation = lanes[lane, L_PULSATION]
-    return np.arctan(lanes[lane, L_AMPLITUDE] * pulsation * np.cos(pulsation * s + lanes[lane, L_PHASE]))
+    return numpy_loops.arctan(lanes[lane, L_AMPLITUDE] * pulsation * np.cos(pulsation * s + lanes[lane, L_PHASE]))
 
 
 @_jit
 def _k_libm_power(base, exponent):
-    return base ** exponent  # np.power
+    return numpy_loops.power(base, exponent)
 
 
 @_jit
 def _k_libm_beta(steering):
-    return np.arctan(1 / 2 * np.tan(steering))  # Vehicle.step's slip angle
+    return numpy_loops.arctan(1 / 2 * numpy_loops.tan(steering))  # Vehicle.step's slip angle
 
 
 @_jit
 def _k_lane_coords(lanes, lane, x, y, angle, libm):
     # lane.local_coordinates((x, y)) for a lane of _motion_lanes, by its kind (lane.py); a circular lane's
-    # np.arctan2(dy, dx) is the C library's where libm, else angle, numpy's (_circular_angles)
+    # np.arctan2(dy, dx) is the kernel's own where libm, else angle, numpy's (_circular_angles)
     kind = lanes[lane, L_KIND]
     if kind == CIRCULAR:
         # CircularLane.local_coordinates, np.linalg.norm(delta) being sqrt(delta.dot(delta)) (_NORM_IS_SQRT_DOT)
@@ -198,7 +201,7 @@ def _k_circular_heading(lanes, lane, s):
 @_jit
 def _k_lane_heading(lanes, lane, s, sine_atan, libm):
     # lane.heading_at(s) for a lane of _motion_lanes (_heading_at's formulas); a sine lane's
-    # np.arctan(amplitude * pulsation * np.cos(pulsation * s + phase)) is the C library's where libm, else
+    # np.arctan(amplitude * pulsation * np.cos(pulsation * s + phase)) is the kernel's own where libm, else
     # sine_atan, numpy's (_sine_atans)
     kind = lanes[lane, L_KIND]
     if kind == CIRCULAR:
@@ -261,7 +264,7 @@ def _k_free_road(table, lanes, s_all, on_all, bases, exponents, egos):
     """The operands of _acceleration's np.power(base, owner.DELTA) for every ego an IDM vehicle's act can
     ask about (FREE_ROAD_SLOTS: itself, and the vehicles behind it on its lane and on its side lanes, as
     _k_mobil finds them), into bases, exponents and egos (-1: an empty slot, whose power is 1); numpy
-    then takes the powers (_free_road_powers), since its pow may differ from the C library's."""
+    then takes the powers (_free_road_powers), where the kernels' own may differ (not libm)."""
     n = table.shape[0]
     for i in range(n):
         for k in range(FREE_ROAD_SLOTS):
@@ -280,8 +283,8 @@ def _k_free_road(table, lanes, s_all, on_all, bases, exponents, egos):
 
 @_jit
 def _k_acceleration(table, lanes, s_all, powers, egos, owner, ego, front, libm):
-    # _acceleration(owner, ego, front); stock returns 0 without an ego. The free-road power is the C
-    # library's where libm, else numpy's from the owner's slot for this ego (NaN where it has none: the
+    # _acceleration(owner, ego, front); stock returns 0 without an ego. The free-road power is the
+    # kernel's own where libm, else numpy's from the owner's slot for this ego (NaN where it has none: the
     # caller leaves the act to the copy).
     if ego < 0:
         return 0.0
@@ -326,16 +329,16 @@ def _k_mobil(table, lanes, s_all, on_all, powers, egos, i, lane_index, libm):
 @_jit
 def _k_libm_steering(table, lanes, i, target_lane, s_t, r_t):
     # steering_control (lateral_offset 0) and IDMVehicle.act's np.clip of it, its arcsin, tan and arctan the
-    # C library's
+    # kernels' own (numpy_loops)
     speed, heading = table[i, V_SPEED], table[i, V_HEADING]
     lane_future_heading = _k_lane_heading(lanes, target_lane, s_t + speed * table[i, V_TAU_PURSUIT], 0.0, True)
     lateral_speed_command = -table[i, V_KP_LATERAL] * r_t
     speed = _k_not_zero(speed)
-    heading_command = np.arcsin(_k_clip(lateral_speed_command / speed, -1.0, 1.0))
+    heading_command = numpy_loops.arcsin(_k_clip(lateral_speed_command / speed, -1.0, 1.0))
     heading_ref = lane_future_heading + _k_clip(heading_command, -PI / 4, PI / 4)
     heading_rate_command = table[i, V_KP_HEADING] * _k_wrap_to_pi(heading_ref - heading)
-    slip_angle = np.arcsin(_k_clip(table[i, V_LENGTH] / 2 / speed * heading_rate_command, -1.0, 1.0))
-    steering_angle = np.arctan(2 * np.tan(slip_angle))
+    slip_angle = numpy_loops.arcsin(_k_clip(table[i, V_LENGTH] / 2 / speed * heading_rate_command, -1.0, 1.0))
+    steering_angle = numpy_loops.arctan(2 * numpy_loops.tan(slip_angle))
     limit = table[i, V_MAX_STEERING]
     return _k_clip(_k_clip(steering_angle, -limit, limit), -limit, limit)
 
@@ -462,7 +465,7 @@ def _k_steering(table, out, heading_command, slip_arcsin):
 @_jit
 def _k_motion(motion, beta, dt, out, lanes, closest, libm):
     """Vehicle.step's bicycle model after clip_actions, for rows of (steering, acceleration, speed, heading,
-    x, y, LENGTH / 2); the slip angle np.arctan(1 / 2 * np.tan(steering)) is the C library's where libm,
+    x, y, LENGTH / 2); the slip angle np.arctan(1 / 2 * np.tan(steering)) is the kernel's own where libm,
     else beta, numpy's: into out, rows of (x, y, heading, speed). Where libm also on_state_update's closest
     lanes into closest (_k_closest_lanes, in the same call; else numpy's part comes first,
     _closest_lanes). False where a number is not finite."""
@@ -501,7 +504,7 @@ def _k_coordinates(lanes, states, angles, s_all, r_all):
 def _k_closest_lanes(lanes, states, s_all, r_all, sine_atans, closest, libm):
     """on_state_update's RoadNetwork.get_closest_lane_index for every vehicle at its new (x, y, heading) =
     states[i, :3]: the first lane of the smallest distance_with_heading, into closest. Where libm the
-    coordinates and headings are computed here, the C library's; else s_all, r_all come from
+    coordinates and headings are computed here, with the kernels' own functions; else s_all, r_all come from
     _k_coordinates and sine_atans from numpy (_every_sine_atan). False where a distance is not finite."""
     for i in range(states.shape[0]):
         best, best_distance = -1, 0.0
@@ -733,23 +736,24 @@ _KERNELS_EXACT = _kernels_exact()
 
 @_jit
 def _k_libm_functions(x, exponent):
-    """arcsin, arctan, tan, pow and arctan2 as the C library computes them in the kernels, for _libm_exact."""
+    """arcsin, arctan, tan, pow and arctan2 as the kernels compute them (numpy_loops), for _libm_exact."""
     out = np.empty((5, x.size))
     for i in range(x.size):
         v = x[i]
-        out[0, i] = np.arcsin(_k_clip(v, -1.0, 1.0))
-        out[1, i] = np.arctan(v)
-        out[2, i] = np.tan(v)
+        out[0, i] = numpy_loops.arcsin(_k_clip(v, -1.0, 1.0))
+        out[1, i] = numpy_loops.arctan(v)
+        out[2, i] = numpy_loops.tan(v)
         out[3, i] = _k_libm_power(abs(v) + 1e-3, exponent[i])
         out[4, i] = _k_libm_arctan2(v, x[x.size - 1 - i])  # both arguments of all signs and sizes
     return out
 
 
 def _libm_exact() -> bool:
-    """Whether the C library's arcsin, arctan, tan, pow and arctan2 give numpy's bits here (one float at a
-    time, as the copies call them) on _sample_doubles(): then the kernels call them themselves (the
-    `_k_libm_` kernels), else numpy computes them between the kernels. On an AVX-512 CPU numpy's own
-    vector loops for them give other last bits."""
+    """Whether the kernels' arcsin, arctan, tan, pow and arctan2 (numpy's own loops through numpy_loops, or
+    the C library's where those cannot be read) give numpy's bits here (one float at a time, as the copies
+    call them) on _sample_doubles(): then the kernels compute them themselves (the `_k_libm_` kernels),
+    else numpy computes them between the kernels. (On an AVX-512 CPU the C library's give other last bits
+    than numpy's own vector loops.)"""
     if not _KERNELS_EXACT:
         return False
     x = _sample_doubles()
