@@ -103,6 +103,13 @@ def _shown(path: Path) -> str:
     return str(path.relative_to(ROOT)) if path.resolve().is_relative_to(ROOT) else str(path)
 
 
+def tested(folder: Path, scenario: str, model: str, seed: int) -> bool:
+    """Whether that run is trained and tested to the `tables` budget (a run stopped between its training and
+    its test is still due: grid.py tests it)."""
+    return grid.tested_in_full(grid.RunSpec(scenario, model, seed=seed), grid.BUDGETS["tables"],
+                               candidate_run(folder, scenario, model, seed))
+
+
 def plan(out: Path = OUT, tables: Path = TABLES, tables_20s: Path = TABLES_20S) -> list[str]:
     """The grid.py commands still to run: on the judged scenarios the missing candidates, then the chosen
     settings' seeds 1-2; the same on the roundabout (a check); then every chosen setting's seeds 3-4."""
@@ -116,7 +123,7 @@ def plan(out: Path = OUT, tables: Path = TABLES, tables_20s: Path = TABLES_20S) 
         commands = []
         for preset in CANDIDATES:
             folder = candidate_dir(out, scenario, preset, tables, tables_20s)
-            missing = [m for m in grid.MODELS if score(candidate_run(folder, scenario, m), scenario) is None]
+            missing = [m for m in grid.MODELS if not tested(folder, scenario, m, 0)]
             if missing:
                 commands.append(command(scenario, missing, preset, [0], folder))
         return commands
@@ -129,7 +136,7 @@ def plan(out: Path = OUT, tables: Path = TABLES, tables_20s: Path = TABLES_20S) 
             by_folder = {}  # folder -> the seeds still to run there
             for seed in seeds:
                 folder = seed_folder(out, scenario, row["chosen"], seed, tables, tables_20s)
-                if score(candidate_run(folder, scenario, model, seed), scenario) is None:
+                if not tested(folder, scenario, model, seed):
                     by_folder.setdefault(folder, []).append(seed)
             commands += [command(scenario, [model], row["chosen"], missing, folder)
                          for folder, missing in by_folder.items()]
