@@ -539,8 +539,8 @@ FAULTS = (
           tests="(compiled or kernel or curved or apart or conflict) and not c_librarys"),
     # numpy's part of the compiled frames (the functions whose C-library results may differ from numpy's)
     Fault("fastsim/kernels.py",
-          "    return np.arctan(1 / 2 * np.tan(steering))  # Vehicle.step's slip angle",
-          "    return np.arctan(np.tan(steering))  # Vehicle.step's slip angle",
+          "    return numpy_loops.arctan(1 / 2 * numpy_loops.tan(steering))  # Vehicle.step's slip angle",
+          "    return numpy_loops.arctan(numpy_loops.tan(steering))  # Vehicle.step's slip angle",
           tests="compiled or kernel or curved"),
     Fault("fastsim/kernels.py",
           "    return np.arctan2(y - cy, x - cx)",
