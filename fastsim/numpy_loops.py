@@ -1,9 +1,9 @@
 """numpy's own float64 loops for arcsin, arctan, tan, arctan2 and power, called from the compiled kernels.
 
 Compiled code calls the C library's arcsin, ... pow, and on some CPUs (an AVX-512 one: numpy's own vector
-loops) those differ from numpy's in the last bit, so the kernels could not compute them and left them to
-numpy over arrays between kernel calls (kernels.py, "numpy's part"), about fifty numpy calls a frame.
-Here the kernels call numpy's own loop for each, one float at a time, at the cost of a C call:
+loops) those differ from numpy's in the last bit. There the kernels used to leave them to numpy over
+arrays between kernel calls (kernels.py, "numpy's part", still the fallback), about fifty numpy calls a
+frame. Here the kernels call numpy's own loop for each, one float at a time, at the cost of a C call:
 
 * At import, each ufunc's float64 loop is read from its C struct (numpy's public PyUFuncObject: after the
   object header, nin, nout, nargs, identity, then the `functions` and `data` arrays and ntypes; checked
