@@ -4583,9 +4583,13 @@ def test_highway_frames_are_compiled(monkeypatch):
     assert calls["_k_idm_acts"] == 15 and calls["_batched_idm_acts"] == calls["_batched_steps"] == 15
 
 
-def test_compiled_highway_identical_to_stock(monkeypatch):
+@pytest.mark.parametrize("numpys_part", [False, True], ids=["own functions", "numpys part"])
+def test_compiled_highway_identical_to_stock(numpys_part, monkeypatch):
     """highway-v0 on the compiled frames against stock highway-env: frame by frame after act() and
-    after step(), then whole steps over a crash and a reset, every attribute with its type."""
+    after step(), then whole steps over a crash and a reset, every attribute with its type; with the
+    kernels' own five functions (this machine's mode) and with numpy's part between the kernels."""
+    if numpys_part:
+        monkeypatch.setattr(fastsim.kernels, "_LIBM_EXACT", False)
     calls = count_kernels(monkeypatch)
     lockstep("highway", "nine", 8, 2, per_frame=True)
     _, _, episodes = lockstep("highway", "nine", 6, 14)
@@ -4783,12 +4787,15 @@ def route_scene():
     return road
 
 
-def test_compiled_scenes_identical(monkeypatch):
+@pytest.mark.parametrize("numpys_part", [False, True], ids=["own functions", "numpys part"])
+def test_compiled_scenes_identical(numpys_part, monkeypatch):
     """The constructed scenes on the compiled frames (every frame: BATCH_MIN_VEHICLES = 1): ties and
     lane-band edges, wild states (every clip, not_zero and max(speed, 0)), collisions (with obstacles:
     _collisions; without: the compiled filter, closing cars included), tied fronts and rears, MOBIL on a
     route's lane; and lanes that end, where the kernel stops for the copy, which follows next_lane, and
-    then goes on."""
+    then goes on. With the kernels' own five functions and with numpy's part between the kernels."""
+    if numpys_part:
+        monkeypatch.setattr(fastsim.kernels, "_LIBM_EXACT", False)
     monkeypatch.setattr(fastsim.batched, "BATCH_MIN_VEHICLES", 1)
     calls = count_kernels(monkeypatch)
     run_scene(lambda: straight_scene(probe=False), frames=12)
