@@ -105,7 +105,8 @@ def _c_library_loops() -> dict:
 # FASTSIM_NUMPY_LOOPS=0 takes the C library's functions, as on a numpy whose loops cannot be read (a test
 # runs the kernels' checks that way).
 _ADDRESSES = {name: loop_address(*entry) for name, entry in FUNCTIONS.items()}
-REACHED = os.environ.get("FASTSIM_NUMPY_LOOPS", "1") != "0" and all(_ADDRESSES.values())
+REACHED = (os.environ.get("FASTSIM_NUMPY_LOOPS", "1") != "0" and all(_ADDRESSES.values())
+           and _POINTER == 8)  # the intrinsics pass npy_intp as 64 bits
 _FALLBACKS = {}  # the C library's loops, kept alive while their addresses are registered
 if numba is not None:
     if not REACHED:
