@@ -145,7 +145,7 @@ NUMPY_ACTS_MIN_VEHICLES = 6
 
 def _acts_compilable(vehicles: list) -> bool:
     """Whether Road.act() may compile this frame's IDM vehicles' acts: any number of them where the kernels
-    call the C library's functions, NUMPY_ACTS_MIN_VEHICLES or more where numpy computes them."""
+    compute the five functions themselves, NUMPY_ACTS_MIN_VEHICLES or more where numpy computes them."""
     minimum = 1 if kernels._LIBM_EXACT else NUMPY_ACTS_MIN_VEHICLES
     return batched.BATCH and kernels.KERNELS and kernels._KERNELS_EXACT and len(vehicles) >= minimum
 
@@ -191,7 +191,7 @@ def _compiled_acts(road, frame: _Frame, acts: list) -> bool:
             row += no_constants
         rows.append(row)
     table = np.array(rows, dtype=float)
-    libm = kernels._LIBM_EXACT  # the kernels call the C library's arcsin, ... pow (else numpy does)
+    libm = kernels._LIBM_EXACT  # the kernels compute arcsin, ... pow themselves (else numpy does)
     ok, s_all, r_all, on_all = kernels._lane_positions(table, lane_table, libm)
     if not ok:
         return False
@@ -267,7 +267,7 @@ def _compiled_steps(road, hows: list, dt, frame: _Frame) -> list | None:
         motion.append((steering, acceleration, float(v.speed), float(v.heading), x, y, v.LENGTH / 2))
     motion = np.array(motion, dtype=float)
     libm = kernels._LIBM_EXACT
-    # Vehicle.step's slip angle: numpy's np.arctan and np.tan, unless the kernel's C library gives their bits
+    # Vehicle.step's slip angle: numpy's np.arctan and np.tan over the array, unless the kernel computes them (libm)
     beta = kernels._UNREAD[0] if libm else np.arctan(1 / 2 * np.tan(motion[:, 0]))
     out, closest = np.empty((len(vehicles), 4)), np.empty(len(vehicles), np.int64)
     if not kernels._k_motion(motion, beta, float(dt), out, lane_table, closest, libm):
