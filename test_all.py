@@ -4609,13 +4609,16 @@ def test_lane_kernels_equal_the_lane_methods():
     """_k_lane_coords and _k_lane_heading (with numpy's arctan2 and arctan from _circular_angles and
     _sine_atans) against local_coordinates and heading_at, bit for bit, on every
     lane of the roundabout and the intersection (straight lanes off the axes, sine lanes, arcs of both
-    directions) and a few more, at points near and far, signed zeros included."""
+    directions) and a few more, at points near and far, signed zeros included. Each point goes through the
+    lanes in order with one memo, as in the kernels: the ring's lanes of one centre reuse its arctan2, and a
+    centre of -0.0 right after one of 0.0 must not."""
     lanes = []
     for name in ("roundabout", "intersection"):
         lanes += envs.make_env(name, seed=0, accelerate=False).unwrapped.road.network.lanes_list()
     lanes += [StraightLane([0, 0], [30, 40]), StraightLane([3.5, -2.0], [-40.0, 7.25]),
               SineLane([0, 0], [50, 5], amplitude=2.5, pulsation=0.3, phase=1.0),
-              CircularLane([1.5, -2.0], 12.0, 3.0, -1.0, clockwise=False), CircularLane([0, 0], 7.0, -3.0, 3.0)]
+              CircularLane([1.5, -2.0], 12.0, 3.0, -1.0, clockwise=False), CircularLane([0, 0], 7.0, -3.0, 3.0),
+              CircularLane([-0.0, -0.0], 7.0, -3.0, 3.0), CircularLane([0.0, -0.0], 9.0, 3.0, -3.0)]
     kinds = {type(lane) for lane in lanes}
     assert kinds == {StraightLane, SineLane, CircularLane}
     rows = [fastsim.compiled._motion_row(lane, fastsim.lanes._LANE_KINDS[type(lane)], float(lane.length)) for lane in lanes]
@@ -4624,13 +4627,14 @@ def test_lane_kernels_equal_the_lane_methods():
     rng = np.random.default_rng(13)
     points = [rng.uniform(-120, 120, 2) for _ in range(150)] + [
         np.array(p) for p in ([0.0, 0.0], [-0.0, 0.0], [0.0, -0.0], [1.5, -2.0], [1e-300, 3.0], [2e4, -3e4])]
-    for k, lane in enumerate(lanes):
-        for p in points:
-            x, y = p.tolist()
+    for p in points:
+        x, y = p.tolist()
+        memo = np.full(3, np.nan)
+        for k, lane in enumerate(lanes):
             want = lane.local_coordinates(p)
             for libm in {False, fastsim.kernels._LIBM_EXACT}:  # numpy's arctan2 and arctan; the kernel's where exact
                 angle = fastsim.kernels._circular_angles(table, np.array([k]), np.array([x]), np.array([y]))[0]
-                s, r = fastsim.kernels._k_lane_coords(table, k, x, y, angle, libm)
+                s, r = fastsim.kernels._k_lane_coords(table, k, x, y, angle, libm, memo)
                 assert (np.float64(s).tobytes(), np.float64(r).tobytes()) == tuple(np.float64(w).tobytes() for w in want), (lane, p)
                 for longitudinal in (float(want[0]), 0.0, -0.0, 7.3, -55.5):
                     atan = fastsim.kernels._sine_atans(table, np.array([k]), np.array([longitudinal]))[0]

@@ -152,6 +152,18 @@ def _k_libm_arctan2(y, x):
 
 
 @_jit
+def _k_libm_circular_angle(lanes, lane, x, y, memo):
+    # CircularLane.local_coordinates' phi = np.arctan2(delta[1], delta[0]), delta = position - center. Lanes of
+    # one centre give the same operands (the roundabout's ring is 16 of its 32 lanes), so memo holds the last
+    # (dx, dy, phi) a kernel call computed and is reused where both operands equal it and are not zero (equal
+    # nonzero floats are the same bits; zeros of either sign compare equal but arctan2 tells them apart).
+    dx, dy = x - lanes[lane, L_CX], y - lanes[lane, L_CY]
+    if not (dx == memo[0] and dy == memo[1] and dx != 0.0 and dy != 0.0):
+        memo[0], memo[1], memo[2] = dx, dy, numpy_loops.arctan2(dy, dx)
+    return memo[2]
+
+
+@_jit
 def _k_libm_sine_atan(lanes, lane, s):
     # SineLane.heading_at's arctan term
     pulsation = lanes[lane, L_PULSATION]
@@ -169,9 +181,10 @@ def _k_libm_beta(steering):
 
 
 @_jit
-def _k_lane_coords(lanes, lane, x, y, angle, libm):
+def _k_lane_coords(lanes, lane, x, y, angle, libm, memo):
     # lane.local_coordinates((x, y)) for a lane of _motion_lanes, by its kind (lane.py); a circular lane's
-    # np.arctan2(dy, dx) is the kernel's own where libm, else angle, numpy's (_circular_angles)
+    # np.arctan2(dy, dx) is the kernel's own where libm (memo: _k_libm_circular_angle's), else angle,
+    # numpy's (_circular_angles)
     kind = lanes[lane, L_KIND]
     if kind == CIRCULAR:
         # CircularLane.local_coordinates, np.linalg.norm(delta) being sqrt(delta.dot(delta)) (_NORM_IS_SQRT_DOT)
@@ -179,7 +192,7 @@ def _k_lane_coords(lanes, lane, x, y, angle, libm):
         dx, dy = x - lanes[lane, L_CX], y - lanes[lane, L_CY]  # delta = position - self.center
         start_phase, radius, direction = lanes[lane, L_START_PHASE], lanes[lane, L_RADIUS], lanes[lane, L_DIRECTION]
         if libm:
-            angle = _k_libm_arctan2(dy, dx)
+            angle = _k_libm_circular_angle(lanes, lane, x, y, memo)
         phi = start_phase + _k_wrap_to_pi(angle - start_phase)  # phi = np.arctan2(delta[1], delta[0]), then
         r = np.sqrt((0.0 + dx * dx) + dy * dy)
         return direction * (phi - start_phase) * radius, direction * (radius - r)
@@ -357,11 +370,12 @@ def _k_lane_positions(table, lanes, angles, s_all, r_all, on_all, libm):
     for v in range(n):
         if table[v, V_ACT] == 1.0 and not (table[v, V_ACC_MAX] > 0 and table[v, V_MAX_STEERING] > 0):
             return False
-    for lane in range(n_lanes):
-        half = lanes[lane, L_WIDTH] / 2 + 1.0  # width / 2 + margin
-        rear, front = -lanes[lane, L_VEHICLE_LENGTH], lanes[lane, L_LENGTH] + lanes[lane, L_VEHICLE_LENGTH]
-        for v in range(n):
-            s, r = _k_lane_coords(lanes, lane, table[v, V_X], table[v, V_Y], angles[lane, v], libm)
+    memo = np.full(3, np.nan)  # _k_libm_circular_angle's, reused along a vehicle's lanes
+    for v in range(n):
+        for lane in range(n_lanes):
+            half = lanes[lane, L_WIDTH] / 2 + 1.0  # width / 2 + margin
+            rear, front = -lanes[lane, L_VEHICLE_LENGTH], lanes[lane, L_LENGTH] + lanes[lane, L_VEHICLE_LENGTH]
+            s, r = _k_lane_coords(lanes, lane, table[v, V_X], table[v, V_Y], angles[lane, v], libm, memo)
             s_all[lane, v], r_all[lane, v] = s, r
             on_all[lane, v] = abs(r) <= half and rear <= s < front
     return True
@@ -495,9 +509,10 @@ def _k_motion(motion, beta, dt, out, lanes, closest, libm):
 def _k_coordinates(lanes, states, angles, s_all, r_all):
     """Every vehicle's coordinates on every lane of _motion_lanes at its new (x, y) = states[i, :2], into
     s_all, r_all (lanes, vehicles); angles: _circular_angles of the points (numpy's arctan2)."""
+    memo = np.full(3, np.nan)  # (unread: numpy's angles)
     for lane in range(lanes.shape[0]):
         for i in range(states.shape[0]):
-            s_all[lane, i], r_all[lane, i] = _k_lane_coords(lanes, lane, states[i, 0], states[i, 1], angles[lane, i], False)
+            s_all[lane, i], r_all[lane, i] = _k_lane_coords(lanes, lane, states[i, 0], states[i, 1], angles[lane, i], False, memo)
 
 
 @_jit
@@ -506,11 +521,12 @@ def _k_closest_lanes(lanes, states, s_all, r_all, sine_atans, closest, libm):
     states[i, :3]: the first lane of the smallest distance_with_heading, into closest. Where libm the
     coordinates and headings are computed here, with the kernels' own functions; else s_all, r_all come from
     _k_coordinates and sine_atans from numpy (_every_sine_atan). False where a distance is not finite."""
+    memo = np.full(3, np.nan)  # _k_libm_circular_angle's, reused along a vehicle's lanes
     for i in range(states.shape[0]):
         best, best_distance = -1, 0.0
         for lane in range(lanes.shape[0]):
             if libm:
-                s, r = _k_lane_coords(lanes, lane, states[i, 0], states[i, 1], 0.0, libm)
+                s, r = _k_lane_coords(lanes, lane, states[i, 0], states[i, 1], 0.0, libm, memo)
                 heading_at = _k_lane_heading(lanes, lane, s, 0.0, libm)
             else:
                 s, r = s_all[lane, i], r_all[lane, i]
@@ -631,11 +647,12 @@ def _k_predictions(lanes, vehicles, routes, route_lengths, times, angles, sine_l
     sine_lanes[:, :] = -1
     if not np.isfinite(times).all():
         return done, positions, headings, longitudinals
+    memo = np.full(3, np.nan)  # _k_libm_circular_angle's
     for i in range(m):
         if not (np.isfinite(vehicles[i]).all() and routes[i, 0] >= 0):
             continue
         # coordinates = vehicle.lane.local_coordinates(vehicle.position)
-        s_0, _ = _k_lane_coords(lanes, int(vehicles[i, 3]), vehicles[i, 0], vehicles[i, 1], angles[i], libm)
+        s_0, _ = _k_lane_coords(lanes, int(vehicles[i, 3]), vehicles[i, 0], vehicles[i, 1], angles[i], libm, memo)
         done[i] = True
         for t in range(n_times):
             # RoadNetwork.position_heading_along_route(route, coordinates[0] + speed * t, 0, lane_index)
