@@ -4818,6 +4818,48 @@ def test_compiled_scenes_identical(numpys_part, monkeypatch):
     assert calls["_k_motion ok"] > 0
 
 
+def dead_end_scene(routed=False):
+    """Two 50 m lanes from node "0" to node "1", from which no road leaves: cars already past the end
+    (without a route: None, or an empty list), and cars that reach it within the frames. routed: one
+    car past the end whose route names this road (next_lane drops it, leaving the route empty)."""
+    net = RoadNetwork.straight_road_network(2, length=50.0)
+    road = Road(network=net, np_random=np.random.RandomState(0))
+    cars = [([60.0, 0.0], 8.0, None), ([85.0, 4.0], 12.0, []), ([30.0, 0.0], 15.0, None), ([40.0, 4.0], 10.0, None),
+            ([120.0, 0.5], 5.0, [])]
+    if routed:
+        cars.append(([70.0, 4.0], 9.0, [("0", "1", 1)]))
+    for position, speed, route in cars:
+        road.vehicles.append(IDMVehicle(road, position, heading=0.0, speed=speed, route=route))
+    return road
+
+
+def test_dead_ends_stay_in_the_kernel_and_identical_to_stock(monkeypatch):
+    """A car past a lane's end calls network.next_lane every frame. Where it has no route and no road
+    leaves the end (the roundabout's cars that drove off an exit), next_lane returns the target unchanged
+    (graph[_to] raises its KeyError), and _k_idm_acts keeps the target itself: every frame's acts in one
+    kernel call, against stock frame by frame. A routed car there (next_lane empties its route, so on
+    the first frame only), or next_lane replaced, and the kernel stops for the copy, which calls
+    next_lane as stock does."""
+    monkeypatch.setattr(fastsim.batched, "BATCH_MIN_VEHICLES", 1)
+    calls = count_kernels(monkeypatch)
+    run_scene(dead_end_scene, frames=40)
+    assert calls["_k_idm_acts"] == calls["_k_idm_acts ok"] == calls["_compiled_acts ok"] == 40
+
+    stock, _ = run_scene(lambda: dead_end_scene(routed=True), frames=10)  # (the routed car comes last)
+    assert stock.vehicles[-1].route == []
+    assert (calls["_k_idm_acts"] - 40, calls["_k_idm_acts ok"] - 40) == (10, 9)  # the copy on the first frame only
+
+    next_lanes = collections.Counter()
+    stock_next_lane = RoadNetwork.next_lane
+
+    def next_lane(network, *args, **kwargs):
+        next_lanes[isinstance(network, fastsim.FastRoadNetwork)] += 1
+        return stock_next_lane(network, *args, **kwargs)
+    monkeypatch.setattr(RoadNetwork, "next_lane", next_lane)
+    run_scene(dead_end_scene, frames=10)
+    assert next_lanes[True] == next_lanes[False] >= 30
+
+
 def test_fma_emulation_is_one_rounding_of_the_exact_value():
     """_fma(a, b, c) against the exact a * b + c in rationals, rounded once (float(Fraction) rounds
     correctly): random operands, and cancellations, where a lone product's rounding would show."""

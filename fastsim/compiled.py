@@ -26,10 +26,11 @@ from . import batched, copies, kernels
 from .frame import _Frame
 from .known import _COLLISION_METHODS, _STOCK_IS_COLLIDING, _STOCK_POLYGONS_INTERSECTING, _Checks, _stock_collisions
 from .kernels import (
-    L_AMPLITUDE, L_C0, L_C1, L_COLUMNS, L_CX, L_CY, L_DIRECTION, L_FORBIDDEN, L_HAS_LIMIT, L_HEADING, L_KIND,
-    L_L0, L_L1, L_LEFT, L_LENGTH, L_LIMIT, L_PHASE, L_PULSATION, L_RADIUS, L_RIGHT, L_SEGMENT, L_START_PHASE,
-    L_SX, L_SY, L_VEHICLE_LENGTH, L_WIDTH, O_ACCELERATION, O_COLUMNS, O_RESET, O_TARGET, V_ACT, V_TARGET)
-from .lanes import _NORM_IS_SQRT_DOT, _NUMBER, CIRCULAR, SINE
+    L_AMPLITUDE, L_C0, L_C1, L_COLUMNS, L_CX, L_CY, L_DEAD_END, L_DIRECTION, L_FORBIDDEN, L_HAS_LIMIT, L_HEADING,
+    L_KIND, L_L0, L_L1, L_LEFT, L_LENGTH, L_LIMIT, L_PHASE, L_PULSATION, L_RADIUS, L_RIGHT, L_SEGMENT,
+    L_START_PHASE, L_SX, L_SY, L_VEHICLE_LENGTH, L_WIDTH, O_ACCELERATION, O_COLUMNS, O_RESET, O_TARGET, V_ACT,
+    V_TARGET)
+from .lanes import _LANE_KINDS, _NORM_IS_SQRT_DOT, _NUMBER, CIRCULAR, SINE
 from .network import FastRoadNetwork
 
 
@@ -90,7 +91,8 @@ _LANE_ATTRIBUTES = operator.attrgetter("width", "speed_limit", "VEHICLE_LENGTH",
 
 def _act_lanes(network, frame: _Frame):
     """(lane indexes, lanes, the lane table, {lane index: row}) for kernels._k_idm_acts: _motion_lanes' rows with
-    each lane's side lanes and road segment (kept on the network until add_lane), and its width, speed
+    each lane's side lanes, road segment and whether it is a dead end (kept on the network until
+    add_lane; the dead ends cleared while next_lane is not the code of import time), and its width, speed
     limit, forbidden flag and VEHICLE_LENGTH, read now (the rows are rebuilt when one of them is not the
     object it was); None where _motion_lanes refuses the network or an attribute is not a number the
     kernel computes with exactly."""
@@ -114,6 +116,10 @@ def _act_lanes(network, frame: _Frame):
                 break
             rows[k, L_LEFT], rows[k, L_RIGHT] = (left or [-1])[0], (right or [-1])[0]
             rows[k, L_SEGMENT] = segments.setdefault(index[:2], len(segments))
+            # next_lane's graph[_to] raises KeyError (a plain dict: no __missing__ to add the key), after
+            # it called the lane's position (the class's, checked each frame by _next_lane_as_imported)
+            rows[k, L_DEAD_END] = (type(network.graph) is dict and index[1] not in network.graph
+                                   and "position" not in vars(lanes[k]))
         cached = network.__dict__["_fastsim_act_lanes"] = [motion_rows, found, None, None]
     found = cached[1]
     if found is None:
@@ -132,7 +138,24 @@ def _act_lanes(network, frame: _Frame):
         if not np.isfinite(rows).all():
             return None
         cached[2], cached[3] = flat, (indexes, lanes, rows, row_of)
+    if not _next_lane_as_imported(network):
+        indexes, lanes, rows, row_of = cached[3]
+        rows = rows.copy()
+        rows[:, L_DEAD_END] = 0.0  # the copies call next_lane at every lane's end
+        return indexes, lanes, rows, row_of
     return cached[3]
+
+
+# What network.next_lane runs at a dead end without a route (kernels._k_idm_acts keeps the target there
+# itself): highway-env's next_lane and get_lane, and the lane's position.
+_NEXT_LANE_AT_IMPORT = (RoadNetwork.next_lane, RoadNetwork.get_lane) + tuple(cls.position for cls in _LANE_KINDS)
+
+
+def _next_lane_as_imported(network) -> bool:
+    """Whether next_lane at a dead end, and what it calls there, is the code of import time."""
+    cls = type(network)
+    return ((cls.next_lane, cls.get_lane) + tuple(lane_cls.position for lane_cls in _LANE_KINDS) == _NEXT_LANE_AT_IMPORT
+            and "next_lane" not in vars(network) and "get_lane" not in vars(network))
 
 
 # Where numpy computes arcsin, ... pow between the kernels (kernels._LIBM_EXACT False: numpy's own loops
@@ -182,12 +205,12 @@ def _compiled_acts(road, frame: _Frame, acts: list) -> bool:
             if values is None:
                 values = constants[cls] = list(kernels._GET_IDM_COLUMNS(cls))
             # ... V_TIMER, V_DELTA, V_LANE, V_TARGET, V_ACT (0: crashed, its act returns at once),
-            # V_LANE_CHANGE, V_ROUTE, then the class constants
+            # V_LANE_CHANGE, V_ROUTE, V_NO_ROUTE, then the class constants
             row += [v.timer, v.DELTA, lane, target, 0.0 if v.crashed else 1.0, v.enable_lane_change,
-                    bool(route) and route[0][2] is not None]
+                    bool(route) and route[0][2] is not None, not route]
             row += values
         else:
-            row += [0.0, 0.0, lane, target, -1.0, 0.0, 0.0]  # its copy runs in Python
+            row += [0.0, 0.0, lane, target, -1.0, 0.0, 0.0, 0.0]  # its copy runs in Python
             row += no_constants
         rows.append(row)
     table = np.array(rows, dtype=float)

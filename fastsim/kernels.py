@@ -80,17 +80,19 @@ _k_slack = _jit(_slack)  # the filters' room for rounding, in the kernels
 
 # Columns of the lane table (one row per lane, in the network's order) and of the vehicle table.
 # L_KIND and after: the lane's kind, a circular lane's centre, radius, start phase and direction, a sine
-# lane's amplitude, pulsation and phase (_motion_row), and the road segment (from, to) it lies on.
+# lane's amplitude, pulsation and phase (_motion_row), the road segment (from, to) it lies on, and
+# L_DEAD_END: 1 where no road leaves the lane's end (its `to` node is not a key of network.graph).
 (L_SX, L_SY, L_C0, L_C1, L_L0, L_L1, L_LENGTH, L_HEADING, L_WIDTH, L_LIMIT, L_HAS_LIMIT, L_FORBIDDEN,
  L_VEHICLE_LENGTH, L_LEFT, L_RIGHT, L_KIND, L_CX, L_CY, L_RADIUS, L_START_PHASE, L_DIRECTION, L_AMPLITUDE,
- L_PULSATION, L_PHASE, L_SEGMENT, L_COLUMNS) = range(26)
+ L_PULSATION, L_PHASE, L_SEGMENT, L_DEAD_END, L_COLUMNS) = range(27)
 # V_ACT: 1 the vehicle's act() runs in the kernel (an IDM vehicle), 0 it does nothing (a crashed one),
 # -1 its copy runs in Python, the kernel stopping there (_compiled_acts). V_ROUTE: 1 where MOBIL would
-# read the route's lane (route[0][2] is not None), which the kernel leaves to the copy.
+# read the route's lane (route[0][2] is not None), which the kernel leaves to the copy. V_NO_ROUTE: 1
+# where the route is None or empty (network.next_lane then reads no route).
 (V_X, V_Y, V_SPEED, V_HEADING, V_TARGET_SPEED, V_TIMER, V_DELTA, V_LANE, V_TARGET, V_ACT, V_LANE_CHANGE,
- V_ROUTE, V_COMFORT_ACC_MAX, V_COMFORT_ACC_MIN, V_DISTANCE_WANTED, V_TIME_WANTED, V_POLITENESS,
+ V_ROUTE, V_NO_ROUTE, V_COMFORT_ACC_MAX, V_COMFORT_ACC_MIN, V_DISTANCE_WANTED, V_TIME_WANTED, V_POLITENESS,
  V_MIN_ACC_GAIN, V_MAX_BRAKING_IMPOSED, V_LANE_CHANGE_DELAY, V_ACC_MAX, V_TAU_PURSUIT, V_KP_LATERAL,
- V_KP_HEADING, V_LENGTH, V_MAX_STEERING, V_COLUMNS) = range(27)
+ V_KP_HEADING, V_LENGTH, V_MAX_STEERING, V_COLUMNS) = range(28)
 # Columns of the acts' output: the target lane (a lane row), the timer reset, the acceleration, and
 # steering_control's first operands (its arcsin, tan and arctan are numpy's, _acts_steering): the
 # longitudinal position TAU_PURSUIT ahead on the target lane, the lane's heading there (a sine lane's
@@ -389,7 +391,8 @@ def _k_idm_acts(table, lanes, s_all, r_all, on_all, powers, egos, out, start, li
     and O_ARCSIN afterwards (_acts_steering; no other vehicle's act reads a steering), and powers, egos
     are _k_free_road's slots with numpy's powers. Returns the first
     vehicle whose act() the kernel leaves to its copy, its row of `out` untouched (a vehicle of another
-    class, a target lane past its end, which needs network.next_lane, MOBIL on a route's lane, an
+    class, a target lane past its end, which needs network.next_lane (but for a dead end without a route),
+    MOBIL on a route's lane, an
     acceleration that is not finite or lacks its power), or the number of vehicles when it did them all."""
     n = table.shape[0]
     for i in range(start, n):
@@ -398,8 +401,11 @@ def _k_idm_acts(table, lanes, s_all, r_all, on_all, powers, egos, out, start, li
         if table[i, V_ACT] != 1.0:
             return i
         lane_i, target = int(table[i, V_LANE]), int(out[i, O_TARGET])
-        # follow_road: a target lane past its end (AbstractLane.after_end) needs network.next_lane
-        if s_all[target, i] > lanes[target, L_LENGTH] - lanes[target, L_VEHICLE_LENGTH] / 2:
+        # follow_road: a target lane past its end (AbstractLane.after_end) needs network.next_lane, except
+        # where it returns the target unchanged: no route to read, and no road from the lane's end
+        # (next_lane's `self.graph[_to]` raises its KeyError; the roundabout's vehicles that drove off an exit)
+        if s_all[target, i] > lanes[target, L_LENGTH] - lanes[target, L_VEHICLE_LENGTH] / 2 and not (
+                table[i, V_NO_ROUTE] == 1.0 and lanes[target, L_DEAD_END] == 1.0):
             return i
         new_target, reset = target, False
         # _change_lane_policy
