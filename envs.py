@@ -262,8 +262,10 @@ def _act_without_action(vehicle: NineActionVehicle, frame) -> None:
 # highway-env; to have the copy again, make it match, run the lockstep tests and update the fingerprint
 # (test_all.py's test_the_ego_copy_is_verified_against_the_methods_as_they_read prints the new one).
 VERIFIED_ACT_FINGERPRINT = "aa7690c47373f51265a3f63c40ba4a6e7b45bf6627c9d95035ada41dc619dd04"
+# steering_offset: wherever follow_road keeps the target lane, the copy is ControlledVehicle.act() steering
+# lateral_offset off the lane's centre, so fastsim's compiled frames compute it in their act kernel.
 fastsim.register_act(NineActionVehicle, _act_without_action, ("act", "follow_road", "steering_control"),
-                     VERIFIED_ACT_FINGERPRINT)
+                     VERIFIED_ACT_FINGERPRINT, steering_offset="lateral_offset")
 
 
 # --------------------------------------------------------------------------------------------------

@@ -4860,6 +4860,56 @@ def test_dead_ends_stay_in_the_kernel_and_identical_to_stock(monkeypatch):
     assert next_lanes[True] == next_lanes[False] >= 30
 
 
+def controlled_scene():
+    """IDM cars, highway-env's own ego class (MDPVehicle) and envs.py's (NineActionVehicle, steering 1.5 m
+    off its lane's centre), acting with no action on two 60 m lanes that end: one drives past the end
+    within the frames, one starts off its target lane's centre and heading."""
+    net = RoadNetwork.straight_road_network(2, length=60.0)
+    road = Road(network=net, np_random=np.random.RandomState(0))
+    road.vehicles.append(MDPVehicle(road, [20.0, 1.0], heading=0.0, speed=12.0))
+    road.vehicles.append(IDMVehicle(road, [35.0, 0.0], heading=0.0, speed=8.0))
+    road.vehicles.append(MDPVehicle(road, [5.0, 5.5], heading=0.05, speed=9.0, target_lane_index=("0", "1", 1)))
+    road.vehicles.append(IDMVehicle(road, [0.0, 4.0], heading=0.0, speed=10.0))
+    offset = envs.NineActionVehicle(road, [10.0, 4.0], heading=0.0, speed=7.0, target_lane_index=("0", "1", 1))
+    offset.lateral_offset = 1.5
+    road.vehicles.append(offset)
+    return road
+
+
+def test_controlled_vehicles_act_in_the_kernel_and_identical_to_stock(monkeypatch):
+    """The ego's act with no action (envs.py's copy for NineActionVehicle, registered with its
+    steering_offset, and highway-env's own MDPVehicle's) runs in _k_idm_acts wherever follow_road keeps
+    the target lane, the steering tracking lateral_offset, and its copy runs only where the lane ends:
+    frame by frame against stock on the roundabout and the intersection (nine actions: half-lane
+    offsets), and in a scene of MDPVehicles driving past a lane's end. Where numpy computes arcsin, ...
+    pow between the kernels (_LIBM_EXACT off), the copy runs."""
+    kernels = fastsim.kernels
+    seen = collections.Counter()
+    real = kernels._k_idm_acts
+
+    def idm_acts(table, lanes, s_all, r_all, on_all, powers, egos, out, start, libm):
+        stop = real(table, lanes, s_all, r_all, on_all, powers, egos, out, start, libm)
+        for i in range(start, stop):
+            if table[i, kernels.V_ACT] == 2.0:
+                seen["in the kernel"] += 1
+                seen["off the centre"] += table[i, kernels.V_OFFSET] != 0.0
+        if stop < table.shape[0] and table[stop, kernels.V_ACT] == 2.0:
+            target = int(out[stop, kernels.O_TARGET])
+            end = lanes[target, kernels.L_LENGTH] - lanes[target, kernels.L_VEHICLE_LENGTH] / 2
+            seen["copy at a lane's end" if s_all[target, stop] > end else "copy elsewhere"] += 1
+        return stop
+    monkeypatch.setattr(kernels, "_k_idm_acts", idm_acts)
+    monkeypatch.setattr(fastsim.batched, "BATCH_MIN_VEHICLES", 1)
+    for name in ("roundabout", "intersection"):
+        lockstep(name, "nine", 2, 8, per_frame=True)
+    run_scene(controlled_scene, frames=60)
+    if kernels._LIBM_EXACT:
+        assert seen["in the kernel"] > 200 and seen["off the centre"] > 0, seen
+        assert seen["copy at a lane's end"] > 0 and seen["copy elsewhere"] == 0, seen
+    else:
+        assert seen["in the kernel"] == 0, seen
+
+
 def test_fma_emulation_is_one_rounding_of_the_exact_value():
     """_fma(a, b, c) against the exact a * b + c in rationals, rounded once (float(Fraction) rounds
     correctly): random operands, and cancellations, where a lone product's rounding would show."""

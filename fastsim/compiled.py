@@ -24,7 +24,8 @@ from highway_env.vehicle.objects import RoadObject
 
 from . import batched, copies, kernels
 from .frame import _Frame
-from .known import _COLLISION_METHODS, _STOCK_IS_COLLIDING, _STOCK_POLYGONS_INTERSECTING, _Checks, _stock_collisions
+from .known import (_COLLISION_METHODS, _CONTROLLED_ACTS, _STOCK_IS_COLLIDING, _STOCK_POLYGONS_INTERSECTING, _Checks,
+                    _stock_collisions)
 from .kernels import (
     L_AMPLITUDE, L_C0, L_C1, L_COLUMNS, L_CX, L_CY, L_DEAD_END, L_DIRECTION, L_FORBIDDEN, L_HAS_LIMIT, L_HEADING,
     L_KIND, L_L0, L_L1, L_LEFT, L_LENGTH, L_LIMIT, L_PHASE, L_PULSATION, L_RADIUS, L_RIGHT, L_SEGMENT,
@@ -185,8 +186,10 @@ def _compiled_acts(road, frame: _Frame, acts: list) -> bool:
     if lanes is None:
         return False
     indexes, lane_objects, lane_table, row_of = lanes
+    libm = kernels._LIBM_EXACT  # the kernels compute arcsin, ... pow themselves (else numpy does)
     rows, constants = [], {}
     no_constants = [1.0] * len(kernels._IDM_COLUMNS)  # (read only as an IDM vehicle's own constants)
+    no_idm_constants = no_constants[:-len(kernels._CONTROL_COLUMNS)]
     for v, act, (x, y) in zip(vehicles, acts, frame.points):
         k = frame.kin(v)
         if not k or not frame.is_controlled(v):
@@ -205,16 +208,24 @@ def _compiled_acts(road, frame: _Frame, acts: list) -> bool:
             if values is None:
                 values = constants[cls] = list(kernels._GET_IDM_COLUMNS(cls))
             # ... V_TIMER, V_DELTA, V_LANE, V_TARGET, V_ACT (0: crashed, its act returns at once),
-            # V_LANE_CHANGE, V_ROUTE, V_NO_ROUTE, then the class constants
+            # V_LANE_CHANGE, V_ROUTE, V_NO_ROUTE, V_OFFSET, then the class constants
             row += [v.timer, v.DELTA, lane, target, 0.0 if v.crashed else 1.0, v.enable_lane_change,
-                    bool(route) and route[0][2] is not None, not route]
+                    bool(route) and route[0][2] is not None, not route, 0.0]
+            row += values
+        elif libm and act in _CONTROLLED_ACTS and type(offset := (
+                0.0 if _CONTROLLED_ACTS[act] is None else getattr(v, _CONTROLLED_ACTS[act]))) in _NUMBER:
+            # a controlled vehicle (the ego): its steering in the kernel, its acceleration speed_control's
+            cls = type(v)
+            values = constants.get(cls)
+            if values is None:
+                values = constants[cls] = no_idm_constants + list(kernels._GET_CONTROL_COLUMNS(cls))
+            row += [0.0, 0.0, lane, target, 2.0, 0.0, 0.0, 0.0, offset]
             row += values
         else:
-            row += [0.0, 0.0, lane, target, -1.0, 0.0, 0.0, 0.0]  # its copy runs in Python
+            row += [0.0, 0.0, lane, target, -1.0, 0.0, 0.0, 0.0, 0.0]  # its copy runs in Python
             row += no_constants
         rows.append(row)
     table = np.array(rows, dtype=float)
-    libm = kernels._LIBM_EXACT  # the kernels compute arcsin, ... pow themselves (else numpy does)
     ok, s_all, r_all, on_all = kernels._lane_positions(table, lane_table, libm)
     if not ok:
         return False
@@ -228,7 +239,7 @@ def _compiled_acts(road, frame: _Frame, acts: list) -> bool:
         if rows[start][V_ACT] != -1.0:
             stop = kernels._k_idm_acts(table, lane_table, s_all, r_all, on_all, powers, egos, out, start, libm)
             _store_acts(vehicles[start:stop], rows[start:stop], out[start:stop].tolist(), indexes)
-            done += [k for k in range(start, stop) if rows[k][V_ACT] == 1.0]
+            done += [k for k in range(start, stop) if rows[k][V_ACT] >= 1.0]
             if stop == len(rows):
                 break
         # The copy of the vehicle the kernel stopped at (or that it never takes), in the road's order;
@@ -245,7 +256,11 @@ def _compiled_acts(road, frame: _Frame, acts: list) -> bool:
     if done:  # (no act reads another vehicle's action: storing them last changes nothing)
         steering = kernels._acts_steering(table, lane_table, out, libm).tolist()
         for k in done:
-            vehicles[k].action = {"steering": np.float64(steering[k]), "acceleration": np.float64(out[k, O_ACCELERATION])}
+            v = vehicles[k]
+            if rows[k][V_ACT] == 1.0:
+                v.action = {"steering": np.float64(steering[k]), "acceleration": np.float64(out[k, O_ACCELERATION])}
+            else:  # ControlledVehicle.act: np.clip of steering_control, and speed_control (the stock method)
+                v.action = {"steering": np.float64(steering[k]), "acceleration": v.speed_control(v.target_speed)}
     return True
 
 

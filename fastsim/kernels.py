@@ -85,14 +85,16 @@ _k_slack = _jit(_slack)  # the filters' room for rounding, in the kernels
 (L_SX, L_SY, L_C0, L_C1, L_L0, L_L1, L_LENGTH, L_HEADING, L_WIDTH, L_LIMIT, L_HAS_LIMIT, L_FORBIDDEN,
  L_VEHICLE_LENGTH, L_LEFT, L_RIGHT, L_KIND, L_CX, L_CY, L_RADIUS, L_START_PHASE, L_DIRECTION, L_AMPLITUDE,
  L_PULSATION, L_PHASE, L_SEGMENT, L_DEAD_END, L_COLUMNS) = range(27)
-# V_ACT: 1 the vehicle's act() runs in the kernel (an IDM vehicle), 0 it does nothing (a crashed one),
-# -1 its copy runs in Python, the kernel stopping there (_compiled_acts). V_ROUTE: 1 where MOBIL would
-# read the route's lane (route[0][2] is not None), which the kernel leaves to the copy. V_NO_ROUTE: 1
-# where the route is None or empty (network.next_lane then reads no route).
+# V_ACT: 1 the vehicle's act() runs in the kernel (an IDM vehicle), 2 a controlled vehicle's act with no
+# action does (ControlledVehicle.act: follow_road, steering_control towards the target lane's centre plus
+# V_OFFSET metres, the acceleration left to speed_control), 0 it does nothing (a crashed one), -1 its copy
+# runs in Python, the kernel stopping there (_compiled_acts). V_ROUTE: 1 where MOBIL would read the route's
+# lane (route[0][2] is not None), which the kernel leaves to the copy. V_NO_ROUTE: 1 where the route is
+# None or empty (network.next_lane then reads no route).
 (V_X, V_Y, V_SPEED, V_HEADING, V_TARGET_SPEED, V_TIMER, V_DELTA, V_LANE, V_TARGET, V_ACT, V_LANE_CHANGE,
- V_ROUTE, V_NO_ROUTE, V_COMFORT_ACC_MAX, V_COMFORT_ACC_MIN, V_DISTANCE_WANTED, V_TIME_WANTED, V_POLITENESS,
+ V_ROUTE, V_NO_ROUTE, V_OFFSET, V_COMFORT_ACC_MAX, V_COMFORT_ACC_MIN, V_DISTANCE_WANTED, V_TIME_WANTED, V_POLITENESS,
  V_MIN_ACC_GAIN, V_MAX_BRAKING_IMPOSED, V_LANE_CHANGE_DELAY, V_ACC_MAX, V_TAU_PURSUIT, V_KP_LATERAL,
- V_KP_HEADING, V_LENGTH, V_MAX_STEERING, V_COLUMNS) = range(28)
+ V_KP_HEADING, V_LENGTH, V_MAX_STEERING, V_COLUMNS) = range(29)
 # Columns of the acts' output: the target lane (a lane row), the timer reset, the acceleration, and
 # steering_control's first operands (its arcsin, tan and arctan are numpy's, _acts_steering): the
 # longitudinal position TAU_PURSUIT ahead on the target lane, the lane's heading there (a sine lane's
@@ -107,6 +109,8 @@ _IDM_COLUMNS = ("COMFORT_ACC_MAX", "COMFORT_ACC_MIN", "DISTANCE_WANTED", "TIME_W
                 "LANE_CHANGE_MIN_ACC_GAIN", "LANE_CHANGE_MAX_BRAKING_IMPOSED", "LANE_CHANGE_DELAY", "ACC_MAX",
                 "TAU_PURSUIT", "KP_LATERAL", "KP_HEADING", "LENGTH", "MAX_STEERING_ANGLE")
 _GET_IDM_COLUMNS = operator.attrgetter(*_IDM_COLUMNS)
+_CONTROL_COLUMNS = ("TAU_PURSUIT", "KP_LATERAL", "KP_HEADING", "LENGTH", "MAX_STEERING_ANGLE")  # the last five
+_GET_CONTROL_COLUMNS = operator.attrgetter(*_CONTROL_COLUMNS)
 
 
 @_jit
@@ -343,8 +347,8 @@ def _k_mobil(table, lanes, s_all, on_all, powers, egos, i, lane_index, libm):
 
 @_jit
 def _k_libm_steering(table, lanes, i, target_lane, s_t, r_t):
-    # steering_control (lateral_offset 0) and IDMVehicle.act's np.clip of it, its arcsin, tan and arctan the
-    # kernels' own (numpy_loops)
+    # steering_control and the act's np.clip of it, its arcsin, tan and arctan the kernels' own (numpy_loops);
+    # r_t: the lateral coordinate on the target lane, less the lateral_offset tracked (none for IDM vehicles)
     speed, heading = table[i, V_SPEED], table[i, V_HEADING]
     lane_future_heading = _k_lane_heading(lanes, target_lane, s_t + speed * table[i, V_TAU_PURSUIT], 0.0, True)
     lateral_speed_command = -table[i, V_KP_LATERAL] * r_t
@@ -364,13 +368,14 @@ def _k_lane_positions(table, lanes, angles, s_all, r_all, on_all, libm):
     (AbstractLane.on_lane with margin 1, width_at being the width), into s_all, r_all, on_all, each
     (lanes, vehicles): arrays the caller made (a kernel that returns an array makes numba unpickle its
     type on every call). angles: _circular_angles of the vehicles on every lane (unread where libm).
-    Returns ok, False where a number of the table is not finite, or an IDM vehicle's ACC_MAX or
-    MAX_STEERING_ANGLE is not positive (the clip bounds: the sign of a zero result would be numpy's)."""
+    Returns ok, False where a number of the table is not finite, or an IDM vehicle's ACC_MAX or a
+    kernel-acting vehicle's MAX_STEERING_ANGLE is not positive (the clip bounds: the sign of a zero result
+    would be numpy's)."""
     n, n_lanes = table.shape[0], lanes.shape[0]
     if not np.isfinite(table).all():
         return False
     for v in range(n):
-        if table[v, V_ACT] == 1.0 and not (table[v, V_ACC_MAX] > 0 and table[v, V_MAX_STEERING] > 0):
+        if table[v, V_ACT] >= 1.0 and not (table[v, V_ACC_MAX] > 0 and table[v, V_MAX_STEERING] > 0):
             return False
     memo = np.full(3, np.nan)  # _k_libm_circular_angle's, reused along a vehicle's lanes
     for v in range(n):
@@ -389,15 +394,27 @@ def _k_idm_acts(table, lanes, s_all, r_all, on_all, powers, egos, out, start, li
     every vehicle's target lane on entry). Where libm, all of it, the steering into O_STEERING; else all
     but the steering's arcsin, tan and arctan, which numpy and _k_steering compute from O_AHEAD, O_HEADING
     and O_ARCSIN afterwards (_acts_steering; no other vehicle's act reads a steering), and powers, egos
-    are _k_free_road's slots with numpy's powers. Returns the first
+    are _k_free_road's slots with numpy's powers. A controlled vehicle's row (V_ACT 2, where libm) gets
+    only its steering: its acceleration is speed_control's, which the caller calls. Returns the first
     vehicle whose act() the kernel leaves to its copy, its row of `out` untouched (a vehicle of another
-    class, a target lane past its end, which needs network.next_lane (but for a dead end without a route),
-    MOBIL on a route's lane, an
-    acceleration that is not finite or lacks its power), or the number of vehicles when it did them all."""
+    class, a target lane past its end, which needs network.next_lane (but for an IDM vehicle at a dead end
+    without a route), MOBIL on a route's lane, an acceleration that is not finite or lacks its power), or
+    the number of vehicles when it did them all."""
     n = table.shape[0]
     for i in range(start, n):
         if table[i, V_ACT] == 0.0:
             continue  # crashed: IDMVehicle.act returns at once
+        if table[i, V_ACT] == 2.0:
+            # ControlledVehicle.act with no action, where follow_road keeps the target lane (else the copy)
+            target = int(out[i, O_TARGET])
+            if not libm or s_all[target, i] > lanes[target, L_LENGTH] - lanes[target, L_VEHICLE_LENGTH] / 2:
+                return i
+            if libm:
+                steering = _k_libm_steering(table, lanes, i, target, s_all[target, i], r_all[target, i] - table[i, V_OFFSET])
+                if not np.isfinite(steering):
+                    return i
+                out[i, O_STEERING] = steering
+            continue
         if table[i, V_ACT] != 1.0:
             return i
         lane_i, target = int(table[i, V_LANE]), int(out[i, O_TARGET])

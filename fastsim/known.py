@@ -222,6 +222,10 @@ class _Kind:
 
 # class -> (its copy of act(), {method name: the class's own function at registration})
 _REGISTERED_ACTS: dict = {}
+# The copies that are ControlledVehicle.act() with no action wherever the target lane is kept, which the act
+# kernel may compute (kernels.V_ACT 2): copy -> the vehicle attribute its steering's lateral offset is
+# read from (None: no offset). register_act adds a class's copy given its steering_offset.
+_CONTROLLED_ACTS: dict = {copies._controlled_act: None}
 
 
 def methods_fingerprint(cls: type, names: tuple[str, ...]) -> str:
@@ -233,7 +237,7 @@ def methods_fingerprint(cls: type, names: tuple[str, ...]) -> str:
     return digest.hexdigest()
 
 
-def register_act(cls: type, copy, replaces: tuple[str, ...], verified: str) -> bool:
+def register_act(cls: type, copy, replaces: tuple[str, ...], verified: str, steering_offset: str | None = None) -> bool:
     """Let FastRoad.act() run copy(vehicle, frame) instead of vehicle.act() for the vehicles of exactly
     this class, an MDPVehicle subclass outside highway-env whose `replaces` methods (its act among them)
     are its own variants of the stock ones. The copy must give what cls.act() with no action gives, bit
@@ -243,7 +247,12 @@ def register_act(cls: type, copy, replaces: tuple[str, ...], verified: str) -> b
     methods' source no longer has it (someone edited them), the copy is not registered, a warning says
     so, and the class's own methods run on every frame; returns whether it was registered. The rules of
     this module still hold: every other method resolves to the stock one, and the copy runs only while the
-    class's methods are those of registration (a change at run time gets the stock path)."""
+    class's methods are those of registration (a change at run time gets the stock path).
+
+    steering_offset: the name of the vehicle attribute whose metres the copy's steering tracks off the target
+    lane's centre (steering_control's lateral_offset), where the copy is otherwise ControlledVehicle.act()
+    whenever follow_road keeps the target lane: the compiled frames then compute it in the act kernel
+    (kernels.V_ACT 2), and run the copy where the target lane ends. None: always the copy."""
     if not (isinstance(cls, type) and issubclass(cls, MDPVehicle)) or "act" not in replaces:
         raise ValueError(f"register_act: {cls!r} must be an MDPVehicle subclass that replaces act")
     unknown = sorted(set(replaces) - set(_VEHICLE_METHODS))
@@ -259,6 +268,8 @@ def register_act(cls: type, copy, replaces: tuple[str, ...], verified: str) -> b
                       f"against, so they run as written on every frame (the copy is off)", stacklevel=2)
         return False
     _REGISTERED_ACTS[cls] = (copy, {name: vars(cls)[name] for name in replaces})
+    if steering_offset is not None:
+        _CONTROLLED_ACTS[copy] = steering_offset
     return True
 
 
