@@ -3793,9 +3793,11 @@ def test_register_act_rejects_what_it_cannot_run():
         env.step(0)
         assert fastsim.known._kind_of(envs.NineActionVehicle).act is None  # its own act() runs
         env.close()
-    finally:
-        assert fastsim.register_act(envs.NineActionVehicle, envs._act_without_action, replaces, fingerprint) is True
+    finally:  # (as envs.py registers it)
+        assert fastsim.register_act(envs.NineActionVehicle, envs._act_without_action, replaces, fingerprint,
+                                    steering_offset="lateral_offset") is True
     assert fastsim.known._kind_of(envs.NineActionVehicle).act is envs._act_without_action
+    assert fastsim.known._CONTROLLED_ACTS[envs._act_without_action] == "lateral_offset"
 
 
 # --------------------------------------------------------------------------------------------------

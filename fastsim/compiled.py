@@ -174,6 +174,10 @@ def _acts_compilable(vehicles: list) -> bool:
     return batched.BATCH and kernels.KERNELS and kernels._KERNELS_EXACT and len(vehicles) >= minimum
 
 
+# A controlled vehicle's row: the IDM constants are unread, the steering's own follow (kernels._CONTROL_COLUMNS)
+_NO_IDM_CONSTANTS = [1.0] * (len(kernels._IDM_COLUMNS) - len(kernels._CONTROL_COLUMNS))
+
+
 def _compiled_acts(road, frame: _Frame, acts: list) -> bool:
     """Road.act() with the IDM vehicles' acts compiled (kernels._k_idm_acts) and the other copies run in Python
     where they come in the road's order (the ego's copy, or an IDM vehicle's that the kernel leaves to
@@ -189,7 +193,6 @@ def _compiled_acts(road, frame: _Frame, acts: list) -> bool:
     libm = kernels._LIBM_EXACT  # the kernels compute arcsin, ... pow themselves (else numpy does)
     rows, constants = [], {}
     no_constants = [1.0] * len(kernels._IDM_COLUMNS)  # (read only as an IDM vehicle's own constants)
-    no_idm_constants = no_constants[:-len(kernels._CONTROL_COLUMNS)]
     for v, act, (x, y) in zip(vehicles, acts, frame.points):
         k = frame.kin(v)
         if not k or not frame.is_controlled(v):
@@ -218,7 +221,7 @@ def _compiled_acts(road, frame: _Frame, acts: list) -> bool:
             cls = type(v)
             values = constants.get(cls)
             if values is None:
-                values = constants[cls] = no_idm_constants + list(kernels._GET_CONTROL_COLUMNS(cls))
+                values = constants[cls] = _NO_IDM_CONSTANTS + list(kernels._GET_CONTROL_COLUMNS(cls))
             row += [0.0, 0.0, lane, target, 2.0, 0.0, 0.0, 0.0, offset]
             row += values
         else:

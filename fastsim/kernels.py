@@ -109,7 +109,7 @@ _IDM_COLUMNS = ("COMFORT_ACC_MAX", "COMFORT_ACC_MIN", "DISTANCE_WANTED", "TIME_W
                 "LANE_CHANGE_MIN_ACC_GAIN", "LANE_CHANGE_MAX_BRAKING_IMPOSED", "LANE_CHANGE_DELAY", "ACC_MAX",
                 "TAU_PURSUIT", "KP_LATERAL", "KP_HEADING", "LENGTH", "MAX_STEERING_ANGLE")
 _GET_IDM_COLUMNS = operator.attrgetter(*_IDM_COLUMNS)
-_CONTROL_COLUMNS = ("TAU_PURSUIT", "KP_LATERAL", "KP_HEADING", "LENGTH", "MAX_STEERING_ANGLE")  # the last five
+_CONTROL_COLUMNS = _IDM_COLUMNS[_IDM_COLUMNS.index("TAU_PURSUIT"):]  # what a controlled vehicle's steering reads
 _GET_CONTROL_COLUMNS = operator.attrgetter(*_CONTROL_COLUMNS)
 
 
@@ -409,7 +409,7 @@ def _k_idm_acts(table, lanes, s_all, r_all, on_all, powers, egos, out, start, li
             target = int(out[i, O_TARGET])
             if not libm or s_all[target, i] > lanes[target, L_LENGTH] - lanes[target, L_VEHICLE_LENGTH] / 2:
                 return i
-            if libm:
+            if libm:  # (always, here; a `_k_libm_` call stands under `if libm`, which a test reads)
                 steering = _k_libm_steering(table, lanes, i, target, s_all[target, i], r_all[target, i] - table[i, V_OFFSET])
                 if not np.isfinite(steering):
                     return i

@@ -268,7 +268,9 @@ def register_act(cls: type, copy, replaces: tuple[str, ...], verified: str, stee
                       f"against, so they run as written on every frame (the copy is off)", stacklevel=2)
         return False
     _REGISTERED_ACTS[cls] = (copy, {name: vars(cls)[name] for name in replaces})
-    if steering_offset is not None:
+    if steering_offset is None:
+        _CONTROLLED_ACTS.pop(copy, None)  # (a registration before may have given one)
+    else:
         _CONTROLLED_ACTS[copy] = steering_offset
     return True
 
