@@ -5457,12 +5457,18 @@ def test_own_best_chooses_each_networks_setting_on_its_evaluation_returns_and_pl
 
 
 def test_a_verdict_in_the_readme_is_its_interval_recomputed_from_the_committed_test_files():
-    """The highway gains claim's velocity part against DeepSet: each seed's test mean straight from the
-    committed test.json files, Welch's interval of the difference, and the word the README gives it."""
-    runs = REPO / "bench/results/tables/runs"
-    seed_means = {model: [float(np.mean(json.loads((runs / f"highway__{model}__nine__mdefault__s{s}" / "test.json")
-                                                   .read_text())["per_episode"]["velocity"])) for s in (0, 1, 2)]
-                  for model in ("decision_perceiver", "deepset")}
+    """The highway gains claim's velocity part against DeepSet, judged on each network's own best setting:
+    each seed's test mean straight from the committed test.json files of the setting bench/own_best.py
+    chose, Welch's interval of the difference, and the word the README gives it."""
+    out, tables = REPO / "bench/results/own_best", REPO / "bench/results/tables"
+    chosen = own_best.select(out, tables)["highway"]
+
+    def seed_mean(model, seed):
+        folder = own_best.seed_folder(out, "highway", chosen[model]["chosen"], seed, tables)
+        test = json.loads((own_best.candidate_run(folder, "highway", model, seed) / "test.json").read_text())
+        return float(np.mean(test["per_episode"]["velocity"]))
+
+    seed_means = {model: [seed_mean(model, seed) for seed in own_best.SEEDS] for model in ("decision_perceiver", "deepset")}
     difference, low, high = intervals.welch_interval(seed_means["decision_perceiver"], seed_means["deepset"])
     part = f"velocity DecisionPerceiver − DeepSet: {difference:+.2f} m/s [{low:+.2f}, {high:+.2f}]"
     claims = (REPO / "bench/results/tables/claims.md").read_text()  # the README's claims table, linked
