@@ -5673,19 +5673,21 @@ def test_the_readme_shows_what_the_committed_runs_give(tmp_path):
 def test_the_readme_status_bullets_quote_the_complete_cells():
     """The Status bullets of "Reproducing the paper" are prose, written by hand once a scenario's cells are
     all tested. Each decimal number in a scenario's bullet must be one of that scenario's cell means in the
-    committed comparison.json (velocity and return to 2 decimals, early termination to 1), and a bullet
-    calls a scenario complete only when every cell has all the budget's seeds."""
+    committed comparison.json (velocity and return to 2 decimals, early termination to 1): the shared
+    preset's cells, or with "(complete, each network at its own best)" the own-best cells. A bullet calls a
+    scenario complete only when every one of those cells has all its seeds."""
     readme = (ROOT / "README.md").read_text()
     status = readme.split("**Status.**", 1)[1].split(comparison.README_BEGIN, 1)[0]
     found = json.loads((ROOT / "bench" / "results" / "tables" / "comparison.json").read_text())
     seeds = {"highway": len(grid.BUDGETS["tables"].seeds), "intersection": len(grid.BUDGETS["tables"].seeds),
              "roundabout": len(comparison.ROUNDABOUT_SEEDS)}  # Table III: the 20 s grid's 5 seeds
-    bullets = {m.group(1).lower(): m.group(2) for m in re.finditer(r"^- (\w+)(?:, [^(]*)? \(complete\): (.*?)(?=^- |\Z)",
-                                                                     status, re.M | re.S)}
+    bullets = {m.group(1).lower(): (m.group(2), m.group(3)) for m in re.finditer(
+        r"^- (\w+)(?:, [^(]*)? \(complete(, each network at its own best)?\): (.*?)(?=^- |\Z)", status, re.M | re.S)}
     assert {"highway", "intersection"} <= set(bullets)
-    for scenario, text in bullets.items():
-        cells = found[f"main/{scenario}"]
-        assert all(cell["seeds"] == seeds[scenario] for cell in cells.values()), f"{scenario} is not complete"
+    for scenario, (own_best_cells, text) in bullets.items():
+        cells = found[f"own-best/{scenario}" if own_best_cells else f"main/{scenario}"]
+        expected = len(own_best.SEEDS) if own_best_cells else seeds[scenario]
+        assert all(cell["seeds"] == expected for cell in cells.values()), f"{scenario} is not complete"
         allowed = {f"{cell[metric]['mean']:.{digits}f}" for cell in cells.values()
                    for metric, digits in (("velocity", 2), ("return", 2), ("early_termination", 1))}
         numbers = re.findall(r"(?<![\w.])\d+\.\d+(?![\w.])", text)
