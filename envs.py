@@ -428,6 +428,13 @@ class ScenarioMixin:
         if self.config["accelerate"]:  # False: stock highway-env, untouched
             fastsim.accelerate_road(self.road)
 
+    def _simulate(self, action=None) -> None:
+        # highway-env's own loop over a policy step's frames; on an accelerated road its frames share one
+        # check of the vehicle classes and of each vehicle (fastsim/steps.py says why that is exact)
+        simulate = super()._simulate
+        with fastsim.frames_checked_once(self, simulate):
+            simulate(action)
+
     def _info(self, obs, action=None) -> dict:
         info = super()._info(obs, action)
         arrived = self.scenario == "intersection" and bool(self.has_arrived(self.vehicle))
@@ -487,6 +494,12 @@ class IntersectionScenario(ScenarioMixin, IntersectionEnv):
     def _make_road(self) -> None:
         super()._make_road()
         self._accelerate_road()
+
+    def _make_vehicles(self, n_vehicles: int = 10) -> None:
+        # its 45 warm-up frames, checked once as a policy step's are (ScenarioMixin._simulate)
+        make_vehicles = super()._make_vehicles
+        with fastsim.frames_checked_once(self, make_vehicles):
+            make_vehicles(n_vehicles)
 
 
 class RoundaboutScenario(ScenarioMixin, RoundaboutEnv):

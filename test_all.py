@@ -12,10 +12,12 @@ from __future__ import annotations
 import os
 import ast
 import collections
+import contextlib
 import copy
 import csv
 import dataclasses
 import fractions
+import functools
 import json
 import lzma
 import math
@@ -37,6 +39,8 @@ import pytest
 import torch
 from gymnasium.utils.env_checker import check_env
 from highway_env import utils as hw_utils
+from highway_env.envs.common.abstract import AbstractEnv
+from highway_env.envs.intersection_env import IntersectionEnv
 from highway_env.road.lane import CircularLane, SineLane, StraightLane
 from highway_env.road.regulation import RegulatedRoad
 from highway_env.road.road import Road, RoadNetwork
@@ -3618,8 +3622,9 @@ def frames(env):
     return int(u.config["simulation_frequency"] // u.config["policy_frequency"])
 
 
-def lockstep(name, actions, seed, steps, config=None, per_frame=False):
-    """Stock and accelerated envs, the same actions; strict state after every step (or frame)."""
+def lockstep(name, actions, seed, steps, config=None, per_frame=False, checked_once=False):
+    """Stock and accelerated envs, the same actions; strict state after every step (or frame). checked_once:
+    each step's frames share their checks (FastRoad.checked_once, as env.step runs them)."""
     stock = envs.make_env(name, actions=actions, seed=seed, accelerate=False, config=config)
     fast = envs.make_env(name, actions=actions, seed=seed, accelerate=True, config=config)
     assert isinstance(fast.unwrapped.road, fastsim.FastRoad) and not isinstance(stock.unwrapped.road, fastsim.FastRoad)
@@ -3633,14 +3638,15 @@ def lockstep(name, actions, seed, steps, config=None, per_frame=False):
             # AbstractEnv._simulate, frame by frame, comparing after each act() and each step().
             for e in (stock, fast):
                 e.unwrapped.action_type.act(action)
-            for frame in range(frames(stock)):
-                for e in (stock, fast):
-                    e.unwrapped.road.act()
-                assert_same(env_strict(stock), env_strict(fast), f"{where} frame {frame} after act")
-                for e in (stock, fast):
-                    e.unwrapped.road.step(1 / e.unwrapped.config["simulation_frequency"])
-                    e.unwrapped.steps += 1
-                assert_same(env_strict(stock), env_strict(fast), f"{where} frame {frame} after step")
+            with fast.unwrapped.road.checked_once() if checked_once else contextlib.nullcontext():
+                for frame in range(frames(stock)):
+                    for e in (stock, fast):
+                        e.unwrapped.road.act()
+                    assert_same(env_strict(stock), env_strict(fast), f"{where} frame {frame} after act")
+                    for e in (stock, fast):
+                        e.unwrapped.road.step(1 / e.unwrapped.config["simulation_frequency"])
+                        e.unwrapped.steps += 1
+                    assert_same(env_strict(stock), env_strict(fast), f"{where} frame {frame} after step")
             continue
         out_stock, out_fast = stock.step(action), fast.step(action)
         assert_same(strict(out_stock), strict(out_fast), where + " (obs, reward, terminated, truncated, info)")
@@ -3673,11 +3679,12 @@ def test_episodes_identical_with_types(name, seeds, steps, actions):
         lockstep(name, actions, seed, steps)
 
 
+@pytest.mark.parametrize("checked_once", [False, True], ids=["checked_each_frame", "checked_once"])
 @pytest.mark.parametrize("name", ["roundabout", "intersection", "highway-fast"])
-def test_frames_identical_after_act_and_after_step(name):
+def test_frames_identical_after_act_and_after_step(name, checked_once):
     """Frame by frame: after Road.act() (the copies' action dicts: np.float64 as stock's) and after
-    Road.step()."""
-    lockstep(name, "nine", 5, 4, per_frame=True)
+    Road.step(); with every frame's own checks, and with a step's frames sharing theirs."""
+    lockstep(name, "nine", 5, 4, per_frame=True, checked_once=checked_once)
 
 
 def test_highway_frames_identical_five_actions():
@@ -3915,6 +3922,148 @@ def test_class_constants_changed_at_run_time(monkeypatch):
     monkeypatch.setattr(IDMVehicle, "COMFORT_ACC_MAX", np.float32(6))  # == 6, but float32 arithmetic
     assert not fastsim.known._stock_intact()
     vc_run_scene(lambda: mixed_scene([IDMVehicle]), 5)
+
+
+# --------------------------------------------------------------------------------------------------
+# A policy step's frames share one check (fastsim/steps.py)
+# --------------------------------------------------------------------------------------------------
+
+
+def _count_checks(monkeypatch) -> collections.Counter:
+    made = collections.Counter()
+    init = fastsim.known._Checks.__init__
+
+    def counted(self):
+        made["checks"] += 1
+        init(self)
+    monkeypatch.setattr(fastsim.known._Checks, "__init__", counted)
+    return made
+
+
+def test_a_policy_steps_frames_and_the_intersections_warm_up_are_checked_once(monkeypatch):
+    """env.step's 15 frames make one _Checks, and so do the 45 warm-up frames of the intersection's reset;
+    with frames_checked_once a no-op, every frame makes its own."""
+    made = _count_checks(monkeypatch)
+    env = envs.make_env("intersection", seed=0)
+    for scoped in (True, False):
+        if not scoped:
+            monkeypatch.setattr(fastsim, "frames_checked_once", lambda env, loop: contextlib.nullcontext())
+        made.clear()
+        env.reset(seed=0)
+        assert made["checks"] == (1 if scoped else 45)
+        for t in range(3):
+            made.clear()
+            env.step(t % 2)
+            assert made["checks"] == (1 if scoped else 15), (scoped, t)
+
+
+def test_frames_are_checked_once_only_inside_highway_envs_own_loops(monkeypatch):
+    """The scope opens for AbstractEnv._simulate and IntersectionEnv._make_vehicles as imported, on fastsim's
+    own road; not for another method, a stock road, steps that apply the action mid-loop, a viewer, road
+    rules patched, or a loop whose source is not the text fastsim read."""
+    env = envs.make_env("intersection", seed=0).unwrapped
+    scoped = lambda e, loop: not isinstance(fastsim.frames_checked_once(e, loop), contextlib.nullcontext)
+    simulate = super(envs.ScenarioMixin, env)._simulate  # highway-env's AbstractEnv._simulate, bound
+    assert scoped(env, simulate) and scoped(env, super(envs.ScenarioMixin, env)._make_vehicles)
+    assert not scoped(env, env.reset) and not scoped(env, env._simulate)  # (ScenarioMixin's own)
+    stock = envs.make_env("intersection", seed=0, accelerate=False).unwrapped
+    assert not scoped(stock, super(envs.ScenarioMixin, stock)._simulate)
+    assert not scoped(stock, simulate)  # a loop of another env
+    env.steps += 1
+    assert not scoped(env, simulate)
+    env.steps -= 1
+    env.viewer = object()
+    assert not scoped(env, simulate)
+    env.viewer = None
+    monkeypatch.setattr(RegulatedRoad, "respect_priorities", staticmethod(lambda v1, v2: v1))
+    assert not scoped(env, simulate)
+    monkeypatch.undo()
+    assert scoped(env, simulate)
+    monkeypatch.setitem(fastsim.steps.VERIFIED_LOOP_FINGERPRINTS, (AbstractEnv, "_simulate"), "0" * 64)
+    with pytest.warns(UserWarning, match=r"AbstractEnv._simulate is not the code fastsim read"):
+        assert fastsim.steps._verified_loops() == {vars(IntersectionEnv)["_make_vehicles"]}
+
+
+_IDM_ACCELERATION = IDMVehicle.acceleration
+
+
+def _harder_acceleration(vehicle, ego_vehicle, front_vehicle=None, rear_vehicle=None):
+    return _IDM_ACCELERATION(vehicle, ego_vehicle, front_vehicle, rear_vehicle) + 0.25
+
+
+def _no_steering(vehicle):
+    Vehicle.clip_actions(vehicle)
+    vehicle.action["steering"] = 0.0
+
+
+def _twentieth_call(vehicle) -> bool:
+    vehicle.calls = getattr(vehicle, "calls", 0) + 1
+    return vehicle.calls == 20  # the 5th frame of the second step
+
+
+def _others(vehicle) -> list:
+    return [v for v in vehicle.road.vehicles if v is not vehicle and isinstance(v, IDMVehicle)]
+
+
+class MeddlingAct(IDMVehicle):
+    """Its own act(), which the stock loop runs: at its 20th call every other IDM vehicle gets an
+    acceleration() of its own, which stock IDMVehicle.act calls and the copies would not."""
+
+    def act(self, action=None):
+        super().act(action)
+        if _twentieth_call(self):
+            for v in _others(self):
+                v.acceleration = functools.partial(_harder_acceleration, v)
+
+
+class MeddlingStep(IDMVehicle):
+    """Its own step(), which Road.step runs: the others get a clip_actions() of their own, which stock
+    Vehicle.step calls and the copy of it would not."""
+
+    def step(self, dt):
+        super().step(dt)
+        if _twentieth_call(self):
+            for v in _others(self):
+                v.clip_actions = functools.partial(_no_steering, v)
+
+
+class MeddlingClass(IDMVehicle):
+    """Its own act(), last in the road's order: the others' class (one of the road's own) gets an
+    acceleration() of its own, for every frame after."""
+
+    def act(self, action=None):
+        super().act(action)
+        if _twentieth_call(self):
+            cls = type(_others(self)[0])
+            assert cls is not IDMVehicle and cls.__name__ == "Others"
+            cls.acceleration = _harder_acceleration
+
+
+@pytest.mark.parametrize("meddler", [MeddlingAct, MeddlingStep, MeddlingClass])
+def test_code_fastsim_does_not_drive_makes_the_frames_after_it_check_again(meddler):
+    """A vehicle whose own act() or step() gives the others methods of their own, or their class one, in the
+    middle of a policy step: the vehicles after it in that frame and every frame after run them (the copies
+    step aside), exactly as on stock highway-env."""
+    stock = envs.make_env("roundabout", seed=4, accelerate=False)
+    fast = envs.make_env("roundabout", seed=4)
+    for e in (stock, fast):
+        e.reset(seed=4)
+        road = e.unwrapped.road
+        others = type("Others", (IDMVehicle,), {})  # each road its own class (a plain subclass: the copies run)
+        for v in road.vehicles:
+            if type(v) is IDMVehicle:
+                v.__class__ = others
+        meddling = meddler.make_on_lane(road, ("ser", "ses", 0), 20.0, speed=5.0)
+        road.vehicles.insert(len(road.vehicles) if meddler is MeddlingClass else 1, meddling)
+    for t in range(5):
+        out_stock, out_fast = stock.step(1), fast.step(1)
+        assert_same(strict(out_stock), strict(out_fast), f"step {t}")
+        assert_same(env_strict(stock), env_strict(fast), f"step {t} state")
+    road = fast.unwrapped.road
+    assert fast.unwrapped.road.vehicles[-1 if meddler is MeddlingClass else 1].calls == 75
+    frame = road._frame(fastsim.known._Checks())
+    others = _others(road.vehicles[-1 if meddler is MeddlingClass else 1])
+    assert len(others) >= 3 and all(frame.act_of(v) is None for v in others)
 
 
 def odd_types_scene():
@@ -6081,7 +6230,7 @@ def test_fastsim_is_a_package_of_layers_each_importing_only_those_above_it():
     1,000 lines."""
     order = re.findall(r"^    (\w+)\.py ", fastsim.__doc__, re.M)
     files = sorted(p.stem for p in (ROOT / "fastsim").glob("*.py") if p.stem != "__init__")
-    assert sorted(order) == files and len(order) == 11, order
+    assert sorted(order) == files and len(order) == 12, order
     for rank, name in enumerate(order):
         tree = ast.parse((ROOT / "fastsim" / f"{name}.py").read_text())
         imported = set()

@@ -14,12 +14,16 @@ which is how the default threshold was chosen. Writes bench/results/batch.json. 
 the two envs differ in `fastsim.kernels.KERNELS` instead (compiled frames on; off: the batched frames), and the
 result goes to bench/results/kernels.json. With `--switch numpy_acts` (where numpy computes arcsin, ...
 pow between the kernels) they differ in `fastsim.compiled.NUMPY_ACTS_MIN_VEHICLES`: as it is (frames of
-fewer vehicles act on the copies) against 1 (every frame's acts compiled).
+fewer vehicles act on the copies) against 1 (every frame's acts compiled). With `--switch checked_once`
+they differ in `fastsim.frames_checked_once`: a policy step's frames (and the intersection's warm-up) sharing
+one check of the classes and vehicles, against every frame making its own. Resets are timed apart: the
+`_with_resets` columns add them (the intersection's reset runs 45 frames).
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import platform
@@ -41,10 +45,17 @@ DEFAULT_STEPS = {"highway": 60, "highway-fast": 300, "intersection": 300, "round
 
 # --switch: the fastsim module and its setting the two envs differ in, and that setting's value for each
 # (True: the env whose rate is the "on" column)
+def _checked_each_frame(env, loop):
+    """fastsim.frames_checked_once that never opens the scope: every frame makes its own checks."""
+    return contextlib.nullcontext()
+
+
 SWITCHES = {"BATCH": (fastsim.batched, "BATCH", {True: True, False: False}),
             "KERNELS": (fastsim.kernels, "KERNELS", {True: True, False: False}),
             "NUMPY_ACTS": (fastsim.compiled, "NUMPY_ACTS_MIN_VEHICLES",
-                           {True: fastsim.compiled.NUMPY_ACTS_MIN_VEHICLES, False: 1})}
+                           {True: fastsim.compiled.NUMPY_ACTS_MIN_VEHICLES, False: 1}),
+            "CHECKED_ONCE": (fastsim, "frames_checked_once", {True: fastsim.frames_checked_once,
+                                                               False: _checked_each_frame})}
 
 
 def measure(name: str, steps: int, seed: int, switch: str = "BATCH", on: str = "batched", off: str = "copies") -> dict:
@@ -52,7 +63,7 @@ def measure(name: str, steps: int, seed: int, switch: str = "BATCH", on: str = "
     envs in lockstep."""
     layer, attribute, values = SWITCHES[switch]
     pair = {True: envs.make_env(name, seed=seed), False: envs.make_env(name, seed=seed)}
-    cpu = {True: 0.0, False: 0.0}
+    cpu, reset_cpu = {True: 0.0, False: 0.0}, {True: 0.0, False: 0.0}
     rng = np.random.default_rng(seed)
     vehicles = []
     for t in range(steps):
@@ -65,7 +76,9 @@ def measure(name: str, steps: int, seed: int, switch: str = "BATCH", on: str = "
             _, rewards[batch], terminated, truncated, _ = env.step(action)
             cpu[batch] += time.thread_time() - start
             if terminated or truncated:
+                start = time.thread_time()
                 env.reset(seed=seed + 1000 * (t + 1))
+                reset_cpu[batch] += time.thread_time() - start
         same_ego = pair[True].unwrapped.vehicle.position.tobytes() == pair[False].unwrapped.vehicle.position.tobytes()
         if np.float64(rewards[True]).tobytes() != np.float64(rewards[False]).tobytes() or not same_ego:
             raise SystemExit(f"{name}: the runs with {switch} on and off differ at step {t}")
@@ -73,7 +86,10 @@ def measure(name: str, steps: int, seed: int, switch: str = "BATCH", on: str = "
     setattr(layer, attribute, values[True])
     return {"scenario": name, "steps": steps, "vehicles_mean": float(np.mean(vehicles)),
             f"{on}_cpu_ms_per_step": 1000 * cpu[True] / steps, f"{off}_cpu_ms_per_step": 1000 * cpu[False] / steps,
-            "speedup": cpu[False] / cpu[True], "identical": True}
+            "speedup": cpu[False] / cpu[True],
+            f"{on}_cpu_ms_per_step_with_resets": 1000 * (cpu[True] + reset_cpu[True]) / steps,
+            f"{off}_cpu_ms_per_step_with_resets": 1000 * (cpu[False] + reset_cpu[False]) / steps,
+            "speedup_with_resets": (cpu[False] + reset_cpu[False]) / (cpu[True] + reset_cpu[True]), "identical": True}
 
 
 def main() -> None:
@@ -83,10 +99,11 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--min-vehicles", type=int, default=fastsim.batched.BATCH_MIN_VEHICLES,
                         help=f"fastsim.batched.BATCH_MIN_VEHICLES for this run (default {fastsim.batched.BATCH_MIN_VEHICLES})")
-    parser.add_argument("--switch", choices=("batch", "kernels", "numpy_acts"), default="batch",
+    parser.add_argument("--switch", choices=("batch", "kernels", "numpy_acts", "checked_once"), default="batch",
                         help="batch: batched frames against the copies; kernels: compiled frames against batched "
                              "ones; numpy_acts: compiled.NUMPY_ACTS_MIN_VEHICLES as it is against 1 (every frame's "
-                             "acts compiled)")
+                             "acts compiled); checked_once: a policy step's frames sharing their checks against "
+                             "each frame making its own")
     parser.add_argument("--out", type=Path, default=None,
                         help="result file (default bench/results/batch.json, or kernels.json with --switch kernels)")
     args = parser.parse_args()
@@ -102,14 +119,15 @@ def main() -> None:
     fastsim.batched.BATCH_MIN_VEHICLES = args.min_vehicles
     rows = []
     on, off = {"BATCH": ("batched", "copies"), "KERNELS": ("compiled", "batched"),
-               "NUMPY_ACTS": ("small_acts_on_copies", "all_acts_compiled")}[switch]
-    print(f"| scenario | vehicles | {on} CPU ms/step | {off} CPU ms/step | speed-up | identical |")
-    print("|---|---:|---:|---:|---:|---|")
+               "NUMPY_ACTS": ("small_acts_on_copies", "all_acts_compiled"),
+               "CHECKED_ONCE": ("checked_once", "checked_each_frame")}[switch]
+    print(f"| scenario | vehicles | {on} CPU ms/step | {off} CPU ms/step | speed-up | with resets |")
+    print("|---|---:|---:|---:|---:|---:|")
     for name in args.scenarios:
         row = measure(name, args.steps or DEFAULT_STEPS[name], args.seed, switch, on, off)
         rows.append(row)
         print(f"| {name} | {row['vehicles_mean']:.1f} | {row[on + '_cpu_ms_per_step']:.2f} | "
-              f"{row[off + '_cpu_ms_per_step']:.2f} | {row['speedup']:.2f}x | yes |", flush=True)
+              f"{row[off + '_cpu_ms_per_step']:.2f} | {row['speedup']:.2f}x | {row['speedup_with_resets']:.2f}x |", flush=True)
     record = {"command": "python bench/bench_batch.py " + " ".join(sys.argv[1:]), "switch": switch,
               "on": on, "off": off, "min_vehicles": args.min_vehicles,
               "machine": {"cpus": os.cpu_count(), "processor": platform.processor() or platform.machine(),

@@ -24,6 +24,8 @@ The files are the layers, in import order (each imports only those above it):
     compiled.py    compiled frames: the kernels' tables gathered from the road, their results stored back
     road.py        FastRoad: act() and step() pick the layer each frame can take; the collision filter
     regulation.py  FastRegulatedRoad: the intersection's road rules
+    steps.py       frames_checked_once: the frames of one policy step (and the intersection's warm-up) share
+                   their checks
 
 Each frame takes the first layer it can: the compiled frame (every lane of the network known, the
 kernels exact on this CPU), else the batched frame (at least batched.BATCH_MIN_VEHICLES vehicles,
@@ -49,10 +51,11 @@ from .lanes import clip
 from .network import FastRoadNetwork
 from .regulation import FastRegulatedRoad
 from .road import FastRoad
+from .steps import frames_checked_once
 from .copies import follow_road, steering_control
 
 __all__ = ["accelerate_road", "FastRoad", "FastRegulatedRoad", "FastRoadNetwork", "register_act",
-           "methods_fingerprint", "follow_road", "steering_control", "clip"]
+           "methods_fingerprint", "follow_road", "steering_control", "clip", "frames_checked_once"]
 
 
 _FAST_CLASSES: dict[type, type] = {Road: FastRoad, RegulatedRoad: FastRegulatedRoad,

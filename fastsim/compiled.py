@@ -24,8 +24,7 @@ from highway_env.vehicle.objects import RoadObject
 
 from . import batched, copies, kernels
 from .frame import _Frame
-from .known import (_COLLISION_METHODS, _CONTROLLED_ACTS, _STOCK_IS_COLLIDING, _STOCK_POLYGONS_INTERSECTING, _Checks,
-                    _stock_collisions)
+from .known import _CONTROLLED_ACTS, _STOCK_IS_COLLIDING, _STOCK_POLYGONS_INTERSECTING, _Checks
 from .kernels import (
     L_AMPLITUDE, L_C0, L_C1, L_COLUMNS, L_CX, L_CY, L_DEAD_END, L_DIRECTION, L_FORBIDDEN, L_HAS_LIMIT, L_HEADING,
     L_KIND, L_L0, L_L1, L_LEFT, L_LENGTH, L_LIMIT, L_PHASE, L_PULSATION, L_RADIUS, L_RIGHT, L_SEGMENT,
@@ -94,9 +93,18 @@ def _act_lanes(network, frame: _Frame):
     """(lane indexes, lanes, the lane table, {lane index: row}) for kernels._k_idm_acts: _motion_lanes' rows with
     each lane's side lanes, road segment and whether it is a dead end (kept on the network until
     add_lane; the dead ends cleared while next_lane is not the code of import time), and its width, speed
-    limit, forbidden flag and VEHICLE_LENGTH, read now (the rows are rebuilt when one of them is not the
-    object it was); None where _motion_lanes refuses the network or an attribute is not a number the
-    kernel computes with exactly."""
+    limit, forbidden flag and VEHICLE_LENGTH (the rows are rebuilt when one of them is not the object it was);
+    None where _motion_lanes refuses the network or an attribute is not a number the kernel computes with
+    exactly. Read once per _Checks: every frame, or once per policy step inside FastRoad.checked_once (only
+    code fastsim does not drive could change a lane or the network's methods, and it makes new checks)."""
+    known = frame.checks.lanes.get(id(network))
+    if known is None or known[0] is not network:
+        known = frame.checks.lanes[id(network)] = (network, _read_act_lanes(network, frame))
+    return known[1]
+
+
+def _read_act_lanes(network, frame: _Frame):
+    """_act_lanes, read now."""
     if type(network).side_lanes is not RoadNetwork.side_lanes:
         return None
     motion = _motion_lanes(network, frame.lane_types)
@@ -341,14 +349,10 @@ def _compiled_collisions(road, dt, checks: _Checks, states: list | None = None) 
             or RoadObject._is_colliding is not _STOCK_IS_COLLIDING
             or utils.are_polygons_intersecting is not _STOCK_POLYGONS_INTERSECTING):
         return False
-    facts, known = [], {}  # class -> its collision code and polygon are the stock ones
+    facts = []
     for v, state in zip(vehicles, states or [None] * len(vehicles)):
         # _collisions' and _polygon_facts' conditions, for every vehicle
-        cls = type(v)
-        stock = known.get(cls)
-        if stock is None:
-            stock = known[cls] = _stock_collisions(v) and checks.kind(cls).polygon
-        if not (stock and _COLLISION_METHODS.isdisjoint(vars(v)) and v.LENGTH > 0 and v.WIDTH > 0):
+        if not (checks.vehicle(v).collisions and v.LENGTH > 0 and v.WIDTH > 0):
             return False
         if state is None:
             position, heading, speed = v.position, v.heading, v.speed

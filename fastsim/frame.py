@@ -22,7 +22,7 @@ from highway_env.vehicle.controller import ControlledVehicle
 from highway_env.vehicle.objects import Landmark
 
 from . import copies
-from .known import _OVERRIDABLE, _Checks
+from .known import _Checks
 from .lanes import (_ALL_LANE_TYPES, _FLOAT64, _NUMBER, CIRCULAR, NEIGHBOUR_MARGIN, STRAIGHT, _axis_aligned,
                     _axis_coordinates, _lane_box, _lane_kind, _local_coordinates, _memo_key, _memo_of, _ring)
 from .network import FastRoadNetwork
@@ -93,7 +93,7 @@ class _Frame:
         k = self.kins.get(id(v))
         if k is None:
             k = False
-            if id(v) in self.xy and self.kind(type(v)).kinematic and "lane_distance_to" not in vars(v):
+            if id(v) in self.xy and self.checks.vehicle(v).kinematic:
                 speed, heading = v.speed, v.heading
                 if type(speed) in _NUMBER and type(heading) in _NUMBER:
                     k = copies._Kinematics(float(speed), float(heading))
@@ -258,8 +258,8 @@ class _Frame:
     # -- which copy a vehicle gets ------------------------------------------------------------------
     def act_of(self, v):
         """The copy of v.act() to run, or None for the stock one."""
-        act = self.kind(type(v)).act
-        if act is None or v.road is not self.road or not _OVERRIDABLE.isdisjoint(vars(v)):
+        act = self.checks.vehicle(v).act
+        if act is None or v.road is not self.road:
             return None
         if not self.kin(v) or type(v.target_speed) not in _NUMBER:
             return None
@@ -269,8 +269,8 @@ class _Frame:
 
     def step_of(self, v, dt) -> int:
         """0: stock v.step(dt); 1: the copy of Vehicle.step; 2: of IDMVehicle.step."""
-        how = self.kind(type(v)).step
-        if not how or not _OVERRIDABLE.isdisjoint(vars(v)):
+        how = self.checks.vehicle(v).step
+        if not how:
             return 0
         position = v.position
         if type(position) is not np.ndarray or position.dtype is not _FLOAT64 or position.shape != (2,):

@@ -300,21 +300,58 @@ def _kind_of(cls: type) -> _Kind:
 _NO_KIND = _Kind(object)  # the stock code for everything
 
 
-class _Checks:
-    """The checks one simulation frame shares: made by Road.act(), reused by the Road.step() after it."""
+class _Vehicle:
+    """What the copies may do for one vehicle: its class's _Kind as far as its own dictionary lets it (an
+    instance attribute named like a replaced method or a constant turns its copies off). Worked out once per
+    _Checks: the numbers' types, which the copies' stores keep, are still read every frame."""
 
-    __slots__ = ("intact", "lane_types", "kinds")
+    __slots__ = ("vehicle", "act", "step", "kinematic", "collisions")
+
+    def __init__(self, vehicle, kind: _Kind) -> None:
+        names = vars(vehicle).keys()
+        own = names.isdisjoint(_OVERRIDABLE)  # (a dict's keys against a set: the shorter one is walked)
+        self.vehicle = vehicle
+        self.act = kind.act if own else None
+        self.step = kind.step if own else 0
+        self.kinematic = kind.kinematic and "lane_distance_to" not in names
+        # _compiled_collisions: RoadObject's collision code, its polygon and velocity the stock ones
+        self.collisions = kind.polygon and _stock_collisions(vehicle) and names.isdisjoint(_COLLISION_METHODS)
+
+
+class _Checks:
+    """The checks simulation frames share: made by a Road.act(), reused by the Road.step() after it and,
+    inside FastRoad.checked_once, by the frames after it while `clean` (only code fastsim drives ran since).
+    forget() is called where other code may have run: the vehicles are checked again, and the next frame
+    makes new checks."""
+
+    __slots__ = ("intact", "lane_types", "kinds", "vehicles", "lanes", "clean")
 
     def __init__(self) -> None:
         self.intact = _stock_intact()
         self.lane_types = _known_lane_types() if self.intact else frozenset()
-        self.kinds: dict = {}  # class -> _Kind, this frame
+        self.kinds: dict = {}  # class -> _Kind
+        self.vehicles: dict = {}  # id(vehicle) -> _Vehicle
+        self.lanes: dict = {}  # id(network) -> (network, compiled._act_lanes' answer)
+        self.clean = True
 
     def kind(self, cls: type) -> _Kind:
         kind = self.kinds.get(cls)
         if kind is None:
             kind = self.kinds[cls] = _kind_of(cls) if self.intact else _NO_KIND
         return kind
+
+    def vehicle(self, v) -> _Vehicle:
+        entry = self.vehicles.get(id(v))
+        if entry is None or entry.vehicle is not v:
+            entry = self.vehicles[id(v)] = _Vehicle(v, self.kind(type(v)))
+        return entry
+
+    def forget(self) -> None:
+        """Code fastsim does not drive ran (a stock act() or step(), an unknown prediction or collision): it
+        may have changed a vehicle's dictionary, or a class."""
+        self.vehicles.clear()
+        self.lanes.clear()
+        self.clean = False
 
 
 def _stock_collisions(obj) -> bool:

@@ -165,6 +165,8 @@ class FastRegulatedRoad(RegulatedRoad, FastRoad):
             times = np.arange(step, horizon, step)
             prediction = _predict_constant_speed(vehicle, times, self._fastsim_lane_types)
             if prediction is None:
+                if type(vehicle).predict_trajectory_constant_speed not in _PURE_PREDICTIONS:
+                    self._other_code_runs()  # a prediction of its own
                 prediction = vehicle.predict_trajectory_constant_speed(times)
             positions, headings = prediction
             cache[key] = positions, headings, np.array(positions, dtype=float).reshape(-1, 2)

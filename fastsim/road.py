@@ -15,6 +15,7 @@ in the stock pair order (it mutates state, so order matters).
 
 from __future__ import annotations
 
+import contextlib
 import math
 
 import numpy as np
@@ -156,12 +157,15 @@ class FastRoad(Road):
     _fastsim_frame: _Frame | None = None  # set only while act() runs
 
     def act(self) -> None:
-        checks = _Checks()
+        checks = self._checks()
         frame = self._fastsim_frame = self._frame(checks)  # built now: nothing moves until step()
         try:
             if not frame.intact:
+                checks.forget()
                 super().act()  # something fastsim relies on was replaced: the stock loop
                 return
+            if not frame.fast_neighbours:
+                checks.forget()  # the vehicles' copies ask the stock (or a subclass's) neighbour_vehicles
             compilable, batchable = compiled._acts_compilable(self.vehicles), batched._acts_batchable(self.vehicles)
             acts = [frame.act_of(vehicle) for vehicle in self.vehicles] if compilable or batchable else ()
             if acts and None not in acts and compilable and compiled._compiled_acts(self, frame, acts):
@@ -178,16 +182,44 @@ class FastRoad(Road):
                 batched._batched_idm_acts(lateral_done, frame)
             else:
                 # Road.act: every vehicle decides, in order (act_of again for each: a stock act() may
-                # change what the next vehicle's check finds).
+                # change what the next vehicle's check finds, so it forgets the checks of vehicles).
                 for vehicle in self.vehicles:
                     act = frame.act_of(vehicle)
                     if act is None:
+                        checks.forget()
                         vehicle.act()
                     else:
                         act(vehicle, frame)
         finally:
             self._fastsim_frame = None  # queries outside act() get the stock scan
         self._fastsim_checks = checks  # for the step() of this frame
+
+    def _checks(self) -> _Checks:
+        """The checks for this frame's act(): inside checked_once those of the frame before while clean,
+        else new ones."""
+        scope = self.__dict__.get("_fastsim_scope")
+        if scope is None:
+            return _Checks()
+        if scope[0] is None or not scope[0].clean:
+            scope[0] = _Checks()
+        return scope[0]
+
+    def _other_code_runs(self) -> None:
+        """forget() this frame's checks (and those checked_once shares): code fastsim does not drive runs."""
+        for checks in (self.__dict__.get("_fastsim_checks"), (self.__dict__.get("_fastsim_scope") or [None])[0]):
+            if checks is not None:
+                checks.forget()
+
+    @contextlib.contextmanager
+    def checked_once(self):
+        """The frames run inside share one _Checks while only code fastsim knows runs in them: highway-env's
+        classes and each vehicle's dictionary are checked at the first frame, not at every one. For a loop of
+        frames with nothing between them but what fastsim drives (fastsim.frames_checked_once says which)."""
+        self._fastsim_scope = [None]
+        try:
+            yield
+        finally:
+            self.__dict__.pop("_fastsim_scope", None)
 
     def _frame(self, checks: _Checks, snapshot: bool = True) -> _Frame:
         """This frame's _Frame; it answers neighbour_vehicles unless a subclass replaced FastRoad's."""
@@ -206,9 +238,11 @@ class FastRoad(Road):
         network = self.network
         if isinstance(network, FastRoadNetwork):
             _memo_of(network).clear()  # the positions are about to change; step() fills it again
-        checks = self.__dict__.pop("_fastsim_checks", None) or _Checks()
+        checks = self.__dict__.pop("_fastsim_checks", None) or self._checks()
         frame = self._frame(checks, snapshot=False)
         closest = frame.fast_closest
+        if not (frame.intact and closest):
+            checks.forget()  # the stock step, or a subclass's closest-lane search
         batchable = frame.intact and batched._steps_batchable(self.vehicles)
         compilable = frame.intact and compiled._steps_compilable(self.vehicles)
         hows = [frame.step_of(vehicle, dt) for vehicle in self.vehicles] if batchable or compilable else ()
@@ -220,6 +254,8 @@ class FastRoad(Road):
         vehicles, everything = self.vehicles, self.vehicles + self.objects
         if vehicles and len(everything) >= 2 and not (compilable and compiled._compiled_collisions(self, dt, checks, states)):
             _collisions(vehicles, everything, dt, checks if frame.intact else None)
+            if not all(_stock_collisions(o) and checks.kind(type(o)).polygon for o in everything):
+                checks.forget()  # a handle_collisions, _is_colliding or polygon of its own may have run
 
     def _step_one_by_one(self, dt: float, frame: _Frame, closest: bool) -> None:
         for vehicle in self.vehicles:
@@ -227,6 +263,7 @@ class FastRoad(Road):
             if how:
                 copies._vehicle_step(vehicle, dt, frame, how == 2, closest)
             else:
+                frame.checks.forget()
                 vehicle.step(dt)
 
     def __getstate__(self):
