@@ -813,6 +813,25 @@ def test_scene_collision_distance():
     assert any(crashed) and not all(crashed)
 
 
+def test_a_collisions_impact_steps_on_the_copy_inside_a_compiled_frame(monkeypatch):
+    """A car with an impact to apply (the frame after two cars touch) steps on copies._vehicle_step while the
+    frame's other cars step in the motion kernel: no frame falls back to stepping vehicle by vehicle, and
+    every frame is stock highway-env's."""
+    if not (fastsim.kernels.KERNELS and fastsim.kernels._KERNELS_EXACT):
+        pytest.skip("the compiled frames are off on this machine")
+    calls = collections.Counter()
+    monkeypatch.setattr(fastsim.copies, "_vehicle_step", counting(calls, "copy", fastsim.copies._vehicle_step))
+    monkeypatch.setattr(fastsim.road.FastRoad, "_step_one_by_one",
+                        lambda *args: pytest.fail("a frame stepped vehicle by vehicle"))
+
+    def vehicles_only():
+        road = collision_scene()
+        road.objects.clear()  # (the compiled collisions take roads of vehicles only)
+        return road
+    stock, fast = run_scene(vehicles_only, frames=10)
+    assert any(v.crashed for v in stock.vehicles) and calls["copy"] > 0
+
+
 # --------------------------------------------------------------------------------------------------
 # Closest lane and road rules, query by query
 # --------------------------------------------------------------------------------------------------
@@ -4827,8 +4846,8 @@ def test_motion_lanes_refuse_what_the_kernel_cannot_compute():
 def test_act_lanes_follow_the_lanes_attributes():
     """_act_lanes' table for _k_idm_acts: each lane's side lanes on its own road segment and the segment
     itself (the roundabout's two-lane ring), and the width, speed limit, forbidden flag and
-    VEHICLE_LENGTH as they are now: a value replaced since the last frame is the one it reads, and a
-    value the kernel cannot compute with exactly gives None."""
+    VEHICLE_LENGTH as they are at the frame's checks (once per policy step inside env.step): a value replaced
+    since is the one the next checks read, and a value the kernel cannot compute with exactly gives None."""
     env = envs.make_env("roundabout", seed=0)
     network = env.unwrapped.road.network
     frame = env.unwrapped.road._frame(fastsim.known._Checks(), snapshot=False)
@@ -4844,10 +4863,12 @@ def test_act_lanes_follow_the_lanes_attributes():
     assert any(rows[:, fastsim.kernels.L_LEFT] >= 0)  # (the ring has two lanes)
     lane = lanes[5]
     lane.width, lane.speed_limit, lane.forbidden = 3.25, 7.5, True
-    _, _, rows, _ = fastsim.compiled._act_lanes(network, frame)
+    assert fastsim.compiled._act_lanes(network, frame)[2] is rows  # read once per _Checks (fastsim/steps.py)
+    next_frame = lambda: env.unwrapped.road._frame(fastsim.known._Checks(), snapshot=False)
+    _, _, rows, _ = fastsim.compiled._act_lanes(network, next_frame())
     assert (rows[5, fastsim.kernels.L_WIDTH], rows[5, fastsim.kernels.L_LIMIT], rows[5, fastsim.kernels.L_FORBIDDEN]) == (3.25, 7.5, 1.0)
     lane.speed_limit = np.float32(7.5)  # float32 arithmetic: not the kernel's
-    assert fastsim.compiled._act_lanes(network, frame) is None
+    assert fastsim.compiled._act_lanes(network, next_frame()) is None
 
 
 @pytest.mark.parametrize("name", ["roundabout", "intersection"])

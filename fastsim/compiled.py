@@ -104,7 +104,7 @@ def _act_lanes(network, frame: _Frame):
 
 
 def _read_act_lanes(network, frame: _Frame):
-    """_act_lanes, read now."""
+    """_act_lanes, read from the network and its lanes now."""
     if type(network).side_lanes is not RoadNetwork.side_lanes:
         return None
     motion = _motion_lanes(network, frame.lane_types)
@@ -297,7 +297,8 @@ def _steps_compilable(vehicles: list) -> bool:
 
 def _compiled_steps(road, hows: list, dt, frame: _Frame) -> list | None:
     """_batched_steps with the bicycle model and the closest lanes compiled (kernels._k_motion): the vehicles'
-    new (x, y, heading, speed) as floats; None, with nothing changed, where the frame does not qualify."""
+    new (x, y, heading, speed) as floats; None, with nothing changed, where the frame does not qualify. A
+    vehicle with a collision's impact to apply steps on its copy (copies._vehicle_step)."""
     vehicles = road.vehicles
     if not (kernels.KERNELS and kernels._KERNELS_EXACT and frame.fast_closest) or road.record_history:
         return None
@@ -308,7 +309,7 @@ def _compiled_steps(road, hows: list, dt, frame: _Frame) -> list | None:
     indexes, lane_objects, lane_table, _ = lanes
     motion, clipped = [], []
     for v in vehicles:
-        if v.impact is not None or v.road is not road:
+        if v.road is not road:
             return None
         steering, acceleration = batched._clipped_action(v)  # stored below, in the stock order
         clipped.append((steering, acceleration))
@@ -324,8 +325,15 @@ def _compiled_steps(road, hows: list, dt, frame: _Frame) -> list | None:
     if not libm and not kernels._closest_lanes(lane_table, out, closest):
         return None
     states = out.tolist()
-    for v, how, (steering, acceleration), (x, y, heading, speed), lane in zip(
-            vehicles, hows, clipped, states, closest.tolist()):
+    for k, (v, how, (steering, acceleration), (x, y, heading, speed), lane) in enumerate(zip(
+            vehicles, hows, clipped, states, closest.tolist())):
+        if v.impact is not None:
+            # A collision's impact, added after the motion and before the closest lane: this vehicle's step
+            # runs on the copy (each vehicle's step reads only its own state, so the order does not matter).
+            copies._vehicle_step(v, dt, frame, how == 2, True)
+            x, y = v.position.tolist()
+            states[k] = [x, y, float(v.heading), float(v.speed)]
+            continue
         if how == 2:
             v.timer += dt  # IDMVehicle.step
         action = v.action

@@ -9,8 +9,9 @@ Vehicle.step) whose position is a float64 array of shape (2,). A class outside h
 customise attribute access, truth value, equality or hashing, nor define data descriptors (examined once
 per class). Every frame first checks that highway-env's classes, utils and Road still hold the functions
 of import time, and each class outside highway-env that its methods and constants are unchanged, so a
-monkeypatched method gets the stock path from the next frame on. Anything else, and any lane, road or
-network class fastsim does not know, gets highway-env's own code.
+monkeypatched method gets the stock path from the next frame on. (The frames of one policy step share
+these checks, made at its first frame, while only code fastsim drives runs between them: steps.py.)
+Anything else, and any lane, road or network class fastsim does not know, gets highway-env's own code.
 
 A class outside highway-env with its own variant of the controllers (envs.py's NineActionVehicle) may
 register an exact copy of its act() built from copies.py's copies (register_act). The copy runs only
