@@ -5220,7 +5220,8 @@ def test_the_comparison_names_the_runs_whose_test_is_a_fixed_policys_episode_for
         ("intersection", "ego_attention", 1), ("roundabout", "lffds", 1)]
     assert comparison.fixed_policy_sentence(found) == (
         "Runs whose test is a fixed policy's, episode for episode (`bench/results/floors_by_seed.json`, "
-        "checked on intersection, roundabout): intersection Ego-attention seed 1 (keep lane, always faster); "
+        "checked on intersection (seed 1), roundabout (seed 1)): intersection Ego-attention seed 1 (keep lane, "
+        "always faster); "
         "roundabout at the paper's settings LFFDS seed 1 (stop and wait).")
     assert comparison.fixed_policy_runs(cells, tmp_path / "none.json") == {}
     # a row counts at its own episode length: these 11 s roundabout rows say nothing of 20 s runs
@@ -5228,6 +5229,9 @@ def test_the_comparison_names_the_runs_whose_test_is_a_fixed_policys_episode_for
                                                                                     "roundabout": 20})
     assert [r["env"] for r in twenty["runs"]] == ["intersection"] and twenty["checked"] == ["intersection"]
     assert comparison.fixed_policy_sentence({"checked": ["highway"], "runs": []}).endswith("checked on highway): none.")
+    assert comparison.fixed_policy_sentence({"checked": ["highway", "roundabout"], "runs": [],
+                                             "seeds": {"highway": [0, 1, 2], "roundabout": [0, 3]}}).endswith(
+        "checked on highway (seeds 0-2), roundabout (seeds 0, 3)): none.")
     # a digest tells one changed bit
     episodes = {"velocity": [8.7, 8.8], "return": [1.0, 2.0], "length": [10, 12], "early_termination": [True, False]}
     nudged = {**episodes, "velocity": [8.7, float(np.nextafter(8.8, 9.0))]}

@@ -446,8 +446,8 @@ FLOORS_BY_SEED = ROOT / "bench" / "results" / "floors_by_seed.json"
 
 def fixed_policy_runs(cells: dict, path: Path = FLOORS_BY_SEED, durations: dict = TABLES_DURATIONS) -> dict:
     """The comparison's runs whose test episodes are, episode for episode, a fixed policy's on the same
-    test seeds (bench/floors.py --by-seed): {"checked": scenarios the file covers, "runs": [{group, env,
-    model, seed, policies}]}; {} without the file. Such a run learned nothing a fixed policy does not do.
+    test seeds (bench/floors.py --by-seed): {"checked": scenarios the file covers, "seeds": {scenario: the
+    training seeds its rows cover}, "runs": [{group, env, model, seed, policies}]}; {} without the file. Such a run learned nothing a fixed policy does not do.
     durations: the cells' episode lengths per scenario; a row counts at its own (floors.row_duration)."""
     try:
         rows = json.loads(Path(path).read_text())["rows"]
@@ -469,7 +469,8 @@ def fixed_policy_runs(cells: dict, path: Path = FLOORS_BY_SEED, durations: dict 
             if policies:
                 found.append({"group": group, "env": env, "model": model, "seed": test["train_seed"],
                               "policies": policies})
-    return {"checked": sorted({r["env"] for r in rows}), "runs": found}
+    seeds = {env: sorted({r["train_seed"] for r in rows if r["env"] == env}) for env in sorted({r["env"] for r in rows})}
+    return {"checked": sorted(seeds), "seeds": seeds, "runs": found}
 
 
 def fixed_policy_sentence(found: dict) -> str:
@@ -479,8 +480,19 @@ def fixed_policy_sentence(found: dict) -> str:
     named = []
     for where in dict.fromkeys(_where(run) for run in found["runs"]):
         named.append(f"{where} " + _fixed_runs_named([run for run in found["runs"] if _where(run) == where]))
+    seeds = found.get("seeds", {})
+    checked = [env + (f" ({_seeds_named(seeds[env])})" if seeds.get(env) else "") for env in found["checked"]]
     return (f"Runs whose test is a fixed policy's, episode for episode (`bench/results/floors_by_seed.json`, "
-            f"checked on {', '.join(found['checked'])}): " + ("; ".join(named) if named else "none") + ".")
+            f"checked on {', '.join(checked)}): " + ("; ".join(named) if named else "none") + ".")
+
+
+def _seeds_named(seeds: list) -> str:
+    """"seeds 0-2", "seeds 0, 3", "seed 1": the training seeds a scenario's rows cover."""
+    if len(seeds) == 1:
+        return f"seed {seeds[0]}"
+    if seeds == list(range(seeds[0], seeds[-1] + 1)):
+        return f"seeds {seeds[0]}-{seeds[-1]}"
+    return "seeds " + ", ".join(map(str, seeds))
 
 
 def _where(run: dict) -> str:
