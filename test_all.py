@@ -4058,6 +4058,46 @@ class MeddlingClass(IDMVehicle):
             cls.acceleration = _harder_acceleration
 
 
+def _meddle_once(vehicle) -> None:
+    """At the road's first call: the other IDM vehicles of the road get an acceleration() of their own."""
+    if not getattr(vehicle.road, "meddled", False):
+        vehicle.road.meddled = True
+        for v in _others(vehicle):
+            v.acceleration = functools.partial(_harder_acceleration, v)
+
+
+def _meddling_front_distance(vehicle, other):
+    _meddle_once(vehicle)
+    return RoadObject.front_distance_to(vehicle, other)
+
+
+def _meddling_prediction(vehicle, times):
+    _meddle_once(vehicle)
+    return ControlledVehicle.predict_trajectory_constant_speed(vehicle, times)
+
+
+@pytest.mark.parametrize("name, method", [("front_distance_to", _meddling_front_distance),
+                                          ("predict_trajectory_constant_speed", _meddling_prediction)])
+def test_code_the_road_rules_call_makes_the_frames_after_them_check_again(name, method):
+    """The intersection's road rules call each vehicle's predict_trajectory_constant_speed and, in
+    respect_priorities, front_distance_to: one of a vehicle class's own runs in the middle of a policy step
+    (here it gives the others their own acceleration()); the frames after it are checked again, exactly as
+    on stock highway-env."""
+    stock = envs.make_env("intersection", seed=1, accelerate=False)
+    fast = envs.make_env("intersection", seed=1)
+    for e in (stock, fast):
+        e.reset(seed=1)
+        own = type("Own", (envs.IntersectionIDMVehicle,), {name: method})
+        for v in e.unwrapped.road.vehicles:
+            if type(v) is envs.IntersectionIDMVehicle:
+                v.__class__ = own
+    for t in range(6):
+        out_stock, out_fast = stock.step(1), fast.step(1)
+        assert_same(strict(out_stock), strict(out_fast), f"step {t}")
+        assert_same(env_strict(stock), env_strict(fast), f"step {t} state")
+    assert fast.unwrapped.road.meddled and stock.unwrapped.road.meddled
+
+
 @pytest.mark.parametrize("meddler", [MeddlingAct, MeddlingStep, MeddlingClass])
 def test_code_fastsim_does_not_drive_makes_the_frames_after_it_check_again(meddler):
     """A vehicle whose own act() or step() gives the others methods of their own, or their class one, in the

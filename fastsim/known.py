@@ -348,8 +348,8 @@ class _Checks:
         return entry
 
     def forget(self) -> None:
-        """Code fastsim does not drive ran (a stock act() or step(), an unknown prediction or collision): it
-        may have changed a vehicle's dictionary, or a class."""
+        """Code fastsim does not drive ran (a stock act() or step(), a vehicle's own collision code, prediction
+        or front_distance_to): it may have changed a vehicle's dictionary, or a class."""
         self.vehicles.clear()
         self.lanes.clear()
         self.clean = False

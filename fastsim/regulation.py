@@ -19,6 +19,7 @@ from highway_env.road.regulation import RegulatedRoad
 from highway_env.road.road import RoadNetwork
 from highway_env.vehicle.controller import ControlledVehicle
 from highway_env.vehicle.kinematics import Vehicle
+from highway_env.vehicle.objects import RoadObject
 
 from . import compiled, kernels
 from .known import _stock_intact
@@ -27,6 +28,7 @@ from .network import FastRoadNetwork
 from .road import FastRoad
 
 
+_STOCK_FRONT_DISTANCE = RoadObject.front_distance_to  # what RegulatedRoad.respect_priorities calls
 _PURE_PREDICTIONS = (ControlledVehicle.predict_trajectory_constant_speed,
                      Vehicle.predict_trajectory_constant_speed)
 
@@ -151,6 +153,9 @@ class FastRegulatedRoad(RegulatedRoad, FastRoad):
         # speed, heading, lane, route, steering), so one prediction per vehicle serves every pair.
         self._fastsim_predictions = {}
         self._fastsim_lane_types = _known_lane_types() if _stock_intact() else frozenset()
+        if not all(type(v).front_distance_to is _STOCK_FRONT_DISTANCE and "front_distance_to" not in vars(v)
+                   for v in self.vehicles):
+            self._other_code_runs()  # respect_priorities calls a front_distance_to of a vehicle's own
         try:
             super().enforce_road_rules()
         finally:
@@ -165,7 +170,8 @@ class FastRegulatedRoad(RegulatedRoad, FastRoad):
             times = np.arange(step, horizon, step)
             prediction = _predict_constant_speed(vehicle, times, self._fastsim_lane_types)
             if prediction is None:
-                if type(vehicle).predict_trajectory_constant_speed not in _PURE_PREDICTIONS:
+                if (type(vehicle).predict_trajectory_constant_speed not in _PURE_PREDICTIONS
+                        or "predict_trajectory_constant_speed" in vars(vehicle)):
                     self._other_code_runs()  # a prediction of its own
                 prediction = vehicle.predict_trajectory_constant_speed(times)
             positions, headings = prediction

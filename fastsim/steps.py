@@ -6,8 +6,8 @@ and of the intersection's warm-up in `IntersectionEnv._make_vehicles` nothing ru
 `road.step()`: the ego's `act(action)` comes before the first frame (steps aligned), rendering needs a
 viewer, and the vehicles spawned before or after the warm-up are checked at their first frame. So inside
 such a loop the frames may share one `_Checks` (`FastRoad.checked_once`), made at the first frame. Code
-that fastsim does not drive (a stock act() or step(), a collision method or prediction of a vehicle's
-own) makes the next frame check everything again (`_Checks.forget`). An edit to a class therefore still
+that fastsim does not drive (a stock act() or step(), a collision method, prediction or front_distance_to
+of a vehicle's own) makes the next frame check everything again (`_Checks.forget`). An edit to a class therefore still
 takes effect from the next policy step, or the next frame after such code.
 
 `frames_checked_once(env, loop)` gives the context for one call of `loop`, a bound method of the env that
