@@ -4852,6 +4852,40 @@ def test_lane_kernels_equal_the_lane_methods():
                     assert got == np.float64(lane.heading_at(longitudinal)).tobytes(), (lane, longitudinal)
 
 
+def test_the_closest_lanes_kernel_picks_the_stock_lane():
+    """kernels._k_closest_lanes, with the kernel's own arctan2 (libm, where exact) and with numpy's, against
+    the stock scan of distance_with_heading (the first lane of the smallest), on the networks of the three
+    scenarios and on lane lists where the same distance comes twice (a circular lane before and after a
+    straight one, a straight one before and after a circular one): the ties go to the lane first in order."""
+    networks = [envs.make_env(name, seed=0, accelerate=False).unwrapped.road.network.lanes_list()
+                for name in ("intersection", "roundabout", "highway")]
+    arc, straight = CircularLane([0.0, 0.0], 10.0, 0.0, 1.5), StraightLane([-5.0, 10.0], [5.0, 10.0])
+    twins = [[CircularLane([0.0, 0.0], 10.0, 0.0, 1.5), straight, arc, StraightLane([-30.0, 0.0], [-20.0, 0.0])],
+             [StraightLane([-5.0, 10.0], [5.0, 10.0]), arc, straight, CircularLane([0.0, 0.0], 12.0, 1.0, 3.0)]]
+    rng = np.random.default_rng(21)
+    for lanes in networks + twins:
+        table = np.array([fastsim.compiled._motion_row(lane, fastsim.lanes._LANE_KINDS[type(lane)], float(lane.length))
+                          for lane in lanes])
+        points = [rng.uniform(-150, 150, 2) for _ in range(200)]
+        for lane in lanes[:40]:
+            for longitudinal in (0.0, lane.length / 2, lane.length + 3.0, -4.0):
+                points += [lane.position(longitudinal, lateral) for lateral in (0.0, 1.5, -6.0)]
+        points += [np.array(p) for p in ([0.0, 0.0], [-0.0, 0.0], [0.0, 10.0], [7.0, 7.0])]
+        headings = rng.uniform(-4, 4, len(points))
+        headings[::3] = 0.0
+        states = np.zeros((len(points), 4))
+        states[:, :2], states[:, 2] = points, headings
+        want = [min(range(len(lanes)), key=lambda k: lanes[k].distance_with_heading(p, h))
+                for p, h in zip(points, headings)]
+        for libm in {False, fastsim.kernels._LIBM_EXACT}:
+            closest = np.full(len(points), -1, np.int64)
+            if libm:
+                assert fastsim.kernels._k_closest_lanes(table, states, states, states, states, closest, True)
+            else:
+                assert fastsim.kernels._closest_lanes(table, states, closest)
+            assert closest.tolist() == want, libm
+
+
 def test_motion_lanes_refuse_what_the_kernel_cannot_compute():
     """_motion_lanes takes a network of known lanes only: an instance's own lane method, an unknown lane
     class, a lane class whose method was replaced since, or a NaN in the geometry gives None."""
