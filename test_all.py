@@ -5422,6 +5422,41 @@ def test_table_three_reads_the_20_second_grid_in_place_of_the_tables_grids_11_se
         comparison.results(tables, budget, twenty)
 
 
+def test_the_roundabouts_own_best_is_a_table_beside_table_iii_and_judges_no_claim(tmp_path):
+    """On the roundabout each network's own best (bench/own_best.py, the same candidates) is a check: a table
+    of its own after Table III, named a check, while Table III and the roundabout's claims keep the paper's
+    settings, the same verdicts with or without it."""
+    tables, twenty, out = tmp_path / "tables", tmp_path / "tables_20s", tmp_path / "own_best"
+    for model in grid.MODELS:  # Table III: the paper's settings, 5 seeds
+        for seed in range(5):
+            spec = grid.RunSpec("roundabout", model, seed=seed)
+            _fake_tested_run(twenty, spec, velocity=9.0 + seed / 10, crashes=seed, eval_returns=(10.0, 10.0))
+            (twenty / "runs" / spec.name / "args.json").write_text(json.dumps(
+                {"env": "roundabout", "model": model, "duration": 20, "preset": "paper", "seed": seed}))
+        for preset in ("short-horizon", "highway"):  # DeepSet's best: short-horizon, where it is fast
+            best = model == "deepset" and preset == "short-horizon"
+            _fake_tested_run(own_best.candidate_dir(out, "roundabout", preset, tables, twenty),
+                             grid.RunSpec("roundabout", model, seed=0), velocity=12.0 if best else 5.0, crashes=0,
+                             eval_returns=(20.0, 20.0) if best else (5.0, 5.0))
+    for seed in (1, 2, 3, 4):
+        _fake_tested_run(own_best.seed_folder(out, "roundabout", "short-horizon", seed, tables, twenty),
+                         grid.RunSpec("roundabout", "deepset", seed=seed), velocity=12.0, crashes=0,
+                         eval_returns=(20.0, 20.0))
+    budget = grid.BUDGETS["tables"]
+    found = comparison.results(tables, budget, twenty, own_best_dir=out)
+    assert found["chosen"]["roundabout"] == {"deepset": "short-horizon", "lffds": "paper", "ego_attention": "paper",
+                                             "decision_perceiver": "paper"}
+    title = ("**roundabout, each network at its own best setting (chosen on evaluation episodes; a check: Table III "
+             "and its claims keep the paper's settings)**")
+    assert found["table"].index("**roundabout, the paper's settings**") < found["table"].index(title)
+    assert "| DeepSet (`short-horizon`) | 5 | **12.00** ± 0.00 |" in found["table"]
+    assert found["numbers"]["main/roundabout"]["deepset"]["velocity"]["mean"] == pytest.approx(9.2)
+    without = comparison.results(tables, budget, twenty)
+    assert title not in without["table"]
+    roundabout = [c for c in found["claims"] if c["scenario"] == "roundabout"]
+    assert roundabout and roundabout == [c for c in without["claims"] if c["scenario"] == "roundabout"]
+
+
 def test_the_highway_claims_are_judged_on_each_networks_own_best_rows_beside_the_shared_presets(tmp_path):
     """With bench/own_best.py's runs, Table I gets a row per network at the setting its evaluation returns
     chose (named in the row), beside the shared preset's table, and the highway claims are judged on those

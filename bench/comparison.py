@@ -233,11 +233,12 @@ def mean_training_curve(run_dirs: list[Path]) -> tuple[np.ndarray, np.ndarray, n
 
 def comparison_tables(cells: dict, durations: dict = TABLES_DURATIONS, chosen: dict | None = None) -> tuple[str, dict]:
     """One table per (group, scenario): the shared preset's ("main"), each network at its own best
-    ("own-best", its setting named in the row: chosen[scenario][model]), the roundabout at the paper's
-    settings; the numbers behind them by "group/scenario"."""
+    ("own-best", its setting named in the row: chosen[scenario][model]; on the roundabout a check beside
+    Table III), the roundabout at the paper's settings; the numbers behind them by "group/scenario"."""
     lines, numbers = [], {}
     for group, scenario in [("main", "highway"), ("own-best", "highway"), ("main", "intersection"),
-                            ("own-best", "intersection"), ("main", "roundabout"), ("paper-settings", "roundabout")]:
+                            ("own-best", "intersection"), ("main", "roundabout"), ("paper-settings", "roundabout"),
+                            ("own-best", "roundabout")]:
         rows = {model: cell_numbers(cells[(group, scenario, model)]) for model in MODELS
                 if (group, scenario, model) in cells}
         if not rows:
@@ -247,9 +248,11 @@ def comparison_tables(cells: dict, durations: dict = TABLES_DURATIONS, chosen: d
         if group == "main" and scenario != "roundabout" and any(("own-best", scenario, m) in cells for m in MODELS):
             title += ", every network at the shared preset (DecisionPerceiver's)"
         if group == "own-best":
-            title += ", each network at its own best setting (chosen on evaluation episodes; the claims' rows)"
+            title += (", each network at its own best setting (chosen on evaluation episodes; "
+                      + ("a check: Table III and its claims keep the paper's settings)" if scenario == "roundabout"
+                         else "the claims' rows)"))
         title += duration_note(scenario, durations)
-        if scenario == "roundabout" and durations[scenario] == envs.DURATION[scenario]:
+        if group == "main" and scenario == "roundabout" and durations[scenario] == envs.DURATION[scenario]:
             title += ", the paper's settings"  # the 20 s grid's main runs
         lines += [f"**{title}**", "",
                   "| Model | seeds | " + " | ".join(f"{label} | paper" for _, label, *_ in METRICS) + " |",
