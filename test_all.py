@@ -5964,10 +5964,10 @@ def test_the_readme_status_bullets_quote_the_complete_cells():
     found = json.loads((ROOT / "bench" / "results" / "tables" / "comparison.json").read_text())
     seeds = {"highway": len(grid.BUDGETS["tables"].seeds), "intersection": len(grid.BUDGETS["tables"].seeds),
              "roundabout": len(comparison.ROUNDABOUT_SEEDS)}  # Table III: the 20 s grid's 5 seeds
-    bullets = {m.group(1).lower(): (m.group(2), m.group(3)) for m in re.finditer(
-        r"^- (\w+)(?:, [^(]*)? \(complete(, each network at its own best)?\): (.*?)(?=^- |\Z)", status, re.M | re.S)}
-    assert {"highway", "intersection"} <= set(bullets)
-    for scenario, (own_best_cells, text) in bullets.items():
+    bullets = [(m.group(1).lower(), m.group(2), m.group(3)) for m in re.finditer(
+        r"^- (\w+)(?:, [^(]*)? \(complete(, each network at its own best)?\): (.*?)(?=^- |\Z)", status, re.M | re.S)]
+    assert {"highway", "intersection"} <= {scenario for scenario, _, _ in bullets}
+    for scenario, own_best_cells, text in bullets:
         cells = found[f"own-best/{scenario}" if own_best_cells else f"main/{scenario}"]
         expected = len(own_best.SEEDS) if own_best_cells else seeds[scenario]
         assert all(cell["seeds"] == expected for cell in cells.values()), f"{scenario} is not complete"
