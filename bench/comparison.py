@@ -595,7 +595,9 @@ def readme_block(found: dict, budget: grid.Budget, figures: dict[str, str]) -> s
                              "claim comparing networks is judged on the interval of each difference of seed means "
                              "(Welch's t over the training seeds): confirmed where it excludes 0 in the paper's "
                              "direction, contradicted where it excludes 0 the other way, inconclusive where it "
-                             "holds 0.", 100), "", README_END]
+                             "holds 0; not testable at this budget where it needs steps, traffic or episodes the "
+                             "runs lack, not testable yet where runs it needs are still to come (each says which).",
+                             100), "", README_END]
     return "\n".join(lines)
 
 
