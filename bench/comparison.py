@@ -231,6 +231,9 @@ def mean_training_curve(run_dirs: list[Path]) -> tuple[np.ndarray, np.ndarray, n
     return np.array(steps), values.mean(axis=0), seed_std(values, axis=0), len(curves)  # values: (seeds, updates)
 
 
+OWN_BEST_TITLE = "each network at its own best setting"
+
+
 def comparison_tables(cells: dict, durations: dict = TABLES_DURATIONS, chosen: dict | None = None) -> tuple[str, dict]:
     """One table per (group, scenario): the shared preset's ("main"), each network at its own best
     ("own-best", its setting named in the row: chosen[scenario][model]; on the roundabout a check beside
@@ -248,7 +251,7 @@ def comparison_tables(cells: dict, durations: dict = TABLES_DURATIONS, chosen: d
         if group == "main" and scenario != "roundabout" and any(("own-best", scenario, m) in cells for m in MODELS):
             title += ", every network at the shared preset (DecisionPerceiver's)"
         if group == "own-best":
-            title += (", each network at its own best setting (chosen on evaluation episodes; "
+            title += (f", {OWN_BEST_TITLE} (chosen on evaluation episodes; "
                       + ("a check: Table III and its claims keep the paper's settings)" if scenario == "roundabout"
                          else "the claims' rows)"))
         title += duration_note(scenario, durations)
@@ -450,7 +453,8 @@ FLOORS_BY_SEED = ROOT / "bench" / "results" / "floors_by_seed.json"
 def fixed_policy_runs(cells: dict, path: Path = FLOORS_BY_SEED, durations: dict = TABLES_DURATIONS) -> dict:
     """The comparison's runs whose test episodes are, episode for episode, a fixed policy's on the same
     test seeds (bench/floors.py --by-seed): {"checked": scenarios the file covers, "seeds": {scenario: the
-    training seeds its rows cover}, "runs": [{group, env, model, seed, policies}]}; {} without the file. Such a run learned nothing a fixed policy does not do.
+    training seeds its rows cover}, "runs": [{group, env, model, seed, policies}]}; {} without the file. Such a
+    run learned nothing a fixed policy does not do.
     durations: the cells' episode lengths per scenario; a row counts at its own (floors.row_duration)."""
     try:
         rows = json.loads(Path(path).read_text())["rows"]
@@ -572,7 +576,14 @@ def readme_block(found: dict, budget: grid.Budget, figures: dict[str, str]) -> s
              f"beside it. " + floors_sentence(durations=found["durations"]) + " " + fixed_policy_sentence(found["fixed"]))
     intro += " " + own_best_sentence(found.get("chosen", {}), found["cells"], budget) + " " + \
         training_times_sentence(found["times"])
+    check = f"**roundabout, {OWN_BEST_TITLE}"
+    if check in table:  # the roundabout's own best, a check, is comparison_tables' last table: linked, not shown
+        table = table[:table.index(check)]
     lines = [README_BEGIN, "", *textwrap.wrap(intro, 100), "", (table or "No comparison run has finished yet.").strip(), ""]
+    if "own-best/roundabout" in found["numbers"] and "comparison.md" in figures:
+        lines += [*textwrap.wrap(f"The roundabout with each network at its own best, a check (Table III and its claims "
+                                 f"keep the paper's settings): [{figures['comparison.md']}]({figures['comparison.md']}).",
+                                 100), ""]
 
     def figure(name: str, caption: str) -> None:
         if name in figures:
@@ -628,7 +639,7 @@ def results(grid_dir: Path, budget: grid.Budget, roundabout_grid: Path | None = 
 def readme_figures(out: Path) -> dict[str, str]:
     """The figures and linked tables comparison.py wrote to OUT, by name, relative to the README (OUT inside
     the repository)."""
-    names = ("fig3_velocity.png", "fig5_actions.png", "scalability.png", "ablations.md", "claims.md")
+    names = ("fig3_velocity.png", "fig5_actions.png", "scalability.png", "ablations.md", "claims.md", "comparison.md")
     return {name: (out / name).resolve().relative_to(ROOT).as_posix() for name in names if (out / name).is_file()}
 
 
