@@ -5386,10 +5386,15 @@ def test_table_three_reads_the_20_second_grid_in_place_of_the_tables_grids_11_se
                                              "deepset": tmp_path / "not run"})
     assert list(long) == [("3e6", "roundabout", "decision_perceiver")]
     assert comparison.plot_fig3({**found["cells"], **long}, tmp_path / "fig3.png", found["durations"]).is_file()
-    # the 3e6 claims wait for every network's long run, then judge one run per network
-    assert [c["why"] for c in found["claims"] if "3e6" in c["claim"]] == [  # DecisionPerceiver's: the main command
-        "waiting for the tested 3e6-step runs of DeepSet, LFFDS, Ego-attention "
-        "(train.py's defaults on the roundabout, one seed, `--model` each)"]
+    # each 3e6 claim waits for the long runs of the networks it names, then judges one run per network
+    steady_claim = "Ego-attention and DecisionPerceiver reach a steady state at 1.5e6 steps"
+    constant_claim = "At the paper's settings DeepSet and LFFDS keep a nearly constant velocity through training"
+    top_claim = "DecisionPerceiver and Ego-attention reach the highest and second-highest velocities at 3e6 steps"
+    waits = "waiting for the tested 3e6-step runs of {} (train.py's defaults on the roundabout, one seed, `--model` each)"
+    claims_now = {c["claim"]: c for c in found["claims"]}  # DecisionPerceiver's long run: the main command
+    assert {claim: claims_now[claim]["why"] for claim in (steady_claim, constant_claim, top_claim)} == {
+        steady_claim: waits.format("Ego-attention"), constant_claim: waits.format("DeepSet, LFFDS"),
+        top_claim: waits.format("DeepSet, LFFDS, Ego-attention")}
     rng = np.random.default_rng(0)
     long = {}
     for model, test_velocity, trend in (("deepset", 9.0, 0.0), ("lffds", 9.0, 1.0), ("ego_attention", 9.8, 0.0),
@@ -5402,12 +5407,22 @@ def test_table_three_reads_the_20_second_grid_in_place_of_the_tables_grids_11_se
         (run_dir / "test.json").write_text(json.dumps({"per_episode": {
             "velocity": (test_velocity + rng.normal(0, 0.5, 500)).tolist()}}))
         long[("3e6", "roundabout", model)] = [run_dir]
-    judged = {c["claim"]: c for c in paper_claims.claims(found["numbers"], {**found["cells"], **long}, budget,
-                                                        None, found["durations"], found["seeds"])}
-    assert judged["Ego-attention and DecisionPerceiver reach a steady state at 1.5e6 steps"]["verdict"] == "confirmed"
-    constant = judged["At the paper's settings DeepSet and LFFDS keep a nearly constant velocity through training"]
+
+    def judge(long_runs):
+        return {c["claim"]: c for c in paper_claims.claims(found["numbers"], {**found["cells"], **long_runs}, budget,
+                                                          None, found["durations"], found["seeds"])}
+    # Ego-attention's run not yet tested (part-way: no test.json): the claim of DeepSet and LFFDS is judged
+    (tmp_path / "long" / "ego_attention" / "test.json").rename(tmp_path / "long" / "ego_attention" / "later.json")
+    judged = judge(long)
+    assert [judged[claim]["verdict"] for claim in (steady_claim, constant_claim, top_claim)] == [
+        "not testable yet", "contradicted", "not testable yet"]
+    assert judged[top_claim]["why"] == waits.format("Ego-attention")
+    (tmp_path / "long" / "ego_attention" / "later.json").rename(tmp_path / "long" / "ego_attention" / "test.json")
+    judged = judge(long)
+    assert judged[steady_claim]["verdict"] == "confirmed"
+    constant = judged[constant_claim]
     assert constant["verdict"] == "contradicted" and "velocity LFFDS, later − earlier evaluations: +1.49 m/s" in constant["ours"]
-    top = judged["DecisionPerceiver and Ego-attention reach the highest and second-highest velocities at 3e6 steps"]
+    top = judged[top_claim]
     assert top["verdict"] == "confirmed" and top["ours"].startswith("velocity DecisionPerceiver − DeepSet: +0.96 m/s")
     # the CLI finds the 20 s grid beside --grid (GRID_20s) by itself
     result = _run_script("bench/comparison.py", "--grid", tables, timeout=120)

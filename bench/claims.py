@@ -240,14 +240,16 @@ def claims(numbers: dict, cells: dict, budget: grid.Budget, fixed: dict | None =
 
     # -- the roundabout at the paper's 3e6 steps: the long runs, one seed each (Fig. 3's last panel), not the
     # 1e5 grid. One seed has no spread over seeds: these intervals are over one run's evaluations or test
-    # episodes, so they speak of that run, not of the network. They wait for every network's tested run.
+    # episodes, so they speak of that run, not of the network. A claim waits for the tested runs of the
+    # networks it names, and is judged once they are in.
     long = {key[2]: cells[key][0] for key in cells if key[0] == "3e6"}
-    long_missing = [_name(m) for m in grid.MODELS if m not in long or not (long[m] / "test.json").is_file()]
 
-    def long_claim(claim, paper, judge):
-        if long_missing:
+    def long_claim(claim, paper, models, judge):
+        missing = [_name(m) for m in grid.MODELS
+                   if m in models and (m not in long or not (long[m] / "test.json").is_file())]
+        if missing:
             rows_out.append(dict(scenario="roundabout", claim=claim, paper=paper, ours="", verdict="not testable yet",
-                                 why="waiting for the tested 3e6-step runs of " + ", ".join(long_missing)
+                                 why="waiting for the tested 3e6-step runs of " + ", ".join(missing)
                                      + " (train.py's defaults on the roundabout, one seed, `--model` each)"))
         else:
             ours, verdict, why = judge()
@@ -266,9 +268,9 @@ def claims(numbers: dict, cells: dict, budget: grid.Budget, fixed: dict | None =
                 f"steady where no change between the halves of the evaluations from {start:.1e} steps shows at "
                 f"95 % (Welch over one run's evaluations)")
     long_claim("Ego-attention and DecisionPerceiver reach a steady state at 1.5e6 steps", "Fig. 3",
-               lambda: steady([ego, dp], 1.5e6))
+               (ego, dp), lambda: steady([ego, dp], 1.5e6))
     long_claim("At the paper's settings DeepSet and LFFDS keep a nearly constant velocity through training",
-               "Fig. 3 (3e6 steps)", lambda: steady([ds, lf], 0))
+               "Fig. 3 (3e6 steps)", (ds, lf), lambda: steady([ds, lf], 0))
 
     def top_at_3e6():
         tests = {m: json.loads((long[m] / "test.json").read_text())["per_episode"]["velocity"] for m in grid.MODELS}
@@ -279,7 +281,7 @@ def claims(numbers: dict, cells: dict, budget: grid.Budget, fixed: dict | None =
                 "the 3e6-step runs' test episodes (Welch over episodes of one run per network)")
     long_claim("DecisionPerceiver and Ego-attention reach the highest and second-highest velocities at 3e6 steps",
                "Fig. 3. The paper contradicts itself: Table III has LFFDS fastest (10.07 against 9.95 and 9.33 m/s)",
-               top_at_3e6)
+               grid.MODELS, top_at_3e6)
 
     # -- the ablations, on the ablation scenario (§III-C)
     scenario = budget.ablation_scenario
