@@ -5244,6 +5244,28 @@ def _fake_tested_run(grid_dir: Path, spec, velocity: float, crashes: int, steps=
             "length_mean": 10.0, "wall_time_s": 60.0 * minutes * step / 101_376})
 
 
+def test_the_paper_budget_table_shows_each_tested_long_run_and_names_those_to_come(tmp_path):
+    """Each network's one run to the paper's budget: a tested run's row is its test mean ± the sample std over
+    its test episodes (ddof 1: one seed has no spread over seeds), with its setting and steps; a part-way run
+    (eval.csv, no test.json) and one not begun are named below, not shown as rows."""
+    tested, part_way = tmp_path / "tested", tmp_path / "part_way"
+    for run_dir in (tested, part_way):
+        run_dir.mkdir()
+        checkpoint.append_row(run_dir / "eval.csv", checkpoint.EVAL_FIELDS, {"global_step": 1_900_032, "velocity_mean": 9.0})
+    velocities = [8.0, 9.0, 10.0, 13.0]
+    (tested / "test.json").write_text(json.dumps({"global_step": 3_001_344, "episodes": 4, "per_episode": {
+        "velocity": velocities, "return": [18.0, 18.5, 19.0, 17.5], "early_termination": [False, True, False, False]}}))
+    (tested / "args.json").write_text(json.dumps({"env": "roundabout", "model": "deepset", "preset": "paper"}))
+    text, numbers = comparison.paper_budget_table({"roundabout": {"deepset": tested, "lffds": part_way}})
+    row = numbers["roundabout"]["deepset"]
+    assert row["velocity"]["mean"] == pytest.approx(10.0)
+    assert row["velocity"]["std"] == pytest.approx(np.sqrt(sum((v - 10.0) ** 2 for v in velocities) / 3))  # ddof 1
+    assert row["early_termination"]["mean"] == pytest.approx(25.0) and list(numbers["roundabout"]) == ["deepset"]
+    assert "| roundabout | DeepSet | `paper` | 3,001,344 | 4 | 10.00 ± 2.16 | 9.77 ± 3.06 | 18.25 ± 0.65 |" in text, text
+    assert text.rstrip().endswith("Still to come: roundabout LFFDS (part-way: 1,900,032 steps in its eval.csv); "
+                                  "roundabout Ego-attention (not begun); roundabout DecisionPerceiver (not begun)."), text
+
+
 def test_the_comparison_states_the_fixed_policies_for_scale_from_floors_json(tmp_path):
     """A network that learned only full throttle must be recognisable beside the tables: the README's
     results block quotes bench/floors.py's keep-lane and always-faster rows, from the file."""
@@ -5954,7 +5976,8 @@ def test_the_readme_shows_what_the_committed_runs_give(tmp_path):
     readme = (ROOT / "README.md").read_text()
     assert block in readme, "README.md's results block is stale: run python bench/comparison.py --readme"
     # the committed comparison.md is the same table (grid.py --report-only and comparison.py were rerun)
-    assert (grid_dir / "comparison.md").read_text() == found["table"] + "\n"
+    assert (grid_dir / "comparison.md").read_text() == comparison.comparison_md(found)
+    assert "DecisionPerceiver | `paper` | 3,001,344 | 500 |" in found["paper_budget"]  # the main command's test
     assert (grid_dir / "claims.md").read_text() == found["claims_md"] + "\n"  # the files the README links
     assert (grid_dir / "ablations.md").read_text() == found["ablations"] + "\n"
     assert comparison.replace_readme_block(readme, block) == readme

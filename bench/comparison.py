@@ -10,7 +10,8 @@ Reads every finished run of the `tables` budget (its test.json and eval.csv, no 
 writes to OUT (default: the grid folder):
   comparison.md     one table per scenario in the paper's layout: mean ± sample std (ddof 1) across seeds of each seed's
                     test mean, the best bold and the second underlined (ours ranked among ours), the
-                    paper's value beside each; the roundabout also at the paper's settings
+                    paper's value beside each; the roundabout also at the paper's settings; then each
+                    network's one run to the paper's budget (1e6 steps on highway-v0, 3e6 on the roundabout)
   comparison.json   the same numbers, the claims below, each scenario's training wall time, and the runs
                     whose test is, episode for episode, a fixed policy's (bench/floors.py --by-seed)
   fig3_velocity.png velocity of the periodic evaluations against training steps, the four networks on
@@ -288,6 +289,49 @@ def long_roundabout_cells(runs: dict = LONG_ROUNDABOUT_RUNS) -> dict:
 def long_highway_cells(runs: dict = LONG_HIGHWAY_RUNS) -> dict:
     """highway-v0's 1e6-step runs that exist, as ("1e6", "highway", model) cells (claims.py's 5e5-steps claim)."""
     return {("1e6", "highway", model): [run_dir] for model, run_dir in runs.items() if (run_dir / "eval.csv").is_file()}
+
+
+PAPER_BUDGET_TITLE = "each network at the paper's budget, one seed each"
+
+
+def paper_budget_table(runs: dict | None = None) -> tuple[str, dict]:
+    """The runs to the paper's budget (highway-v0 1e6 steps, LONG_HIGHWAY_RUNS; the roundabout 3e6,
+    LONG_ROUNDABOUT_RUNS), one seed per network: each tested run's test mean ± the sample std (ddof 1) over its
+    test episodes (one seed has no spread over seeds to show), the paper's value beside it; below, the networks
+    whose run is part-way (its eval.csv's last step) or not begun. runs: {scenario: {model: run_dir}}."""
+    runs = runs if runs is not None else {"highway": LONG_HIGHWAY_RUNS, "roundabout": LONG_ROUNDABOUT_RUNS}
+    lines = [f"**{PAPER_BUDGET_TITLE}** (the paper's tables' budget: 1e6 steps, 3e6 on the roundabout; "
+             "± is the sample std over the run's test episodes, not over seeds)", "",
+             "| Scenario | Model | setting | steps | test episodes | "
+             + " | ".join(f"{label} | paper" for _, label, *_ in METRICS) + " |",
+             "|---|---|---|---:|---:|" + "---:|---:|" * len(METRICS)]
+    numbers, waiting = {}, []
+    for scenario, by_model in runs.items():
+        for model in MODELS:
+            run_dir = by_model.get(model)
+            name = evaluate.MODEL_DISPLAY_NAMES[model]
+            if run_dir is None or not (run_dir / "test.json").is_file():
+                evaluations = checkpoint.read_rows(run_dir / "eval.csv") if run_dir and (run_dir / "eval.csv").is_file() else []
+                last = int(float(evaluations[-1]["global_step"])) if evaluations else None
+                waiting.append(f"{scenario} {name} (" + (f"part-way: {last:,} steps in its eval.csv" if last else "not begun")
+                               + ")")
+                continue
+            test = json.loads((run_dir / "test.json").read_text())
+            setting = json.loads((run_dir / "args.json").read_text()).get("preset") or "paper"
+            row, cells_text = {"steps": test["global_step"], "episodes": test["episodes"], "setting": setting}, []
+            for key, _, _, digits, paper_index in METRICS:
+                scale = 100.0 if key == "early_termination" else 1.0
+                values = np.array(test["per_episode"][key], dtype=float) * scale
+                row[key] = {"mean": float(values.mean()), "std": float(values.std(ddof=1))}
+                paper = PAPER[scenario][model]
+                ours = f"{row[key]['mean']:.{digits}f}" + ("" if key == "early_termination" else f" ± {row[key]['std']:.{digits}f}")
+                cells_text += [ours, f"{paper[paper_index]:.{digits}f} ± {paper[paper_index + 1]:.{digits}f}"]
+            numbers.setdefault(scenario, {})[model] = row
+            lines.append(f"| {scenario} | {name} | `{setting}` | {row['steps']:,} | {row['episodes']} | "
+                         + " | ".join(cells_text) + " |")
+    if waiting:
+        lines += ["", "Still to come: " + "; ".join(waiting) + "."]
+    return "\n".join(lines) + "\n", numbers
 
 
 def plot_fig3(cells: dict, path: Path, durations: dict = TABLES_DURATIONS) -> Path | None:
@@ -580,10 +624,16 @@ def readme_block(found: dict, budget: grid.Budget, figures: dict[str, str]) -> s
     if check in table:  # the roundabout's own best, a check, is comparison_tables' last table: linked, not shown
         table = table[:table.index(check)]
     lines = [README_BEGIN, "", *textwrap.wrap(intro, 100), "", (table or "No comparison run has finished yet.").strip(), ""]
-    if "own-best/roundabout" in found["numbers"] and "comparison.md" in figures:
-        lines += [*textwrap.wrap(f"The roundabout with each network at its own best, a check (Table III and its claims "
-                                 f"keep the paper's settings): [{figures['comparison.md']}]({figures['comparison.md']}).",
-                                 100), ""]
+    linked = []  # comparison.md's tables after those shown here
+    if "own-best/roundabout" in found["numbers"]:
+        linked.append("the roundabout at each network's own best (a check; Table III keeps the paper's settings)")
+    if found.get("paper_budget"):
+        tested = sum(len(rows) for rows in found["paper_budget_numbers"].values())
+        linked.append(f"each network's one run to the paper's budget (1e6 steps on highway-v0, 3e6 on the "
+                      f"roundabout; {tested} of {len(MODELS) * 2} tested so far)")
+    if linked and "comparison.md" in figures:
+        where = figures["comparison.md"]
+        lines += [*textwrap.wrap(f"In [{where}]({where}): " + "; and ".join(linked) + ".", 100), ""]
 
     def figure(name: str, caption: str) -> None:
         if name in figures:
@@ -627,13 +677,20 @@ def results(grid_dir: Path, budget: grid.Budget, roundabout_grid: Path | None = 
         judge_on = dict.fromkeys(own_best.JUDGED, "own-best")
     long = {**long_roundabout_cells(), **long_highway_cells()} if long_runs else {}
     table, numbers = comparison_tables(cells, durations, chosen)
+    budget_table, budget_numbers = paper_budget_table() if long_runs else ("", {})
     ablations, ablation_numbers = ablation_tables(cells, budget)
     fixed = fixed_policy_runs(cells, durations=durations)
     judged = claims.claims({**numbers, **ablation_numbers}, {**cells, **long}, budget, fixed, durations, seeds,
                            judge_on, judge_seeds=len(own_best.SEEDS))
     return {"cells": cells, "long": long, "durations": durations, "seeds": seeds, "chosen": chosen, "table": table,
             "numbers": numbers, "ablations": ablations, "ablation_numbers": ablation_numbers, "claims": judged,
-            "claims_md": claims_table(judged), "times": training_times(cells), "fixed": fixed}
+            "claims_md": claims_table(judged), "times": training_times(cells), "fixed": fixed,
+            "paper_budget": budget_table, "paper_budget_numbers": budget_numbers}
+
+
+def comparison_md(found: dict) -> str:
+    """comparison.md's text: the tables of results(), then the paper's budget table where it was read."""
+    return found["table"].rstrip("\n") + "\n" + ("\n" + found["paper_budget"] if found["paper_budget"] else "")
 
 
 def readme_figures(out: Path) -> dict[str, str]:
@@ -685,11 +742,12 @@ def main(argv=None) -> int:
     committed = args.grid.resolve() == (ROOT / "bench" / "results" / "tables").resolve()
     found = results(args.grid, budget, roundabout_grid, own_best_dir, long_runs=committed)
     cells, ablation_numbers = found["cells"], found["ablation_numbers"]
-    (out / "comparison.md").write_text(found["table"] + "\n")
+    (out / "comparison.md").write_text(comparison_md(found))
     (out / "ablations.md").write_text((found["ablations"] or "No action-set or scalability run has finished yet.")
                                       + "\n")
     (out / "comparison.json").write_text(
-        json.dumps({**found["numbers"], **ablation_numbers, "claims": found["claims"],
+        json.dumps({**found["numbers"], **ablation_numbers, "paper_budget": found["paper_budget_numbers"],
+                    "claims": found["claims"],
                     "training_minutes": found["times"], "fixed_policy_runs": found["fixed"]}, indent=2) + "\n")
     (out / "claims.md").write_text(found["claims_md"] + "\n")
     plot_ablations(cells, ablation_numbers, budget, out)
