@@ -5247,7 +5247,7 @@ def _fake_tested_run(grid_dir: Path, spec, velocity: float, crashes: int, steps=
 def test_the_paper_budget_table_shows_each_tested_long_run_and_names_those_to_come(tmp_path):
     """Each network's one run to the paper's budget: a tested run's row is its test mean ± the sample std over
     its test episodes (ddof 1: one seed has no spread over seeds), with its setting and steps; a part-way run
-    (eval.csv, no test.json) and one not begun are named below, not shown as rows."""
+    (eval.csv, no test.json) and one not committed are named below, not shown as rows."""
     tested, part_way = tmp_path / "tested", tmp_path / "part_way"
     for run_dir in (tested, part_way):
         run_dir.mkdir()
@@ -5263,7 +5263,7 @@ def test_the_paper_budget_table_shows_each_tested_long_run_and_names_those_to_co
     assert row["early_termination"]["mean"] == pytest.approx(25.0) and list(numbers["roundabout"]) == ["deepset"]
     assert "| roundabout | DeepSet | `paper` | 3,001,344 | 4 | 10.00 ± 2.16 | 9.77 ± 3.06 | 18.25 ± 0.65 |" in text, text
     assert text.rstrip().endswith("Still to come: roundabout LFFDS (part-way: 1,900,032 steps in its eval.csv); "
-                                  "roundabout Ego-attention (not begun); roundabout DecisionPerceiver (not begun)."), text
+                                  "roundabout Ego-attention (no run committed yet); roundabout DecisionPerceiver (no run committed yet)."), text
 
 
 def test_the_comparison_states_the_fixed_policies_for_scale_from_floors_json(tmp_path):

@@ -298,7 +298,7 @@ def paper_budget_table(runs: dict | None = None) -> tuple[str, dict]:
     """The runs to the paper's budget (highway-v0 1e6 steps, LONG_HIGHWAY_RUNS; the roundabout 3e6,
     LONG_ROUNDABOUT_RUNS), one seed per network: each tested run's test mean ± the sample std (ddof 1) over its
     test episodes (one seed has no spread over seeds to show), the paper's value beside it; below, the networks
-    whose run is part-way (its eval.csv's last step) or not begun. runs: {scenario: {model: run_dir}}."""
+    whose run is part-way (its eval.csv's last step) or not committed. runs: {scenario: {model: run_dir}}."""
     runs = runs if runs is not None else {"highway": LONG_HIGHWAY_RUNS, "roundabout": LONG_ROUNDABOUT_RUNS}
     lines = [f"**{PAPER_BUDGET_TITLE}** (the paper's tables' budget: 1e6 steps, 3e6 on the roundabout; "
              "± is the sample std over the run's test episodes, not over seeds)", "",
@@ -313,7 +313,7 @@ def paper_budget_table(runs: dict | None = None) -> tuple[str, dict]:
             if run_dir is None or not (run_dir / "test.json").is_file():
                 evaluations = checkpoint.read_rows(run_dir / "eval.csv") if run_dir and (run_dir / "eval.csv").is_file() else []
                 last = int(float(evaluations[-1]["global_step"])) if evaluations else None
-                waiting.append(f"{scenario} {name} (" + (f"part-way: {last:,} steps in its eval.csv" if last else "not begun")
+                waiting.append(f"{scenario} {name} (" + (f"part-way: {last:,} steps in its eval.csv" if last else "no run committed yet")
                                + ")")
                 continue
             test = json.loads((run_dir / "test.json").read_text())
