@@ -311,10 +311,11 @@ def paper_budget_table(runs: dict | None = None) -> tuple[str, dict]:
             run_dir = by_model.get(model)
             name = evaluate.MODEL_DISPLAY_NAMES[model]
             if run_dir is None or not (run_dir / "test.json").is_file():
-                evaluations = checkpoint.read_rows(run_dir / "eval.csv") if run_dir and (run_dir / "eval.csv").is_file() else []
+                has_evaluations = run_dir is not None and (run_dir / "eval.csv").is_file()
+                evaluations = checkpoint.read_rows(run_dir / "eval.csv") if has_evaluations else []
                 last = int(float(evaluations[-1]["global_step"])) if evaluations else None
-                waiting.append(f"{scenario} {name} (" + (f"part-way: {last:,} steps in its eval.csv" if last else "no run committed yet")
-                               + ")")
+                where = f"part-way: {last:,} steps in its eval.csv" if last else "no run committed yet"
+                waiting.append(f"{scenario} {name} ({where})")
                 continue
             test = json.loads((run_dir / "test.json").read_text())
             setting = json.loads((run_dir / "args.json").read_text()).get("preset") or "paper"
@@ -324,7 +325,9 @@ def paper_budget_table(runs: dict | None = None) -> tuple[str, dict]:
                 values = np.array(test["per_episode"][key], dtype=float) * scale
                 row[key] = {"mean": float(values.mean()), "std": float(values.std(ddof=1))}
                 paper = PAPER[scenario][model]
-                ours = f"{row[key]['mean']:.{digits}f}" + ("" if key == "early_termination" else f" ± {row[key]['std']:.{digits}f}")
+                ours = f"{row[key]['mean']:.{digits}f}"
+                if key != "early_termination":  # (a rate of one run: its spread over 0/1 episodes says nothing more)
+                    ours += f" ± {row[key]['std']:.{digits}f}"
                 cells_text += [ours, f"{paper[paper_index]:.{digits}f} ± {paper[paper_index + 1]:.{digits}f}"]
             numbers.setdefault(scenario, {})[model] = row
             lines.append(f"| {scenario} | {name} | `{setting}` | {row['steps']:,} | {row['episodes']} | "
