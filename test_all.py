@@ -5413,7 +5413,11 @@ def test_table_three_reads_the_20_second_grid_in_place_of_the_tables_grids_11_se
     constant_claim = "At the paper's settings DeepSet and LFFDS keep a nearly constant velocity through training"
     top_claim = "DecisionPerceiver and Ego-attention reach the highest and second-highest velocities at 3e6 steps"
     waits = "waiting for the tested 3e6-step runs of {} (train.py's defaults on the roundabout, one seed, `--model` each)"
-    claims_now = {c["claim"]: c for c in found["claims"]}  # DecisionPerceiver's long run: the main command
+
+    def judge(long_runs):
+        return {c["claim"]: c for c in paper_claims.claims(found["numbers"], {**found["cells"], **long_runs}, budget,
+                                                          None, found["durations"], found["seeds"])}
+    claims_now = judge({("3e6", "roundabout", "decision_perceiver"): [ROOT / "bench/results/main_command"]})
     assert {claim: claims_now[claim]["why"] for claim in (steady_claim, constant_claim, top_claim)} == {
         steady_claim: waits.format("Ego-attention"), constant_claim: waits.format("DeepSet, LFFDS"),
         top_claim: waits.format("DeepSet, LFFDS, Ego-attention")}
@@ -5429,10 +5433,6 @@ def test_table_three_reads_the_20_second_grid_in_place_of_the_tables_grids_11_se
         (run_dir / "test.json").write_text(json.dumps({"per_episode": {
             "velocity": (test_velocity + rng.normal(0, 0.5, 500)).tolist()}}))
         long[("3e6", "roundabout", model)] = [run_dir]
-
-    def judge(long_runs):
-        return {c["claim"]: c for c in paper_claims.claims(found["numbers"], {**found["cells"], **long_runs}, budget,
-                                                          None, found["durations"], found["seeds"])}
     # Ego-attention's run not yet tested (part-way: no test.json): the claim of DeepSet and LFFDS is judged
     (tmp_path / "long" / "ego_attention" / "test.json").rename(tmp_path / "long" / "ego_attention" / "later.json")
     judged = judge(long)
