@@ -292,14 +292,14 @@ def long_highway_cells(runs: dict = LONG_HIGHWAY_RUNS) -> dict:
 
 
 PAPER_BUDGET_TITLE = "each network at the paper's budget, one seed each"
+PAPER_BUDGET_RUNS = {"highway": LONG_HIGHWAY_RUNS, "roundabout": LONG_ROUNDABOUT_RUNS}
 
 
-def paper_budget_table(runs: dict | None = None) -> tuple[str, dict]:
+def paper_budget_table(runs: dict = PAPER_BUDGET_RUNS) -> tuple[str, dict]:
     """The runs to the paper's budget (highway-v0 1e6 steps, LONG_HIGHWAY_RUNS; the roundabout 3e6,
     LONG_ROUNDABOUT_RUNS), one seed per network: each tested run's test mean ± the sample std (ddof 1) over its
     test episodes (one seed has no spread over seeds to show), the paper's value beside it; below, the networks
     whose run is part-way (its eval.csv's last step) or not committed. runs: {scenario: {model: run_dir}}."""
-    runs = runs if runs is not None else {"highway": LONG_HIGHWAY_RUNS, "roundabout": LONG_ROUNDABOUT_RUNS}
     lines = [f"**{PAPER_BUDGET_TITLE}** (the paper's tables' budget: 1e6 steps, 3e6 on the roundabout; "
              "± is the sample std over the run's test episodes, not over seeds)", "",
              "| Scenario | Model | setting | steps | test episodes | "
@@ -633,7 +633,7 @@ def readme_block(found: dict, budget: grid.Budget, figures: dict[str, str]) -> s
     if found.get("paper_budget"):
         tested = sum(len(rows) for rows in found["paper_budget_numbers"].values())
         linked.append(f"each network's one run to the paper's budget (1e6 steps on highway-v0, 3e6 on the "
-                      f"roundabout; {tested} of {len(MODELS) * 2} tested so far)")
+                      f"roundabout; {tested} of {sum(map(len, PAPER_BUDGET_RUNS.values()))} tested so far)")
     if linked and "comparison.md" in figures:
         where = figures["comparison.md"]
         lines += [*textwrap.wrap(f"In [{where}]({where}): " + "; and ".join(linked) + ".", 100), ""]
