@@ -430,10 +430,9 @@ class ScenarioMixin:
 
     def _simulate(self, action=None) -> None:
         # highway-env's own loop over a policy step's frames; on an accelerated road its frames share one
-        # check of the vehicle classes and of each vehicle (fastsim/steps.py says why that is exact)
-        simulate = super()._simulate
-        with fastsim.frames_checked_once(self, simulate):
-            simulate(action)
+        # check of the vehicle classes and of each vehicle, and run several at a time in one compiled call
+        # where they can (fastsim/steps.py says why that is exact)
+        fastsim.simulate(self, super()._simulate, action)
 
     def _info(self, obs, action=None) -> dict:
         info = super()._info(obs, action)
@@ -496,10 +495,9 @@ class IntersectionScenario(ScenarioMixin, IntersectionEnv):
         self._accelerate_road()
 
     def _make_vehicles(self, n_vehicles: int = 10) -> None:
-        # its 45 warm-up frames, checked once as a policy step's are (ScenarioMixin._simulate)
-        make_vehicles = super()._make_vehicles
-        with fastsim.frames_checked_once(self, make_vehicles):
-            make_vehicles(n_vehicles)
+        # highway-env's own; on an accelerated road its 45 warm-up frames are checked once and run several at
+        # a time in one compiled call, as a policy step's are (ScenarioMixin._simulate, fastsim/steps.py)
+        fastsim.make_vehicles(self, super()._make_vehicles, n_vehicles)
 
 
 class RoundaboutScenario(ScenarioMixin, RoundaboutEnv):

@@ -3961,12 +3961,12 @@ def _count_checks(monkeypatch) -> collections.Counter:
 
 def test_a_policy_steps_frames_and_the_intersections_warm_up_are_checked_once(monkeypatch):
     """env.step's 15 frames make one _Checks, and so do the 45 warm-up frames of the intersection's reset;
-    with frames_checked_once a no-op, every frame makes its own."""
+    with the scope never opened (frames_checked_once and simulate a no-op), every frame makes its own."""
     made = _count_checks(monkeypatch)
     env = envs.make_env("intersection", seed=0)
     for scoped in (True, False):
         if not scoped:
-            monkeypatch.setattr(fastsim, "frames_checked_once", lambda env, loop: contextlib.nullcontext())
+            monkeypatch.setattr(fastsim.steps, "_checked_once_scope", lambda env, loop: None)
         made.clear()
         env.reset(seed=0)
         assert made["checks"] == (1 if scoped else 45)
@@ -4001,6 +4001,110 @@ def test_frames_are_checked_once_only_inside_highway_envs_own_loops(monkeypatch)
     monkeypatch.setitem(fastsim.steps.VERIFIED_LOOP_FINGERPRINTS, (AbstractEnv, "_simulate"), "0" * 64)
     with pytest.warns(UserWarning, match=r"AbstractEnv._simulate is not the code fastsim read"):
         assert fastsim.steps._verified_loops() == {vars(IntersectionEnv)["_make_vehicles"]}
+
+
+def _count_kernel_frames(monkeypatch) -> collections.Counter:
+    """kernels._k_frames, counting its calls, the frames asked of it, the frames done and the calls that stopped early."""
+    counted, k_frames = collections.Counter(), fastsim.frames_at_once._k_frames
+
+    def wrapped(table, lanes, facts, n_frames, dt, actions, timer_reset, libm):
+        done = k_frames(table, lanes, facts, n_frames, dt, actions, timer_reset, libm)
+        counted["calls"] += 1
+        counted["asked"] += n_frames
+        counted["done"] += done
+        counted["stopped"] += done < n_frames
+        return done
+    monkeypatch.setattr(fastsim.frames_at_once, "_k_frames", wrapped)
+    return counted
+
+
+needs_kernel_libm = pytest.mark.skipif(
+    not (fastsim.kernels._KERNELS_EXACT and fastsim.kernels._LIBM_EXACT),
+    reason="the compiled frames of several frames at once need the kernels' own arcsin, ... pow (kernels._LIBM_EXACT)")
+
+
+@needs_kernel_libm
+@pytest.mark.parametrize("name, steps", [("intersection", 30), ("roundabout", 30), ("highway-fast", 40)])
+def test_a_policy_steps_frames_run_several_at_a_time_exactly_as_stock(name, steps, monkeypatch):
+    """Most of env.step's frames run in kernels._k_frames calls of several frames (FastRoad.run_frames); some
+    calls stop early (a lane's end, the ego's copy, a close pair) and hand that frame to the usual path; every
+    vehicle attribute, its type included, equals stock highway-env's after every step, resets included."""
+    counted = _count_kernel_frames(monkeypatch)
+    stock, fast, _ = lockstep(name, "nine", 3, steps)
+    frames = steps * int(fast.unwrapped.config["simulation_frequency"] // fast.unwrapped.config["policy_frequency"])
+    assert counted["done"] > 0.5 * frames, counted
+    assert counted["done"] > 1.5 * counted["calls"] and counted["stopped"] > 0, counted
+    monkeypatch.setattr(fastsim.frames_at_once, "FRAMES", False)  # the switch: one frame at a time
+    counted.clear()
+    lockstep(name, "nine", 3, 5)
+    assert counted["calls"] == 0
+
+
+@needs_kernel_libm
+def test_the_intersections_warm_up_runs_several_frames_at_a_time_exactly_as_stock(monkeypatch):
+    """The 45 warm-up frames of the intersection's reset go through road.run_frames too (fastsim.make_vehicles):
+    most of them in the kernel, and every vehicle attribute with its type after the reset is stock's."""
+    counted = _count_kernel_frames(monkeypatch)
+    for seed in range(3):
+        stock = envs.make_env("intersection", seed=seed, accelerate=False)
+        fast = envs.make_env("intersection", seed=seed, accelerate=True)
+        assert_same(env_strict(stock), env_strict(fast), f"seed {seed} reset")
+    assert counted["done"] > 0.5 * 3 * 45 and counted["done"] > 1.5 * counted["calls"], counted
+
+
+def test_the_intersections_rule_frames_are_left_to_regulated_road_step(monkeypatch):
+    """RegulatedRoad.step enforces the road rules at every int(1 / dt / REGULATION_FREQUENCY)-th frame (7 at
+    15 Hz): the frames run at once stop before each of them, and count road.steps as its step would."""
+    env = envs.make_env("intersection", seed=0)
+    road, dt = env.unwrapped.road, 1 / 15
+    assert int(1 / dt / road.REGULATION_FREQUENCY) == 7
+    for steps, free in ((0, 6), (5, 1), (6, 0), (7, 6), (13, 0), (14, 6)):
+        road.steps = steps
+        assert road._frames_free_of_other_code(15, dt) == free, steps
+    road.steps = 0
+    assert road._frames_free_of_other_code(3, dt) == 3
+    runs, compiled_frames = [], fastsim.frames_at_once._compiled_frames
+
+    def recorded(road, n_frames, dt):
+        steps = road.steps
+        done = compiled_frames(road, n_frames, dt)
+        runs.append((steps, n_frames, done, road.steps))
+        return done
+    monkeypatch.setattr(fastsim.frames_at_once, "_compiled_frames", recorded)
+    env.reset(seed=0)
+    start = env.unwrapped.road.steps
+    for t in range(4):
+        env.step(t % 3)
+    assert env.unwrapped.road.steps == start + 4 * 15  # one count per frame, as stock
+    assert any(done > 1 for _, _, done, _ in runs)
+    for steps, n_frames, done, after in runs:
+        assert all((steps + j + 1) % 7 for j in range(n_frames)), (steps, n_frames)  # no rule frame inside
+        assert after == steps  # (run_frames counts them after)
+    monkeypatch.setattr(RegulatedRoad, "step", lambda self, dt: RegulatedRoad.__mro__[1].step(self, dt))
+    assert road._frames_free_of_other_code(15, dt) == 0  # not the step read for it
+
+
+def test_a_patched_speed_control_keeps_the_frames_out_of_the_kernel(monkeypatch):
+    """The kernel computes a controlled vehicle's acceleration as the stock speed_control does; an ego with a
+    speed_control of its own (here on the instance) gets no copy of its act (known.py), so no frame in the
+    kernel, and drives as it does on stock highway-env."""
+    counted = _count_kernel_frames(monkeypatch)
+    pair = [envs.make_env("roundabout", seed=0, accelerate=accelerate) for accelerate in (False, True)]
+
+    def slower(env):
+        ego = env.unwrapped.vehicle
+        ego.speed_control = lambda target, ego=ego: ControlledVehicle.speed_control(ego, target) - 0.5
+
+    for env in pair:
+        slower(env)
+    for t in range(8):
+        outs = [env.step(t % 5) for env in pair]
+        assert_same(env_state(pair[0]), env_state(pair[1]), f"step {t}")
+        if outs[0][2] or outs[0][3]:
+            for env in pair:
+                env.reset(seed=t)
+                slower(env)
+    assert counted["calls"] == 0
 
 
 _IDM_ACCELERATION = IDMVehicle.acceleration
@@ -4660,8 +4764,8 @@ def test_kernels_call_the_c_librarys_arcsin_arctan_tan_arctan2_and_pow_only_wher
     numpy_loops, or the C library's, whose last bits differ where numpy has its own AVX-512 loops), and every other
     kernel calls a `_k_libm_` one only under `if libm` (_LIBM_EXACT, checked at import), never passing
     libm=True itself."""
-    tree = ast.parse(Path(fastsim.kernels.__file__).read_text())
-    kernels = [f for f in tree.body if isinstance(f, ast.FunctionDef)
+    trees = [ast.parse(Path(module.__file__).read_text()) for module in (fastsim.kernels, fastsim.frames_at_once)]
+    kernels = [f for tree in trees for f in tree.body if isinstance(f, ast.FunctionDef)
                and any(isinstance(d, ast.Name) and d.id == "_jit" for d in f.decorator_list)]
     libm_kernels = {f.name for f in kernels if f.name.startswith("_k_libm_")}
     assert len(kernels) >= 20 and len(libm_kernels) >= 5
@@ -4783,6 +4887,7 @@ def test_kernel_guard_turns_the_compiled_frames_off(monkeypatch):
 
 
 def test_highway_frames_are_compiled(monkeypatch):
+    monkeypatch.setattr(fastsim.frames_at_once, "FRAMES", False)  # the per-frame kernels (several at once: their own tests)
     calls = count_kernels(monkeypatch)
     env = envs.make_env("highway", seed=0)
     env.step(1)
@@ -4810,6 +4915,7 @@ def test_compiled_highway_identical_to_stock(numpys_part, monkeypatch):
 def test_compiled_equals_batched_over_many_highway_steps(monkeypatch):
     """Two accelerated envs, one on the compiled frames and one on section 4's, 40 policy steps (600
     frames, resets included): every attribute of every vehicle with its type."""
+    monkeypatch.setattr(fastsim.frames_at_once, "FRAMES", False)  # the per-frame kernels (several at once: their own tests)
     calls = count_kernels(monkeypatch)
     switch_lockstep(monkeypatch, fastsim.kernels, "KERNELS", seed=9, steps=40, reset_base=200)
     assert calls["_k_idm_acts ok"] > 500 and calls["_batched_idm_acts"] > 500
@@ -4979,6 +5085,7 @@ def test_copies_identical_on_curved_scenarios(name, monkeypatch):
 def test_compiled_steps_equal_the_copies_over_many_intersection_steps(monkeypatch):
     """Two accelerated intersections, one on the compiled steps and one on the copies, 30 policy steps
     (resets included): every attribute of every vehicle with its type."""
+    monkeypatch.setattr(fastsim.frames_at_once, "FRAMES", False)  # the per-frame kernels (several at once: their own tests)
     calls = count_kernels(monkeypatch)
     switch_lockstep(monkeypatch, fastsim.kernels, "KERNELS", seed=5, steps=30, reset_base=300, name="intersection")
     assert calls["_k_motion ok"] > 300
@@ -6402,7 +6509,7 @@ def test_fastsim_is_a_package_of_layers_each_importing_only_those_above_it():
     1,000 lines."""
     order = re.findall(r"^    (\w+)\.py ", fastsim.__doc__, re.M)
     files = sorted(p.stem for p in (ROOT / "fastsim").glob("*.py") if p.stem != "__init__")
-    assert sorted(order) == files and len(order) == 12, order
+    assert sorted(order) == files and len(order) == 13, order
     for rank, name in enumerate(order):
         tree = ast.parse((ROOT / "fastsim" / f"{name}.py").read_text())
         imported = set()

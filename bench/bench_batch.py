@@ -15,15 +15,16 @@ the two envs differ in `fastsim.kernels.KERNELS` instead (compiled frames on; of
 result goes to bench/results/kernels.json. With `--switch numpy_acts` (where numpy computes arcsin, ...
 pow between the kernels) they differ in `fastsim.compiled.NUMPY_ACTS_MIN_VEHICLES`: as it is (frames of
 fewer vehicles act on the copies) against 1 (every frame's acts compiled). With `--switch checked_once`
-they differ in `fastsim.frames_checked_once`: a policy step's frames (and the intersection's warm-up) sharing
-one check of the classes and vehicles, against every frame making its own. Resets are timed apart: the
+they differ in `fastsim.steps._checked_once_scope` (frames_checked_once's and simulate's): a policy step's frames (and the intersection's warm-up) sharing
+one check of the classes and vehicles, against every frame making its own. With `--switch frames` they
+differ in `fastsim.frames_at_once.FRAMES`: a policy step's frames several at a time in one compiled call
+(FastRoad.run_frames) against one at a time. Resets are timed apart: the
 `_with_resets` columns add them (the intersection's reset runs 45 frames).
 """
 
 from __future__ import annotations
 
 import argparse
-import contextlib
 import json
 import os
 import platform
@@ -46,16 +47,17 @@ DEFAULT_STEPS = {"highway": 60, "highway-fast": 300, "intersection": 300, "round
 # --switch: the fastsim module and its setting the two envs differ in, and that setting's value for each
 # (True: the env whose rate is the "on" column)
 def _checked_each_frame(env, loop):
-    """fastsim.frames_checked_once that never opens the scope: every frame makes its own checks."""
-    return contextlib.nullcontext()
+    """fastsim.steps._checked_once_scope that never opens the scope: every frame makes its own checks."""
+    return None
 
 
 SWITCHES = {"BATCH": (fastsim.batched, "BATCH", {True: True, False: False}),
             "KERNELS": (fastsim.kernels, "KERNELS", {True: True, False: False}),
             "NUMPY_ACTS": (fastsim.compiled, "NUMPY_ACTS_MIN_VEHICLES",
                            {True: fastsim.compiled.NUMPY_ACTS_MIN_VEHICLES, False: 1}),
-            "CHECKED_ONCE": (fastsim, "frames_checked_once", {True: fastsim.frames_checked_once,
-                                                               False: _checked_each_frame})}
+            "CHECKED_ONCE": (fastsim.steps, "_checked_once_scope", {True: fastsim.steps._checked_once_scope,
+                                                                     False: _checked_each_frame}),
+            "FRAMES": (fastsim.frames_at_once, "FRAMES", {True: True, False: False})}
 
 
 def measure(name: str, steps: int, seed: int, switch: str = "BATCH", on: str = "batched", off: str = "copies") -> dict:
@@ -99,11 +101,12 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--min-vehicles", type=int, default=fastsim.batched.BATCH_MIN_VEHICLES,
                         help=f"fastsim.batched.BATCH_MIN_VEHICLES for this run (default {fastsim.batched.BATCH_MIN_VEHICLES})")
-    parser.add_argument("--switch", choices=("batch", "kernels", "numpy_acts", "checked_once"), default="batch",
+    parser.add_argument("--switch", choices=("batch", "kernels", "numpy_acts", "checked_once", "frames"), default="batch",
                         help="batch: batched frames against the copies; kernels: compiled frames against batched "
                              "ones; numpy_acts: compiled.NUMPY_ACTS_MIN_VEHICLES as it is against 1 (every frame's "
                              "acts compiled); checked_once: a policy step's frames sharing their checks against "
-                             "each frame making its own")
+                             "each frame making its own; frames: several frames in one compiled call against one "
+                             "at a time")
     parser.add_argument("--out", type=Path, default=None,
                         help="result file (default bench/results/batch.json, or kernels.json with --switch kernels)")
     args = parser.parse_args()
@@ -120,7 +123,8 @@ def main() -> None:
     rows = []
     on, off = {"BATCH": ("batched", "copies"), "KERNELS": ("compiled", "batched"),
                "NUMPY_ACTS": ("small_acts_on_copies", "all_acts_compiled"),
-               "CHECKED_ONCE": ("checked_once", "checked_each_frame")}[switch]
+               "CHECKED_ONCE": ("checked_once", "checked_each_frame"),
+               "FRAMES": ("frames_at_once", "frame_by_frame")}[switch]
     print(f"| scenario | vehicles | {on} CPU ms/step | {off} CPU ms/step | speed-up | with resets |")
     print("|---|---:|---:|---:|---:|---:|")
     for name in args.scenarios:

@@ -22,10 +22,14 @@ The files are the layers, in import order (each imports only those above it):
     numpy_loops.py numpy's own loops for arcsin, arctan, tan, arctan2 and power, callable from the kernels
     kernels.py     whole frames' arithmetic as numba kernels, and numpy's part between them (`kernels.KERNELS`)
     compiled.py    compiled frames: the kernels' tables gathered from the road, their results stored back
-    road.py        FastRoad: act() and step() pick the layer each frame can take; the collision filter
+    frames_at_once.py  several frames in one compiled call, the state kept in the kernel's tables between them
+                   (`frames_at_once.FRAMES`)
+    road.py        FastRoad: act() and step() pick the layer each frame can take; the collision filter;
+                   run_frames: several frames in one compiled call where they qualify
     regulation.py  FastRegulatedRoad: the intersection's road rules
     steps.py       frames_checked_once: the frames of one policy step (and the intersection's warm-up) share
-                   their checks
+                   their checks; simulate, make_vehicles: a policy step's frames and the warm-up's handed
+                   to road.run_frames at once
 
 Each frame takes the first layer it can: the compiled frame (every lane of the network known, the
 kernels exact on this CPU), else the batched frame (at least batched.BATCH_MIN_VEHICLES vehicles,
@@ -51,11 +55,12 @@ from .lanes import clip
 from .network import FastRoadNetwork
 from .regulation import FastRegulatedRoad
 from .road import FastRoad
-from .steps import frames_checked_once
+from .steps import frames_checked_once, make_vehicles, simulate
 from .copies import follow_road, steering_control
 
 __all__ = ["accelerate_road", "FastRoad", "FastRegulatedRoad", "FastRoadNetwork", "register_act",
-           "methods_fingerprint", "follow_road", "steering_control", "clip", "frames_checked_once"]
+           "methods_fingerprint", "follow_road", "steering_control", "clip", "frames_checked_once", "simulate",
+           "make_vehicles"]
 
 
 _FAST_CLASSES: dict[type, type] = {Road: FastRoad, RegulatedRoad: FastRegulatedRoad,

@@ -186,28 +186,27 @@ def _acts_compilable(vehicles: list) -> bool:
 _NO_IDM_CONSTANTS = [1.0] * (len(kernels._IDM_COLUMNS) - len(kernels._CONTROL_COLUMNS))
 
 
-def _compiled_acts(road, frame: _Frame, acts: list) -> bool:
-    """Road.act() with the IDM vehicles' acts compiled (kernels._k_idm_acts) and the other copies run in Python
-    where they come in the road's order (the ego's copy, or an IDM vehicle's that the kernel leaves to
-    it); False, with nothing changed, where the frame does not qualify (then the copies run)."""
+def _act_table(road, frame: _Frame, acts: list):
+    """(rows, the act table of kernels._k_idm_acts, its lanes as _act_lanes gives them) for the road's
+    vehicles and their copies `acts`, or None where the frame does not qualify for the compiled acts."""
     vehicles = road.vehicles
     if not (kernels.KERNELS and kernels._KERNELS_EXACT) or road.objects or not frame.fast_neighbours or frame.points is None:
-        return False
+        return None
     network = frame.network
     lanes = _act_lanes(network, frame) if isinstance(network, FastRoadNetwork) else None
     if lanes is None:
-        return False
-    indexes, lane_objects, lane_table, row_of = lanes
+        return None
+    _, lane_objects, _, row_of = lanes
     libm = kernels._LIBM_EXACT  # the kernels compute arcsin, ... pow themselves (else numpy does)
     rows, constants = [], {}
     no_constants = [1.0] * len(kernels._IDM_COLUMNS)  # (read only as an IDM vehicle's own constants)
     for v, act, (x, y) in zip(vehicles, acts, frame.points):
         k = frame.kin(v)
         if not k or not frame.is_controlled(v):
-            return False
+            return None
         lane, target = row_of.get(v.lane_index), row_of.get(v.target_lane_index)
         if lane is None or target is None or v.lane is not lane_objects[lane]:
-            return False
+            return None
         # V_X, V_Y, V_SPEED, V_HEADING, V_TARGET_SPEED (a number: act_of checked it for every copy), ...
         row = [x, y, k.speed, k.heading, v.target_speed]
         route = v.route  # None, or a list of lane indexes (MOBIL reads route[0][2])
@@ -236,7 +235,19 @@ def _compiled_acts(road, frame: _Frame, acts: list) -> bool:
             row += [0.0, 0.0, lane, target, -1.0, 0.0, 0.0, 0.0, 0.0]  # its copy runs in Python
             row += no_constants
         rows.append(row)
-    table = np.array(rows, dtype=float)
+    return rows, np.array(rows, dtype=float), lanes
+
+
+def _compiled_acts(road, frame: _Frame, acts: list) -> bool:
+    """Road.act() with the IDM vehicles' acts compiled (kernels._k_idm_acts) and the other copies run in Python
+    where they come in the road's order (the ego's copy, or an IDM vehicle's that the kernel leaves to
+    it); False, with nothing changed, where the frame does not qualify (then the copies run)."""
+    vehicles = road.vehicles
+    found = _act_table(road, frame, acts)
+    if found is None:
+        return False
+    rows, table, (indexes, lane_objects, lane_table, row_of) = found
+    libm = kernels._LIBM_EXACT
     ok, s_all, r_all, on_all = kernels._lane_positions(table, lane_table, libm)
     if not ok:
         return False
@@ -380,3 +391,4 @@ def _compiled_collisions(road, dt, checks: _Checks, states: list | None = None) 
     for i, j in pairs[:count].tolist():
         vehicles[i].handle_collisions(vehicles[j], dt)
     return True
+

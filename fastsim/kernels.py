@@ -30,6 +30,7 @@ kernels take a frame of any size:
   arctan on sine lanes between two kernels), and _collisions' filter (_k_collision_pairs).
 * RegulatedRoad.enforce_road_rules(): the vehicles' predictions along their routes (_k_predictions)
   and the spherical pre-check of every pair (_k_apart).
+* Several frames at once: frames_at_once.py's kernel calls these, frame after frame on the same tables.
 The kernels are copies.py's copies and _collisions' filter, statement for statement, on the same doubles
 (the comments name the code each block follows). What makes that exact:
 * numba compiles without fastmath: + - * / and comparisons are the IEEE operations Python does, none

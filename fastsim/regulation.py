@@ -22,7 +22,7 @@ from highway_env.vehicle.kinematics import Vehicle
 from highway_env.vehicle.objects import RoadObject
 
 from . import compiled, kernels
-from .known import _stock_intact
+from .known import _stock_intact, methods_fingerprint
 from .lanes import _FLOAT64, _NUMBER, CIRCULAR, SINE, _heading_at, _known_lane_types, _lane_kind, _slack
 from .network import FastRoadNetwork
 from .road import FastRoad
@@ -141,12 +141,37 @@ def _predict_constant_speed(vehicle, times, lane_types):
     return tuple(positions), tuple(headings)  # stock: tuple(zip(*pos_heads))
 
 
+# RegulatedRoad.step as read for FastRegulatedRoad._frames_free_of_other_code (highway-env 1.12.1)
+_REGULATED_STEP = vars(RegulatedRoad)["step"]
+_REGULATED_STEP_VERIFIED = (methods_fingerprint(RegulatedRoad, ("step",))
+                            == "655306360a842d796a4478887ec8fa6ded52d19735b99e3b1dc1f7c332dcc0fe")
+
+
 class FastRegulatedRoad(RegulatedRoad, FastRoad):
     """RegulatedRoad (intersection). Its step() applies the road rules, then calls FastRoad.step."""
 
     _fastsim_predictions: dict | None = None  # set only while enforce_road_rules() runs
     _fastsim_apart: tuple | None = None  # (id(vehicle) -> row, matrix), built by the first pair's query
     _fastsim_lane_types: frozenset | None = None  # the lane types _predict_constant_speed may copy
+
+    def _frames_free_of_other_code(self, n_frames: int, dt: float) -> int:
+        """The next frames whose RegulatedRoad.step does not enforce the road rules (it counts self.steps and
+        enforces them where the count is a multiple of int(1 / dt / REGULATION_FREQUENCY)), up to n_frames;
+        none where RegulatedRoad.step is not the code read for this (or a subclass has its own frame code)."""
+        cls = type(self)
+        if not (_REGULATED_STEP_VERIFIED and cls.step is _REGULATED_STEP and cls.act is FastRoad.act
+                and "act" not in vars(self) and "step" not in vars(self) and type(self.steps) is int):
+            return 0
+        period = int(1 / dt / self.REGULATION_FREQUENCY)
+        if period < 1:
+            return 0  # (stock: a ZeroDivisionError, which the frame run the usual way raises)
+        free = 0
+        while free < n_frames and (self.steps + free + 1) % period != 0:
+            free += 1
+        return free
+
+    def _frames_done(self, n_frames: int) -> None:
+        self.steps += n_frames  # RegulatedRoad.step's count, once per frame
 
     def enforce_road_rules(self) -> None:
         # The rules change target speeds and colours only, never what a prediction reads (position,

@@ -23,7 +23,7 @@ from highway_env import utils
 from highway_env.road.road import Road
 from highway_env.vehicle.objects import RoadObject
 
-from . import batched, compiled, copies, kernels
+from . import batched, compiled, copies, frames_at_once, kernels
 from .frame import _Frame
 from .known import _COLLISION_METHODS, _STOCK_IS_COLLIDING, _STOCK_POLYGONS_INTERSECTING, _Checks, _stock_collisions
 from .lanes import _NUMBER, _memo_of, _slack
@@ -256,6 +256,32 @@ class FastRoad(Road):
             _collisions(vehicles, everything, dt, checks if frame.intact else None)
             if not all(_stock_collisions(o) and checks.kind(type(o)).polygon for o in everything):
                 checks.forget()  # a handle_collisions, _is_colliding or polygon of its own may have run
+
+    def run_frames(self, n_frames: int, dt: float) -> None:
+        """n_frames frames of `self.act(); self.step(dt)`, as AbstractEnv._simulate runs them (fastsim.simulate
+        calls this): consecutive frames in one compiled call where frames_at_once._compiled_frames takes them, the
+        others one at a time. The same bits either way (the tests compare both)."""
+        left = n_frames
+        while left > 0:
+            free = self._frames_free_of_other_code(left, dt)
+            done = frames_at_once._compiled_frames(self, free, dt) if free >= 2 else 0
+            if done:
+                self._frames_done(done)
+            else:
+                self.act()
+                self.step(dt)
+                done = 1
+            left -= done
+
+    def _frames_free_of_other_code(self, n_frames: int, dt: float) -> int:
+        """How many of the next n_frames frames are FastRoad's own act() and step() alone, which
+        frames_at_once._compiled_frames may run: all of them here, none where a subclass has its own."""
+        cls = type(self)
+        return n_frames if cls.act is FastRoad.act and cls.step is FastRoad.step and "act" not in vars(self) \
+            and "step" not in vars(self) else 0
+
+    def _frames_done(self, n_frames: int) -> None:
+        """What the road's own step() counts per frame, after frames_at_once._compiled_frames ran n_frames (nothing here)."""
 
     def _step_one_by_one(self, dt: float, frame: _Frame, closest: bool) -> None:
         for vehicle in self.vehicles:
