@@ -188,11 +188,7 @@ def _compiled_frames(road, n_frames: int, dt) -> int:
 def _warm_up() -> None:
     """Compile _k_frames (or load it from numba's cache beside this file) in the importing process, as
     kernels._warm_up does for the others."""
-    lanes = np.zeros((1, kernels.L_COLUMNS))
-    lanes[0, kernels.L_C0] = lanes[0, kernels.L_L1] = lanes[0, kernels.L_WIDTH] = 1.0
-    lanes[0, kernels.L_LENGTH], lanes[0, kernels.L_LEFT], lanes[0, kernels.L_RIGHT] = 100.0, -1.0, -1.0
-    table = np.ones((1, kernels.V_COLUMNS))
-    table[0, V_LANE] = table[0, V_TARGET] = 0.0
+    lanes, table = kernels._warm_up_tables()
     for libm in (False, True):
         _k_frames(table.copy(), lanes, np.ones((1, F_COLUMNS)), 1, 0.1, np.zeros((1, 2)), np.zeros(1), libm)
 

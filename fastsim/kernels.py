@@ -955,15 +955,21 @@ def _free_road_powers(table, lanes, s_all, on_all, libm: bool):
     return np.power(bases, exponents), egos
 
 
-def _warm_up() -> None:
-    """Compile the kernels (or load them from numba's cache beside this file) now, in the importing
-    process: train.py's env workers then load what its main process compiled, rather than 24 compiling
-    at once."""
+def _warm_up_tables() -> tuple[np.ndarray, np.ndarray]:
+    """(lane table, act table) of one straight lane and one vehicle on it: what _warm_up compiles with."""
     lanes = np.zeros((1, L_COLUMNS))
     lanes[0, L_C0] = lanes[0, L_L1] = lanes[0, L_WIDTH] = 1.0
     lanes[0, L_LENGTH], lanes[0, L_LEFT], lanes[0, L_RIGHT] = 100.0, -1.0, -1.0
     table = np.ones((1, V_COLUMNS))
     table[0, V_LANE] = table[0, V_TARGET] = 0.0
+    return lanes, table
+
+
+def _warm_up() -> None:
+    """Compile the kernels (or load them from numba's cache beside this file) now, in the importing
+    process: train.py's env workers then load what its main process compiled, rather than 24 compiling
+    at once."""
+    lanes, table = _warm_up_tables()
     for libm in (False, True):
         _, s_all, r_all, on_all = _lane_positions(table, lanes, libm)
         out = np.zeros((1, O_COLUMNS))
