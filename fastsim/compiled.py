@@ -391,4 +391,3 @@ def _compiled_collisions(road, dt, checks: _Checks, states: list | None = None) 
     for i, j in pairs[:count].tolist():
         vehicles[i].handle_collisions(vehicles[j], dt)
     return True
-
