@@ -2121,7 +2121,9 @@ def test_an_edited_steering_control_changes_the_default_run_exactly_as_stock_hig
     default) the ego must then drive exactly as stock highway-env drives it with the same edit, since the
     copy no longer matches the code it was verified against; unedited, both run the copy's path."""
     shutil.copy(REPO / "envs.py", tmp_path / "envs.py")
-    shutil.copytree(REPO / "fastsim", tmp_path / "fastsim", ignore=shutil.ignore_patterns("__pycache__"))
+    # __pycache__ too: numba's cache of the kernels, which stays valid since copytree keeps the sources' times
+    # (a fresh folder would compile them again, ~30 s)
+    shutil.copytree(REPO / "fastsim", tmp_path / "fastsim")
     source = (tmp_path / "envs.py").read_text()
     head = "    def steering_control(self, target_lane_index) -> float:\n"
     assert source.count(head) == 1
@@ -3375,7 +3377,11 @@ def test_grid_summary_gives_seed_means_stds_and_the_episodes_std(tmp_path):
 def test_tiny_grid_on_a_local_ray_cluster_then_skips_finished_runs(tmp_path, capsys):
     pytest.importorskip("ray")
     out = tmp_path / "grid"
-    assert grid.main(TINY_GRID + ["--out", str(out), "--ray", "--address", "local"]) == 0
+    # Two envs a run, so a 2-core machine runs the two tasks one after the other: a Ray working_dir is a
+    # fresh folder, where fastsim's kernels compile (~30 s) in the first task and the second loads them.
+    tiny_grid = list(TINY_GRID)
+    tiny_grid[tiny_grid.index("--n-envs") + 1] = "2"
+    assert grid.main(tiny_grid + ["--out", str(out), "--ray", "--address", "local"]) == 0
     names = ["roundabout__deepset__nine__mdefault__s0", "roundabout__decision_perceiver__nine__mdefault__s0"]
     for name in names:
         run_dir = out / "runs" / name
@@ -3389,14 +3395,14 @@ def test_tiny_grid_on_a_local_ray_cluster_then_skips_finished_runs(tmp_path, cap
 
     # A second call (here without Ray) finds both runs finished and trains nothing.
     before = {name: (out / "runs" / name / "checkpoint.pt").stat().st_mtime_ns for name in names}
-    assert grid.main(TINY_GRID + ["--out", str(out)]) == 0
+    assert grid.main(tiny_grid + ["--out", str(out)]) == 0
     err = capsys.readouterr().err
     assert all(f"{name}: skipped" in err for name in names)
     assert before == {name: (out / "runs" / name / "checkpoint.pt").stat().st_mtime_ns for name in names}
 
     # A run whose test is missing is only tested again, not retrained.
     (out / "runs" / names[0] / "test.json").unlink()
-    assert grid.main(TINY_GRID + ["--out", str(out)]) == 0
+    assert grid.main(tiny_grid + ["--out", str(out)]) == 0
     assert f"{names[0]}: ran (untested" in capsys.readouterr().err
     assert (out / "runs" / names[0] / "test.json").is_file()
     assert (out / "runs" / names[0] / "checkpoint.pt").stat().st_mtime_ns == before[names[0]]
@@ -6460,6 +6466,7 @@ def test_every_readme_command_is_accepted_by_its_script(capsys):
     commands = _readme_commands()
     scripts = {argv[0] for argv in commands}
     assert {"train.py", "evaluate.py", "grid.py"} <= scripts, scripts
+    helped = set()
     for argv in commands:
         script, rest = argv[0], argv[1:]
         assert (ROOT / script).is_file(), script
@@ -6474,8 +6481,9 @@ def test_every_readme_command_is_accepted_by_its_script(capsys):
                 assert str(run).startswith("runs/") or (ROOT / run).is_dir(), run
         elif script == "grid.py":
             grid.parse_args(rest)
-        else:  # bench/ scripts: they exist (above) and take --help
+        elif script not in helped:  # bench/ scripts: they exist (above) and take --help (once each)
             assert _run_script(script, "--help", timeout=60).returncode == 0, script
+            helped.add(script)
     capsys.readouterr()
 
 
