@@ -5555,6 +5555,9 @@ def test_table_three_reads_the_20_second_grid_in_place_of_the_tables_grids_11_se
     (tmp_path / "long" / "ego_attention" / "later.json").rename(tmp_path / "long" / "ego_attention" / "test.json")
     judged = judge(long)
     assert judged[steady_claim]["verdict"] == "confirmed"
+    ego_from_steady = [float(r["velocity_mean"]) for r in checkpoint.read_rows(tmp_path / "long/ego_attention/eval.csv")
+                       if float(r["global_step"]) >= 1.5e6]  # the level it is steady at, beside the difference
+    assert len(ego_from_steady) == 16 and f"at {np.mean(ego_from_steady):.2f} m/s on average" in judged[steady_claim]["ours"]
     constant = judged[constant_claim]
     assert constant["verdict"] == "contradicted" and "velocity LFFDS, later − earlier evaluations: +1.49 m/s" in constant["ours"]
     top = judged[top_claim]

@@ -263,7 +263,8 @@ def claims(numbers: dict, cells: dict, budget: grid.Budget, fixed: dict | None =
             v = np.array([float(r["velocity_mean"]) for r in rows])
             difference, low, high = welch_interval(v[len(v) // 2:], v[:len(v) // 2])
             parts.append((f"velocity {_name(m)}, later − earlier evaluations: {difference:+.2f} m/s "
-                          f"[{low:+.2f}, {high:+.2f}]", "confirmed" if low <= 0 <= high else "contradicted"))
+                          f"[{low:+.2f}, {high:+.2f}], at {v.mean():.2f} m/s on average",  # steady, but how fast
+                          "confirmed" if low <= 0 <= high else "contradicted"))
         return ("; ".join(text for text, _ in parts), combined_verdict([v for _, v in parts]),
                 f"steady where no change between the halves of the evaluations from {start:.1e} steps shows at "
                 f"95 % (Welch over one run's evaluations)")
