@@ -5660,13 +5660,16 @@ def test_the_highway_claims_are_judged_on_each_networks_own_best_rows_beside_the
 def test_the_5e5_steps_claim_is_judged_on_the_1e6_step_highway_runs_evaluations(tmp_path):
     """"Ego-attention needs 5e5 steps to match DecisionPerceiver": the first evaluation at which Ego-attention
     reaches the lower end of the 95 % interval of DecisionPerceiver's evaluations, on the 1e6-step runs;
-    confirmed between 4e5 and 6e5 steps; waiting until both runs are tested."""
-    def long_run(name, velocities, tested=True):
+    confirmed where the interval of that step (over the evaluations' noise) lies in 4e5-6e5 steps; waiting
+    until both runs are tested."""
+    def long_run(name, velocities, tested=True, std=0.0):
+        """std: each evaluation's std over its 200 episodes (0: the redrawn curves are the curve itself)."""
         run_dir = tmp_path / name
         run_dir.mkdir()
         for k, velocity in enumerate(velocities, 1):
             checkpoint.append_row(run_dir / "eval.csv", checkpoint.EVAL_FIELDS,
-                                  {"global_step": 100_000 * k, "velocity_mean": velocity})
+                                  {"global_step": 100_000 * k, "episodes": 200, "velocity_mean": velocity,
+                                   "velocity_std": std})
         if tested:
             (run_dir / "test.json").write_text("{}")
         return [run_dir]
@@ -5679,6 +5682,13 @@ def test_the_5e5_steps_claim_is_judged_on_the_1e6_step_highway_runs_evaluations(
                  ("1e6", "highway", "ego_attention"): long_run(f"ego{verdict}{len(text)}", ego)}
         judged = next(c for c in paper_claims.claims({}, cells, grid.BUDGETS["tables"]) if c["claim"] == claim)
         assert judged["verdict"] == verdict and text in judged["ours"] and "29.16 m/s" in judged["ours"], judged
+    # noisy evaluations: the step at which it gets there moves, its interval reaching outside 4e5-6e5
+    cells[("1e6", "highway", "ego_attention")] = long_run("ego_noisy", [22.0, 24.0, 27.0, 28.0, 29.2, 29.5, 29.6,
+                                                                       29.6, 29.7, 29.7], std=6.0)
+    judged = next(c for c in paper_claims.claims({}, cells, grid.BUDGETS["tables"]) if c["claim"] == claim)
+    interval = re.search(r"at 500,000 steps \[([\d,]+), ([\d,]+)\]", judged["ours"])
+    first, last = (float(x.replace(",", "")) for x in interval.groups())
+    assert first <= 5e5 <= last and (first < 4e5 or last > 6e5) and judged["verdict"] == "inconclusive", judged
     cells[("1e6", "highway", "ego_attention")] = long_run("unfinished", [22.0, 22.1], tested=False)
     judged = next(c for c in paper_claims.claims({}, cells, grid.BUDGETS["tables"]) if c["claim"] == claim)
     assert judged["verdict"] == "not testable yet" and "1e6-step run of Ego-attention" in judged["why"]
@@ -5694,6 +5704,31 @@ def test_the_5e5_steps_claim_is_judged_on_the_1e6_step_highway_runs_evaluations(
     cells[("1e6", "highway", "lffds")] = long_run("lf_fast", [27.0] + [27.5] * 9)
     judged = next(c for c in paper_claims.claims({}, cells, grid.BUDGETS["tables"]) if c["claim"] == slower)
     assert judged["verdict"] == "contradicted" and "LFFDS converges at 200,000 steps" in judged["ours"]
+    # with the evaluations' noise: the step's interval, recomputed here draw by draw (the claims redraw each
+    # network's curve from a generator seeded with its index in grid.MODELS), holds 0: inconclusive
+    ds_velocities = [22.0, 23.0, 24.0, 25.0, 26.0, 27.0, 27.5, 27.6, 27.5, 27.6]
+    ego_velocities = [25.0, 28.0, 29.0, 29.1, 29.0, 29.2, 29.1, 29.0, 29.1, 29.2]
+    cells[("1e6", "highway", "deepset")] = long_run("ds_noisy", ds_velocities, std=20.0)
+    cells[("1e6", "highway", "ego_attention")] = long_run("ego_noisy_too", ego_velocities, std=2.0)
+    cells[("1e6", "highway", "lffds")] = long_run("lf_slow", [22.0] * 5 + [27.5] * 5)
+    judged = next(c for c in paper_claims.claims({}, cells, grid.BUDGETS["tables"]) if c["claim"] == slower)
+
+    def first_converged(curve):
+        low = intervals.mean_interval(curve[-5:])[1]
+        return next(100_000 * k for k, v in enumerate(curve, 1) if v >= low)
+    def redrawn(model, velocities, std):
+        z = np.random.default_rng(grid.MODELS.index(model)).standard_normal((4000, len(velocities)))
+        return np.array(velocities) + z * std / np.sqrt(200)
+    ego_steps = [first_converged(ego) for ego in redrawn("ego_attention", ego_velocities, 2.0)]
+    for name, steps, text in (
+            ("DeepSet", [first_converged(ds) for ds in redrawn("deepset", ds_velocities, 20.0)],
+             f"700,000 steps ({intervals.mean_interval(ds_velocities[-5:])[1]:.2f} m/s), later by +300,000"),
+            ("LFFDS", [600_000] * 4000, "600,000 steps (27.50 m/s), later by +200,000")):
+        later = np.subtract(steps, ego_steps)
+        first, last = np.quantile(later, 0.025, method="lower"), np.quantile(later, 0.975, method="higher")
+        assert f"{name} converges at {text} [{first:+,.0f}, {last:+,.0f}]" in judged["ours"], judged["ours"]
+    assert first == 0 and "[-" in judged["ours"]  # both intervals hold 0
+    assert judged["verdict"] == "inconclusive" and "4,000 redrawn curves" in judged["why"], judged
     del cells[("1e6", "highway", "deepset")]
     judged = next(c for c in paper_claims.claims({}, cells, grid.BUDGETS["tables"]) if c["claim"] == slower)
     assert judged["verdict"] == "not testable yet" and "1e6-step run of DeepSet" in judged["why"]

@@ -8,9 +8,12 @@ conclusion, each judged on the runs bench/comparison.py gathers, with its 95 % i
 A claim comparing networks is judged on the 95 % interval of each difference of seed means (Welch's t over
 the training seeds, bench/intervals.py): confirmed where it excludes 0 in the paper's direction,
 contradicted where it excludes 0 the other way, inconclusive where it holds 0; a claim of several parts
-is confirmed when all are, contradicted when any is. A claim about more steps, traffic or episodes than
-the runs have is not testable at this budget; one whose cells lack seeds waits (not testable yet). Where
-the paper contradicts itself, the claim is judged against its table, and the row says so.
+is confirmed when all are, contradicted when any is. A claim on the runs to the paper's budget, one per
+network, has no seeds: its interval is over the runs' test episodes, or for a step read off a training
+curve, over the curve's evaluations redrawn from their episodes' mean and std (bench/intervals.py). A
+claim about more steps, traffic or episodes than the runs have is not testable at this budget; one whose
+cells lack seeds waits (not testable yet). Where the paper contradicts itself, the claim is judged
+against its table, and the row says so.
 """
 
 from __future__ import annotations
@@ -26,7 +29,8 @@ import checkpoint  # noqa: E402
 import envs  # noqa: E402
 import evaluate  # noqa: E402
 import grid  # noqa: E402
-from intervals import combined_verdict, direction_verdict, mean_interval, welch_interval  # noqa: E402  (beside this script)
+from intervals import (DRAWS, LEVEL, combined_verdict, direction_verdict, draws_interval, mean_interval,  # noqa: E402
+                       redrawn_curves, t_quantile, welch_interval)  # (beside this script)
 
 
 KEEPS = 0.5  # "without catastrophic degradation": the largest M keeps at least this share of the smallest's speed
@@ -148,22 +152,50 @@ def claims(numbers: dict, cells: dict, budget: grid.Budget, fixed: dict | None =
     add("highway", "DecisionPerceiver drives at 28.5 m/s from the first evaluation, at 1e5 steps",
         "28.5 m/s", "main", [dp], first_evaluation)
 
+    # -- the 1e6-step highway runs, one seed each: a step read off a run's evaluations, its 95 % interval over
+    # the evaluations' noise (each redrawn from its episodes' mean and std), there being no seeds to go on
+    long_highway = {key[2]: cells[key][0] for key in cells if key[:2] == ("1e6", "highway")}
+    redraws = f"the interval: the step on {DRAWS:,} redrawn curves, each evaluation redrawn from its episodes' mean and std"
+
+    def curve(model):
+        """(steps, velocities, redrawn velocities (DRAWS, evaluations)) of a 1e6-step run's evaluations; each
+        network's redraws from a generator of its own, so that a claim's table is the same on every call."""
+        rows = checkpoint.read_rows(long_highway[model] / "eval.csv")
+        steps, means, stds, episodes = (np.array([float(r[k]) for r in rows])
+                                        for k in ("global_step", "velocity_mean", "velocity_std", "episodes"))
+        return steps, means, redrawn_curves(means, stds, episodes, np.random.default_rng(grid.MODELS.index(model)))
+
+    def interval_low(curves):
+        """Per curve (the last axis): the lower end of the 95 % t interval of its mean, as mean_interval's."""
+        n = curves.shape[-1]
+        return curves.mean(-1) - t_quantile((1 + LEVEL) / 2, n - 1) * curves.std(-1, ddof=1) / np.sqrt(n)
+
+    def first_reaching(steps, curves, thresholds):
+        """Per curve (the last axis): the step of its first evaluation at or above its threshold; inf if none is."""
+        above = curves >= np.asarray(thresholds)[..., None]
+        return np.where(above.any(-1), steps[above.argmax(-1)], np.inf)
+
+    def steps_text(step: float) -> str:
+        return "never" if np.isinf(step) else f"{step:,.0f}"
+
     def ego_later():
         """The first evaluation at which Ego-attention's velocity reaches the lower end of the 95 % t
         interval of DecisionPerceiver's evaluation velocities (all of them), on the 1e6-step highway runs."""
-        curves = {m: [(float(r["global_step"]), float(r["velocity_mean"]))
-                      for r in checkpoint.read_rows(long_highway[m] / "eval.csv")] for m in (dp, ego)}
-        _, low, _ = mean_interval([v for _, v in curves[dp]])
-        reached = next((step for step, v in curves[ego] if v >= low), None)
-        verdict = "confirmed" if reached is not None and 4e5 <= reached <= 6e5 else "contradicted"
-        last = curves[ego][-1]
+        _, dp_velocity, dp_draws = curve(dp)
+        steps, velocity, draws = curve(ego)
+        low = float(interval_low(dp_velocity))
+        reached = first_reaching(steps, velocity, low)
+        first, last = draws_interval(first_reaching(steps, draws, interval_low(dp_draws)))
+        verdict = ("confirmed" if 4e5 <= first and last <= 6e5 else
+                   "contradicted" if last < 4e5 or first > 6e5 else "inconclusive")
+        interval = f" [{steps_text(first)}, {steps_text(last)}]"
         return ((f"Ego-attention reaches DecisionPerceiver's evaluations ({low:.2f} m/s, the lower end of their "
-                 f"95 % interval) at {reached:,.0f} steps" if reached is not None else
+                 f"95 % interval) at {reached:,.0f} steps{interval}" if np.isfinite(reached) else
                  f"Ego-attention never reaches DecisionPerceiver's evaluations ({low:.2f} m/s, the lower end of "
-                 f"their 95 % interval): {last[1]:.2f} m/s at {last[0]:,.0f} steps"), verdict,
+                 f"their 95 % interval): {velocity[-1]:.2f} m/s at {steps[-1]:,.0f} steps{interval}"), verdict,
                 "one run each to 1e6 steps (`--preset highway`, seed 0), their 200-episode evaluations every 1e5; "
-                "confirmed where it first gets there between 4e5 and 6e5 steps")
-    long_highway = {key[2]: cells[key][0] for key in cells if key[:2] == ("1e6", "highway")}
+                "confirmed where the step's 95 % interval lies in 4e5-6e5 steps, contradicted where it lies "
+                f"outside; {redraws}")
     untested = [_name(m) for m in (dp, ego) if m not in long_highway or not (long_highway[m] / "test.json").is_file()]
     if untested:
         rows_out.append(dict(scenario="highway", claim="Ego-attention needs 5e5 steps to match DecisionPerceiver",
@@ -175,21 +207,24 @@ def claims(numbers: dict, cells: dict, budget: grid.Budget, fixed: dict | None =
         rows_out.append(dict(scenario="highway", claim="Ego-attention needs 5e5 steps to match DecisionPerceiver",
                              paper="5e5 steps", ours=ours, verdict=verdict, why=why))
 
-    def converged_at(model) -> tuple[float, float]:
-        """(step, plateau): the first evaluation reaching the lower end of the 95 % t interval of the run's
-        last 5 evaluations' velocities, and that lower end."""
-        curve = [(float(r["global_step"]), float(r["velocity_mean"]))
-                 for r in checkpoint.read_rows(long_highway[model] / "eval.csv")]
-        _, low, _ = mean_interval([v for _, v in curve[-5:]])
-        return next(step for step, v in curve if v >= low), low
+    def converged_at(model) -> tuple[float, float, np.ndarray]:
+        """(step, velocity, the step on each redrawn curve): the first evaluation reaching the lower end of
+        the 95 % interval of the run's last 5 evaluations' velocities, and that lower end."""
+        steps, velocity, draws = curve(model)
+        low = float(interval_low(velocity[-5:]))
+        return float(first_reaching(steps, velocity, low)), low, first_reaching(steps, draws, interval_low(draws[:, -5:]))
 
     def set_based_slower():
-        steps = {m: converged_at(m) for m in (ego, ds, lf)}
-        parts = [("confirmed" if steps[m][0] > steps[ego][0] else "inconclusive" if steps[m][0] == steps[ego][0]
-                  else "contradicted") for m in (ds, lf)]
-        return ("; ".join(f"{_name(m)} converges at {steps[m][0]:,.0f} steps ({steps[m][1]:.2f} m/s)" for m in (ego, ds, lf)),
-                combined_verdict(parts), "converged: the first evaluation reaching the lower end of the 95 % "
-                "interval of the run's last 5; one 1e6-step run each (`--preset highway`, seed 0)")
+        at = {m: converged_at(m) for m in (ego, ds, lf)}
+        texts, verdicts = [f"{_name(ego)} converges at {at[ego][0]:,.0f} steps ({at[ego][1]:.2f} m/s)"], []
+        for m in (ds, lf):
+            first, last = draws_interval(at[m][2] - at[ego][2])
+            texts.append(f"{_name(m)} converges at {at[m][0]:,.0f} steps ({at[m][1]:.2f} m/s), later by "
+                         f"{at[m][0] - at[ego][0]:+,.0f} [{first:+,.0f}, {last:+,.0f}]")
+            verdicts.append(direction_verdict(first, last))
+        return ("; ".join(texts), combined_verdict(verdicts), "converged: the first evaluation reaching the lower "
+                "end of the 95 % interval of the run's last 5; one 1e6-step run each (`--preset highway`, seed 0); "
+                + redraws)
     untested = [_name(m) for m in (ego, ds, lf) if m not in long_highway or not (long_highway[m] / "test.json").is_file()]
     claim = "DeepSet and LFFDS converge slower than Ego-attention"
     if untested:

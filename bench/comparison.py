@@ -657,7 +657,8 @@ def readme_block(found: dict, budget: grid.Budget, figures: dict[str, str]) -> s
     where = f"[{figures['claims.md']}]({figures['claims.md']})" if "claims.md" in figures else "claims.md"
     lines += [*textwrap.wrap(f"The paper's claims, each with its 95 % interval and verdict ({counts}): {where}. A "
                              "claim comparing networks is judged on the interval of each difference of seed means "
-                             "(Welch's t over the training seeds): confirmed where it excludes 0 in the paper's "
+                             "(Welch's t over the training seeds; one run per network: over its test episodes or "
+                             "redrawn evaluations): confirmed where it excludes 0 in the paper's "
                              "direction, contradicted where it excludes 0 the other way, inconclusive where it "
                              "holds 0; not testable at this budget where it needs steps, traffic or episodes the "
                              "runs lack, not testable yet where runs it needs are still to come (each says which).",

@@ -7,6 +7,11 @@ equal seed counts. With 3 seeds a bootstrap over seeds has only 10 distinct resa
 interval, so Welch's t it is. A point claim (28.5 m/s) is consistent when it lies in the t interval
 of the seed mean.
 
+A claim read off one run's training curve (the step at which it gets somewhere) has no seeds to go on;
+its interval is over the curve's evaluation noise: every evaluation's mean drawn again from its
+episodes' mean and std (redrawn_curves), the step read off each redrawn curve, and the central 95 % of
+those steps (draws_interval). It says how far the evaluations' noise moves the step, not the seeds.
+
 No SciPy: Student's t quantile is a bisection on Simpson's rule of its density.
 """
 
@@ -17,6 +22,7 @@ import math
 import numpy as np
 
 LEVEL = 0.95
+DRAWS = 4000  # redrawn curves per run (redrawn_curves)
 
 
 def _t_cdf(x: float, df: float) -> float:
@@ -77,3 +83,19 @@ def combined_verdict(verdicts: list[str]) -> str:
     if all(v == "confirmed" for v in verdicts):
         return "confirmed"
     return "contradicted" if "contradicted" in verdicts else "inconclusive"
+
+
+def redrawn_curves(means, stds, episodes, rng: np.random.Generator, draws: int = DRAWS) -> np.ndarray:
+    """(draws, evaluations): a training curve drawn again, each evaluation's mean from N(mean, std /
+    sqrt(episodes)), the normal approximation of resampling its episodes (eval.csv keeps their mean and
+    std, not the episodes themselves)."""
+    means, stds, episodes = (np.asarray(x, dtype=float) for x in (means, stds, episodes))
+    return means + rng.standard_normal((draws, len(means))) * (stds / np.sqrt(episodes))
+
+
+def draws_interval(draws) -> tuple[float, float]:
+    """The central LEVEL interval of `draws` as two of the draws themselves (no interpolation: they may be
+    discrete steps, or inf for a curve that never got there)."""
+    draws = np.asarray(draws, dtype=float)
+    return (float(np.quantile(draws, (1 - LEVEL) / 2, method="lower")),
+            float(np.quantile(draws, (1 + LEVEL) / 2, method="higher")))
