@@ -5758,6 +5758,15 @@ def test_t_quantiles_and_intervals_match_reference_values():
     assert intervals.combined_verdict(["confirmed", "confirmed"]) == "confirmed"
     assert intervals.combined_verdict(["confirmed", "inconclusive"]) == "inconclusive"
     assert intervals.combined_verdict(["inconclusive", "contradicted", "confirmed"]) == "contradicted"
+    # a step's interval over redrawn curves: the central 95 % as two of the draws (of 40: the 1st and the 40th,
+    # positions 0.975 and 38.025 rounded outwards), inf kept for a curve that never got there
+    assert intervals.draws_interval(np.arange(1.0, 41.0)) == (1.0, 40.0)
+    assert intervals.draws_interval(np.arange(1.0, 81.0)) == (2.0, 79.0)  # positions 1.975 and 77.025
+    assert intervals.draws_interval([3.0] * 39 + [np.inf]) == (3.0, np.inf)
+    # each evaluation redrawn around its mean with its episodes' standard error, std / sqrt(episodes)
+    curves = intervals.redrawn_curves([20.0, 25.0], [4.0, 0.0], [100, 200], np.random.default_rng(0))
+    assert curves.shape == (intervals.DRAWS, 2) and np.all(curves[:, 1] == 25.0)
+    assert curves[:, 0].mean() == pytest.approx(20.0, abs=0.02) and curves[:, 0].std() == pytest.approx(0.4, rel=0.05)
 
 
 def test_the_claims_are_judged_only_on_full_cells_and_by_their_stated_rules(tmp_path):
