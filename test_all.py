@@ -6135,6 +6135,14 @@ def test_the_readme_shows_what_the_committed_runs_give(tmp_path):
     block = comparison.readme_block(found, budget, figures)
     readme = (ROOT / "README.md").read_text()
     assert block in readme, "README.md's results block is stale: run python bench/comparison.py --readme"
+    # the runs to the paper's budget: each tested one's test velocity, read from its test.json, fastest first
+    speeds = " ".join(block.split()).split("their test velocities: ")[1]
+    for env, runs in comparison.PAPER_BUDGET_RUNS.items():
+        tested = {m: json.loads((d / "test.json").read_text())["velocity_mean"] for m, d in runs.items()
+                  if (d / "test.json").is_file()}
+        named = [f"{evaluate.MODEL_DISPLAY_NAMES[m]} {v:.2f}" for m, v in sorted(tested.items(), key=lambda mv: -mv[1])]
+        label = "highway-v0" if env == "highway" else env
+        assert f"{label} {', '.join(named)} m/s" in speeds, (env, speeds)
     # the committed comparison.md is the same table (grid.py --report-only and comparison.py were rerun)
     assert (grid_dir / "comparison.md").read_text() == comparison.comparison_md(found)
     assert "DecisionPerceiver | `paper` | 3,001,344 | 500 |" in found["paper_budget"]  # the main command's test

@@ -632,8 +632,14 @@ def readme_block(found: dict, budget: grid.Budget, figures: dict[str, str]) -> s
         linked.append("the roundabout at each network's own best (a check; Table III keeps the paper's settings)")
     if found.get("paper_budget"):
         tested = sum(len(rows) for rows in found["paper_budget_numbers"].values())
+        speeds = "; ".join(  # each scenario's tested runs, fastest first
+            f"{'highway-v0' if env == 'highway' else env} " + ", ".join(
+                f"{evaluate.MODEL_DISPLAY_NAMES[m]} {row['velocity']['mean']:.2f}"
+                for m, row in sorted(rows.items(), key=lambda item: -item[1]["velocity"]["mean"])) + " m/s"
+            for env, rows in found["paper_budget_numbers"].items() if rows)
         linked.append(f"each network's one run to the paper's budget (1e6 steps on highway-v0, 3e6 on the "
-                      f"roundabout; {tested} of {sum(map(len, PAPER_BUDGET_RUNS.values()))} tested so far)")
+                      f"roundabout; {tested} of {sum(map(len, PAPER_BUDGET_RUNS.values()))} tested so far, their "
+                      f"test velocities: {speeds})")
     if linked and "comparison.md" in figures:
         where = figures["comparison.md"]
         lines += [*textwrap.wrap(f"In [{where}]({where}): " + "; and ".join(linked) + ".", 100), ""]
