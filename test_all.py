@@ -6136,7 +6136,7 @@ def test_the_readme_shows_what_the_committed_runs_give(tmp_path):
     readme = (ROOT / "README.md").read_text()
     assert block in readme, "README.md's results block is stale: run python bench/comparison.py --readme"
     # the runs to the paper's budget: each tested one's test velocity, read from its test.json, fastest first
-    speeds = " ".join(block.split()).split("their test velocities: ")[1]
+    speeds = " ".join(block.split()).split("tested; test velocities: ")[1]
     for env, runs in comparison.PAPER_BUDGET_RUNS.items():
         tested = {m: json.loads((d / "test.json").read_text())["velocity_mean"] for m, d in runs.items()
                   if (d / "test.json").is_file()}

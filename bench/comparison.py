@@ -637,9 +637,8 @@ def readme_block(found: dict, budget: grid.Budget, figures: dict[str, str]) -> s
                 f"{evaluate.MODEL_DISPLAY_NAMES[m]} {row['velocity']['mean']:.2f}"
                 for m, row in sorted(rows.items(), key=lambda item: -item[1]["velocity"]["mean"])) + " m/s"
             for env, rows in found["paper_budget_numbers"].items() if rows)
-        linked.append(f"each network's one run to the paper's budget (1e6 steps on highway-v0, 3e6 on the "
-                      f"roundabout; {tested} of {sum(map(len, PAPER_BUDGET_RUNS.values()))} tested so far, their "
-                      f"test velocities: {speeds})")
+        linked.append(f"each network's one run to the paper's budget ({tested} of "
+                      f"{sum(map(len, PAPER_BUDGET_RUNS.values()))} tested; test velocities: {speeds})")
     if linked and "comparison.md" in figures:
         where = figures["comparison.md"]
         lines += [*textwrap.wrap(f"In [{where}]({where}): " + "; and ".join(linked) + ".", 100), ""]
@@ -661,14 +660,11 @@ def readme_block(found: dict, budget: grid.Budget, figures: dict[str, str]) -> s
     verdicts = [c["verdict"] for c in found["claims"]]
     counts = ", ".join(f"{verdicts.count(v)} {v}" for v in dict.fromkeys(verdicts))
     where = f"[{figures['claims.md']}]({figures['claims.md']})" if "claims.md" in figures else "claims.md"
-    lines += [*textwrap.wrap(f"The paper's claims, each with its 95 % interval and verdict ({counts}): {where}. A "
-                             "claim comparing networks is judged on the interval of each difference of seed means "
-                             "(Welch's t over the training seeds; one run per network: over its test episodes or "
-                             "redrawn evaluations): confirmed where it excludes 0 in the paper's "
-                             "direction, contradicted where it excludes 0 the other way, inconclusive where it "
-                             "holds 0; not testable at this budget where it needs steps, traffic or episodes the "
-                             "runs lack, not testable yet where runs it needs are still to come (each says which).",
-                             100), "", README_END]
+    lines += [*textwrap.wrap(f"The paper's claims, each with its 95 % interval and verdict ({counts}): {where}: "
+                             "confirmed where the interval of a difference excludes 0 in the paper's direction, "
+                             "contradicted where it excludes 0 the other way, inconclusive where it holds 0 "
+                             "([how the intervals are made](docs/design.md#how-settings-are-chosen-and-what-is-reported)).",
+                             100, break_on_hyphens=False), "", README_END]
     return "\n".join(lines)
 
 
